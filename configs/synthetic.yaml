@@ -1,0 +1,16 @@
+# The embedded default: the procedural driving world (DESIGN.md section 7).
+# Only values that differ from the defaults in src/dynflowdrive/config.py need to be here;
+# these are spelled out so the file documents the main knobs.
+seed: 0
+world:
+  train_scenes: 100      # 40 key frames each: 4,000 train samples
+  val_scenes: 20         # 800 val samples, from disjoint maps
+  scene_seconds: 20.0
+  image_height: 64
+  image_width: 112
+  cameras: nuscenes      # 6 cameras in the nuScenes layout
+  lidar: false
+data:
+  path: data/synthetic
+  num_future: 6          # 3 s at 2 Hz
+  delta: 3               # next_images 1.5 s ahead

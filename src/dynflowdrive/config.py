@@ -1,0 +1,367 @@
+"""Typed configs: frozen dataclasses with defaults in code, YAML files hold only what differs.
+
+YAML is read with a safe loader and mapped field by field onto the dataclasses. Unknown keys, wrong
+types and out-of-range values raise :class:`ConfigError` naming the file and the dotted field, e.g.
+``configs/synthetic.yaml: world.image_height must be >= 16, got 8``. A config cannot run code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A config value is missing, unknown, of the wrong type or out of range."""
+
+
+def _check(ok: bool, name: str, message: str) -> None:
+    """Raise a ConfigError for field ``name`` unless ``ok``; the loader prefixes the section and file."""
+    if not ok:
+        raise ConfigError(f"{name} {message}")
+
+
+def _at_least(value: float, low: float, name: str) -> None:
+    _check(value >= low, name, f"must be >= {low}, got {value}")
+
+
+def _between(value: float, low: float, high: float, name: str) -> None:
+    _check(low <= value <= high, name, f"must be in [{low}, {high}], got {value}")
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """The procedural driving world (`dynflowdrive generate`)."""
+
+    train_scenes: int = 100
+    val_scenes: int = 20
+    scene_seconds: float = 20.0  # key frames are kept over this span; the log runs on for the futures
+    future_seconds: float = 4.0  # extra log after the last key frame (8 waypoints for the NavSim setting)
+    sim_hz: int = 10
+    keyframe_hz: int = 2
+    image_height: int = 64
+    image_width: int = 112
+    supersample: int = 2  # render at supersample x the size, then average down (anti-aliasing)
+    cameras: Literal["nuscenes", "front3", "front"] = "nuscenes"
+    lanes_per_direction: tuple[int, ...] = (1, 2)
+    vehicle_density: float = 1.0  # vehicles per 30 m of lane, roughly
+    pedestrians_per_crosswalk: float = 1.5
+    parked_car_probability: float = 0.35  # per road, whether it has parked cars on its shoulders
+    lidar: bool = False  # NavSim-style LiDAR BEV raster
+    lidar_bev_size: int = 128  # cells per side over +-32 m
+    max_agents: int = 96  # road users kept per frame (nearest first)
+    workers: int = 2  # processes that generate scenes in parallel
+
+    def __post_init__(self) -> None:
+        _at_least(self.train_scenes, 0, "train_scenes")
+        _at_least(self.val_scenes, 0, "val_scenes")
+        _at_least(self.scene_seconds, 1.0, "scene_seconds")
+        _at_least(self.future_seconds, 0.0, "future_seconds")
+        _check(self.sim_hz % self.keyframe_hz == 0, "sim_hz", f"must be a multiple of keyframe_hz, got {self.sim_hz}")
+        _at_least(self.keyframe_hz, 1, "keyframe_hz")
+        _at_least(self.image_height, 16, "image_height")
+        _at_least(self.image_width, 16, "image_width")
+        _between(self.supersample, 1, 4, "supersample")
+        _check(len(self.lanes_per_direction) > 0 and all(n in (1, 2) for n in self.lanes_per_direction),
+               "lanes_per_direction", f"must list values in (1, 2), got {list(self.lanes_per_direction)}")
+        _between(self.vehicle_density, 0.0, 5.0, "vehicle_density")
+        _between(self.pedestrians_per_crosswalk, 0.0, 10.0, "pedestrians_per_crosswalk")
+        _between(self.parked_car_probability, 0.0, 1.0, "parked_car_probability")
+        _at_least(self.lidar_bev_size, 8, "lidar_bev_size")
+        _at_least(self.max_agents, 1, "max_agents")
+        _at_least(self.workers, 1, "workers")
+
+    @property
+    def keyframe_every(self) -> int:
+        """Simulation steps between two key frames."""
+        return self.sim_hz // self.keyframe_hz
+
+    @property
+    def num_keyframes(self) -> int:
+        """Key frames kept per scene."""
+        return int(round(self.scene_seconds * self.keyframe_hz))
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """How canonical samples are composed from stored scenes."""
+
+    path: str = "data/synthetic"  # where `generate` writes and training reads, relative to the working dir
+    num_future: int = 6  # T waypoints at 0.5 s (6 = 3 s nuScenes, 8 = 4 s NavSim)
+    delta: int = 3  # key frames between images and next_images (3 = 1.5 s as LAW/SSR pair them)
+    max_agents: int = 48  # A, agents per sample (nearest first), padded with a mask
+    route_points: int = 32  # P, points of the route centreline ahead, 2 m apart
+    drivable_cells: int = 64  # side of the ego-centred drivable-area raster
+    drivable_resolution: float = 1.0  # metres per raster cell
+    workers: int = 2  # DataLoader worker processes
+
+    def __post_init__(self) -> None:
+        _between(self.num_future, 1, 16, "num_future")
+        _between(self.delta, 1, 10, "delta")
+        _at_least(self.max_agents, 1, "max_agents")
+        _at_least(self.route_points, 2, "route_points")
+        _at_least(self.drivable_cells, 8, "drivable_cells")
+        _check(self.drivable_resolution > 0, "drivable_resolution", f"must be > 0, got {self.drivable_resolution}")
+        _at_least(self.workers, 0, "workers")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The planner: scene encoder and multi-mode trajectory decoder (DESIGN.md section 3.1-3.2)."""
+
+    backbone: Literal["small_cnn", "resnet18", "resnet34", "resnet50", "swin_t"] = "small_cnn"
+    backbone_weights: str = "none"  # "none" or a local .pth / .safetensors state dict; never downloaded
+    width: int = 128  # D
+    scene_queries: int = 16  # Ns
+    encoder_layers: int = 2  # scene queries <- views cross-attention layers
+    decoder_layers: int = 2  # trajectory queries <- scene queries cross-attention layers
+    heads: int = 4
+    feedforward: int = 256  # hidden width of the attention layers' MLP
+    dropout: float = 0.0
+    num_modes: int = 6  # N per command
+    anchors: Literal["learned", "kmeans"] = "learned"
+    anchors_path: str = ""  # the `dynflowdrive anchors` file, required for anchors: kmeans
+    trajectory_scale: float = 10.0  # metres per unit of the residual head's x, y (yaw is in radians)
+    positional: Literal["sine", "rays"] = "sine"  # per-camera embedding + 2D sine, or ray directions
+    max_views: int = 8  # rows of the per-camera embedding; V must not exceed it
+    ego_status: bool = False  # the ◇ variant: ego status enters the trajectory queries
+    ego_status_dim: int = 5  # E, see data.sample.EGO_STATUS_FIELDS
+
+    def __post_init__(self) -> None:
+        _at_least(self.width, 8, "width")
+        _check(self.width % 4 == 0, "width", f"must be a multiple of 4 (2D sine embedding), got {self.width}")
+        _at_least(self.heads, 1, "heads")
+        _check(self.width % self.heads == 0, "heads", f"must divide width={self.width}, got {self.heads}")
+        _at_least(self.scene_queries, 1, "scene_queries")
+        _at_least(self.encoder_layers, 1, "encoder_layers")
+        _at_least(self.decoder_layers, 1, "decoder_layers")
+        _at_least(self.feedforward, 1, "feedforward")
+        _between(self.dropout, 0.0, 0.9, "dropout")
+        _at_least(self.num_modes, 1, "num_modes")
+        _check(self.anchors != "kmeans" or bool(self.anchors_path), "anchors_path",
+               "must name the k-means anchor file when anchors is 'kmeans', got ''")
+        _check(self.trajectory_scale > 0, "trajectory_scale", f"must be > 0, got {self.trajectory_scale}")
+        _at_least(self.max_views, 1, "max_views")
+        _at_least(self.ego_status_dim, 1, "ego_status_dim")
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Weights of the training objective (DESIGN.md section 4); the vanilla planner uses the first."""
+
+    score_weight: float = 0.5  # lambda_score
+
+    def __post_init__(self) -> None:
+        _at_least(self.score_weight, 0.0, "score_weight")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation and the Lightning Trainer (`dynflowdrive train`)."""
+
+    lr: float = 1e-4  # AdamW, as in the paper
+    weight_decay: float = 0.01
+    warmup_steps: int = 100  # linear warmup, then cosine decay to min_lr_ratio * lr
+    min_lr_ratio: float = 0.01
+    max_epochs: int = 12
+    max_steps: int = -1  # -1: stop after max_epochs only
+    batch_size: int = 8
+    grad_clip: float = 35.0  # max L2 norm of the gradients; 0 turns clipping off
+    precision: Literal["auto", "32-true", "bf16-mixed"] = "auto"  # auto: bf16-mixed on a GPU, else 32-true
+    accelerator: Literal["auto", "cpu", "gpu"] = "auto"
+    log_every: int = 10  # optimiser steps between two logged training points
+    val_every: int = 1  # epochs between two validations
+
+    def __post_init__(self) -> None:
+        _check(self.lr > 0, "lr", f"must be > 0, got {self.lr}")
+        _at_least(self.weight_decay, 0.0, "weight_decay")
+        _at_least(self.warmup_steps, 0, "warmup_steps")
+        _between(self.min_lr_ratio, 0.0, 1.0, "min_lr_ratio")
+        _at_least(self.max_epochs, 1, "max_epochs")
+        _check(self.max_steps == -1 or self.max_steps >= 1, "max_steps", f"must be -1 or >= 1, got {self.max_steps}")
+        _at_least(self.batch_size, 1, "batch_size")
+        _at_least(self.grad_clip, 0.0, "grad_clip")
+        _at_least(self.log_every, 1, "log_every")
+        _at_least(self.val_every, 1, "val_every")
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole resolved configuration of a run."""
+
+    seed: int = 0
+    world: WorldConfig = field(default_factory=WorldConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+# --------------------------------------------------------------------------------------------------
+# Mapping plain data onto the dataclasses
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", str(tp))
+
+
+def _convert(value: Any, tp: Any, name: str) -> Any:
+    """Check ``value`` against the annotation ``tp`` and convert it (lists to tuples, ints to floats)."""
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{name} must be a mapping, got {type(value).__name__}")
+        return _from_dict(tp, value, name)
+    if origin is Literal:
+        choices = typing.get_args(tp)
+        if value not in choices:
+            raise ConfigError(f"{name} must be one of {', '.join(map(repr, choices))}, got {value!r}")
+        return value
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _convert(value, arg, name)
+            except ConfigError as error:
+                errors.append(str(error))
+        raise ConfigError(errors[0] if errors else f"{name} has an invalid value {value!r}")
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{name} must be a list, got {type(value).__name__}")
+        args = typing.get_args(tp)
+        item = args[0] if args else Any
+        return tuple(_convert(v, item, f"{name}[{i}]") for i, v in enumerate(value))
+    if tp is Any:
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name} must be true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{name} must be an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{name} must be a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{name} must be a string, got {value!r}")
+        return value
+    raise ConfigError(f"{name}: unsupported field type {_type_name(tp)}")
+
+
+def _from_dict(cls: type, data: dict, prefix: str = "") -> Any:
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        where = f"{prefix}." if prefix else ""
+        raise ConfigError(f"unknown key {where}{unknown[0]!s} (valid keys of {prefix or 'the top level'}: "
+                          f"{', '.join(sorted(known))})")
+    kwargs = {}
+    for key, value in data.items():
+        dotted = f"{prefix}.{key}" if prefix else key
+        kwargs[key] = _convert(value, hints[key], dotted)
+    try:
+        return cls(**kwargs)
+    except ConfigError as error:
+        raise ConfigError(f"{prefix}.{error}" if prefix else str(error)) from None
+
+
+def config_from_dict(data: dict, cls: type = Config) -> Any:
+    """Build a config dataclass from plain data, validating every field."""
+    return _from_dict(cls, data)
+
+
+def config_to_dict(config: Any) -> dict:
+    """Plain nested dict of a config (tuples become lists), ready for YAML or JSON."""
+
+    def plain(value: Any) -> Any:
+        if isinstance(value, tuple | list):
+            return [plain(v) for v in value]
+        if isinstance(value, dict):
+            return {k: plain(v) for k, v in value.items()}
+        return value
+
+    return plain(dataclasses.asdict(config))
+
+
+def _parse_override(text: str) -> tuple[list[str], Any]:
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} must look like section.key=value")
+    key, raw = text.split("=", 1)
+    value = yaml.safe_load(raw) if raw.strip() else ""
+    return key.strip().split("."), value
+
+
+def apply_overrides(data: dict, overrides: list[str]) -> dict:
+    """Set ``section.key=value`` overrides (values parsed as YAML scalars or lists) on plain data."""
+    data = _deep_copy(data)
+    for text in overrides:
+        path, value = _parse_override(text)
+        node = data
+        for part in path[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {text!r}: {part} is not a section")
+        node[path[-1]] = value
+    return data
+
+
+def _deep_copy(data: dict) -> dict:
+    return {k: _deep_copy(v) if isinstance(v, dict) else v for k, v in data.items()}
+
+
+def read_yaml(path: str | Path) -> dict:
+    """Read a YAML mapping with the safe loader; errors name the file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as error:
+        mark = getattr(error, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(error, "problem", None) or str(error).splitlines()[0]
+        raise ConfigError(f"{path}: YAML syntax error{where}: {problem}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: must hold a mapping of sections, got {type(data).__name__}")
+    return data
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Load a YAML config (or the defaults when ``path`` is None) and apply dotted overrides.
+
+    Raises:
+        ConfigError: one line naming the file and the dotted field that is wrong.
+    """
+    data = read_yaml(path) if path is not None else {}
+    where = str(path) if path is not None else "defaults"
+    try:
+        data = apply_overrides(data, list(overrides))
+        return config_from_dict(data)
+    except ConfigError as error:
+        raise ConfigError(f"{where}: {error}") from None
+
+
+def default_config_path() -> Path | None:
+    """``configs/synthetic.yaml`` in the working directory, if present."""
+    path = Path("configs/synthetic.yaml")
+    return path if path.exists() else None

@@ -1,0 +1,151 @@
+"""The on-disk dataset format: versioned, checksummed, written atomically.
+
+Layout (format version 1)::
+
+    DIR/manifest.json                       format, version, resolved world config, seed, counts, checksums
+    DIR/<split>/scene_<NNNNN>/images.npy    (K, V, 3, H, W) uint8 key-frame camera images (memory-mapped)
+    DIR/<split>/scene_<NNNNN>/log.npz       10 Hz log: ego, boxes of every road user, calibration, key frames
+    DIR/<split>/scene_<NNNNN>/map.json      lanes, junctions, crosswalks, drivable area, route
+    DIR/<split>/scene_<NNNNN>/lidar.npy     (K, 1, Hb, Wb) float16 LiDAR BEV (only when enabled)
+
+A dataset is written into a temporary folder beside DIR and renamed into place when complete, so an
+interrupted run never leaves a folder that looks whole. The manifest lists every file's size and
+SHA-256; loading refuses a dataset whose files are missing, truncated or changed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+import zipfile
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+FORMAT = "dynflowdrive-synthetic"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+
+
+class DatasetError(ValueError):
+    """A dataset folder is missing, of another format, incomplete or corrupted."""
+
+
+def sha256(path: Path, chunk: int = 1 << 22) -> str:
+    """Hex SHA-256 of a file."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while block := handle.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def save_npz(path: Path, **arrays: np.ndarray) -> None:
+    """Like ``np.savez`` (uncompressed) but byte-for-byte reproducible: fixed member timestamps."""
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED) as archive:
+        for name, array in arrays.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            with archive.open(info, "w", force_zip64=True) as handle:
+                np.lib.format.write_array(handle, np.asanyarray(array), allow_pickle=False)
+
+
+def file_record(path: Path) -> dict:
+    """Size and checksum of a file, as the manifest stores them."""
+    return {"bytes": path.stat().st_size, "sha256": sha256(path)}
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write a text file through a temporary file and a rename."""
+    atomic_write_bytes(path, text.encode())
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write a file through a temporary file in the same folder and a rename: never half written."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            os.fchmod(handle.fileno(), 0o644)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+@contextmanager
+def staging_dir(final: Path) -> Iterator[Path]:
+    """A temporary folder beside ``final`` that replaces it on success and is removed on failure."""
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent))
+    tmp.chmod(0o755)
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = None
+    if final.exists():
+        old = final.with_name(f".{final.name}.old-{os.getpid()}")
+        os.replace(final, old)
+    os.replace(tmp, final)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def read_manifest(root: Path) -> dict:
+    """Read and check DIR/manifest.json; every problem is one line naming the file."""
+    root = Path(root)
+    if not root.exists():
+        raise DatasetError(f"{root}: dataset folder does not exist (run `dynflowdrive generate --out {root}`)")
+    if not root.is_dir():
+        raise DatasetError(f"{root}: is not a folder")
+    path = root / MANIFEST
+    if not path.exists():
+        if not any(root.iterdir()):
+            raise DatasetError(f"{root}: dataset folder is empty (run `dynflowdrive generate --out {root}`)")
+        raise DatasetError(f"{path}: manifest is missing, so {root} is not a complete dataset")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise DatasetError(f"{path}: not valid JSON ({error.msg} at line {error.lineno})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise DatasetError(f"{path}: format must be {FORMAT!r}, got {manifest.get('format') if isinstance(manifest, dict) else manifest!r}")
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise DatasetError(f"{path}: format_version must be {FORMAT_VERSION}, got {manifest.get('format_version')!r}"
+                           " (regenerate the dataset with this version of dynflowdrive)")
+    for key in ("splits", "files", "world", "seed"):
+        if key not in manifest:
+            raise DatasetError(f"{path}: field {key!r} is missing")
+    return manifest
+
+
+def check_files(root: Path, manifest: dict, names: list[str] | None = None, checksums: bool = False) -> None:
+    """Check that the manifest's files exist with their recorded sizes (and checksums if asked).
+
+    Raises:
+        DatasetError: naming the first file that is missing, truncated or changed.
+    """
+    root = Path(root)
+    records: dict[str, Any] = manifest["files"]
+    for name in names if names is not None else sorted(records):
+        record = records.get(name)
+        path = root / name
+        if record is None:
+            raise DatasetError(f"{path}: not listed in {root / MANIFEST}")
+        if not path.exists():
+            raise DatasetError(f"{path}: file is missing")
+        size = path.stat().st_size
+        if size != record["bytes"]:
+            raise DatasetError(f"{path}: truncated or changed: {size} bytes, the manifest says {record['bytes']}")
+        if checksums and sha256(path) != record["sha256"]:
+            raise DatasetError(f"{path}: checksum mismatch, the file is corrupted")

@@ -1,0 +1,214 @@
+"""The embedded default data source: generate the procedural driving world and write it to disk.
+
+``generate_dataset`` draws train and val scenes from disjoint seed streams (so disjoint maps), runs
+each scene's traffic at ``sim_hz``, checks that the expert never overlaps another road user and never
+leaves the drivable area (a scene that fails is redrawn and counted in the manifest), renders the
+cameras at every key frame and writes the format described in ``store.py``.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import shapely
+from tqdm import tqdm
+
+from dynflowdrive import __version__
+from dynflowdrive.config import WorldConfig, config_to_dict
+from dynflowdrive.data.store import (
+    FORMAT,
+    FORMAT_VERSION,
+    MANIFEST,
+    atomic_write_text,
+    file_record,
+    read_manifest,
+    save_npz,
+    staging_dir,
+)
+from dynflowdrive.data.world import geometry as geo
+from dynflowdrive.data.world.raster import ground_raster
+from dynflowdrive.data.world.roads import RoadMap, generate_map, map_to_dict
+from dynflowdrive.data.world.simulate import EGO_START_S, WARMUP_SECONDS, SceneLog, Simulator
+from dynflowdrive.data.world.traffic import EGO_CENTRE_AHEAD, EGO_LENGTH, EGO_WIDTH
+from dynflowdrive.render.cameras import make_rig
+from dynflowdrive.render.lidar import lidar_bev
+from dynflowdrive.render.renderer import Renderer
+
+SPLITS = ("train", "val")
+MAX_SPEED = 14.0  # the highest speed limit, m/s
+MAX_ATTEMPTS = 8
+
+
+def ego_boxes(ego: np.ndarray) -> np.ndarray:
+    """Ego boxes (S, 5) as (x, y, length, width, yaw) from rear-axle states (S, >=3)."""
+    yaw = ego[:, 2]
+    x = ego[:, 0] + EGO_CENTRE_AHEAD * np.cos(yaw)
+    y = ego[:, 1] + EGO_CENTRE_AHEAD * np.sin(yaw)
+    return np.stack([x, y, np.full_like(x, EGO_LENGTH), np.full_like(x, EGO_WIDTH), yaw], axis=1)
+
+
+def expert_violations(log: SceneLog, road_map: RoadMap, tolerance: float = 0.02) -> tuple[int, int]:
+    """Steps where the expert's box overlaps another road user's box, and steps where it leaves the road."""
+    ego = shapely.polygons(geo.box_corners(ego_boxes(log.ego)))
+    drivable = road_map.drivable_area().buffer(tolerance)
+    outside = int((~shapely.contains(drivable, ego)).sum())
+    collisions = 0
+    for k in range(len(ego)):
+        boxes = log.boxes[k, log.present[k]][:, [0, 1, 3, 4, 6]]
+        if len(boxes) and shapely.intersects(shapely.polygons(geo.box_corners(boxes)), ego[k]).any():
+            collisions += 1
+    return collisions, outside
+
+
+@dataclass
+class SceneData:
+    """One generated scene, ready to be written."""
+
+    road_map: RoadMap
+    log: SceneLog
+    keyframe_steps: np.ndarray  # (K,) indices into the log
+    images: np.ndarray  # (K, V, 3, H, W) uint8
+    lidar: np.ndarray | None  # (K, 1, Hb, Wb) float16
+    intrinsics: np.ndarray
+    extrinsics: np.ndarray
+    camera_names: tuple[str, ...]
+    attempts: int
+
+
+def scene_seed(seed: int, split: str, index: int, attempt: int) -> np.random.SeedSequence:
+    """The seed stream of one scene: splits and scenes never share a stream."""
+    return np.random.SeedSequence([seed, SPLITS.index(split), index, attempt])
+
+
+def simulate_scene(world: WorldConfig, seed: int, split: str, index: int) -> tuple[RoadMap, SceneLog, int]:
+    """Draw a map and simulate its traffic until the expert drives the scene cleanly."""
+    steps = int(round((world.scene_seconds + world.future_seconds) * world.sim_hz)) + 1
+    seconds = WARMUP_SECONDS + world.scene_seconds + world.future_seconds
+    route_length = EGO_START_S + MAX_SPEED * seconds + 40.0
+    for attempt in range(MAX_ATTEMPTS):
+        rng = np.random.default_rng(scene_seed(seed, split, index, attempt))
+        road_map = generate_map(rng, route_length, world.lanes_per_direction, world.parked_car_probability)
+        sim = Simulator(rng, road_map, 1.0 / world.sim_hz, world.vehicle_density, world.pedestrians_per_crosswalk)
+        log = sim.run(steps)
+        if expert_violations(log, road_map) == (0, 0):
+            return road_map, log, attempt + 1
+    raise RuntimeError(f"scene {split}/{index}: the expert failed in {MAX_ATTEMPTS} attempts")
+
+
+def render_scene(world: WorldConfig, road_map: RoadMap, log: SceneLog, keyframe_steps: np.ndarray,
+                 renderer: Renderer) -> tuple[np.ndarray, np.ndarray | None]:
+    """Camera images (K, V, 3, H, W) and, if enabled, LiDAR rasters at the key frames."""
+    ground = ground_raster(road_map)
+    kerbs = road_map.kerbs() if world.lidar else None
+    images, lidar = [], []
+    for step in keyframe_steps:
+        pose = log.ego[step, :3]
+        present = log.present[step]
+        boxes = log.boxes[step, present][:, :7].astype(np.float64)
+        colours = log.colours[present]
+        images.append(renderer.render(ground, pose, boxes, colours))
+        if world.lidar:
+            lidar.append(lidar_bev(pose, boxes, kerbs, size=world.lidar_bev_size).astype(np.float16))
+    return np.stack(images), (np.stack(lidar) if world.lidar else None)
+
+
+def generate_scene(world: WorldConfig, seed: int, split: str, index: int) -> SceneData:
+    """Generate, check and render one scene."""
+    road_map, log, attempts = simulate_scene(world, seed, split, index)
+    keyframe_steps = np.arange(world.num_keyframes) * world.keyframe_every
+    rig = make_rig(world.cameras, world.image_height, world.image_width)
+    renderer = Renderer(rig, supersample=world.supersample)
+    images, lidar = render_scene(world, road_map, log, keyframe_steps, renderer)
+    return SceneData(road_map, log, keyframe_steps, images, lidar, rig.intrinsics, rig.extrinsics, rig.names,
+                     attempts)
+
+
+def write_scene(folder: Path, scene: SceneData) -> dict[str, int]:
+    """Write one scene's files into ``folder``; returns counts for the manifest."""
+    folder.mkdir(parents=True, exist_ok=True)
+    np.save(folder / "images.npy", scene.images)
+    if scene.lidar is not None:
+        np.save(folder / "lidar.npy", scene.lidar)
+    log = scene.log
+    save_npz(folder / "log.npz", ego=log.ego.astype(np.float64), ego_s=log.ego_s.astype(np.float64),
+             boxes=log.boxes, present=log.present, types=log.types, colours=log.colours,
+             route=log.route.astype(np.float64), keyframe_steps=scene.keyframe_steps,
+             intrinsics=scene.intrinsics.astype(np.float32), extrinsics=scene.extrinsics.astype(np.float32),
+             camera_names=np.array(scene.camera_names))
+    (folder / "map.json").write_text(json.dumps(map_to_dict(scene.road_map), separators=(",", ":")))
+    return {"keyframes": len(scene.keyframe_steps), "attempts": scene.attempts}
+
+
+def _job(args: tuple) -> tuple[str, int, dict, dict]:
+    world, seed, split, index, tmp = args
+    rel = f"{split}/scene_{index:05d}"
+    counts = write_scene(Path(tmp) / rel, generate_scene(world, seed, split, index))
+    files = {f"{rel}/{p.name}": file_record(p) for p in sorted((Path(tmp) / rel).iterdir())}
+    return split, index, counts, files
+
+
+def is_generated(out: Path, world: WorldConfig, seed: int) -> bool:
+    """Whether ``out`` already holds a complete dataset of this world config and seed."""
+    try:
+        manifest = read_manifest(out)
+    except ValueError:
+        return False
+    return manifest["world"] == config_to_dict(world) and manifest["seed"] == seed
+
+
+def generate_dataset(out: str | Path, world: WorldConfig, seed: int = 0, progress: bool = True) -> dict:
+    """Generate the train and val splits into ``out`` atomically and return the manifest.
+
+    Args:
+        out: the dataset folder; replaced only once the new dataset is complete.
+        world: the world config (scene counts, cameras, traffic, ...).
+        seed: the dataset seed; the same seed and config give identical files.
+        progress: show a progress bar.
+    Returns:
+        The manifest that was written to ``out/manifest.json``.
+    """
+    out = Path(out)
+    start = time.perf_counter()
+    jobs = [(split, i) for split in SPLITS for i in range(getattr(world, f"{split}_scenes"))]
+    with staging_dir(out) as tmp:
+        args = [(world, seed, split, i, str(tmp)) for split, i in jobs]
+        results = []
+        bar = tqdm(total=len(args), desc="generating scenes", unit="scene", disable=not progress)
+        if world.workers > 1 and len(args) > 1:
+            context = multiprocessing.get_context("spawn")
+            with context.Pool(min(world.workers, len(args))) as pool:
+                for result in pool.imap_unordered(_job, args):
+                    results.append(result)
+                    bar.update()
+        else:
+            for a in args:
+                results.append(_job(a))
+                bar.update()
+        bar.close()
+        results.sort(key=lambda r: (SPLITS.index(r[0]), r[1]))
+        splits = {s: {"scenes": 0, "keyframes": 0} for s in SPLITS}
+        files: dict[str, dict] = {}
+        redrawn = 0
+        for split, _index, counts, scene_files in results:
+            splits[split]["scenes"] += 1
+            splits[split]["keyframes"] += counts["keyframes"]
+            redrawn += counts["attempts"] - 1
+            files.update(scene_files)
+        manifest = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "generator": f"dynflowdrive {__version__}",
+            "seed": seed,
+            "world": config_to_dict(world),
+            "splits": splits,
+            "redrawn_scenes": redrawn,
+            "generate_seconds": round(time.perf_counter() - start, 1),
+            "files": files,
+        }
+        atomic_write_text(tmp / MANIFEST, json.dumps(manifest, indent=1))
+    return manifest
