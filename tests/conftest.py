@@ -1,0 +1,34 @@
+"""Shared fixtures: small synthetic datasets generated once per test session."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from dynflowdrive.config import WorldConfig
+from dynflowdrive.data.synthetic import generate_dataset
+
+torch.set_num_threads(2)
+
+# The default world, fewer scenes: statistics of the default config are checked on these.
+DEFAULT_SUBSET = dataclasses.replace(WorldConfig(), train_scenes=10, val_scenes=2)
+# A tiny world for format and reproducibility tests.
+TINY = dataclasses.replace(WorldConfig(), train_scenes=1, val_scenes=1, scene_seconds=4.0, workers=1)
+
+
+@pytest.fixture(scope="session")
+def default_subset(tmp_path_factory: pytest.TempPathFactory):
+    """Ten train and two val scenes of the default world config (seed 0)."""
+    root = tmp_path_factory.mktemp("synthetic") / "default"
+    generate_dataset(root, DEFAULT_SUBSET, seed=0, progress=False)
+    return root
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory: pytest.TempPathFactory):
+    """One 4-second train scene and one val scene (seed 0)."""
+    root = tmp_path_factory.mktemp("synthetic") / "tiny"
+    manifest = generate_dataset(root, TINY, seed=0, progress=False)
+    return root, manifest
