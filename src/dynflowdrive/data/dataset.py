@@ -14,10 +14,11 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from torch.utils.data import Dataset
+import torch
+from torch.utils.data import DataLoader, Dataset
 
 from dynflowdrive.config import DataConfig
-from dynflowdrive.data.sample import Sample, command_from_trajectory
+from dynflowdrive.data.sample import Sample, collate, command_from_trajectory
 from dynflowdrive.data.store import DatasetError, check_files, read_manifest
 from dynflowdrive.data.world import geometry as geo
 from dynflowdrive.data.world.raster import drivable_raster, sample_raster
@@ -175,3 +176,17 @@ class SyntheticDataset(Dataset):
         future[~future_mask] = 0.0
         return {"agent_boxes": agent_boxes, "agent_types": agent_types, "agent_mask": agent_mask,
                 "agent_boxes_future": future, "agent_future_mask": future_mask}
+
+
+def make_loader(dataset: Dataset, batch_size: int, shuffle: bool, workers: int, seed: int = 0,
+                drop_last: bool = False, pin_memory: bool = False) -> DataLoader:
+    """A DataLoader of collated Batches with a seeded shuffle.
+
+    Worker processes hand batches over through files in shared memory ("file_system" sharing): with
+    a batch of some twenty tensors this is several times faster than passing a descriptor per tensor.
+    """
+    if workers > 0:
+        torch.multiprocessing.set_sharing_strategy("file_system")
+    return DataLoader(dataset, batch_size=batch_size, shuffle=shuffle, num_workers=workers, collate_fn=collate,
+                      persistent_workers=workers > 0, drop_last=drop_last, pin_memory=pin_memory,
+                      generator=torch.Generator().manual_seed(seed))

@@ -63,6 +63,7 @@ def contact_sheet(sample: Sample, camera_names: tuple[str, ...], path: Path, cel
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.colors import ListedColormap
     from matplotlib.patches import Polygon as PolygonPatch
 
     from dynflowdrive.data.world.geometry import box_corners
@@ -76,17 +77,18 @@ def contact_sheet(sample: Sample, camera_names: tuple[str, ...], path: Path, cel
     ax = fig.add_axes([0.66, 0.08, 0.32, 0.84])
     half = sample.drivable_area.shape[0] / 2 * cell_size
     # BEV axes: x forward is up, y left is left
-    ax.imshow(sample.drivable_area, cmap="Greys", vmin=-1.5, vmax=1.2, extent=(half, -half, -half, half))
-    colours = {0: "tab:blue", 1: "tab:red", 2: "tab:gray"}
+    ground = ListedColormap(["#e9e4d8", "#a9a9ad"])  # off-road, drivable
+    ax.imshow(sample.drivable_area, cmap=ground, vmin=0, vmax=1, extent=(half, -half, -half, half))
+    colours = {0: "tab:blue", 1: "tab:red", 2: "dimgray"}
     for box, kind, ok in zip(sample.agent_boxes, sample.agent_types, sample.agent_mask, strict=True):
         if ok:
             corners = box_corners(box.astype(np.float64))
             ax.add_patch(PolygonPatch(corners[:, ::-1], closed=True, color=colours[int(kind)], alpha=0.8))
-    ax.plot(sample.route[:, 1], sample.route[:, 0], "--", color="tab:green", lw=1, label="route")
+    ax.plot(sample.route[:, 1], sample.route[:, 0], "--", color="tab:green", lw=1.5, label="route", zorder=3)
     gt = sample.gt_trajectory[sample.gt_trajectory_mask]
-    ax.plot(np.r_[0, gt[:, 1]], np.r_[0, gt[:, 0]], "o-", color="tab:orange", ms=3, label="ego future (GT)")
+    ax.plot(np.r_[0, gt[:, 1]], np.r_[0, gt[:, 0]], "o-", color="tab:orange", ms=3, label="ego future (GT)", zorder=5)
     ego = box_corners(np.array([1.4, 0.0, 4.8, 1.9, 0.0]))
-    ax.add_patch(PolygonPatch(ego[:, ::-1], closed=True, color="black"))
+    ax.add_patch(PolygonPatch(ego[:, ::-1], closed=True, color="black", zorder=4))
     handles = [PolygonPatch(np.zeros((3, 2)), color=colours[i], label=AGENT_TYPES[i]) for i in range(3)]
     ax.legend(handles=handles + ax.get_lines(), loc="lower left", fontsize=7)
     ax.set_xlim(half, -half)

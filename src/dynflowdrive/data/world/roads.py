@@ -205,8 +205,8 @@ class _Builder:
         self.roads.append(road)
         return road
 
-    def junction(self, road: Road) -> tuple[Junction, list[float]]:
-        """A junction at the end of ``road``; returns it and the free outgoing arm headings."""
+    def junction(self, road: Road) -> tuple[Junction, list[float], list[float]]:
+        """A junction at the end of ``road``: it, its outgoing arm headings and their turn angles."""
         heading = float(geo.headings(road.reference[-2:])[-1])
         half = self.half_width + 1.0
         centre = road.reference[-1] + half * np.array([np.cos(heading), np.sin(heading)])
@@ -225,7 +225,7 @@ class _Builder:
             chosen = relative
         else:
             chosen = [r for r in relative if r != relative[self.rng.integers(3)]]
-        return junction, [float(geo.wrap_angle(heading + r)) for r in chosen]
+        return junction, [float(geo.wrap_angle(heading + r)) for r in chosen], chosen
 
     def attach(self, junction: Junction, heading: float, pieces: int, stub: bool) -> Road | None:
         start = junction.centre + junction.half_size * np.array([np.cos(heading), np.sin(heading)])
@@ -394,8 +394,10 @@ def _grow_route(builder: _Builder, route_length: float) -> tuple[list[int], list
     route_roads, route_turns = [road.id], []
     length = geo.arc_length(road.reference)[-1]
     while length < route_length:
-        junction, headings = builder.junction(road)
-        order = rng.permutation(len(headings))
+        junction, headings, turns = builder.junction(road)
+        # the route prefers to turn, so that left and right commands are common
+        weights = np.array([0.2 if t == 0.0 else 0.4 for t in turns])
+        order = rng.choice(len(headings), len(headings), replace=False, p=weights / weights.sum())
         exit_road = None
         for k in order:  # the route takes the first arm that has room
             exit_road = builder.attach(junction, headings[k], int(rng.integers(1, 4)), stub=False)
