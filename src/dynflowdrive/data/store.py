@@ -21,9 +21,10 @@ import os
 import shutil
 import tempfile
 import zipfile
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -118,8 +119,9 @@ def read_manifest(root: Path) -> dict:
         manifest = json.loads(path.read_text())
     except json.JSONDecodeError as error:
         raise DatasetError(f"{path}: not valid JSON ({error.msg} at line {error.lineno})") from None
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise DatasetError(f"{path}: format must be {FORMAT!r}, got {manifest.get('format') if isinstance(manifest, dict) else manifest!r}")
+    found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
+    if found != FORMAT:
+        raise DatasetError(f"{path}: format must be {FORMAT!r}, got {found!r}")
     if manifest.get("format_version") != FORMAT_VERSION:
         raise DatasetError(f"{path}: format_version must be {FORMAT_VERSION}, got {manifest.get('format_version')!r}"
                            " (regenerate the dataset with this version of dynflowdrive)")

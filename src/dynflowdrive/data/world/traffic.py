@@ -17,7 +17,7 @@ import shapely
 from shapely.geometry import LineString, Polygon
 
 from dynflowdrive.data.world import geometry as geo
-from dynflowdrive.data.world.roads import CROSSWALK_SPAN, RoadMap
+from dynflowdrive.data.world.roads import RoadMap
 
 EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT = 4.8, 1.9, 1.7
 EGO_CENTRE_AHEAD = 1.4  # box centre ahead of the rear axle, metres
