@@ -90,16 +90,17 @@ def make_scene(seed: int = 0, num_boxes: int = 30) -> tuple[GroundRaster, np.nda
     return ground, np.array(boxes), colours, np.array(kerbs)
 
 
-def time_frames(fn, frames: int) -> float:
-    """Median ms per call of ``fn(frame_index)`` over ``frames`` calls after a warm-up."""
+def time_frames(fn, frames: int) -> tuple[float, float]:
+    """Median wall-clock and CPU ms per call of ``fn(frame_index)`` over ``frames`` calls after a warm-up."""
     for k in range(5):
         fn(k)
-    times = []
+    wall, cpu = [], []
     for k in range(frames):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         fn(k)
-        times.append(time.perf_counter() - start)
-    return 1000 * float(np.median(times))
+        wall.append(time.perf_counter() - start)
+        cpu.append(time.process_time() - start_cpu)
+    return 1000 * float(np.median(wall)), 1000 * float(np.median(cpu))
 
 
 def main() -> None:
@@ -115,17 +116,19 @@ def main() -> None:
     def pose(k: int) -> np.ndarray:
         return np.array([-20.0 + 0.05 * (k % 40), -1.75, 0.02 * np.sin(k)])
 
-    lidar_ms = time_frames(lambda k: lidar_bev(pose(k), boxes, kerbs), args.frames // 4)
-    print(f"lidar_bev 128x128: {lidar_ms:.2f} ms/frame")
+    wall, cpu = time_frames(lambda k: lidar_bev(pose(k), boxes, kerbs), args.frames // 4)
+    print(f"lidar_bev 128x128 (cpu {cpu:.2f} ms): {wall:.2f} ms/frame")
     for supersample in (1, 2):
         renderer = Renderer(rig, supersample=supersample)
-        ms = time_frames(lambda k, r=renderer: r.render(ground, pose(k), boxes, colours), args.frames)
+        wall, cpu = time_frames(lambda k, r=renderer: r.render(ground, pose(k), boxes, colours), args.frames)
         if args.png and supersample == 2:
             tiled = tile_views(renderer.render(ground, pose(0), boxes, colours), rig.names)
             cv2.imwrite(
                 args.png, cv2.resize(tiled[..., ::-1], None, fx=3, fy=3, interpolation=cv2.INTER_NEAREST)
             )
-        print(f"render 6 x 64x112 supersample {supersample}: {ms:.2f} ms/frame")
+        print(
+            f"render 6 x 64x112, 30 boxes, supersample {supersample} (cpu {cpu:.2f} ms): {wall:.2f} ms/frame"
+        )
 
 
 if __name__ == "__main__":

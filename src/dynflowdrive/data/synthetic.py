@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import shapely
 from tqdm import tqdm
@@ -146,6 +147,7 @@ def write_scene(folder: Path, scene: SceneData) -> dict[str, int]:
 
 def _job(args: tuple) -> tuple[str, int, dict, dict]:
     world, seed, split, index, tmp = args
+    cv2.setNumThreads(1)  # the workers are the parallelism
     rel = f"{split}/scene_{index:05d}"
     counts = write_scene(Path(tmp) / rel, generate_scene(world, seed, split, index))
     files = {f"{rel}/{p.name}": file_record(p) for p in sorted((Path(tmp) / rel).iterdir())}

@@ -11,7 +11,7 @@ from dynflowdrive.render.cameras import (
     scale_rig,
     tile_views,
 )
-from dynflowdrive.render.lidar import lidar_bev, lidar_points
+from dynflowdrive.render.lidar import LidarSensor, lidar_bev, lidar_points
 from dynflowdrive.render.renderer import GROUND_CLASSES, PALETTE, GroundRaster, Renderer
 
 __all__ = [
@@ -21,6 +21,7 @@ __all__ = [
     "PRESETS",
     "CameraRig",
     "GroundRaster",
+    "LidarSensor",
     "Renderer",
     "back_project",
     "lidar_bev",

@@ -13,13 +13,36 @@ O obstacles, L obstacle layers kept per azimuth.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from dynflowdrive.render.renderer import box_corners, boxes_in_ego
 
 
+@dataclass(frozen=True)
+class LidarSensor:
+    """A spinning LiDAR on the ego roof and the obstacles it sees.
+
+    Attributes:
+        num_azimuths: A beams over 360 degrees.
+        num_channels: C elevation channels, evenly spaced over ``elevation_range``.
+        elevation_range: (lowest, highest) channel elevation, degrees.
+        height: metres above the ground, at ego (x, y) = (0, 0).
+        kerb_height: height of the kerb walls, metres.
+        layers: L nearest obstacles per azimuth that a beam may pass over or under before it is lost.
+    """
+
+    num_azimuths: int = 1024
+    num_channels: int = 32
+    elevation_range: tuple[float, float] = (-25.0, 15.0)
+    height: float = 1.8
+    kerb_height: float = 0.25
+    layers: int = 4
+
+
 def _world_to_ego(ego_pose: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(..., 2) world points -> ego frame."""
+    """(..., 2) world points -> the ego frame."""
     cos, sin = np.cos(ego_pose[2]), np.sin(ego_pose[2])
     dx, dy = points[..., 0] - ego_pose[0], points[..., 1] - ego_pose[1]
     return np.stack([cos * dx + sin * dy, cos * dy - sin * dx], axis=-1)
@@ -48,94 +71,86 @@ def cast_segments(start: np.ndarray, end: np.ndarray, azimuth: np.ndarray) -> np
 
 def _obstacles(
     ego_pose: np.ndarray, boxes: np.ndarray, kerbs: np.ndarray, kerb_height: float, radius: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Walls near the ego, grouped into obstacles (4 walls per box, 1 per kerb segment).
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Obstacles near the ego as 4 walls each: a box's sides, or a kerb segment repeated.
 
+    Args:
+        ego_pose: (3,) world (x, y, yaw) of the ego.
+        boxes: (N, 7) world boxes.
+        kerbs: (K, 2, 2) world segments.
+        kerb_height: metres.
+        radius: metres; obstacles with no wall this close to the ego are dropped.
     Returns:
-        start, end: (S, 2) ego-frame walls; owner: (S,) obstacle of each wall;
-        bottom, top: (O,) heights of each obstacle, metres.
+        walls: (O, 4, 2, 2) ego-frame wall segments (start, end) per obstacle.
+        bottom: (O,) obstacle bottom heights, metres.
+        top: (O,) obstacle top heights, metres.
     """
     centre, yaw, half = boxes_in_ego(ego_pose, boxes)
-    corners = box_corners(centre, yaw, half)[:, [0, 2, 6, 4], :2]  # (N, 4, 2) footprint, in order round
-    box_start, box_end = corners.reshape(-1, 2), np.roll(corners, -1, axis=1).reshape(-1, 2)
-    kerb = _world_to_ego(ego_pose, kerbs.reshape(-1, 2, 2))  # (K, 2, 2)
-    start = np.concatenate([box_start, kerb[:, 0]])
-    end = np.concatenate([box_end, kerb[:, 1]])
-    owner = np.concatenate([np.repeat(np.arange(len(boxes)), 4), len(boxes) + np.arange(len(kerb))])
-    bottom = np.concatenate([boxes[:, 2], np.zeros(len(kerb))])
-    top = np.concatenate([boxes[:, 2] + boxes[:, 5], np.full(len(kerb), kerb_height)])
-    # walls entirely outside the raster's circumscribed circle can neither show nor hide a cell
-    edge = end - start
-    along = np.clip(-(start * edge).sum(1) / np.maximum((edge * edge).sum(1), 1e-12), 0, 1)
-    near = np.linalg.norm(start + along[:, None] * edge, axis=1) <= radius
-    return start[near], end[near], owner[near], bottom, top
+    footprint = box_corners(centre, yaw, half)[:, [0, 2, 6, 4], :2]  # (N, 4, 2) in order round the box
+    box_walls = np.stack([footprint, np.roll(footprint, -1, axis=1)], axis=2)  # (N, 4, 2, 2)
+    kerb_walls = np.repeat(_world_to_ego(ego_pose, kerbs)[:, None], 4, axis=1)  # (K, 4, 2, 2)
+    walls = np.concatenate([box_walls, kerb_walls])
+    bottom = np.concatenate([boxes[:, 2], np.zeros(len(kerbs))])
+    top = np.concatenate([boxes[:, 2] + boxes[:, 5], np.full(len(kerbs), kerb_height)])
+    # obstacles wholly outside the circle around the raster can neither show nor hide a cell
+    start, edge = walls[..., 0, :], walls[..., 1, :] - walls[..., 0, :]
+    along = np.clip(-(start * edge).sum(-1) / np.maximum((edge * edge).sum(-1), 1e-12), 0, 1)
+    near = (np.linalg.norm(start + along[..., None] * edge, axis=-1) <= radius).any(axis=1)
+    return walls[near], bottom[near], top[near]
 
 
 def lidar_points(
     ego_pose: np.ndarray,
     boxes: np.ndarray,
     kerbs: np.ndarray,
+    sensor: LidarSensor = LidarSensor(),
     radius: float = 50.0,
-    num_azimuths: int = 1024,
-    num_channels: int = 32,
-    elevation_range: tuple[float, float] = (-25.0, 15.0),
-    sensor_height: float = 1.8,
-    kerb_height: float = 0.25,
-    layers: int = 4,
 ) -> np.ndarray:
-    """Returns of a spinning LiDAR at (0, 0, sensor_height) in the ego frame (the ground is not returned).
+    """Returns of a spinning LiDAR at (0, 0, sensor.height) in the ego frame (the ground is not returned).
 
     Args:
         ego_pose: (3,) world (x, y, yaw) of the ego.
         boxes: (N, 7) world (x, y, z_bottom, length, width, height, yaw); not the ego's own box.
-        kerbs: (S, 2, 2) world line segments, walls of ``kerb_height``.
-        radius: metres; walls farther from the sensor are ignored.
-        num_azimuths: A beams over 360 degrees.
-        num_channels: C elevation channels, evenly spaced over ``elevation_range``.
-        elevation_range: (lowest, highest) channel elevation, degrees.
-        sensor_height: metres above the ground.
-        kerb_height: metres.
-        layers: L nearest obstacles per azimuth that a beam may pass over before it is lost.
+        kerbs: (S, 2, 2) world line segments, walls of ``sensor.kerb_height``.
+        sensor: beam pattern and obstacle heights.
+        radius: metres; obstacles farther from the sensor are ignored.
     Returns:
         (M, 3) ego-frame points (x, y, z) on walls and roofs.
     """
     ego_pose = np.asarray(ego_pose, np.float64)
-    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
-    kerbs = np.asarray(kerbs, np.float64).reshape(-1, 2, 2)
     if ego_pose.shape != (3,):
         raise ValueError(f"ego_pose must be (3,) as (x, y, yaw), got {ego_pose.shape}")
-    start, end, owner, bottom, top = _obstacles(ego_pose, boxes, kerbs, kerb_height, radius)
-    if len(start) == 0:
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
+    kerbs = np.asarray(kerbs, np.float64).reshape(-1, 2, 2)
+    walls, bottom, top = _obstacles(ego_pose, boxes, kerbs, sensor.kerb_height, radius)
+    if len(walls) == 0:
         return np.zeros((0, 3))
+    num_azimuths, sensor_height = sensor.num_azimuths, sensor.height
     azimuth = (np.arange(num_azimuths) + 0.5) * (2 * np.pi / num_azimuths)
-    ranges = cast_segments(start, end, azimuth)  # (A, S)
+    ranges = cast_segments(walls[..., 0, :].reshape(-1, 2), walls[..., 1, :].reshape(-1, 2), azimuth)
+    ranges = ranges.reshape(num_azimuths, len(walls), 4)  # (A, O, 4)
     # a solid obstacle is entered at its nearest wall and left at its farthest
-    used, owner = np.unique(owner, return_inverse=True)
-    entry = np.full((num_azimuths, len(used)), np.inf)
-    leave = np.full((num_azimuths, len(used)), -np.inf)
-    np.minimum.at(entry.T, owner, ranges.T)
-    np.maximum.at(leave.T, owner, np.where(np.isfinite(ranges), ranges, -np.inf).T)
-    bottom, top = bottom[used], top[used]
-    keep = min(layers, len(used))
-    nearest = np.argsort(entry, axis=1)[:, :keep]  # (A, L) obstacles by entry range
-    r_in = np.take_along_axis(entry, nearest, 1)[..., None]  # (A, L, 1)
-    r_out = np.take_along_axis(leave, nearest, 1)[..., None]
+    entry = ranges.min(axis=-1)  # (A, O)
+    leave = np.where(np.isfinite(ranges), ranges, -np.inf).max(axis=-1)
+    nearest = np.argsort(entry, axis=1)[:, : sensor.layers]  # (A, L) by entry range
+    flat = nearest + len(walls) * np.arange(num_azimuths)[:, None]
+    r_in, r_out = entry.ravel()[flat][..., None], leave.ravel()[flat][..., None]  # (A, L, 1)
     low, high = bottom[nearest][..., None], top[nearest][..., None]
-    slope = np.tan(np.radians(np.linspace(*elevation_range, num_channels)))  # (C,)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        z_in, z_out = sensor_height + r_in * slope, sensor_height + r_out * slope  # (A, L, C)
-        wall = np.isfinite(r_in) & (z_in > low) & (z_in < high)
-        roof = np.isfinite(r_in) & (z_in >= high) & (z_out < high)  # a falling beam lands on the roof
+    slope = np.tan(np.radians(np.linspace(*sensor.elevation_range, sensor.num_channels)))  # (C,)
+    z_in, z_out = sensor_height + r_in * slope, sensor_height + r_out * slope  # (A, L, C)
+    seen = np.isfinite(r_in)
+    wall = seen & (z_in > low) & (z_in < high)
+    roof = seen & (z_in >= high) & (z_out < high)  # a falling beam over the entry wall lands on the roof
+    with np.errstate(divide="ignore", invalid="ignore"):
         hit_range = np.where(wall, r_in, (high - sensor_height) / slope)
-    blocked = wall | roof
-    first = np.argmax(blocked, axis=1)[:, None]  # (A, 1, C) nearest blocking layer
-    found = np.take_along_axis(blocked, first, 1)[:, 0]  # (A, C)
-    distance = np.take_along_axis(hit_range, first, 1)[:, 0]
-    height = np.where(
-        np.take_along_axis(wall, first, 1)[:, 0],
-        np.take_along_axis(z_in, first, 1)[:, 0],
-        np.take_along_axis(np.broadcast_to(high, z_in.shape), first, 1)[:, 0],
-    )
+    hit_height = np.where(wall, z_in, high)
+    # the nearest blocking layer wins: fold from the farthest layer to the nearest
+    found, distance, height = wall[:, -1] | roof[:, -1], hit_range[:, -1], hit_height[:, -1]  # (A, C)
+    for layer in range(nearest.shape[1] - 2, -1, -1):
+        blocked = wall[:, layer] | roof[:, layer]
+        distance = np.where(blocked, hit_range[:, layer], distance)
+        height = np.where(blocked, hit_height[:, layer], height)
+        found |= blocked
     beam, _ = np.nonzero(found)
     distance, height = distance[found], height[found]
     return np.stack([distance * np.cos(azimuth[beam]), distance * np.sin(azimuth[beam]), height], axis=1)
@@ -149,7 +164,7 @@ def lidar_bev(
     extent: float = 32.0,
     min_height: float = 0.2,
     max_count: int = 5,
-    **sensor: float,
+    sensor: LidarSensor = LidarSensor(),
 ) -> np.ndarray:
     """NavSim-style LiDAR histogram around the ego.
 
@@ -161,11 +176,11 @@ def lidar_bev(
         extent: metres from the ego to each side of the raster.
         min_height: returns at or below this height (the ground) are dropped, metres.
         max_count: counts are clipped here and divided by it.
-        **sensor: passed on to ``lidar_points`` (num_azimuths, num_channels, elevation_range, ...).
+        sensor: beam pattern and obstacle heights.
     Returns:
         (1, size, size) float32 in [0, 1]; row 0 is the front (+x), column 0 the left (+y).
     """
-    points = lidar_points(ego_pose, boxes, kerbs, radius=extent * np.sqrt(2) + 1.0, **sensor)
+    points = lidar_points(ego_pose, boxes, kerbs, sensor, radius=extent * np.sqrt(2) + 1.0)
     points = points[points[:, 2] > min_height]
     cell = 2 * extent / size
     row = np.floor((extent - points[:, 0]) / cell).astype(np.int64)

@@ -80,6 +80,8 @@ class GroundRaster:
             raise ValueError(f"classes must be (Hr, Wr) uint8, got {self.classes.shape} {self.classes.dtype}")
         if not self.resolution > 0:
             raise ValueError(f"resolution must be > 0, got {self.resolution}")
+        if self.classes.size and self.classes.max() >= len(GROUND_CLASSES):
+            raise ValueError(f"classes must be codes < {len(GROUND_CLASSES)}, got {self.classes.max()}")
 
 
 def fog_weight(distance: np.ndarray, max_distance: float) -> np.ndarray:
@@ -328,14 +330,14 @@ class Renderer:
         ego_pose, boxes, colours = _check_frame(ego_pose, boxes, colours)
         rays = self._rays
         classes = _lookup_classes(ground, rays.ground_xy, ego_pose)  # (Rg * sW,)
-        ground = np.take(rays.table, rays.ground_code + classes)
+        ground_colour = np.take(rays.table, rays.ground_code + classes)  # (Rg * sW,) packed RGBA
         image = rays.sky.copy()  # (P,) packed RGBA
         pixels_per_view, width = self._fine.height * self._fine.width, self._fine.width
         done = 0
         for view, (first, last) in enumerate(rays.ground_rows):
             count = (last - first) * width
             start = view * pixels_per_view + first * width
-            image[start : start + count] = ground[done : done + count]
+            image[start : start + count] = ground_colour[done : done + count]
             done += count
         if len(boxes):
             self._draw_boxes(image, ego_pose, boxes, colours)

@@ -1,0 +1,47 @@
+"""The console command: help lists the subcommands, bad input gives one line and exit status 2."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+from dynflowdrive.cli import main
+
+
+def test_help_lists_subcommands():
+    out = subprocess.run([sys.executable, "-m", "dynflowdrive.cli", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0
+    for command in ("generate", "inspect"):
+        assert command in out.stdout
+
+
+def test_bad_config_is_one_line_and_status_2(tmp_path, capsys):
+    config = tmp_path / "bad.yaml"
+    config.write_text("world:\n  trian_scenes: 3\n")
+    assert main(["generate", "--config", str(config), "--out", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "bad.yaml: unknown key world.trian_scenes" in err
+    assert not (tmp_path / "d").exists()
+
+
+def test_inspect_missing_data_is_one_line(tmp_path, capsys):
+    assert main(["inspect", str(tmp_path / "missing")]) == 2
+    assert "missing: dataset folder does not exist" in capsys.readouterr().err
+
+
+def test_generate_then_cached_then_inspect(tmp_path, capsys):
+    args = ["generate", "--out", str(tmp_path / "d"), "--train-scenes", "1", "--val-scenes", "1", "--quiet",
+            "--workers", "1", "--config", str(_short_config(tmp_path))]
+    assert main(args) == 0
+    assert f"wrote {tmp_path / 'd'}" in capsys.readouterr().out
+    assert main(args) == 0
+    assert "already holds this dataset" in capsys.readouterr().out
+    assert main(["inspect", str(tmp_path / "d")]) == 0
+    out = capsys.readouterr().out
+    assert "[train] 1 scenes, 8 key frames" in out and (tmp_path / "d" / "inspect.png").stat().st_size > 10_000
+
+
+def _short_config(tmp_path):
+    path = tmp_path / "short.yaml"
+    path.write_text("world:\n  scene_seconds: 4.0\n")
+    return path
