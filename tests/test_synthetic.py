@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -174,3 +175,17 @@ def test_missing_manifest_other_version_and_empty_folder(copy_of_tiny, tmp_path)
         SyntheticDataset(tmp_path / "empty")
     with pytest.raises(DatasetError, match=r"does not exist"):
         SyntheticDataset(tmp_path / "nowhere")
+
+
+def test_lidar_bev_is_stored_and_sees_the_road_users(tmp_path):
+    world = dataclasses.replace(TINY, lidar=True, lidar_bev_size=64, val_scenes=0)
+    generate_dataset(tmp_path / "lidar", world, seed=0, progress=False)
+    dataset = SyntheticDataset(tmp_path / "lidar", "train")
+    sample = dataset[3]
+    assert sample.lidar_bev is not None and sample.lidar_bev.shape == (1, 64, 64)
+    assert 0.0 <= sample.lidar_bev.min() and sample.lidar_bev.max() <= 1.0
+    # returns pile up where road users stand: cells around the nearest agent (1 m cells, row 0 = +32 m ahead)
+    x, y = sample.agent_boxes[0, :2]
+    row, col = int(32 - x), int(32 - y)
+    assert sample.lidar_bev[0, max(row - 3, 0):row + 4, max(col - 3, 0):col + 4].sum() > 0
+    assert collate([sample, dataset[4]]).lidar_bev.shape == (2, 1, 64, 64)

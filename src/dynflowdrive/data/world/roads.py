@@ -224,7 +224,8 @@ class _Builder:
         if self.rng.random() < 0.5:
             chosen = relative
         else:
-            chosen = [r for r in relative if r != relative[self.rng.integers(3)]]
+            dropped = relative[int(self.rng.integers(3))]  # a T-junction: one of the three arms is missing
+            chosen = [r for r in relative if r != dropped]
         return junction, [float(geo.wrap_angle(heading + r)) for r in chosen], chosen
 
     def attach(self, junction: Junction, heading: float, pieces: int, stub: bool) -> Road | None:
