@@ -1,0 +1,103 @@
+"""Open-loop evaluation of any planner over a dataset split, in the metrics.md JSON layout.
+
+A planner here is a function from a Batch to predicted ego-frame poses (B, T, 3) or positions (B, T, 2).
+The reference rows are such functions too: the expert replays the GT, constant velocity drives
+straight on at the current speed; the ego-status MLP and trained planners come from checkpoints.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+from tqdm import tqdm
+
+from dynflowdrive.data.sample import Batch
+from dynflowdrive.data.store import atomic_write_bytes, atomic_write_text
+from dynflowdrive.metrics import OpenLoopAccumulator
+
+PlannerFn = Callable[[Batch], Tensor]
+OPEN_LOOP_STEPS = 6  # the nuScenes-style metrics score 3 s at 0.5 s
+VAD_WINDOW = (30.0, 15.0)  # |x forward| < 30 m and |y left| < 15 m on the agent's current centre
+
+
+def expert(batch: Batch) -> Tensor:
+    """The GT future poses (B, T, 3): the reference row that every metric should score as near perfect."""
+    return batch.gt_trajectory
+
+
+def constant_velocity(batch: Batch) -> Tensor:
+    """Straight ahead at the current speed: (B, T, 3) with x = v t, y = 0, yaw = 0."""
+    steps = batch.gt_trajectory.shape[1]
+    t = 0.5 * torch.arange(1, steps + 1, dtype=torch.float32)
+    speed = batch.ego_status[:, 0:1]  # vx, m/s
+    out = torch.zeros(len(batch), steps, 3)
+    out[..., 0] = speed * t
+    return out
+
+
+def scored_agents(batch: Batch) -> Tensor:
+    """(B, 6, A) mask of the agents the collision metrics count: present at step k and, as in the VAD
+    protocol, with their current centre inside |x| < 30 m, |y| < 15 m of the ego (every type counts)."""
+    x, y = batch.agent_boxes[..., 0], batch.agent_boxes[..., 1]
+    window = (x.abs() < VAD_WINDOW[0]) & (y.abs() < VAD_WINDOW[1]) & batch.agent_mask
+    return batch.agent_future_mask[:, :OPEN_LOOP_STEPS] & window[:, None, :]
+
+
+def evaluate_open_loop(batches, predict: PlannerFn, progress: bool = True,
+                       save_predictions: str | Path | None = None) -> dict:
+    """Score ``predict`` over every batch of ``batches`` (an iterable of Batch).
+
+    Args:
+        batches: a DataLoader or any iterable of Batch, with at least 6 future steps.
+        predict: the planner.
+        progress: show a progress bar.
+        save_predictions: optional .npz path for the predictions, GT and sample tokens.
+    Returns:
+        {"open_loop": {protocol: metrics}, "per_command": {command: {protocol: metrics}}, "samples": int}.
+    """
+    accumulator = OpenLoopAccumulator()
+    saved: dict[str, list] = {"pred": [], "gt": [], "valid": [], "command": [], "token": []}
+    total = len(batches) if hasattr(batches, "__len__") else None
+    for batch in tqdm(batches, total=total, desc="evaluating", unit="batch", disable=not progress):
+        if batch.gt_trajectory.shape[1] < OPEN_LOOP_STEPS:
+            raise ValueError(f"open-loop metrics need >= {OPEN_LOOP_STEPS} future steps, "
+                             f"got {batch.gt_trajectory.shape[1]} (data.num_future)")
+        with torch.no_grad():
+            pred = predict(batch)[:, :OPEN_LOOP_STEPS, :2].float().cpu()
+        gt = batch.gt_trajectory[:, :OPEN_LOOP_STEPS, :2]
+        valid = batch.gt_trajectory_mask[:, :OPEN_LOOP_STEPS].all(dim=1)
+        boxes = batch.agent_boxes_future[:, :OPEN_LOOP_STEPS]
+        accumulator.update(pred, gt, valid, boxes, scored_agents(batch), command=batch.command)
+        if save_predictions is not None:
+            for key, value in (("pred", pred), ("gt", gt), ("valid", valid), ("command", batch.command)):
+                saved[key].append(value.numpy())
+            saved["token"] += [m.get("token", "") for m in batch.meta]
+    if save_predictions is not None:
+        import io
+
+        buffer = io.BytesIO()
+        arrays = {k: np.concatenate(v) if k != "token" else np.array(v) for k, v in saved.items()}
+        np.savez(buffer, **arrays)
+        atomic_write_bytes(Path(save_predictions), buffer.getvalue())
+    return {"open_loop": accumulator.compute(), "per_command": accumulator.compute_per_command(),
+            "samples": accumulator.samples}
+
+
+def write_metrics(path: str | Path, metrics: dict) -> None:
+    """Write the metrics JSON atomically (NaN, e.g. from a split without valid samples, becomes null)."""
+
+    def clean(value):
+        if isinstance(value, dict):
+            return {k: clean(v) for k, v in value.items()}
+        if isinstance(value, float) and not np.isfinite(value):
+            return None
+        if isinstance(value, np.generic):
+            return clean(value.item())
+        return value
+
+    atomic_write_text(Path(path), json.dumps(clean(metrics), indent=1))
