@@ -50,8 +50,8 @@ class WorldConfig:
     supersample: int = 2  # render at supersample x the size, then average down (anti-aliasing)
     cameras: Literal["nuscenes", "front3", "front"] = "nuscenes"
     lanes_per_direction: tuple[int, ...] = (1, 2)
-    vehicle_density: float = 1.0  # vehicles per 30 m of lane, roughly
-    pedestrians_per_crosswalk: float = 1.5
+    vehicle_density: float = 0.6  # vehicles per 30 m of lane, roughly
+    pedestrians_per_crosswalk: float = 1.0
     parked_car_probability: float = 0.35  # per road, whether it has parked cars on its shoulders
     lidar: bool = False  # NavSim-style LiDAR BEV raster
     lidar_bev_size: int = 128  # cells per side over +-32 m
@@ -192,6 +192,101 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
+class VaeConfig:
+    """The small AutoencoderKL of the synthetic default and its pretraining (`dynflowdrive pretrain-vae`)."""
+
+    block_out_channels: tuple[int, ...] = (32, 64)  # one encoder block each; the latent is 2^(n-1) x smaller
+    layers_per_block: int = 1
+    latent_channels: int = 4
+    norm_num_groups: int = 32  # must divide every entry of block_out_channels
+    steps: int = 300  # AdamW steps of pretraining (a few CPU minutes)
+    batch_size: int = 6  # camera images per step
+    lr: float = 1e-3
+    kl_weight: float = 1e-3  # KL per latent element, relative to the per-pixel reconstruction MSE
+    preview_images: int = 6  # originals vs reconstructions in the PNG
+
+    def __post_init__(self) -> None:
+        _check(len(self.block_out_channels) > 0 and all(c >= 1 for c in self.block_out_channels),
+               "block_out_channels", f"must list positive channel counts, got {list(self.block_out_channels)}")
+        _at_least(self.layers_per_block, 1, "layers_per_block")
+        _at_least(self.latent_channels, 1, "latent_channels")
+        _at_least(self.norm_num_groups, 1, "norm_num_groups")
+        _check(all(c % self.norm_num_groups == 0 for c in self.block_out_channels), "norm_num_groups",
+               f"must divide every block_out_channels entry {list(self.block_out_channels)}, "
+               f"got {self.norm_num_groups}")
+        _at_least(self.steps, 1, "steps")
+        _at_least(self.batch_size, 1, "batch_size")
+        _check(self.lr > 0, "lr", f"must be > 0, got {self.lr}")
+        _at_least(self.kl_weight, 0.0, "kl_weight")
+        _at_least(self.preview_images, 1, "preview_images")
+
+
+@dataclass(frozen=True)
+class WorldModelConfig:
+    """World features and the latent world model, training only (DESIGN.md sections 3.3-3.5)."""
+
+    kind: Literal["none", "static", "flow"] = "none"  # none: the vanilla planner
+    features: Literal["vae", "scene"] = "vae"  # frozen-VAE world features, or the planner's own scene queries
+    alpha: float = 0.2  # anchor noise a = (1 - alpha) z_t + alpha eps
+    num_steps: int = 5  # K integration steps
+    target: Literal["displacement", "velocity"] = "displacement"  # (1-s)(z1-a) as in the paper, or z1-a
+    rollout_start: Literal["current", "anchor"] = "current"  # z_w(t), as in the paper, or the noised anchor
+    solver: Literal["euler", "midpoint", "rk4", "dopri5"] = "euler"  # all but euler through torchdiffeq
+    min_remaining: float = 0.01  # lower clip of 1 - s when the displacement output is turned into a velocity
+    lambda_z: float = 1.0  # weight of the current latent in the condition tokens
+    lambda_T: float = 1.0  # weight of the trajectory embedding in the condition tokens
+    width: int = 128  # width of the world model's transformer
+    layers: int = 2
+    heads: int = 4
+    feedforward: int = 256
+    trajectory_scale: float = 10.0  # metres per unit of x, y in the trajectory embedding
+    rec_weight: float = 0.2  # lambda_rec of the loss (paper, nuScenes)
+    flow_weight: float = 0.1  # lambda_flow of the loss (paper, nuScenes)
+    loss_modes: Literal["mean", "winner"] = "mean"  # L_rec, L_flow averaged over modes or on the winner only
+    stop_gradient_target: bool = True  # z_w(t+delta) without gradient; otherwise the latent can collapse
+    vae_path: str = ""  # a local save_pretrained folder; "" builds the small VAE of the vae section, untrained
+    latent_pool: int = 2  # average-pool the VAE latent by this factor before the MLP (fewer tokens)
+    feature_layers: int = 1  # scene queries <- VAE latent cross-attention layers
+    cache_latents: bool = False  # keep VAE latents per sample token (the VAE is frozen)
+
+    def __post_init__(self) -> None:
+        _between(self.alpha, 0.0, 1.0, "alpha")
+        _at_least(self.num_steps, 1, "num_steps")
+        _check(0.0 < self.min_remaining < 1.0, "min_remaining", f"must be in (0, 1), got {self.min_remaining}")
+        _at_least(self.lambda_z, 0.0, "lambda_z")
+        _at_least(self.lambda_T, 0.0, "lambda_T")
+        _at_least(self.width, 8, "width")
+        _at_least(self.layers, 1, "layers")
+        _at_least(self.heads, 1, "heads")
+        _check(self.width % self.heads == 0, "heads", f"must divide width={self.width}, got {self.heads}")
+        _at_least(self.feedforward, 1, "feedforward")
+        _check(self.trajectory_scale > 0, "trajectory_scale", f"must be > 0, got {self.trajectory_scale}")
+        _at_least(self.rec_weight, 0.0, "rec_weight")
+        _at_least(self.flow_weight, 0.0, "flow_weight")
+        _at_least(self.latent_pool, 1, "latent_pool")
+        _at_least(self.feature_layers, 1, "feature_layers")
+
+
+@dataclass(frozen=True)
+class SelectionConfig:
+    """Stability-aware multi-mode selection: which mode n* supervises the score head (DESIGN.md section 4)."""
+
+    # none: the vanilla rule (closest mode by mean L2); l2: C = traj_weight L_traj; l2_rec: + rec_weight L_rec;
+    # l2_rec_stability: + stability_weight S (the paper's full criterion)
+    criterion: Literal["none", "l2", "l2_rec", "l2_rec_stability"] = "none"
+    traj_weight: float = 1.0  # lambda_traj
+    rec_weight: float = 1.0  # lambda_rec of the criterion (not of the loss)
+    stability_weight: float = 0.1  # lambda_theta, radians
+    trajectory_metric: Literal["l2", "l1"] = "l2"  # L_traj,n: mean L2 of (x, y), or mean L1 of (x, y, yaw)
+    trajectory_winner: Literal["closest", "selected"] = "closest"  # the mode L_traj trains: closest or n*
+
+    def __post_init__(self) -> None:
+        _at_least(self.traj_weight, 0.0, "traj_weight")
+        _at_least(self.rec_weight, 0.0, "rec_weight")
+        _at_least(self.stability_weight, 0.0, "stability_weight")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole resolved configuration of a run."""
 
@@ -201,6 +296,17 @@ class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
+    selection: SelectionConfig = field(default_factory=SelectionConfig)
+    vae: VaeConfig = field(default_factory=VaeConfig)
+
+    def __post_init__(self) -> None:
+        # The reconstruction and stability terms of the criterion need a world model that produces them.
+        kind, criterion = self.world_model.kind, self.selection.criterion
+        _check(kind != "none" or criterion in ("none", "l2"), "selection.criterion",
+               f"{criterion!r} needs a world model (world_model.kind static or flow), got world_model.kind 'none'")
+        _check(kind == "flow" or criterion != "l2_rec_stability", "selection.criterion",
+               f"'l2_rec_stability' needs world_model.kind 'flow' (stability comes from the flow), got {kind!r}")
 
 
 # --------------------------------------------------------------------------------------------------

@@ -175,8 +175,8 @@ class _Builder:
         self.occupied.append((key, LineString(points).buffer(self.half_width + SIDEWALK, cap_style="flat")))
 
     def piece(self, start: np.ndarray, heading: float) -> np.ndarray:
-        if self.rng.random() < 0.45:
-            return geo.straight(start, heading, self.rng.uniform(30.0, 90.0))
+        if self.rng.random() < 0.3:
+            return geo.straight(start, heading, self.rng.uniform(20.0, 60.0))
         radius = float(np.exp(self.rng.uniform(np.log(15.0), np.log(200.0))))
         max_angle = min(np.pi / 2, 140.0 / radius)
         angle = self.rng.uniform(min(np.radians(20), max_angle), max_angle) * self.rng.choice([-1.0, 1.0])
@@ -397,11 +397,11 @@ def _grow_route(builder: _Builder, route_length: float) -> tuple[list[int], list
     while length < route_length:
         junction, headings, turns = builder.junction(road)
         # the route prefers to turn, so that left and right commands are common
-        weights = np.array([0.2 if t == 0.0 else 0.4 for t in turns])
+        weights = np.array([0.15 if t == 0.0 else 0.425 for t in turns])
         order = rng.choice(len(headings), len(headings), replace=False, p=weights / weights.sum())
         exit_road = None
         for k in order:  # the route takes the first arm that has room
-            exit_road = builder.attach(junction, headings[k], int(rng.integers(1, 4)), stub=False)
+            exit_road = builder.attach(junction, headings[k], int(rng.integers(1, 3)), stub=False)
             if exit_road is not None:
                 exit_heading = headings[k]
                 break

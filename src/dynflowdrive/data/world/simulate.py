@@ -70,7 +70,10 @@ class Simulator:
         self.next_track = 0
         self.cw_polygons = [Polygon(c.polygon) for c in road_map.crosswalks]
         self.crossing: list[list[Pedestrian]] = [[] for _ in road_map.crosswalks]
-        self.owner: dict[int, tuple[int, float]] = {}  # junction -> (arm road, since)
+        # junction -> {track: connector lane} of vehicles allowed through, and {track: (since, connector)}
+        self.grants: dict[int, dict[int, int]] = {}
+        self.waiting: dict[int, dict[int, tuple[float, int]]] = {}
+        self._conflicts: dict[tuple[int, int], bool] = {}
         self.vehicles: list[Vehicle] = []
         self.pedestrians: list[Pedestrian] = []
         self.active_lanes = self._lanes_near_route(road_map, radius=90.0)
@@ -248,20 +251,21 @@ class Simulator:
         """Distance from the front bumper to the nearest stop line that applies now (inf if none)."""
         front = vh.s + vh.centre_ahead + vh.length / 2
         stop = np.inf
-        for junction, arm, s_enter, s_exit in vh.path.junctions:
+        for junction, connector, s_enter, s_exit in vh.path.junctions:
+            holders, waiting = self.grants.setdefault(junction, {}), self.waiting.setdefault(junction, {})
             if s_exit < front - vh.length:
-                vh.granted.discard(junction)
+                holders.pop(vh.track, None)
                 continue
-            if junction in vh.granted or s_enter - front > vh.v**2 / 4.0 + 12.0:
+            if vh.track in holders or s_enter - front > vh.v**2 / 4.0 + 12.0:
                 continue
-            owner = self.owner.get(junction)
-            occupied = any(junction in other.granted for other in self.vehicles if other is not vh)
-            if owner is None or not occupied:
-                self.owner[junction] = (arm, self.time)
-                owner = self.owner[junction]
-            long_green = self.time - owner[1] > 12.0 and occupied
-            if owner[0] == arm and not long_green:
-                vh.granted.add(junction)
+            since = waiting.setdefault(vh.track, (self.time, connector))[0]
+            blocked = any(self._conflict(connector, c) for t, c in holders.items() if t != vh.track)
+            # whoever has waited longest (over 8 s) goes first among conflicting movements
+            blocked = blocked or any(w_since < since and self.time - w_since > 8.0 and self._conflict(connector, c)
+                                     for t, (w_since, c) in waiting.items() if t != vh.track)
+            if not blocked:
+                holders[vh.track] = connector
+                waiting.pop(vh.track)
                 continue
             margin = 5.0 if any(s_enter - 6.0 < c[1] < s_enter for c in vh.path.crosswalks) else 1.0
             stop = min(stop, s_enter - margin - front)
@@ -271,12 +275,27 @@ class Simulator:
                 stop = min(stop, s_enter - 1.5 - front)
         return stop
 
+    def _in_junction(self, vh: Vehicle) -> bool:
+        return any(vh.track in self.grants.get(j, {}) for j, *_ in vh.path.junctions)
+
+    def _conflict(self, a: int, b: int) -> bool:
+        """Whether two connectors' paths cross or merge (within 3 m); lanes from one lane follow by IDM."""
+        key = (min(a, b), max(a, b))
+        if key not in self._conflicts:
+            la, lb = self.map.lanes[a], self.map.lanes[b]
+            if la.predecessors == lb.predecessors:
+                self._conflicts[key] = False
+            else:
+                d2 = ((la.centreline[::2, None, :] - lb.centreline[None, ::2, :]) ** 2).sum(-1)
+                self._conflicts[key] = bool(d2.min() < 3.0**2)
+        return self._conflicts[key]
+
     def _pedestrian_crossing(self, cw: int, point: np.ndarray) -> bool:
-        """Whether a pedestrian on crosswalk ``cw`` is near ``point`` or still walking towards it."""
+        """Whether a pedestrian on crosswalk ``cw`` is near ``point`` or walking towards it from close by."""
         for ped in self.crossing[cw]:
             to_point = point[:2] - ped.position
             distance = float(np.hypot(*to_point))
-            if distance < 3.0 or (distance < 25.0 and float(to_point @ ped.velocity) > 0.0):
+            if distance < 3.5 or (distance < 10.0 and float(to_point @ ped.velocity) > 0.0):
                 return True
         return False
 
@@ -292,7 +311,7 @@ class Simulator:
             a = float(np.clip(a, vh.accel - EGO_JERK * self.dt, vh.accel + EGO_JERK * self.dt))
         else:
             a = float(np.clip(_idm(vh.v, v0, gap, vh.v - lead_v, 1.8, 2.5, vh.headway, 2.5), -8.0, 2.0))
-            if not vh.granted and self.rng.random() < self.dt / 30.0:
+            if not self._in_junction(vh) and self.rng.random() < self.dt / 60.0:
                 vh.hesitate_until = self.time + self.rng.uniform(2.0, 6.0)
         v_new = max(0.0, vh.v + a * self.dt)
         vh.accel = (v_new - vh.v) / self.dt
@@ -332,7 +351,7 @@ class Simulator:
             if dist <= ped.speed * self.dt:
                 new = target.copy()
                 ped.state, ped.target = "wait", 1 - ped.target
-                ped.wait_until = self.time + self.rng.uniform(3.0, 15.0)
+                ped.wait_until = self.time + self.rng.uniform(8.0, 30.0)
             else:
                 new = ped.position + step / dist * ped.speed * self.dt
         ped.velocity = (new - ped.position) / self.dt
@@ -353,6 +372,10 @@ class Simulator:
         for ped in self.pedestrians:
             self._walk(ped)
         self.vehicles = [vh for vh in self.vehicles if vh.is_ego or vh.s < vh.path.length - 1.0]
+        alive = {vh.track for vh in self.vehicles}
+        for table in (*self.grants.values(), *self.waiting.values()):
+            for track in [t for t in table if t not in alive]:
+                del table[track]
         self._spawn()
         self.time += self.dt
 

@@ -36,7 +36,7 @@ class Path:
     yaw: np.ndarray  # (n,)
     kappa: np.ndarray  # (n,) signed curvature, smoothed
     limit: np.ndarray  # (n,) speed limit
-    junctions: list[tuple[int, int, float, float]]  # (junction, arm road, s_enter, s_exit)
+    junctions: list[tuple[int, int, float, float]]  # (junction, connector lane, s_enter, s_exit)
     crosswalks: list[tuple[int, float, float, np.ndarray]]  # (crosswalk, s_enter, s_exit, middle point)
 
     @property
@@ -77,8 +77,7 @@ def make_path(road_map: RoadMap, lane_ids: list[int], cw_polygons: list[Polygon]
         lane = road_map.lanes[lane_id]
         if lane.junction >= 0 and k > 0:
             inside = np.nonzero(lane_at == lane_id)[0]
-            arm_road = road_map.lanes[lane_ids[k - 1]].road
-            junctions.append((lane.junction, arm_road, float(raw_s[inside[0] - 1]), float(raw_s[inside[-1]])))
+            junctions.append((lane.junction, lane_id, float(raw_s[inside[0] - 1]), float(raw_s[inside[-1]])))
     crosswalks = []
     line = LineString(raw)
     middles = 0.5 * (raw[:-1] + raw[1:])
