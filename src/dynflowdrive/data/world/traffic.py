@@ -2,10 +2,12 @@
 
 Every moving vehicle (the expert ego included) follows a fixed chain of lanes and controls only its
 speed with the Intelligent Driver Model. What it yields to is found geometrically: any road user
-inside the corridor of its path ahead is a leader. Junctions are granted to one arm at a time (a
-vehicle waits at the stop line while vehicles from another arm are inside), and a crosswalk with a
-pedestrian on it is a stop line. Pedestrians start to cross only when every approaching vehicle can
-still stop comfortably. The expert drives with tighter bounds on acceleration and jerk than traffic.
+inside the corridor of its path ahead is a leader. At a junction a vehicle waits at the stop line
+until no vehicle that holds a conflicting movement (connectors that cross or merge) is inside; among
+waiting conflicting movements, the one that has waited longest goes first. A pedestrian on a
+crosswalk stops the vehicles whose lane it is on or walking into; pedestrians start to cross only
+when every approaching vehicle can still stop comfortably. The expert drives with tighter bounds on
+acceleration and jerk than traffic.
 """
 
 from __future__ import annotations
@@ -109,7 +111,6 @@ class Vehicle:
     speed_factor: float = 1.0
     headway: float = 1.4
     hesitate_until: float = -1.0
-    granted: set = field(default_factory=set)
 
     @property
     def centre_ahead(self) -> float:
