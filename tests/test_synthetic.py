@@ -63,7 +63,7 @@ def test_expert_is_kinematically_bounded(default_subset):
         ego = log["ego"]
         speed, accel, kappa = ego[:, 3], ego[:, 4], ego[:, 6]
         assert speed.min() >= 0.0 and speed.max() <= 14.0, folder
-        assert -6.0 - 1e-6 <= accel.min() and accel.max() <= 2.5 + 1e-6, folder
+        assert -6.0 - 1e-6 <= accel.min() and accel.max() <= 2.0 + 1e-6, folder
         jerk = np.diff(accel) * 10.0
         moving = (speed[1:] > 0.05) & (speed[:-1] > 0.05)  # coming to rest ends a braking phase at once
         assert np.abs(jerk[moving]).max() <= 10.0 + 1e-6, folder

@@ -23,7 +23,7 @@ from dynflowdrive.data.world.roads import RoadMap
 
 EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT = 4.8, 1.9, 1.7
 EGO_CENTRE_AHEAD = 1.4  # box centre ahead of the rear axle, metres
-EGO_ACCEL = (-6.0, 2.5)  # m/s^2
+EGO_ACCEL = (-6.0, 2.0)  # m/s^2 (NavSim comfort allows up to 2.4)
 EGO_JERK = 10.0  # m/s^3
 LATERAL_ACCEL = 2.0  # m/s^2 in curves
 PATH_SPACING = 1.0  # metres between path points: window indices are plain arithmetic

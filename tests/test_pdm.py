@@ -1,0 +1,297 @@
+"""The NavSim v1.1 PDM score (metrics/pdm.py, pdm_sim.py, pdm_reference.py) on cases known on paper.
+
+Most scenes are hand-made: a straight one-lane road along +x (lane |y| < 1.75 m, 2 m shoulders, so the
+drivable area is |y| < 3.75 m), the ego's rear axle at the origin heading +x, road users that keep a
+constant velocity. Ego footprint: 5.176 x 2.297 m, centre 1.461 m ahead of the rear axle, so its front
+bumper is 4.049 m ahead of the rear axle.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import shapely
+
+from dynflowdrive.metrics import pdm, pdm_reference
+from dynflowdrive.metrics import pdm_sim as sim
+
+ROAD = shapely.box(-60.0, -3.75, 400.0, 3.75)
+LANE = shapely.box(-60.0, -1.75, 400.0, 1.75)
+TIMES = 0.5 * np.arange(1, 9)  # the 8 waypoint times
+
+
+def straight_scene(speed: float = 10.0, agents: list[tuple] = (), speed_limit: float = 10.0,
+                   drivable: tuple = (ROAD,), lanes: tuple = (LANE,)) -> pdm.PDMScene:
+    """A straight road; agents are (x, y, yaw, length, width, vx, vy, static) at t = 0, moving uniformly."""
+    t = np.arange(pdm.NUM_FRAMES) * sim.DT
+    rows = np.array([a[:7] for a in agents], dtype=np.float64).reshape(-1, 7)
+    boxes = np.repeat(rows[None, :, :5], pdm.NUM_FRAMES, axis=0)
+    boxes[..., 0] += t[:, None] * rows[:, 5]
+    boxes[..., 1] += t[:, None] * rows[:, 6]
+    return pdm.PDMScene(
+        ego_pose=np.zeros(3), ego_velocity=np.array([speed, 0.0]), ego_acceleration=np.zeros(2),
+        agent_boxes=boxes, agent_velocity=np.repeat(rows[None, :, 5:7], pdm.NUM_FRAMES, axis=0),
+        agent_present=np.ones((pdm.NUM_FRAMES, len(rows)), bool),
+        agent_static=np.array([bool(a[7]) for a in agents], bool), drivable_area=tuple(drivable),
+        lanes=tuple(lanes), route_lanes=np.ones(len(lanes), bool), intersections=(),
+        centreline=np.array([[-60.0, 0.0], [400.0, 0.0]]), speed_limit=speed_limit)
+
+
+def constant_speed(speed: float, y: float = 0.0) -> np.ndarray:
+    """(1, 8, 3) straight along x at ``speed``, lateral offset ``y``."""
+    return np.stack([speed * TIMES, np.full(8, y), np.zeros(8)], axis=1)[None]
+
+
+def braking(speed: float, decel: float) -> np.ndarray:
+    """(1, 8, 3) straight, braking at ``decel`` m/s^2 until standstill."""
+    t = np.minimum(TIMES, speed / decel)
+    return np.stack([speed * t - 0.5 * decel * t**2, np.zeros(8), np.zeros(8)], axis=1)[None]
+
+
+def test_free_road_at_constant_speed_scores_one():
+    scene = straight_scene(speed=10.0, speed_limit=10.0)
+    scores = pdm.score_trajectories(scene, constant_speed(10.0))
+    for key in ("nc", "dac", "ddc", "ttc", "c"):
+        assert getattr(scores, key)[0] == 1.0, key
+    # the reference (IDM at the 10 m/s limit) drives the same 40 m: EP = 40 / 40
+    assert scores.progress[0] == pytest.approx(40.0, abs=1e-6)
+    assert scores.reference_progress == pytest.approx(40.0, abs=1e-6)
+    assert scores.ep[0] == pytest.approx(1.0, abs=1e-9)
+    assert scores.pdms[0] == pytest.approx(1.0, abs=1e-9)
+
+
+def test_driving_into_a_static_object_gives_half():
+    barrier = (20.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, True)
+    scores = pdm.score_trajectories(straight_scene(agents=[barrier]), constant_speed(10.0))
+    assert scores.nc[0] == 0.5
+
+
+def test_driving_into_a_stopped_car_gives_zero():
+    car = (25.0, 0.0, 0.0, 4.5, 1.9, 0.0, 0.0, False)
+    scores = pdm.score_trajectories(straight_scene(agents=[car]), constant_speed(10.0))
+    assert scores.nc[0] == 0.0 and scores.pdms[0] == 0.0 and scores.ep[0] == 0.0
+
+
+def test_collisions_the_ego_is_not_at_fault_for_are_ignored():
+    rear_ender = (-8.0, 0.0, 0.0, 4.5, 1.9, 15.0, 0.0, False)  # hits the ego's back at 15 m/s
+    overtaker = (1.0, 2.0, 0.0, 4.5, 1.9, 12.0, 0.0, False)  # grazes its left side by 0.1 m, then pulls ahead
+    scores = pdm.score_trajectories(straight_scene(agents=[rear_ender]), constant_speed(10.0))
+    assert scores.nc[0] == 1.0
+    scores = pdm.score_trajectories(straight_scene(agents=[overtaker]), constant_speed(10.0))
+    assert scores.nc[0] == 1.0  # lateral, and the ego is in one lane on the road
+    # the same hit while the ego straddles two lanes is its fault
+    two_lanes = (shapely.box(-60.0, -1.75, 400.0, 1.0), shapely.box(-60.0, 1.0, 400.0, 3.75))
+    scores = pdm.score_trajectories(straight_scene(agents=[overtaker], lanes=two_lanes), constant_speed(10.0))
+    assert scores.nc[0] == 0.0
+
+
+def test_one_corner_off_the_road_fails_dac():
+    _, corners = sim.ego_footprint(np.zeros((1, 7)))
+    fl = corners[0, 0]  # (4.049, 1.1485)
+    np.testing.assert_allclose(fl, [4.049, 1.1485])
+    notch = ROAD.difference(shapely.box(fl[0] - 0.1, fl[1] - 0.1, fl[0] + 0.1, fl[1] + 0.1))
+    standstill = np.zeros((1, 8, 3))
+    assert pdm.score_trajectories(straight_scene(speed=0.0), standstill).dac[0] == 1.0
+    assert pdm.score_trajectories(straight_scene(speed=0.0, drivable=(notch,)), standstill).dac[0] == 0.0
+    # per corner: corners in two abutting polygons are on the road (a whole-box test would say no)
+    halves = (shapely.box(-60.0, -3.75, 2.0, 3.75), shapely.box(2.0, -3.75, 400.0, 3.75))
+    assert pdm.score_trajectories(straight_scene(speed=0.0, drivable=halves), standstill).dac[0] == 1.0
+    # driving onto the verge: 3.0 m left puts the left corners at y = 4.15 > 3.75
+    assert pdm.score_trajectories(straight_scene(), constant_speed(10.0, y=3.0)).dac[0] == 0.0
+
+
+def test_standing_still_gets_full_progress_by_the_5m_rule():
+    car = (8.0, 0.0, 0.0, 4.5, 1.9, 0.0, 0.0, False)  # its rear is 1.7 m ahead of the ego's front
+    scores = pdm.score_trajectories(straight_scene(speed=0.0, agents=[car]), np.zeros((1, 8, 3)))
+    assert scores.reference_progress < pdm.PROGRESS_THRESHOLD  # the IDM reference creeps up to the car
+    assert scores.ep[0] == 1.0 and scores.nc[0] == 1.0 and scores.ttc[0] == 1.0
+    assert scores.pdms[0] == 1.0
+
+
+def test_normalised_progress_on_hand_values():
+    progress = np.array([30.0, 30.0, 4.0, 4.0, 12.0])
+    multiplier = np.array([1.0, 0.5, 1.0, 0.0, 0.0])
+    best = np.maximum(progress * multiplier, np.array([40.0, 40.0, 3.0, 3.0, 3.0]))
+    np.testing.assert_allclose(pdm.normalised_progress(progress, multiplier, best), [0.75, 0.375, 1.0, 0.0, 0.0])
+
+
+def test_ego_progress_is_relative_to_the_reference():
+    scene = straight_scene(speed=10.0, speed_limit=10.0)
+    reference = pdm_reference.reference_trajectory(scene)
+    slow = braking(10.0, 1.25)  # 40 - 0.5 * 1.25 * 16 = 30 m of rear-axle travel
+    scores = pdm.score_trajectories(scene, np.concatenate([constant_speed(10.0), slow]), reference)
+    assert scores.reference_progress == pytest.approx(40.0, abs=1e-6)
+    np.testing.assert_allclose(scores.ep, scores.progress / 40.0)
+    assert scores.ep[1] == pytest.approx(scores.progress[1] / 40.0) and 0.7 < scores.ep[1] < 0.8
+    # going faster than the reference is not rewarded beyond 1
+    fast = pdm.score_trajectories(straight_scene(speed=12.0, speed_limit=10.0), constant_speed(12.0))
+    assert fast.ep[0] == 1.0 and fast.progress[0] > fast.reference_progress
+
+
+def test_ttc_fires_for_a_projection_into_a_stopped_car():
+    # the ego's front reaches 44.05 m at 4 s; projected 0.6-0.9 s ahead at 10 m/s it reaches 50-53 m
+    near = (50.3, 0.0, 0.0, 4.5, 1.9, 0.0, 0.0, False)  # rear at 48.05 m: only the projections touch it
+    far = (57.3, 0.0, 0.0, 4.5, 1.9, 0.0, 0.0, False)  # rear at 55.05 m: out of reach
+    scores = pdm.score_trajectories(straight_scene(agents=[near]), constant_speed(10.0))
+    assert scores.nc[0] == 1.0 and scores.ttc[0] == 0.0
+    assert scores.pdms[0] == pytest.approx((5 * scores.ep[0] + 0 + 2) / 12)
+    assert pdm.score_trajectories(straight_scene(agents=[far]), constant_speed(10.0)).ttc[0] == 1.0
+
+
+def test_harsh_brake_and_fast_yaw_fail_comfort():
+    scene = straight_scene(speed=10.0)
+    assert pdm.score_trajectories(scene, braking(10.0, 2.0)).c[0] == 1.0
+    assert pdm.score_trajectories(scene, braking(10.0, 8.0)).c[0] == 0.0  # -8 m/s^2 < -4.05
+    yaw_rate = 1.5  # rad/s > 0.95, at 5 m/s: a circle of 3.3 m radius, within the steering limit
+    t = np.r_[0.0, TIMES]
+    yaw = yaw_rate * t
+    circle = np.stack([np.sin(yaw) * 5.0 / yaw_rate, (1 - np.cos(yaw)) * 5.0 / yaw_rate, yaw], axis=1)[1:]
+    states = sim.simulate(sim.interpolate_waypoints(circle[None], np.zeros(3)), np.array([0, 0, 0, 5.0, 0, 0, 0]))
+    assert pdm.comfort(states)[0] == 0.0
+
+
+def test_comfort_bounds_are_strict_on_exact_signals():
+    t = np.arange(41) * sim.DT
+    states = np.zeros((6, 41, 7))
+    states[:, :, sim.X] = 10.0 * t
+    states[0, :, sim.YAW] = 0.94 * t  # a linear heading: the filtered yaw rate is exactly 0.94
+    states[1, :, sim.YAW] = 0.96 * t
+    states[2, :, sim.AX] = -4.0  # constant: no jerk
+    states[3, :, sim.AX] = -4.1
+    states[4, :, sim.AX] = 2.39
+    states[5, :, sim.AX] = 2.40  # the bound itself fails: the bounds are strict
+    np.testing.assert_array_equal(pdm.comfort(states), [1.0, 0.0, 1.0, 0.0, 1.0, 0.0])
+
+
+def test_pdm_score_formula_and_aggregation():
+    assert pdm.pdm_score(0.5, 1.0, 0.8, 1.0, 0.0) == pytest.approx(0.5 * (4.0 + 5.0 + 0.0) / 12)
+    assert pdm.pdm_score(1.0, 1.0, 1.0, 1.0, 1.0, ddc=0.0) == 1.0  # DDC weighs 0 in v1.1
+    assert pdm.pdm_score(1.0, 0.0, 1.0, 1.0, 1.0) == 0.0
+    rows = [{"pdms": 1.0, "nc": 1.0, "dac": 1.0, "ddc": 1.0, "ttc": 1.0, "ep": 1.0, "c": 1.0},
+            {"pdms": 0.0, "nc": 0.0, "dac": 1.0, "ddc": 1.0, "ttc": 0.0, "ep": 0.0, "c": 1.0}]
+    result = pdm.aggregate_pdm(rows)
+    assert result == {"pdms": 50.0, "nc": 50.0, "dac": 100.0, "ddc": 100.0, "ttc": 50.0, "ep": 50.0, "c": 100.0,
+                      "version": "v1.1", "scenes": 2}
+    # the mean of per-scene PDMS, not the formula on mean sub-scores (navsim #116)
+    assert result["pdms"] != pytest.approx(100 * pdm.pdm_score(0.5, 1.0, 0.5, 0.5, 1.0))
+    with pytest.raises(ValueError, match="at least one scene"):
+        pdm.aggregate_pdm([])
+
+
+def test_interpolation_keeps_the_waypoints_and_unwraps_heading():
+    waypoints = np.zeros((1, 8, 3))
+    waypoints[0, :, 0] = np.arange(1, 9)
+    waypoints[0, :, 2] = np.pi - 0.1 + 0.05 * np.arange(1, 9)  # crosses +pi
+    waypoints[0, :, 2] = sim.wrap(waypoints[0, :, 2])
+    start = np.array([0.0, 0.0, np.pi - 0.1])
+    poses = sim.interpolate_waypoints(waypoints, start)
+    assert poses.shape == (1, 41, 3)
+    np.testing.assert_allclose(poses[0, 0], start)
+    np.testing.assert_allclose(poses[0, 5::5, 0], waypoints[0, :, 0])
+    np.testing.assert_allclose(sim.wrap(poses[0, 5::5, 2] - waypoints[0, :, 2]), 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.diff(poses[0, :, 2]), 0.01, atol=1e-12)  # no jump of 2 pi
+
+
+def test_profile_fits_equal_the_regularised_least_squares():
+    rng = np.random.default_rng(0)
+    yaw = np.cumsum(np.r_[0.0, rng.uniform(-0.02, 0.04, 40)])
+    speed = 6.0 + np.cumsum(np.r_[0.0, rng.uniform(-0.1, 0.1, 39)])
+    xy = np.concatenate([[[0.0, 0.0]], np.cumsum(np.stack([np.cos(yaw[:-1]), np.sin(yaw[:-1])], 1)
+                                                 * (speed * sim.DT)[:, None], axis=0)])
+    poses = np.column_stack([xy, yaw])[None]
+    velocity = sim.fit_velocity_profile(poses)
+    curvature = sim.fit_curvature_profile(poses, velocity)
+    # the same problems written directly in (initial value, rates) and solved by pseudo-inverse
+    basis = np.zeros((40, 40))
+    basis[:, 0] = 1.0
+    basis[:, 1:] = sim.DT * np.tril(np.ones((40, 39)), k=-1)
+    design = np.zeros((80, 40))
+    design[0::2] = sim.DT * np.cos(yaw[:-1])[:, None] * basis
+    design[1::2] = sim.DT * np.sin(yaw[:-1])[:, None] * basis
+    jerk = np.diff(np.eye(39), axis=0)
+    penalty = np.zeros((40, 40))
+    penalty[1:, 1:] = sim.JERK_PENALTY * jerk.T @ jerk
+    z = np.linalg.pinv(design.T @ design + penalty) @ design.T @ np.diff(xy, axis=0).reshape(-1)
+    np.testing.assert_allclose(velocity[0], basis @ z, atol=1e-9)
+    design = (velocity[0] * sim.DT)[:, None] * basis
+    penalty = np.diag(np.r_[sim.INITIAL_CURVATURE_PENALTY, np.full(39, sim.CURVATURE_RATE_PENALTY)])
+    w = np.linalg.pinv(design.T @ design + penalty) @ design.T @ np.diff(yaw)
+    np.testing.assert_allclose(curvature[0], basis @ w, atol=1e-9)
+
+
+def test_tracker_follows_feasible_trajectories():
+    t = np.arange(41) * sim.DT
+    # straight at constant speed: exact
+    straight = np.stack([10.0 * t, np.zeros(41), np.zeros(41)], axis=1)
+    states = sim.simulate(sim.interpolate_waypoints(straight[5::5][None], straight[0]),
+                          np.array([0, 0, 0, 10.0, 0, 0, 0]))
+    assert np.abs(states[0, :, :2] - straight[:, :2]).max() < 1e-9
+    # constant acceleration 1 m/s^2 from 5 m/s: the 1 s look-ahead P controller lags by < 0.5 m
+    accelerating = np.stack([5.0 * t + 0.5 * t**2, np.zeros(41), np.zeros(41)], axis=1)
+    states = sim.simulate(sim.interpolate_waypoints(accelerating[5::5][None], accelerating[0]),
+                          np.array([0, 0, 0, 5.0, 1.0, 0, 0]))
+    assert np.abs(states[0, :, 0] - accelerating[:, 0]).max() < 0.5
+    # 8 m/s into a 50 m radius left turn (1.3 m/s^2), curvature ramped up over 1 s: within 0.3 m, 0.05 rad
+    curvature = np.clip(t, 0.0, 1.0) / 50.0
+    yaw = np.r_[0.0, np.cumsum(curvature[:-1] * 8.0 * sim.DT)]
+    xy = np.r_[[[0.0, 0.0]], np.cumsum(np.stack([np.cos(yaw[:-1]), np.sin(yaw[:-1])], 1) * 8.0 * sim.DT, axis=0)]
+    curve = np.column_stack([xy, yaw])
+    states = sim.simulate(sim.interpolate_waypoints(curve[5::5][None], curve[0]), np.array([0, 0, 0, 8.0, 0, 0, 0]))
+    assert np.hypot(*(states[0, :, :2] - curve[:, :2]).T).max() < 0.3
+    assert np.abs(sim.wrap(states[0, :, 2] - curve[:, 2])).max() < 0.05
+    assert np.abs(states[0, :, sim.AY][1:]).max() == 0.0  # NavSim's bicycle: no lateral acceleration
+
+
+def test_shapes_are_checked():
+    scene = straight_scene()
+    with pytest.raises(ValueError, match=r"trajectories must be \(N, 8, 3\), got \(8, 3\)"):
+        pdm.score_trajectories(scene, np.zeros((8, 3)))
+    with pytest.raises(ValueError, match="agent_present must be"):
+        dataclasses.replace(scene, agent_present=np.ones((40, 0), bool))
+
+
+@pytest.fixture(scope="module")
+def val_scene(tiny_dataset):
+    root, _ = tiny_dataset
+    folder = root / "val" / "scene_00000"
+    with np.load(folder / "log.npz") as log:
+        arrays = {key: log[key] for key in log.files}
+    return arrays, json.loads((folder / "map.json").read_text())
+
+
+def test_expert_on_the_synthetic_world(val_scene):
+    log, map_data = val_scene
+    step = int(log["keyframe_steps"][2])
+    scene = pdm.build_scene_from_log(log, map_data, step)
+    assert scene.agent_boxes.shape == (pdm.NUM_FRAMES, log["boxes"].shape[1], 5)
+    assert scene.route_lanes.any() and len(scene.drivable_area) > 0
+    expert = pdm.expert_trajectory(log, step)
+    scores = pdm.score_trajectories(scene, np.stack([expert, pdm.constant_velocity_trajectory(scene)]))
+    assert scores.nc[0] == 1.0 and scores.dac[0] == 1.0
+    for key in pdm.SCORE_KEYS:
+        values = getattr(scores, key)
+        assert values.dtype == np.float64 and ((values >= 0) & (values <= 1)).all(), key
+    # the last key frame needs road users past the log's end: they move on at constant velocity
+    last = pdm.build_scene_from_log(log, map_data, int(log["keyframe_steps"][-1]))
+    assert last.agent_present[-1].sum() == log["present"][-1].sum()
+
+
+def test_vectorised_scoring_equals_one_by_one(val_scene):
+    log, map_data = val_scene
+    step = int(log["keyframe_steps"][1])
+    scene = pdm.build_scene_from_log(log, map_data, step)
+    expert = pdm.expert_trajectory(log, step)
+    rng = np.random.default_rng(0)
+    trajectories = np.concatenate([expert[None], pdm.constant_velocity_trajectory(scene)[None],
+                                   expert[None] * rng.uniform(0.3, 1.6, (10, 1, 1))
+                                   + rng.normal(0.0, 1.5, (10, 8, 3)) * [1.0, 1.0, 0.1]])
+    reference = pdm_reference.reference_trajectory(scene)
+    batch = pdm.score_trajectories(scene, trajectories, reference)
+    for i, trajectory in enumerate(trajectories):
+        single = pdm.score_trajectories(scene, trajectory[None], reference)
+        for key in (*pdm.SCORE_KEYS, "progress"):
+            assert getattr(single, key)[0] == getattr(batch, key)[i], (i, key)
+    assert len(set(batch.pdms.round(6))) > 3  # the batch exercises different outcomes
