@@ -11,7 +11,7 @@ from dynflowdrive.cli import main
 def test_help_lists_subcommands():
     out = subprocess.run([sys.executable, "-m", "dynflowdrive.cli", "--help"], capture_output=True, text=True)
     assert out.returncode == 0
-    for command in ("generate", "inspect"):
+    for command in ("generate", "inspect", "train", "evaluate", "anchors", "pretrain-vae", "train-ego-mlp"):
         assert command in out.stdout
 
 
@@ -45,3 +45,27 @@ def _short_config(tmp_path):
     path = tmp_path / "short.yaml"
     path.write_text("world:\n  scene_seconds: 4.0\n")
     return path
+
+
+def test_reference_rows_and_ego_mlp_through_the_cli(tiny_dataset, tmp_path, capsys):
+    import json
+
+    root, _ = tiny_dataset
+    out = tmp_path / "expert.json"
+    assert main(["evaluate", "--planner", "expert", "--data", str(root), "--out", str(out), "--quiet"]) == 0
+    metrics = json.loads(out.read_text())
+    vad = metrics["open_loop"]["vad"]
+    assert vad["l2_avg"] == 0.0 and vad["collision_avg"] == 0.0 and vad["samples"] == metrics["samples"] > 0
+    assert metrics["planner"] == "expert" and metrics["data"]["split"] == "val"
+    assert set(metrics["open_loop"]) == {"vad", "stp3", "polygon"}
+    out_cv = tmp_path / "cv.json"
+    assert main(["evaluate", "--planner", "constant_velocity", "--data", str(root), "--out", str(out_cv),
+                 "--quiet"]) == 0
+    assert json.loads(out_cv.read_text())["open_loop"]["vad"]["l2_avg"] > 0.0
+    assert main(["evaluate", "--planner", "ego_mlp", "--data", str(root)]) == 2
+    assert "--planner ego_mlp needs --checkpoint" in capsys.readouterr().err
+    assert main(["train-ego-mlp", "--data", str(root), "--out", str(tmp_path / "ego"), "--steps", "50"]) == 0
+    weights = tmp_path / "ego" / "ego_mlp.safetensors"
+    assert main(["evaluate", "--planner", "ego_mlp", "--checkpoint", str(weights), "--data", str(root),
+                 "--out", str(tmp_path / "ego.json"), "--quiet"]) == 0
+    assert json.loads((tmp_path / "ego.json").read_text())["planner"] == "ego_mlp"

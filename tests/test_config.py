@@ -52,3 +52,10 @@ def test_yaml_cannot_run_code(tmp_path):
 def test_missing_file(tmp_path):
     with pytest.raises(ConfigError, match=r"nope.yaml: config file not found"):
         load_config(tmp_path / "nope.yaml")
+
+
+def test_exponent_without_dot_is_a_number():
+    config = load_config(None, ["train.lr=1e-3"])
+    assert config.train.lr == 0.001
+    with pytest.raises(ConfigError, match=r"train.lr must be a number, got 'fast'"):
+        load_config(None, ["train.lr=fast"])

@@ -54,6 +54,132 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _data_root(args: argparse.Namespace, config) -> Path:
+    return Path(args.data) if getattr(args, "data", None) is not None else Path(config.data.path)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train a planner on a generated dataset."""
+    from dynflowdrive.data.dataset import SyntheticDataset
+    from dynflowdrive.train.loop import train
+
+    config = _config(args)
+    root = _data_root(args, config)
+    data_train = SyntheticDataset(root, "train", config.data)
+    data_val = SyntheticDataset(root, "val", config.data)
+    weights = train(config, args.out, data_train, data_val if len(data_val) else None, verbose=not args.quiet)
+    print(f"checkpoint: {weights}")
+    return 0
+
+
+def _planner_fn(args: argparse.Namespace):
+    """(planner function, its name, the data config to compose samples with)."""
+    from dynflowdrive import evaluate
+
+    if args.planner in ("expert", "constant_velocity"):
+        return getattr(evaluate, args.planner), args.planner, _config(args).data
+    if args.checkpoint is None:
+        raise ValueError(f"--planner {args.planner} needs --checkpoint")
+    if args.planner == "ego_mlp":
+        from dynflowdrive.model.ego_mlp import load_ego_mlp
+
+        mlp = load_ego_mlp(args.checkpoint)
+        return mlp.plan, "ego_mlp", _config(args).data
+    from dynflowdrive.train.checkpoint import load_planner
+
+    planner, config = load_planner(args.checkpoint)
+    return planner.plan, f"model:{args.checkpoint}", config.data
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """Open-loop metrics of a planner (or a reference row) on a dataset split."""
+    from dynflowdrive.data.dataset import SyntheticDataset, make_loader
+    from dynflowdrive.evaluate import evaluate_open_loop, write_metrics
+    from dynflowdrive.metrics import format_metrics_table
+
+    predict, name, data_config = _planner_fn(args)
+    root = _data_root(args, _config(args))
+    dataset = SyntheticDataset(root, args.split, data_config)
+    loader = make_loader(dataset, args.batch_size, shuffle=False, workers=data_config.workers)
+    metrics = evaluate_open_loop(loader, predict, progress=not args.quiet, save_predictions=args.save_predictions)
+    metrics.update({"planner": name, "data": {"path": str(root), "split": args.split}})
+    print(f"{name} on {root} ({args.split}, {metrics['samples']} valid samples)")
+    print(format_metrics_table(metrics["open_loop"]))
+    print(format_metrics_table(metrics["per_command"]))
+    if args.out is not None:
+        write_metrics(args.out, metrics)
+        print(f"metrics: {args.out}")
+    return 0
+
+
+def cmd_anchors(args: argparse.Namespace) -> int:
+    """k-means anchor trajectories of a dataset's train split."""
+    from dynflowdrive.data.dataset import SyntheticDataset, make_loader
+    from dynflowdrive.model.anchors import compute_anchors, save_anchors
+
+    config = _config(args)
+    dataset = SyntheticDataset(args.data, "train", config.data)
+    parts = {"gt": [], "command": []}
+    for batch in make_loader(dataset, 64, shuffle=False, workers=config.data.workers):
+        valid = batch.gt_trajectory_mask.all(dim=1)
+        parts["gt"].append(batch.gt_trajectory[valid].numpy())
+        parts["command"].append(batch.command[valid].numpy())
+    import numpy as np
+
+    trajectories, commands = np.concatenate(parts["gt"]), np.concatenate(parts["command"])
+    anchors = compute_anchors(trajectories, commands, args.modes, per_command=not args.global_anchors,
+                              seed=args.seed)
+    path = save_anchors(args.out, anchors, {"data": str(args.data), "modes": args.modes, "seed": args.seed,
+                                            "per_command": not args.global_anchors,
+                                            "samples": int(len(trajectories))})
+    print(f"anchors {tuple(anchors.shape)} from {len(trajectories)} trajectories: {path}")
+    return 0
+
+
+def cmd_pretrain_vae(args: argparse.Namespace) -> int:
+    """Pretrain the small world VAE on a dataset's camera images."""
+    from dynflowdrive.train.pretrain_vae import pretrain_vae
+
+    config = _config(args)
+    metrics = pretrain_vae(args.data, args.out, config.vae, seed=config.seed)
+    figures = ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if isinstance(v, float))
+    print(f"VAE written to {args.out} ({figures})")
+    return 0
+
+
+def cmd_train_ego_mlp(args: argparse.Namespace) -> int:
+    """Fit the ego-status MLP reference row."""
+    from dynflowdrive.data.dataset import SyntheticDataset, make_loader
+    from dynflowdrive.model.ego_mlp import train_ego_mlp
+
+    config = _config(args)
+    dataset = SyntheticDataset(args.data, "train", config.data)
+    loader = make_loader(dataset, 64, shuffle=False, workers=config.data.workers)
+    print(f"ego MLP: {train_ego_mlp(loader, args.out, steps=args.steps, seed=config.seed)}")
+    return 0
+
+
+def cmd_prepare_nuscenes(args: argparse.Namespace) -> int:
+    """Cache nuScenes into the package's on-disk format (resumable)."""
+    from dynflowdrive.data.nuscenes_cache import prepare_nuscenes
+
+    config = _config(args)
+    manifest = prepare_nuscenes(args.dataroot, args.version, args.out, options=config.nuscenes, data=config.data,
+                                workers=args.workers)
+    counts = ", ".join(f"{split}: {len(v['scene_names'])} scenes" for split, v in manifest["splits"].items())
+    print(f"cached {args.dataroot} ({args.version}) into {args.out}: {counts}")
+    return 0
+
+
+def cmd_export_nuscenes(args: argparse.Namespace) -> int:
+    """Write a synthetic dataset as nuScenes v1.0 tables + JPEGs that the devkit loads."""
+    from dynflowdrive.data.nuscenes_export import export_nuscenes
+
+    export_nuscenes(args.data, args.out, version=args.version)
+    print(f"exported {args.data} as nuScenes {args.version} into {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand."""
     parser = argparse.ArgumentParser(prog="dynflowdrive", description=__doc__.splitlines()[0])
@@ -82,6 +208,62 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--png", type=Path, default=None, help="contact sheet path (default: DATA/inspect.png)")
     p.add_argument("--sample", type=int, default=None, help="index of the train sample to show")
     p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("train", help="train a planner (Lightning)")
+    config_args(p)
+    p.add_argument("overrides", nargs="*", metavar="section.key=value", help="config overrides")
+    p.add_argument("--out", type=Path, required=True, help="run folder, e.g. runs/NAME")
+    p.add_argument("--data", type=Path, default=None, help="dataset folder (default: data.path of the config)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("evaluate", help="open-loop metrics of a checkpoint or a reference planner")
+    config_args(p)
+    p.add_argument("--checkpoint", type=Path, default=None)
+    p.add_argument("--planner", choices=("model", "expert", "constant_velocity", "ego_mlp"), default="model")
+    p.add_argument("--data", type=Path, default=None, help="dataset folder (default: data.path of the config)")
+    p.add_argument("--split", default="val")
+    p.add_argument("--out", type=Path, default=None, help="metrics JSON")
+    p.add_argument("--save-predictions", type=Path, default=None, help=".npz of predictions and GT")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("anchors", help="k-means anchor trajectories of a dataset")
+    config_args(p)
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--modes", type=int, required=True, help="anchors per command (or in all, with --global)")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--global", dest="global_anchors", action="store_true", help="one set for all commands")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_anchors)
+
+    p = sub.add_parser("pretrain-vae", help="pretrain the small world VAE on a dataset's images")
+    config_args(p)
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.set_defaults(func=cmd_pretrain_vae)
+
+    p = sub.add_parser("train-ego-mlp", help="fit the ego-status MLP reference row")
+    config_args(p)
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--steps", type=int, default=2000)
+    p.set_defaults(func=cmd_train_ego_mlp)
+
+    p = sub.add_parser("prepare-nuscenes", help="cache nuScenes (needs the [nuscenes] extra)")
+    config_args(p)
+    p.add_argument("--dataroot", type=Path, required=True)
+    p.add_argument("--version", default="v1.0-trainval")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--workers", type=int, default=1)
+    p.set_defaults(func=cmd_prepare_nuscenes)
+
+    p = sub.add_parser("export-nuscenes", help="write a synthetic dataset in the nuScenes v1.0 format")
+    p.add_argument("--data", type=Path, required=True, help="synthetic dataset folder")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--version", default="v1.0-trainval")
+    p.set_defaults(func=cmd_export_nuscenes)
     return parser
 
 
@@ -97,6 +279,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # output piped into `head` and the like
+        sys.stderr.close()
+        return 0
     except (ValueError, FileNotFoundError, RuntimeError) as error:
         if args.debug:
             raise

@@ -199,6 +199,7 @@ class VaeConfig:
     layers_per_block: int = 1
     latent_channels: int = 4
     norm_num_groups: int = 32  # must divide every entry of block_out_channels
+    mid_block_attention: bool = False  # self-attention in the mid blocks; off it encodes about 1.5x faster on CPU
     steps: int = 300  # AdamW steps of pretraining (a few CPU minutes)
     batch_size: int = 6  # camera images per step
     lr: float = 1e-3
@@ -227,7 +228,7 @@ class WorldModelConfig:
 
     kind: Literal["none", "static", "flow"] = "none"  # none: the vanilla planner
     features: Literal["vae", "scene"] = "vae"  # frozen-VAE world features, or the planner's own scene queries
-    alpha: float = 0.2  # anchor noise a = (1 - alpha) z_t + alpha eps
+    alpha: float = 0.1  # anchor noise a = (1 - alpha) z_t + alpha eps; a rollout from z_w(t) degrades as it grows
     num_steps: int = 5  # K integration steps
     target: Literal["displacement", "velocity"] = "displacement"  # (1-s)(z1-a) as in the paper, or z1-a
     rollout_start: Literal["current", "anchor"] = "current"  # z_w(t), as in the paper, or the noised anchor
@@ -287,6 +288,35 @@ class SelectionConfig:
 
 
 @dataclass(frozen=True)
+class NuScenesConfig:
+    """The nuScenes data source (docs/nuscenes.md): the devkit's tables, or the cache of `prepare-nuscenes`."""
+
+    dataroot: str = "data/nuscenes"  # holds <version>/, samples/, sweeps/, maps/ (and can_bus/)
+    version: str = "v1.0-trainval"  # v1.0-trainval, v1.0-mini or v1.0-test; splits from nuscenes.utils.splits
+    cache: str = "data/nuscenes_cache"  # the `prepare-nuscenes --out` folder; "" reads the devkit tables directly
+    image_height: int = 360  # resized camera images; 0 and 0 keep the native size (900 x 1600)
+    image_width: int = 640
+    origin: Literal["lidar", "rear_axle"] = "lidar"  # lidar: the VAD protocol's current LIDAR_TOP; axes x fwd, y left
+    categories: Literal["by_name", "vad_compat"] = "by_name"  # vad_compat: VAD's category-list-position sets
+    box_filter: Literal["vad", "none"] = "vad"  # vad: |x| < 30, |y| < 15 m (LIDAR_TOP), detection classes, points
+    min_lidar_points: int = 1  # annotations with fewer LiDAR points are dropped by box_filter "vad"
+    can_bus: bool = False  # ego status and route from the CAN bus expansion instead of poses and the logged path
+    jpeg_quality: int = 95  # of the images the cache stores
+
+    def __post_init__(self) -> None:
+        _check(self.version.startswith("v1.0-"), "version", f"must be v1.0-trainval, v1.0-mini or v1.0-test, "
+               f"got {self.version!r}")
+        _check((self.image_height == 0) == (self.image_width == 0), "image_height",
+               f"and image_width must both be 0 (native size) or both >= 16, got {self.image_height}x"
+               f"{self.image_width}")
+        if self.image_height:
+            _at_least(self.image_height, 16, "image_height")
+            _at_least(self.image_width, 16, "image_width")
+        _at_least(self.min_lidar_points, 0, "min_lidar_points")
+        _between(self.jpeg_quality, 50, 100, "jpeg_quality")
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole resolved configuration of a run."""
 
@@ -299,6 +329,8 @@ class Config:
     world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
     selection: SelectionConfig = field(default_factory=SelectionConfig)
     vae: VaeConfig = field(default_factory=VaeConfig)
+    data_source: Literal["synthetic", "nuscenes"] = "synthetic"  # what train and evaluate read
+    nuscenes: NuScenesConfig = field(default_factory=NuScenesConfig)
 
     def __post_init__(self) -> None:
         # The reconstruction and stability terms of the criterion need a world model that produces them.
@@ -359,6 +391,11 @@ def _convert(value: Any, tp: Any, name: str) -> Any:
             raise ConfigError(f"{name} must be an integer, got {value!r}")
         return value
     if tp is float:
+        if isinstance(value, str):  # YAML 1.1 reads 1e-3 (no dot) as a string
+            try:
+                value = float(value)
+            except ValueError:
+                raise ConfigError(f"{name} must be a number, got {value!r}") from None
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{name} must be a number, got {value!r}")
         return float(value)

@@ -1,0 +1,48 @@
+# DynFlowDrive on nuScenes, the LAW-based setting of the paper (section 4 and Table 1: LAW adopts Swin-Tiny):
+# Swin-T image backbone at 640 x 360, AdamW with learning rate 1e-4, 12 epochs on 8 GPUs with a batch of 1
+# per GPU, lambda_score / lambda_rec / lambda_flow = 0.5 / 0.2 / 0.1, evaluated with the VAD protocol.
+# LAW's own code pads the 640 x 360 images to 640 x 384 (a multiple of the stride 32) and trains with
+# AdamW 5e-5 and a 0.1 backbone multiplier; the paper states 1e-4 for DynFlowDrive, used here.
+# Prepare the data once (docs/nuscenes.md):
+#   dynflowdrive prepare-nuscenes --dataroot data/nuscenes --version v1.0-trainval --out data/nuscenes_cache
+seed: 0
+data_source: nuscenes
+nuscenes:
+  dataroot: data/nuscenes
+  version: v1.0-trainval
+  cache: data/nuscenes_cache
+  image_height: 360
+  image_width: 640
+  origin: lidar
+  categories: by_name
+  box_filter: vad
+  can_bus: false
+data:
+  num_future: 6
+  delta: 3                      # LAW predicts the latent of key frame t+3 (1.5 s)
+  workers: 8
+model:
+  backbone: swin_t
+  backbone_weights: none        # a local ImageNet Swin-T state dict; nothing is downloaded
+  width: 256                    # LAW projects Swin-T's 768 channels to 256
+  heads: 8
+  ego_status: false
+world_model:
+  kind: flow
+  features: vae
+  vae_path: ""                  # point to a local save_pretrained AutoencoderKL for real data
+  num_steps: 5
+  rec_weight: 0.2
+  flow_weight: 0.1
+selection:
+  criterion: l2_rec_stability
+loss:
+  score_weight: 0.5
+train:
+  lr: 1.0e-4
+  max_epochs: 12
+  batch_size: 1                 # per GPU, 8 GPUs in the paper
+  # number of GPUs: 8 in the paper; TrainConfig has no key for the device count yet (launch 8 processes).
+  grad_clip: 35.0               # LAW's gradient clipping
+  accelerator: gpu
+  precision: auto

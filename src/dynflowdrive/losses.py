@@ -1,0 +1,117 @@
+"""Training losses of the planner (DESIGN.md section 4, paper eq. 7), as pure functions.
+
+The vanilla objective (no world model): L = L_traj + lambda_score L_score, where L_traj is the L1 error of
+the winner mode, the mode closest to the GT over the valid steps, and L_score the cross-entropy of the
+command's N scores against that mode. The world-model terms and the stability-aware winner n* plug into
+the same functions: :func:`winner_l1` and :func:`score_loss` take the winner as an argument.
+
+Dimensions: B batch, M modes, T waypoints. Poses are (x, y, yaw) in the ego frame at t, metres and radians.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+from torch.nn import functional as F
+
+
+def _check_trajectories(trajectories: Tensor, gt: Tensor, mask: Tensor) -> None:
+    if trajectories.ndim != 4 or trajectories.shape[-1] != 3:
+        raise ValueError(f"trajectories must be (B, M, T, 3), got {tuple(trajectories.shape)}")
+    batch, _, steps, _ = trajectories.shape
+    if gt.shape != (batch, steps, 3):
+        raise ValueError(f"gt must be (B, T, 3) = ({batch}, {steps}, 3), got {tuple(gt.shape)}")
+    if mask.shape != (batch, steps):
+        raise ValueError(f"mask must be (B, T) = ({batch}, {steps}), got {tuple(mask.shape)}")
+
+
+def wrap_angle(angle: Tensor) -> Tensor:
+    """Angles mapped to [-pi, pi)."""
+    return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi
+
+
+def trajectory_distance(trajectories: Tensor, gt: Tensor, mask: Tensor) -> Tensor:
+    """Mean L2 distance of the (x, y) waypoints to the GT over the valid steps (ADE), per mode.
+
+    Args:
+        trajectories: (B, M, T, 3) predicted poses.
+        gt: (B, T, 3) GT poses.
+        mask: (B, T) bool, True at valid steps.
+    Returns:
+        (B, M) metres; 0 for a sample without valid steps.
+    """
+    _check_trajectories(trajectories, gt, mask)
+    distance = (trajectories[..., :2] - gt[:, None, :, :2]).norm(dim=-1)  # (B, M, T)
+    weight = mask[:, None, :].to(distance.dtype)  # (B, 1, T)
+    return (distance * weight).sum(-1) / weight.sum(-1).clamp(min=1.0)
+
+
+def closest_mode(trajectories: Tensor, gt: Tensor, mask: Tensor) -> Tensor:
+    """(B,) int64 index of the mode with the smallest :func:`trajectory_distance` (no gradient)."""
+    with torch.no_grad():
+        return trajectory_distance(trajectories, gt, mask).argmin(dim=1)
+
+
+def winner_l1(trajectories: Tensor, gt: Tensor, mask: Tensor, winner: Tensor) -> Tensor:
+    """L1 error of the winner mode: mean over the valid steps of the batch and the x, y, yaw components.
+
+    The yaw difference is wrapped to [-pi, pi) first.
+
+    Args:
+        trajectories: (B, M, T, 3).
+        gt: (B, T, 3).
+        mask: (B, T) bool.
+        winner: (B,) int64 mode index per sample.
+    Returns:
+        Scalar, metres / radians; 0 when no step is valid.
+    """
+    _check_trajectories(trajectories, gt, mask)
+    if winner.shape != trajectories.shape[:1]:
+        raise ValueError(f"winner must be (B,) with B={trajectories.shape[0]}, got {tuple(winner.shape)}")
+    chosen = trajectories[torch.arange(len(winner), device=winner.device), winner]  # (B, T, 3)
+    error = chosen - gt
+    error = torch.cat([error[..., :2], wrap_angle(error[..., 2:])], dim=-1).abs()  # (B, T, 3)
+    weight = mask[..., None].to(error.dtype)  # (B, T, 1)
+    return (error * weight).sum() / (weight.sum() * 3).clamp(min=1.0)
+
+
+def score_loss(scores: Tensor, winner: Tensor, valid: Tensor | None = None) -> Tensor:
+    """Cross-entropy of the mode scores against the winner mode, averaged over the valid samples.
+
+    Args:
+        scores: (B, M) logits.
+        winner: (B,) int64 target mode.
+        valid: optional (B,) bool; samples without a valid GT step should not teach the score head.
+    Returns:
+        Scalar; 0 when no sample is valid.
+    """
+    if scores.ndim != 2 or winner.shape != scores.shape[:1]:
+        raise ValueError(f"scores must be (B, M) and winner (B,), got {tuple(scores.shape)} and "
+                         f"{tuple(winner.shape)}")
+    per_sample = F.cross_entropy(scores.float(), winner, reduction="none")  # (B,)
+    if valid is None:
+        return per_sample.mean()
+    weight = valid.to(per_sample.dtype)
+    return (per_sample * weight).sum() / weight.sum().clamp(min=1.0)
+
+
+def vanilla_loss(trajectories: Tensor, scores: Tensor, gt: Tensor, mask: Tensor,
+                 score_weight: float) -> dict[str, Tensor]:
+    """The planner's objective without a world model: L1 on the closest mode + weighted score cross-entropy.
+
+    Args:
+        trajectories: (B, M, T, 3) the command's modes.
+        scores: (B, M) their logits.
+        gt: (B, T, 3).
+        mask: (B, T) bool.
+        score_weight: lambda_score.
+    Returns:
+        loss (total), trajectory (L_traj), score (L_score): scalars; winner: (B,) int64.
+    """
+    winner = closest_mode(trajectories, gt, mask)
+    trajectory = winner_l1(trajectories, gt, mask, winner)
+    score = score_loss(scores, winner, valid=mask.any(dim=1))
+    return {"loss": trajectory + score_weight * score, "trajectory": trajectory, "score": score,
+            "winner": winner}

@@ -1,0 +1,124 @@
+"""Image backbones: one camera image in, a feature map out (DESIGN.md section 3.1).
+
+torchvision ResNet-18/34/50 and Swin-T (the LAW setting) or a small CNN, the CPU default. Weights come
+from ``"none"`` (random initialisation) or a local state-dict file; nothing is ever downloaded.
+Dimensions: N images, C channels, h x w feature cells.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+import torchvision
+from safetensors.torch import load_file
+from torch import Tensor, nn
+
+BACKBONES = ("small_cnn", "resnet18", "resnet34", "resnet50", "swin_t")
+
+# ImageNet statistics: torchvision's pretrained weights expect inputs normalised with them.
+IMAGE_MEAN = (0.485, 0.456, 0.406)
+IMAGE_STD = (0.229, 0.224, 0.225)
+
+
+class Backbone(nn.Module):
+    """A feature extractor with a known channel count.
+
+    Attributes:
+        out_channels: C of the feature map.
+    """
+
+    def __init__(self, body: nn.Module, out_channels: int, channels_last_output: bool = False) -> None:
+        super().__init__()
+        self.body = body
+        self.out_channels = out_channels
+        self.channels_last_output = channels_last_output  # Swin returns (N, h, w, C)
+
+    def forward(self, images: Tensor) -> Tensor:
+        """Feature maps of normalised images.
+
+        Args:
+            images: (N, 3, H, W) float, normalised with IMAGE_MEAN / IMAGE_STD.
+        Returns:
+            (N, C, h, w) features.
+        """
+        if images.ndim != 4 or images.shape[1] != 3:
+            raise ValueError(f"images must be (N, 3, H, W), got {tuple(images.shape)}")
+        features = self.body(images)
+        if self.channels_last_output:
+            features = features.permute(0, 3, 1, 2)  # (N, h, w, C) -> (N, C, h, w)
+        return features
+
+
+def _conv(in_channels: int, out_channels: int, stride: int) -> list[nn.Module]:
+    """3x3 convolution, GroupNorm (identical in train and eval mode) and ReLU."""
+    return [nn.Conv2d(in_channels, out_channels, 3, stride=stride, padding=1, bias=False),
+            nn.GroupNorm(8, out_channels), nn.ReLU(inplace=True)]
+
+
+def small_cnn() -> nn.Sequential:
+    """Three stride-2 convolutions and one at stride 8 (128 channels): 64 x 112 images give 8 x 14 cells.
+
+    The refinement happens only at the coarsest level, where it is cheap: forward + backward of 48
+    images of 64 x 112 take about 0.14 s on two CPU cores.
+    """
+    return nn.Sequential(*_conv(3, 32, 2), *_conv(32, 64, 2), *_conv(64, 128, 2), *_conv(128, 128, 1))
+
+
+def _resnet_body(model: torchvision.models.ResNet) -> nn.Sequential:
+    """A torchvision ResNet without its pooling and classifier (stride 32)."""
+    return nn.Sequential(model.conv1, model.bn1, model.relu, model.maxpool,
+                         model.layer1, model.layer2, model.layer3, model.layer4)
+
+
+def read_state_dict(path: str | Path) -> dict[str, Tensor]:
+    """Tensors of a local weight file: safetensors, or a pickled state dict read with ``weights_only=True``.
+
+    A pickled file may wrap its state dict under ``"state_dict"`` or ``"model"`` (common checkpoint layouts).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"weight file {path} does not exist (weights are never downloaded)")
+    if path.suffix == ".safetensors":
+        return load_file(str(path))
+    data = torch.load(path, map_location="cpu", weights_only=True)
+    for key in ("state_dict", "model"):
+        if isinstance(data, dict) and isinstance(data.get(key), dict):
+            data = data[key]
+    if not isinstance(data, dict):
+        raise ValueError(f"{path} holds a {type(data).__name__}, expected a state dict")
+    return data
+
+
+def _load_weights(model: nn.Module, path: str | Path, classifier_prefixes: tuple[str, ...]) -> None:
+    """Load a state dict into ``model``; only the classifier (unused here) may be missing from the file."""
+    state = read_state_dict(path)
+    result = model.load_state_dict(state, strict=False)
+    missing = [k for k in result.missing_keys if not k.startswith(classifier_prefixes)]
+    if missing or result.unexpected_keys:
+        raise ValueError(f"{path} does not match the backbone: missing {missing[:5]}, "
+                         f"unexpected {result.unexpected_keys[:5]}")
+
+
+def build_backbone(name: str, weights: str = "none") -> Backbone:
+    """The backbone called ``name`` (one of BACKBONES) with ``weights`` "none" or a local file path."""
+    if name == "small_cnn":
+        body = small_cnn()
+        if weights != "none":
+            _load_weights(body, weights, ())
+        return Backbone(body, out_channels=128)
+    constructors = {
+        "resnet18": (torchvision.models.resnet18, 512),
+        "resnet34": (torchvision.models.resnet34, 512),
+        "resnet50": (torchvision.models.resnet50, 2048),
+        "swin_t": (torchvision.models.swin_t, 768),
+    }
+    if name not in constructors:
+        raise ValueError(f"unknown backbone {name!r}; valid: {', '.join(BACKBONES)}")
+    constructor, channels = constructors[name]
+    model = constructor(weights=None)  # weights=None: torchvision downloads nothing
+    if weights != "none":
+        _load_weights(model, weights, ("fc.", "head.", "norm."))
+    if name == "swin_t":
+        return Backbone(model.features, out_channels=channels, channels_last_output=True)
+    return Backbone(_resnet_body(model), out_channels=channels)

@@ -1,0 +1,311 @@
+"""The flow-based latent world model (DESIGN.md section 3.4, paper eqs. 6-12).
+
+For every candidate trajectory T_n it learns a trajectory-conditioned velocity field F_theta(x_s, s, h_n)
+carrying the current world latent z_w(t) towards z_w(t+1):
+
+- condition tokens h_n = Concat(lambda_z z_w(t), lambda_T TrajEmb(T_n))      (eq. 8), Ns + 1 tokens;
+- F_theta: a small transformer over the Ns tokens of x_s, modulated by an embedding of s (adaptive
+  LayerNorm), with cross-attention to h_n                                       (eq. 9);
+- training: L_flow = mean ||F_theta(x_s, s, h) - target||^2 on the straight path from the anchor
+  a = (1 - alpha) z_w(t) + alpha eps to z_w(t+1), s ~ U(0, 1) per sample and mode (eq. 10);
+- rollout: K steps from z_w(t) (or from the anchor) keeping every velocity      (eqs. 11-12).
+
+Every mode of every sample is one row of a (B*M)-batch: there is no loop over modes. The condition tokens
+are projected to each layer's cross-attention keys and values once per rollout (:meth:`FlowWorldModel.condition`,
+module ``network.condition``); the K steps reuse them.
+
+Dimensions: B batch, M modes, T waypoints, Ns latent tokens, D latent width, W the transformer's width,
+L = Ns + 1 condition tokens, K steps, H heads.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from dynflowdrive.config import WorldModelConfig
+from dynflowdrive.flow.euler import integrate
+from dynflowdrive.flow.path import anchor, flow_target, interpolate, sampler_velocity
+from dynflowdrive.flow.stability import stability
+from dynflowdrive.model.trajectory_embedding import TrajectoryEmbedding, check_trajectories
+
+
+def time_embedding(s: Tensor, dim: int) -> Tensor:
+    """Sinusoidal embedding of the flow time s in [0, 1] (scaled by 1000, the diffusion-model recipe).
+
+    Args:
+        s: (R,) flow times.
+        dim: W, even.
+    Returns:
+        (R, W).
+    """
+    half = dim // 2
+    frequencies = torch.exp(-math.log(10000.0) * torch.arange(half, device=s.device, dtype=torch.float32) / half)
+    angle = 1000.0 * s.float()[:, None] * frequencies  # (R, W/2)
+    return torch.cat([angle.sin(), angle.cos()], dim=1)
+
+
+@dataclass
+class FlowCondition:
+    """The condition tokens h projected for every cross-attention layer, computed once per rollout.
+
+    Attributes:
+        keys_values: per layer, keys and values (B*M, H, L, W/H).
+        batch: B.
+        modes: M.
+    """
+
+    keys_values: list[tuple[Tensor, Tensor]]
+    batch: int
+    modes: int
+
+
+@dataclass
+class FlowRollout:
+    """A K-step rollout per sample and mode.
+
+    Attributes:
+        final: (B, M, Ns, D) the predicted z_w(t+1).
+        velocities: (K, B, M, Ns, D) the velocity of every step.
+    """
+
+    final: Tensor
+    velocities: Tensor
+
+    @property
+    def stability(self) -> Tensor:
+        """(B, M) mean angle between successive velocities, radians (eq. 13)."""
+        return stability(self.velocities, batch_dims=2)
+
+
+def _split_heads(x: Tensor, heads: int) -> Tensor:
+    """(R, L, W) -> (R, H, L, W/H)."""
+    return x.unflatten(-1, (heads, -1)).transpose(1, 2)
+
+
+def _merge_heads(x: Tensor) -> Tensor:
+    """(R, H, L, W/H) -> (R, L, W)."""
+    return x.transpose(1, 2).flatten(2)
+
+
+class ConditionProjection(nn.Module):
+    """h (R, L, D) -> the keys and values of every block's cross-attention; called once per rollout."""
+
+    def __init__(self, latent_width: int, width: int, heads: int, layers: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.input = nn.Linear(latent_width, width)
+        self.trajectory_position = nn.Parameter(torch.randn(1, width))  # (1, W) marks the trajectory token
+        self.keys_values = nn.ModuleList(nn.Linear(width, 2 * width) for _ in range(layers))
+
+    def forward(self, h: Tensor, latent_position: Tensor) -> list[tuple[Tensor, Tensor]]:
+        """Per layer, keys and values (R, H, L, W/H) of the condition tokens h (R, L, D).
+
+        Args:
+            h: (R, Ns+1, D) the Ns latent tokens, then the trajectory token.
+            latent_position: (Ns, W) the token embedding that x_s tokens share, so token i of x_s finds
+                token i of z_w(t) easily.
+        Returns:
+            Per layer, keys and values (R, H, Ns+1, W/H).
+        """
+        position = torch.cat([latent_position, self.trajectory_position])  # (Ns+1, W)
+        memory = self.input(h) + position  # (R, L, W); no LayerNorm, so lambda_z / lambda_T keep their effect
+        projected = []
+        for layer in self.keys_values:
+            keys, values = layer(memory).chunk(2, dim=-1)  # (R, L, W) each
+            projected.append((_split_heads(keys, self.heads), _split_heads(values, self.heads)))
+        return projected
+
+
+class FlowBlock(nn.Module):
+    """Self-attention over x_s tokens and an MLP, both modulated by s; cross-attention to projected h."""
+
+    def __init__(self, width: int, heads: int, feedforward: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.norm_self = nn.LayerNorm(width, elementwise_affine=False)
+        self.qkv = nn.Linear(width, 3 * width)
+        self.self_out = nn.Linear(width, width)
+        self.norm_cross = nn.LayerNorm(width)
+        self.cross_query = nn.Linear(width, width)
+        self.cross_out = nn.Linear(width, width)
+        self.norm_mlp = nn.LayerNorm(width, elementwise_affine=False)
+        self.mlp = nn.Sequential(nn.Linear(width, feedforward), nn.GELU(), nn.Linear(feedforward, width))
+        self.modulation = nn.Linear(width, 4 * width)  # shift and scale of the two modulated norms
+        nn.init.zeros_(self.modulation.weight)
+        nn.init.zeros_(self.modulation.bias)
+
+    def forward(self, x: Tensor, time: Tensor, keys_values: tuple[Tensor, Tensor]) -> Tensor:
+        """One block.
+
+        Args:
+            x: (R, Ns, W) tokens of x_s.
+            time: (R, W) embedding of s.
+            keys_values: the block's projected condition, (R, H, L, W/H) each.
+        Returns:
+            (R, Ns, W).
+        """
+        shift_self, scale_self, shift_mlp, scale_mlp = self.modulation(F.silu(time))[:, None].chunk(4, dim=-1)
+        h = self.norm_self(x) * (1 + scale_self) + shift_self
+        q, k, v = (_split_heads(t, self.heads) for t in self.qkv(h).chunk(3, dim=-1))  # (R, H, Ns, W/H)
+        x = x + self.self_out(_merge_heads(F.scaled_dot_product_attention(q, k, v)))
+        query = _split_heads(self.cross_query(self.norm_cross(x)), self.heads)  # (R, H, Ns, W/H)
+        x = x + self.cross_out(_merge_heads(F.scaled_dot_product_attention(query, *keys_values)))
+        h = self.norm_mlp(x) * (1 + scale_mlp) + shift_mlp
+        return x + self.mlp(h)
+
+
+class VelocityNetwork(nn.Module):
+    """F_theta(x_s, s, h) on rows of (B*M) sample-modes, with h already projected."""
+
+    def __init__(self, config: WorldModelConfig, latent_width: int, num_tokens: int) -> None:
+        super().__init__()
+        width = config.width
+        self.input = nn.Linear(latent_width, width)
+        self.position = nn.Parameter(torch.randn(num_tokens, width))  # (Ns, W), shared with the condition's z tokens
+        self.time = nn.Sequential(nn.Linear(width, width), nn.SiLU(), nn.Linear(width, width))
+        self.condition = ConditionProjection(latent_width, width, config.heads, config.layers)
+        self.blocks = nn.ModuleList(FlowBlock(width, config.heads, config.feedforward)
+                                    for _ in range(config.layers))
+        self.output_norm = nn.LayerNorm(width)
+        self.output = nn.Linear(width, latent_width)
+
+    def forward(self, x: Tensor, s: Tensor, condition: list[tuple[Tensor, Tensor]]) -> Tensor:
+        """The network output (displacement or velocity, as trained).
+
+        Args:
+            x: (R, Ns, D) x_s.
+            s: (R,) flow times.
+            condition: ``self.condition(h, self.position)``.
+        Returns:
+            (R, Ns, D).
+        """
+        time = self.time(time_embedding(s, self.position.shape[1]))  # (R, W)
+        tokens = self.input(x) + self.position  # (R, Ns, W)
+        for block, keys_values in zip(self.blocks, condition, strict=True):
+            tokens = block(tokens, time, keys_values)
+        return self.output(self.output_norm(tokens))
+
+
+class FlowWorldModel(nn.Module):
+    """Trajectory-conditioned velocity field with its training loss and its K-step rollout."""
+
+    def __init__(self, config: WorldModelConfig, latent_width: int, num_tokens: int, num_future: int) -> None:
+        """Build the model.
+
+        Args:
+            config: the world_model section (alpha, K, target, rollout start, solver, lambdas, sizes).
+            latent_width: D of the world latent z_w.
+            num_tokens: Ns tokens of z_w.
+            num_future: T waypoints of a trajectory.
+        """
+        super().__init__()
+        if config.width % 2:
+            raise ValueError(f"world_model.width must be even (sine time embedding), got {config.width}")
+        self.config = config
+        self.latent_width, self.num_tokens, self.num_future = latent_width, num_tokens, num_future
+        self.trajectory_embedding = TrajectoryEmbedding(num_future, config.width, latent_width,
+                                                        config.trajectory_scale)
+        self.network = VelocityNetwork(config, latent_width, num_tokens)
+
+    def _check_latent(self, name: str, z: Tensor) -> None:
+        if z.ndim != 3 or z.shape[1:] != (self.num_tokens, self.latent_width):
+            raise ValueError(f"{name} must be (B, Ns, D) = (B, {self.num_tokens}, {self.latent_width}), "
+                             f"got {tuple(z.shape)}")
+
+    def condition(self, z_t: Tensor, trajectories: Tensor) -> FlowCondition:
+        """h_n = Concat(lambda_z z_w(t), lambda_T TrajEmb(T_n)) (eq. 8), projected for every layer.
+
+        Args:
+            z_t: (B, Ns, D) current world latent.
+            trajectories: (B, M, T, 3) candidate trajectories, metres / radians.
+        Returns:
+            The projected condition of all B*M sample-modes.
+        """
+        self._check_latent("z_t", z_t)
+        check_trajectories(trajectories, z_t.shape[0], self.num_future)
+        batch, modes = trajectories.shape[:2]
+        trajectory = self.config.lambda_T * self.trajectory_embedding(trajectories)  # (B, M, D)
+        latent = (self.config.lambda_z * z_t)[:, None].expand(-1, modes, -1, -1)  # (B, M, Ns, D)
+        h = torch.cat([latent, trajectory[:, :, None].to(latent.dtype)], dim=2)  # (B, M, Ns+1, D)
+        projected = self.network.condition(h.flatten(0, 1), self.network.position)  # rows (B*M, Ns+1, D)
+        return FlowCondition(projected, batch, modes)
+
+    def velocity_output(self, x: Tensor, s: Tensor, condition: FlowCondition) -> Tensor:
+        """F_theta(x_s, s, h) per sample and mode (eq. 9).
+
+        Args:
+            x: (B, M, Ns, D) points of the path.
+            s: (B, M) flow times.
+            condition: from :meth:`condition`.
+        Returns:
+            (B, M, Ns, D) network output (a displacement or a velocity, per ``config.target``).
+        """
+        rows = condition.batch * condition.modes
+        if x.shape != (condition.batch, condition.modes, self.num_tokens, self.latent_width) or s.shape != x.shape[:2]:
+            raise ValueError(f"x must be (B, M, Ns, D) and s (B, M) with B={condition.batch}, M={condition.modes}, "
+                             f"got {tuple(x.shape)} and {tuple(s.shape)}")
+        output = self.network(x.reshape(rows, *x.shape[2:]), s.reshape(rows), condition.keys_values)  # (B*M, Ns, D)
+        return output.reshape(x.shape)
+
+    def flow_loss(self, z_t: Tensor, z_next: Tensor, trajectories: Tensor, condition: FlowCondition | None = None,
+                  generator: torch.Generator | None = None) -> Tensor:
+        """L_flow per sample and mode (eq. 10): the mean squared error of F_theta against the flow target.
+
+        Each sample-mode draws its own eps and s ~ U(0, 1).
+
+        Args:
+            z_t: (B, Ns, D) current world latent (the anchor's centre and the condition).
+            z_next: (B, Ns, D) target z_w(t+1).
+            trajectories: (B, M, T, 3).
+            condition: a precomputed :meth:`condition` of (z_t, trajectories), or None to compute it.
+            generator: for eps and s.
+        Returns:
+            (B, M) mean over tokens and channels; mask and average it over modes in the loss.
+        """
+        self._check_latent("z_t", z_t)
+        self._check_latent("z_next", z_next)
+        condition = condition if condition is not None else self.condition(z_t, trajectories)
+        batch, modes = condition.batch, condition.modes
+        shape = (batch, modes, self.num_tokens, self.latent_width)
+        noise = torch.randn(shape, generator=generator, device=z_t.device, dtype=z_t.dtype)
+        s = torch.rand((batch, modes), generator=generator, device=z_t.device, dtype=z_t.dtype)
+        start = anchor(z_t[:, None].expand(shape), noise, self.config.alpha)  # (B, M, Ns, D)
+        end = z_next[:, None].expand(shape)
+        x_s = interpolate(start, end, s)
+        target = flow_target(start, end, s, self.config.target)
+        return (self.velocity_output(x_s, s, condition) - target).pow(2).mean(dim=(2, 3))
+
+    def rollout(self, z_t: Tensor, trajectories: Tensor, condition: FlowCondition | None = None,
+                generator: torch.Generator | None = None) -> FlowRollout:
+        """Integrate the field over K steps from z_w(t) (or from the anchor), per sample and mode (eqs. 11-12).
+
+        Args:
+            z_t: (B, Ns, D) current world latent.
+            trajectories: (B, M, T, 3).
+            condition: a precomputed :meth:`condition`, or None to compute it here (once).
+            generator: for the anchor's noise when ``rollout_start`` is ``anchor``.
+        Returns:
+            The final latents (B, M, Ns, D) and every velocity (K, B, M, Ns, D); differentiable.
+        """
+        config = self.config
+        self._check_latent("z_t", z_t)
+        condition = condition if condition is not None else self.condition(z_t, trajectories)
+        batch, modes = condition.batch, condition.modes
+        shape = (batch, modes, self.num_tokens, self.latent_width)
+        start = z_t[:, None].expand(shape)  # (B, M, Ns, D)
+        if config.rollout_start == "anchor":
+            noise = torch.randn(shape, generator=generator, device=z_t.device, dtype=z_t.dtype)
+            start = anchor(start, noise, config.alpha)
+
+        def velocity(z: Tensor, s: Tensor) -> Tensor:  # z (B, M, Ns, D), s 0-d
+            times = s.to(z.dtype).expand(batch, modes)  # (B, M)
+            output = self.velocity_output(z, times, condition)
+            return sampler_velocity(output, s, config.target, config.min_remaining)
+
+        final, velocities = integrate(velocity, start, config.num_steps, config.solver)
+        return FlowRollout(final=final, velocities=velocities)

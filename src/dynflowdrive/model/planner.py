@@ -1,0 +1,151 @@
+"""The planner: images -> scene queries -> multi-mode trajectories and scores (DESIGN.md sections 3.1-3.2).
+
+Inference reads only the current images, their calibration, the command and (in the ◇ variant) the ego
+status: :meth:`Planner.forward` takes exactly those tensors, so ``next_images`` and every other future
+quantity cannot reach it. The output picks the command's N modes; training also reads every command's.
+
+Dimensions: B batch, V views, Nm commands, N modes, T waypoints, Ns scene queries, D width, E ego status.
+Trajectories are (x, y, yaw) in the ego frame at t (x forward, y left), metres and radians.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.utils.data import Dataset
+
+from dynflowdrive.config import ModelConfig
+from dynflowdrive.data.dataset import make_loader
+from dynflowdrive.data.sample import Batch
+from dynflowdrive.model.anchors import anchor_tensor
+from dynflowdrive.model.scene_encoder import SceneEncoder
+from dynflowdrive.model.trajectory_decoder import NUM_COMMANDS, TrajectoryDecoder, select_command
+
+
+@dataclass
+class PlannerOutput:
+    """What the planner produces for a batch.
+
+    Attributes:
+        trajectories: (B, N, T, 3) the command's modes.
+        scores: (B, N) their score logits.
+        all_trajectories: (B, Nm, N, T, 3) every command's modes.
+        all_scores: (B, Nm, N).
+        scene: (B, Ns, D) scene queries, the latent the world models read.
+    """
+
+    trajectories: Tensor
+    scores: Tensor
+    all_trajectories: Tensor
+    all_scores: Tensor
+    scene: Tensor
+
+    @property
+    def best_mode(self) -> Tensor:
+        """(B,) index of the highest-scoring mode of the command."""
+        return self.scores.argmax(dim=1)
+
+    @property
+    def best_trajectory(self) -> Tensor:
+        """(B, T, 3) the planned trajectory: the command's highest-scoring mode."""
+        return self.trajectories[torch.arange(len(self.scores), device=self.scores.device), self.best_mode]
+
+
+class Planner(nn.Module):
+    """Scene encoder + multi-modal trajectory decoder."""
+
+    def __init__(self, config: ModelConfig, num_future: int, anchors: Tensor | None = None) -> None:
+        """Build the planner.
+
+        Args:
+            config: the model section.
+            num_future: T waypoints (data.num_future).
+            anchors: (Nm, N, T, 3) fixed k-means anchors, or None for learned ones.
+        """
+        super().__init__()
+        self.config = config
+        self.num_future = num_future
+        self.encoder = SceneEncoder(config)
+        self.decoder = TrajectoryDecoder(config, num_future, anchors)
+
+    def forward(self, images: Tensor, intrinsics: Tensor, extrinsics: Tensor, command: Tensor,
+                ego_status: Tensor | None = None) -> PlannerOutput:
+        """Plan from the current frame.
+
+        Args:
+            images: (B, V, 3, H, W) uint8 cameras at t.
+            intrinsics: (B, V, 3, 3) pixels.
+            extrinsics: (B, V, 4, 4) camera-to-ego.
+            command: (B,) int64, 0 right, 1 left, 2 straight.
+            ego_status: (B, E), given exactly when model.ego_status is true.
+        Returns:
+            The command's and every command's trajectories and scores.
+        """
+        if command.shape != images.shape[:1]:
+            raise ValueError(f"command must be (B,) with B={images.shape[0]}, got {tuple(command.shape)}")
+        scene = self.encoder(images, intrinsics, extrinsics)  # (B, Ns, D)
+        all_trajectories, all_scores = self.decoder(scene, ego_status)  # (B, Nm, N, T, 3), (B, Nm, N)
+        return PlannerOutput(
+            trajectories=select_command(all_trajectories, command),
+            scores=select_command(all_scores, command),
+            all_trajectories=all_trajectories,
+            all_scores=all_scores,
+            scene=scene,
+        )
+
+    def forward_batch(self, batch: Batch) -> PlannerOutput:
+        """:meth:`forward` on the inputs of a Batch; the ego status only when the model uses it."""
+        ego_status = batch.ego_status if self.config.ego_status else None
+        return self(batch.images, batch.intrinsics, batch.extrinsics, batch.command, ego_status)
+
+    def plan(self, batch: Batch) -> Tensor:
+        """The planned trajectories (B, T, 3) of a Batch on the planner's device (``evaluate.PlannerFn``)."""
+        device = next(self.parameters()).device
+        return self.forward_batch(batch.to(device)).best_trajectory
+
+
+def build_planner(config: ModelConfig, num_future: int) -> Planner:
+    """A freshly initialised planner; with ``anchors: kmeans`` the anchors are read from ``anchors_path``."""
+    anchors = None
+    if config.anchors == "kmeans":
+        anchors = anchor_tensor(config.anchors_path, config.num_modes, num_future)
+    return Planner(config, num_future, anchors)
+
+
+def empty_anchors(config: ModelConfig, num_future: int) -> Tensor | None:
+    """Placeholder anchors of the right shape (their values come from a checkpoint), or None if learned."""
+    if config.anchors == "learned":
+        return None
+    return torch.zeros(NUM_COMMANDS, config.num_modes, num_future, 3)
+
+
+@torch.inference_mode()
+def predict(planner: Planner, dataset: Dataset, batch_size: int = 8, device: str | torch.device = "cpu",
+            num_workers: int = 0) -> dict[str, np.ndarray]:
+    """Plans for every sample of a dataset of Samples, in dataset order.
+
+    Args:
+        planner: the model; it is moved to ``device``, run in eval mode and left in the mode it had.
+        dataset: a map-style dataset of Sample records.
+        batch_size: samples per forward pass.
+        device: where to run.
+        num_workers: DataLoader worker processes.
+    Returns:
+        trajectory (S, T, 3) the plan; trajectories (S, N, T, 3) and scores (S, N) the command's modes;
+        command (S,). NumPy float32 / int64.
+    """
+    loader = make_loader(dataset, batch_size, shuffle=False, workers=num_workers)
+    was_training = planner.training
+    planner.eval().to(device)
+    parts: dict[str, list[np.ndarray]] = {"trajectory": [], "trajectories": [], "scores": [], "command": []}
+    for batch in loader:
+        output = planner.forward_batch(batch.to(device))
+        parts["trajectory"].append(output.best_trajectory.float().cpu().numpy())
+        parts["trajectories"].append(output.trajectories.float().cpu().numpy())
+        parts["scores"].append(output.scores.float().cpu().numpy())
+        parts["command"].append(batch.command.cpu().numpy())
+    planner.train(was_training)
+    return {name: np.concatenate(values) for name, values in parts.items()}

@@ -1,0 +1,73 @@
+"""Scene encoder: surround images -> learnable scene queries (DESIGN.md section 3.1, paper eq. 1).
+
+Each view goes through the backbone and a 1x1 projection to D, gets its camera-aware positional
+embedding, and the Ns learnable scene queries cross-attend to the cells of all views together:
+Q_scene = CrossAttn(Q_scene, F_pv), a few layers (each also with self-attention and an MLP).
+
+Dimensions: B batch, V views, H x W pixels, h x w feature cells, Ns scene queries, D width.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from dynflowdrive.config import ModelConfig
+from dynflowdrive.model.backbone import IMAGE_MEAN, IMAGE_STD, build_backbone
+from dynflowdrive.model.positional import build_positional
+
+
+def attention_stack(config: ModelConfig, num_layers: int) -> nn.TransformerDecoder:
+    """Pre-norm layers of self-attention, cross-attention to a memory, and an MLP, with a final LayerNorm."""
+    layer = nn.TransformerDecoderLayer(config.width, config.heads, dim_feedforward=config.feedforward,
+                                       dropout=config.dropout, batch_first=True, norm_first=True)
+    return nn.TransformerDecoder(layer, num_layers, norm=nn.LayerNorm(config.width))
+
+
+def normalise_images(images: Tensor) -> Tensor:
+    """uint8 images (..., 3, H, W) -> float, scaled to [0, 1] and standardised with the ImageNet statistics."""
+    mean = torch.tensor(IMAGE_MEAN, device=images.device).view(3, 1, 1)
+    std = torch.tensor(IMAGE_STD, device=images.device).view(3, 1, 1)
+    return (images.float() / 255.0 - mean) / std
+
+
+class SceneEncoder(nn.Module):
+    """Backbone per view, positional embedding, Ns scene queries cross-attending to all views."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.backbone = build_backbone(config.backbone, config.backbone_weights)
+        self.projection = nn.Conv2d(self.backbone.out_channels, config.width, kernel_size=1)
+        # Unit-scale content next to the unit-scale positional embedding, so that attention can find a
+        # view's salient cells by what they show, not only by where they are.
+        self.token_norm = nn.LayerNorm(config.width)
+        self.positional = build_positional(config.positional, config.width, config.max_views)
+        self.scene_queries = nn.Parameter(torch.randn(config.scene_queries, config.width) * 0.02)  # (Ns, D)
+        self.layers = attention_stack(config, config.encoder_layers)
+
+    def view_features(self, images: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> Tensor:
+        """Per-view features with their positional embedding, F_pv.
+
+        Args:
+            images: (B, V, 3, H, W) uint8.
+            intrinsics: (B, V, 3, 3).
+            extrinsics: (B, V, 4, 4) camera-to-ego.
+        Returns:
+            (B, V * h * w, D) tokens, view-major.
+        """
+        if images.ndim != 5 or images.shape[2] != 3:
+            raise ValueError(f"images must be (B, V, 3, H, W), got {tuple(images.shape)}")
+        batch, views, _, height, width = images.shape
+        flat = normalise_images(images.flatten(0, 1))  # (B*V, 3, H, W)
+        features = self.projection(self.backbone(flat))  # (B*V, D, h, w)
+        grid = tuple(features.shape[-2:])
+        tokens = self.token_norm(features.flatten(2).transpose(1, 2))  # (B*V, h*w, D)
+        tokens = tokens.reshape(batch, views, -1, tokens.shape[-1])  # (B, V, h*w, D)
+        tokens = tokens + self.positional(intrinsics, extrinsics, grid, (height, width))
+        return tokens.flatten(1, 2)  # (B, V*h*w, D)
+
+    def forward(self, images: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> Tensor:
+        """Scene queries Q_scene (B, Ns, D) from the images (B, V, 3, H, W) uint8 and their calibration."""
+        memory = self.view_features(images, intrinsics, extrinsics)  # (B, V*h*w, D)
+        queries = self.scene_queries.expand(memory.shape[0], -1, -1)  # (B, Ns, D)
+        return self.layers(queries, memory)

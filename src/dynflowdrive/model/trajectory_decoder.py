@@ -1,0 +1,117 @@
+"""Multi-modal trajectory decoder (DESIGN.md section 3.2, paper eqs. 2-3).
+
+Nm x N trajectory queries (Nm commands x N modes), each tied to an anchor trajectory, cross-attend to the
+scene queries: Q_traj = CrossAttn(Q_traj, Q_scene). Two heads read them: the residual trajectory head
+T_hat = anchor + MLP_traj(Q_traj) and the score head c = MLP_s(Q_traj). The GT command then selects its
+N modes (:func:`select_command`).
+
+Anchors are learned parameters or fixed k-means centres of training trajectories (``model/anchors.py``).
+Both are stored as ``anchor_units``: the anchor in units of (trajectory_scale m, trajectory_scale m, 1 rad),
+so that learned anchors move at the optimiser's step size in those units rather than in metres.
+
+Dimensions: B batch, Nm commands, N modes, T waypoints, Ns scene queries, D width, E ego-status values.
+Trajectories are (x, y, yaw) poses in the ego frame at t (x forward, y left), metres and radians.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from dynflowdrive.config import ModelConfig
+from dynflowdrive.data.sample import COMMAND_NAMES
+from dynflowdrive.model.scene_encoder import attention_stack
+
+NUM_COMMANDS = len(COMMAND_NAMES)  # Nm: 0 right, 1 left, 2 straight
+
+
+def mlp(inputs: int, hidden: int, outputs: int) -> nn.Sequential:
+    """Two-layer perceptron with a ReLU."""
+    return nn.Sequential(nn.Linear(inputs, hidden), nn.ReLU(), nn.Linear(hidden, outputs))
+
+
+def select_command(values: Tensor, command: Tensor) -> Tensor:
+    """The rows of each sample's command.
+
+    Args:
+        values: (B, Nm, ...) per-command outputs.
+        command: (B,) int64 in [0, Nm).
+    Returns:
+        (B, ...) the command's row.
+    """
+    if command.ndim != 1 or values.ndim < 2 or values.shape[0] != command.shape[0]:
+        raise ValueError(f"values must be (B, Nm, ...) and command (B,), got {tuple(values.shape)} "
+                         f"and {tuple(command.shape)}")
+    if command.numel() and (command.min() < 0 or command.max() >= values.shape[1]):
+        raise ValueError(f"command must be in [0, {values.shape[1]}), got {command.tolist()}")
+    return values[torch.arange(command.shape[0], device=command.device), command]
+
+
+class TrajectoryDecoder(nn.Module):
+    """Anchor-tied trajectory queries -> refined trajectories and scores for every command."""
+
+    def __init__(self, config: ModelConfig, num_future: int, anchors: Tensor | None = None) -> None:
+        """Build the decoder.
+
+        Args:
+            config: the model section.
+            num_future: T waypoints.
+            anchors: (Nm, N, T, 3) fixed anchors in metres / radians (k-means), or None for learned ones.
+        """
+        super().__init__()
+        shape = (NUM_COMMANDS, config.num_modes, num_future, 3)
+        scale = config.trajectory_scale
+        self.register_buffer("unit", torch.tensor([scale, scale, 1.0]), persistent=False)  # (3,)
+        if anchors is None:
+            # Learned anchors start as a small random spread so the modes differ from the first step.
+            self.anchor_units = nn.Parameter(torch.randn(shape) * 0.1)
+        else:
+            if tuple(anchors.shape) != shape:
+                raise ValueError(f"anchors must be (Nm, N, T, 3) = {shape}, got {tuple(anchors.shape)}")
+            self.register_buffer("anchor_units", anchors.float() / self.unit)
+        width, queries = config.width, NUM_COMMANDS * config.num_modes
+        self.mode_embedding = nn.Parameter(torch.randn(queries, width) * 0.02)  # (Nm*N, D)
+        self.anchor_encoder = mlp(num_future * 3, width, width)
+        self.ego_encoder = mlp(config.ego_status_dim, width, width) if config.ego_status else None
+        self.layers = attention_stack(config, config.decoder_layers)
+        self.trajectory_head = mlp(width, width, num_future * 3)
+        self.score_head = mlp(width, width, 1)
+
+    @property
+    def anchors(self) -> Tensor:
+        """(Nm, N, T, 3) anchor trajectories in metres / radians."""
+        return self.anchor_units * self.unit
+
+    def queries(self, batch: int, ego_status: Tensor | None) -> Tensor:
+        """Initial trajectory queries (B, Nm*N, D): mode embedding + anchor encoding (+ ego status)."""
+        anchor_code = self.anchor_encoder(self.anchor_units.flatten(0, 1).flatten(1))  # (Nm*N, D)
+        queries = (self.mode_embedding + anchor_code).expand(batch, -1, -1)  # (B, Nm*N, D)
+        if self.ego_encoder is not None:
+            queries = queries + self.ego_encoder(ego_status)[:, None, :]  # (B, 1, D) to every query
+        return queries
+
+    def forward(self, scene: Tensor, ego_status: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Trajectories and scores of every command's modes.
+
+        Args:
+            scene: (B, Ns, D) scene queries.
+            ego_status: (B, E), required exactly when the model uses ego status.
+        Returns:
+            trajectories: (B, Nm, N, T, 3) refined poses, metres / radians.
+            scores: (B, Nm, N) logits.
+        """
+        if scene.ndim != 3:
+            raise ValueError(f"scene must be (B, Ns, D), got {tuple(scene.shape)}")
+        batch = scene.shape[0]
+        if (self.ego_encoder is None) != (ego_status is None):
+            raise ValueError("ego_status must be given exactly when model.ego_status is true")
+        if ego_status is not None and ego_status.shape != (batch, self.ego_encoder[0].in_features):
+            raise ValueError(f"ego_status must be (B, E) = ({batch}, {self.ego_encoder[0].in_features}), "
+                             f"got {tuple(ego_status.shape)}")
+        queries = self.layers(self.queries(batch, ego_status), scene)  # (B, Nm*N, D)
+        num_commands, num_modes, num_future = self.anchor_units.shape[:3]
+        residual = self.trajectory_head(queries).float()  # (B, Nm*N, T*3)
+        residual = residual.reshape(batch, num_commands, num_modes, num_future, 3)  # (B, Nm, N, T, 3)
+        trajectories = self.anchors + residual * self.unit  # eq. 3: T_hat = T + MLP_traj(Q_traj)
+        scores = self.score_head(queries).float().reshape(batch, num_commands, num_modes)  # (B, Nm, N)
+        return trajectories, scores

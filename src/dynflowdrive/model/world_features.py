@@ -1,0 +1,240 @@
+"""World features z_w for the latent world models (DESIGN.md section 3.3, paper eqs. 4-5).
+
+``features: vae`` (the paper's design): a frozen diffusers ``AutoencoderKL`` encodes each view (the
+posterior mean, scaled by the VAE's ``scaling_factor``, under ``no_grad``), the latent is average-pooled by
+``latent_pool``, a light MLP maps its channels to D, a per-view embedding and a 2D sine embedding mark
+where each cell comes from, and the planner's scene queries cross-attend to all views' cells:
+z_w = CrossAttn(Q_scene, {MLP(E_vae(I_v))}), (B, Ns, D). The target z_w(t+delta) is the same procedure on
+``next_images``, without gradient by default (``stop_gradient_target``), else the latent can collapse.
+Latents can be cached per sample token (``cache_latents``) because the VAE is frozen.
+
+``features: scene`` (the ablation): the flow runs on the planner's own scene queries; the target is the
+planner's scene encoder applied to ``next_images``.
+
+The VAE is read only from a local ``save_pretrained`` folder (never downloaded), or, with an empty
+``vae_path``, built small and untrained from the ``vae`` section with a fixed seed (tests; real runs point
+``vae_path`` at the output of ``pretrain_vae`` or at an SD VAE). diffusers is imported on first use.
+
+Dimensions: B batch, V views, H x W pixels, C latent channels, h x w latent cells, Ns scene queries, D width.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from dynflowdrive.config import VaeConfig, WorldModelConfig
+from dynflowdrive.data.sample import Batch
+from dynflowdrive.model.positional import sine_embedding_2d
+
+if TYPE_CHECKING:
+    from diffusers import AutoencoderKL
+
+SceneEncoderFn = Callable[[Tensor, Tensor, Tensor], Tensor]  # (images, intrinsics, extrinsics) -> (B, Ns, D)
+NEXT_SUFFIX = "@next"  # cache key suffix of a sample's next_images
+
+
+def build_small_vae(config: VaeConfig, seed: int = 0) -> AutoencoderKL:
+    """A freshly initialised small AutoencoderKL (weights drawn from ``seed``, the global RNG untouched)."""
+    from diffusers import AutoencoderKL
+
+    blocks = len(config.block_out_channels)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return AutoencoderKL(in_channels=3, out_channels=3, down_block_types=("DownEncoderBlock2D",) * blocks,
+                             up_block_types=("UpDecoderBlock2D",) * blocks,
+                             block_out_channels=tuple(config.block_out_channels),
+                             layers_per_block=config.layers_per_block, latent_channels=config.latent_channels,
+                             norm_num_groups=config.norm_num_groups,
+                             mid_block_add_attention=config.mid_block_attention)
+
+
+def load_vae(path: str | Path) -> AutoencoderKL:
+    """An AutoencoderKL from a local ``save_pretrained`` folder; never downloads.
+
+    Raises:
+        FileNotFoundError: the folder or its ``config.json`` is missing.
+    """
+    from diffusers import AutoencoderKL
+
+    folder = Path(path)
+    if not (folder / "config.json").is_file():
+        raise FileNotFoundError(f"world_model.vae_path {folder}: not a save_pretrained folder (no config.json)")
+    return AutoencoderKL.from_pretrained(folder, local_files_only=True)
+
+
+def vae_input(images: Tensor) -> Tensor:
+    """uint8 images (..., 3, H, W) -> float in [-1, 1], the range AutoencoderKL is trained on."""
+    return images.float() / 127.5 - 1.0
+
+
+def encode_views(vae: AutoencoderKL, images: Tensor, pool: int = 1) -> Tensor:
+    """Scaled posterior means of every view, without gradient.
+
+    Args:
+        vae: the frozen autoencoder.
+        images: (B, V, 3, H, W) uint8.
+        pool: average-pooling factor of the latent cells.
+    Returns:
+        (B, V, C, h, w) float32: (mean - shift_factor) * scaling_factor, pooled.
+    """
+    if images.ndim != 5 or images.shape[2] != 3:
+        raise ValueError(f"images must be (B, V, 3, H, W), got {tuple(images.shape)}")
+    batch, views = images.shape[:2]
+    scale = float(vae.config.scaling_factor)
+    shift = float(vae.config.shift_factor or 0.0)
+    with torch.no_grad():
+        mean = vae.encode(vae_input(images.flatten(0, 1))).latent_dist.mean  # (B*V, C, h, w)
+        latent = (mean.float() - shift) * scale
+        if pool > 1:
+            latent = F.avg_pool2d(latent, pool, ceil_mode=True)
+    return latent.reshape(batch, views, *latent.shape[1:])
+
+
+class VaeWorldFeatures(nn.Module):
+    """Frozen VAE per view -> MLP -> cross-attention with the scene queries -> z_w (B, Ns, D)."""
+
+    def __init__(self, config: WorldModelConfig, width: int, vae: AutoencoderKL, max_views: int = 8) -> None:
+        """Wrap a VAE.
+
+        Args:
+            config: the world_model section (latent_pool, feature_layers, heads, feedforward, cache_latents).
+            width: D, the planner's width (a multiple of 4), also the width of z_w.
+            vae: the autoencoder; it is frozen here (no gradient, always in eval mode).
+            max_views: rows of the per-view embedding.
+        """
+        super().__init__()
+        if width % 4 != 0 or width % config.heads != 0:
+            raise ValueError(f"width must be a multiple of 4 and of world_model.heads={config.heads}, got {width}")
+        self.config = config
+        self.vae = vae.requires_grad_(False).eval()
+        channels = int(vae.config.latent_channels)
+        self.latent_mlp = nn.Sequential(nn.Linear(channels, width), nn.GELU(), nn.Linear(width, width))
+        self.view_embedding = nn.Parameter(torch.randn(max_views, width) * 0.02)  # (V_max, D)
+        layer = nn.TransformerDecoderLayer(width, config.heads, dim_feedforward=config.feedforward, dropout=0.0,
+                                           batch_first=True, norm_first=True)
+        self.attention = nn.TransformerDecoder(layer, config.feature_layers, norm=nn.LayerNorm(width))
+        self.cache: dict[str, Tensor] = {}  # sample key -> (V, C, h, w) latents on the CPU
+
+    def train(self, mode: bool = True) -> VaeWorldFeatures:
+        """Set the training mode of the trainable parts; the VAE stays in eval mode."""
+        super().train(mode)
+        self.vae.eval()
+        return self
+
+    def latents(self, images: Tensor, keys: list[str] | None = None) -> Tensor:
+        """VAE latents of every view, from the cache where ``keys`` were seen before.
+
+        Args:
+            images: (B, V, 3, H, W) uint8.
+            keys: B cache keys (sample tokens), or None to bypass the cache.
+        Returns:
+            (B, V, C, h, w), no gradient.
+        """
+        pool = self.config.latent_pool
+        if not self.config.cache_latents or keys is None:
+            return encode_views(self.vae, images, pool)
+        if len(keys) != images.shape[0]:
+            raise ValueError(f"keys must hold B={images.shape[0]} entries, got {len(keys)}")
+        missing = [i for i, key in enumerate(keys) if key not in self.cache]
+        if missing:
+            fresh = encode_views(self.vae, images[missing], pool)  # (B', V, C, h, w)
+            for i, latent in zip(missing, fresh, strict=True):
+                self.cache[keys[i]] = latent.cpu()
+        return torch.stack([self.cache[key] for key in keys]).to(images.device)
+
+    def tokens(self, latents: Tensor) -> Tensor:
+        """Per-cell tokens MLP(latent) + view embedding + 2D sine embedding.
+
+        Args:
+            latents: (B, V, C, h, w).
+        Returns:
+            (B, V*h*w, D), view-major.
+        """
+        views, _, height, width = latents.shape[1:]
+        if views > self.view_embedding.shape[0]:
+            raise ValueError(f"at most {self.view_embedding.shape[0]} views, got {views}")
+        cells = latents.flatten(3).transpose(2, 3)  # (B, V, h*w, C)
+        position = sine_embedding_2d(height, width, self.view_embedding.shape[1]).to(latents.device)  # (h*w, D)
+        tokens = self.latent_mlp(cells) + self.view_embedding[:views, None] + position  # (B, V, h*w, D)
+        return tokens.flatten(1, 2)
+
+    def forward(self, images: Tensor, queries: Tensor, keys: list[str] | None = None) -> Tensor:
+        """z_w = CrossAttn(Q_scene, {MLP(E_vae(I_v))}) (eq. 5).
+
+        Args:
+            images: (B, V, 3, H, W) uint8.
+            queries: (B, Ns, D) the planner's scene queries.
+            keys: optional B cache keys.
+        Returns:
+            (B, Ns, D).
+        """
+        if queries.ndim != 3 or queries.shape[0] != images.shape[0]:
+            raise ValueError(f"queries must be (B, Ns, D) with B={images.shape[0]}, got {tuple(queries.shape)}")
+        memory = self.tokens(self.latents(images, keys))  # (B, V*h*w, D)
+        return self.attention(queries, memory.to(queries.dtype))
+
+    def target(self, next_images: Tensor, queries: Tensor, keys: list[str] | None = None,
+               stop_gradient: bool = True) -> Tensor:
+        """z_w(t+delta) by the same procedure.
+
+        Args:
+            next_images: (B, V, 3, H, W) uint8.
+            queries: (B, Ns, D) scene queries (those of t; detached under stop-gradient).
+            keys: optional B cache keys of the current frames (the next frames get a suffix).
+            stop_gradient: compute it without gradient (``world_model.stop_gradient_target``).
+        Returns:
+            (B, Ns, D).
+        """
+        next_keys = None if keys is None else [key + NEXT_SUFFIX for key in keys]
+        if not stop_gradient:
+            return self(next_images, queries, next_keys)
+        with torch.no_grad():
+            return self(next_images, queries.detach(), next_keys)
+
+
+def build_world_features(config: WorldModelConfig, vae_config: VaeConfig, width: int,
+                         max_views: int = 8) -> VaeWorldFeatures | None:
+    """The feature extractor of ``config.features``: VaeWorldFeatures for ``vae``, None for ``scene``."""
+    if config.features == "scene":
+        return None
+    if config.features != "vae":
+        raise ValueError(f"world_model.features must be 'vae' or 'scene', got {config.features!r}")
+    vae = load_vae(config.vae_path) if config.vae_path else build_small_vae(vae_config)
+    return VaeWorldFeatures(config, width, vae, max_views)
+
+
+def sample_keys(batch: Batch) -> list[str] | None:
+    """The batch's sample tokens (``meta["token"]``), or None when any sample lacks one."""
+    keys = [meta.get("token") for meta in batch.meta]
+    if len(keys) != len(batch) or any(not isinstance(key, str) for key in keys):
+        return None
+    return keys
+
+
+def world_latents(features: VaeWorldFeatures | None, batch: Batch, scene: Tensor, encode_scene: SceneEncoderFn,
+                  stop_gradient_target: bool = True) -> tuple[Tensor, Tensor]:
+    """The current world latent and its target for a training batch.
+
+    Args:
+        features: from :func:`build_world_features`; None selects the planner's scene queries (ablation).
+        batch: reads images, next_images (training only), intrinsics, extrinsics and the sample tokens.
+        scene: (B, Ns, D) the planner's scene queries at t.
+        encode_scene: the planner's scene encoder, used on next_images when ``features`` is None.
+        stop_gradient_target: compute the target without gradient (``world_model.stop_gradient_target``).
+    Returns:
+        z_t: (B, Ns, D) and z_next: (B, Ns, D). Mask the samples where ``batch.next_valid`` is False.
+    """
+    if features is not None:
+        keys = sample_keys(batch)
+        z_next = features.target(batch.next_images, scene, keys, stop_gradient_target)
+        return features(batch.images, scene, keys), z_next
+    if not stop_gradient_target:
+        return scene, encode_scene(batch.next_images, batch.intrinsics, batch.extrinsics)
+    with torch.no_grad():
+        return scene, encode_scene(batch.next_images, batch.intrinsics, batch.extrinsics)

@@ -1,0 +1,170 @@
+"""The flow and static latent world models on a toy conditional problem, batching and projection counts.
+
+Toy world: Ns=4 tokens of width D=8, M=3 candidate trajectories of T=3 waypoints per sample, and the next
+latent z1 = z0 + f(T) with f = 2 tanh(linear map) of the scaled trajectory, fixed at random. A model that ignores the
+trajectory cannot beat the zero-step prediction z0 by much: the modes' f differ.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from dynflowdrive.config import WorldModelConfig
+from dynflowdrive.model.flow_world_model import FlowWorldModel
+from dynflowdrive.model.static_world_model import StaticWorldModel
+from dynflowdrive.selection import reconstruction_error
+
+TOKENS, WIDTH, FUTURE, MODES, BATCH = 4, 8, 3, 3, 16
+SMALL = WorldModelConfig(kind="flow", width=32, layers=2, heads=2, feedforward=64, trajectory_scale=10.0)
+STEPS = 400
+# Seeded reference values (torch 2.14.1 CPU, one thread, toy seeds 0 and 1, 400 Adam steps at lr 3e-3,
+# alpha 0.1): zero-step MSE 0.94-0.96; L_flow over the last 20 steps about 0.010 (displacement) and 0.020
+# (velocity); rollout MSE 2-4 % of the zero-step MSE. The bounds leave two to three times that.
+FLOW_LOSS_BOUND = 0.05
+RECONSTRUCTION_RATIO = 0.1
+
+
+@pytest.fixture(autouse=True)
+def single_thread():
+    """These models are tiny: one thread is faster than two and immune to a busy machine's oversubscription."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def toy_problem(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """z0 (B, Ns, D), trajectories (B, M, T, 3) in metres / radians, z1 (B, M, Ns, D)."""
+    generator = torch.Generator().manual_seed(seed)
+    z0 = torch.randn(BATCH, TOKENS, WIDTH, generator=generator)
+    trajectories = torch.randn(BATCH, MODES, FUTURE, 3, generator=generator) * torch.tensor([10.0, 3.0, 0.3])
+    mixing = torch.randn(FUTURE * 3, TOKENS * WIDTH, generator=generator) / 3.0
+    scaled = trajectories / torch.tensor([10.0, 10.0, 1.0])
+    change = 2.0 * torch.tanh(scaled.flatten(2) @ mixing).reshape(BATCH, MODES, TOKENS, WIDTH)
+    return z0, trajectories, z0[:, None] + change
+
+
+def fit(model: torch.nn.Module, loss_fn, steps: int = STEPS) -> list[float]:
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    history = []
+    for _ in range(steps):
+        loss = loss_fn()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        history.append(loss.item())
+    return history
+
+
+def flow_loss_all_modes(model: FlowWorldModel, z0, trajectories, z1, generator) -> torch.Tensor:
+    # z1 differs per mode here, so each mode is its own row: fold M into the batch with one mode each
+    rows = trajectories.reshape(BATCH * MODES, 1, FUTURE, 3)
+    starts = z0[:, None].expand(-1, MODES, -1, -1).reshape(BATCH * MODES, TOKENS, WIDTH)
+    return model.flow_loss(starts, z1.reshape(BATCH * MODES, TOKENS, WIDTH), rows, generator=generator).mean()
+
+
+@pytest.mark.parametrize("target", ["displacement", "velocity"])
+def test_flow_model_learns_trajectory_conditioned_transition(target):
+    torch.manual_seed(0)
+    z0, trajectories, z1 = toy_problem()
+    model = FlowWorldModel(dataclasses.replace(SMALL, target=target), WIDTH, TOKENS, FUTURE)
+    zero_step = reconstruction_error(z0[:, None].expand_as(z1).reshape(-1, 1, TOKENS, WIDTH),
+                                     z1.reshape(-1, TOKENS, WIDTH)).mean().item()
+    with torch.no_grad():
+        before = reconstruction_error(model.rollout(z0, trajectories).final.reshape(-1, 1, TOKENS, WIDTH),
+                                      z1.reshape(-1, TOKENS, WIDTH)).mean().item()
+    generator = torch.Generator().manual_seed(1)
+    history = fit(model, lambda: flow_loss_all_modes(model, z0, trajectories, z1, generator))
+    final_loss = sum(history[-20:]) / 20
+    assert final_loss < FLOW_LOSS_BOUND, f"L_flow {final_loss:.4f} after {STEPS} steps"
+    assert final_loss < history[0] / 10
+    with torch.no_grad():
+        rollout = model.rollout(z0, trajectories)
+        error = ((rollout.final - z1) ** 2).mean().item()
+        shuffled = model.rollout(z0, trajectories.roll(1, dims=1)).final  # each mode gets another's trajectory
+        wrong = ((shuffled - z1) ** 2).mean().item()
+    assert error < RECONSTRUCTION_RATIO * zero_step, f"rollout MSE {error:.4f}, zero-step {zero_step:.4f}"
+    assert error < RECONSTRUCTION_RATIO * before
+    assert wrong > 5 * error  # the rollout follows the trajectory it is given
+    assert rollout.velocities.shape == (SMALL.num_steps, BATCH, MODES, TOKENS, WIDTH)
+    assert rollout.stability.shape == (BATCH, MODES)
+
+
+def test_static_model_regresses_the_next_latent():
+    torch.manual_seed(0)
+    z0, trajectories, z1 = toy_problem()
+    model = StaticWorldModel(SMALL, WIDTH, TOKENS, FUTURE)
+    with torch.no_grad():
+        assert torch.allclose(model(z0, trajectories), z0[:, None].expand_as(z1))  # untrained: nothing changes
+    zero_step = ((z0[:, None] - z1) ** 2).mean().item()
+    history = fit(model, lambda: ((model(z0, trajectories) - z1) ** 2).mean())
+    assert history[-1] < RECONSTRUCTION_RATIO * zero_step, f"L_rec {history[-1]:.4f}, zero-step {zero_step:.4f}"
+
+
+def count_calls(module: torch.nn.Module) -> list[int]:
+    calls = [0]
+    module.register_forward_hook(lambda *_: calls.__setitem__(0, calls[0] + 1))
+    return calls
+
+
+@pytest.mark.parametrize(("solver", "evaluations_per_step"), [("euler", 1), ("rk4", 4)])
+def test_condition_projected_once_per_rollout(solver, evaluations_per_step):
+    config = dataclasses.replace(SMALL, num_steps=5, solver=solver)
+    model = FlowWorldModel(config, WIDTH, TOKENS, FUTURE)
+    z0, trajectories, _ = toy_problem()
+    projections = count_calls(model.network.condition)
+    key_value_layers = [count_calls(layer) for layer in model.network.condition.keys_values]
+    first_block = count_calls(model.network.blocks[0])
+    model.rollout(z0, trajectories)
+    assert projections[0] == 1
+    assert [calls[0] for calls in key_value_layers] == [1] * config.layers
+    assert first_block[0] == 5 * evaluations_per_step  # the network itself runs every step
+
+
+def test_batched_over_modes_matches_per_mode_calls():
+    torch.manual_seed(0)
+    model = FlowWorldModel(SMALL, WIDTH, TOKENS, FUTURE).eval()
+    for parameter in model.parameters():  # the zero-initialised modulation would hide the time input
+        parameter.data.add_(0.05 * torch.randn_like(parameter))
+    z0, trajectories, _ = toy_problem()
+    with torch.no_grad():
+        batched = model.rollout(z0, trajectories)
+        for mode in range(MODES):
+            alone = model.rollout(z0, trajectories[:, mode : mode + 1])
+            assert torch.allclose(batched.final[:, mode], alone.final[:, 0], atol=1e-5)
+            assert torch.allclose(batched.velocities[:, :, mode], alone.velocities[:, :, 0], atol=1e-5)
+        static = StaticWorldModel(SMALL, WIDTH, TOKENS, FUTURE).eval()
+        for parameter in static.parameters():
+            parameter.data.add_(0.05 * torch.randn_like(parameter))
+        together = static(z0, trajectories)
+        for mode in range(MODES):
+            assert torch.allclose(together[:, mode], static(z0, trajectories[:, mode : mode + 1])[:, 0], atol=1e-5)
+
+
+def test_rollout_from_anchor_is_seeded_and_from_current_is_deterministic():
+    z0, trajectories, _ = toy_problem()
+    anchored = FlowWorldModel(dataclasses.replace(SMALL, rollout_start="anchor"), WIDTH, TOKENS, FUTURE)
+    with torch.no_grad():
+        first = anchored.rollout(z0, trajectories, generator=torch.Generator().manual_seed(3)).final
+        again = anchored.rollout(z0, trajectories, generator=torch.Generator().manual_seed(3)).final
+        other = anchored.rollout(z0, trajectories, generator=torch.Generator().manual_seed(4)).final
+    assert torch.equal(first, again) and not torch.allclose(first, other)
+    current = FlowWorldModel(SMALL, WIDTH, TOKENS, FUTURE)
+    with torch.no_grad():
+        assert torch.equal(current.rollout(z0, trajectories).final, current.rollout(z0, trajectories).final)
+
+
+def test_shape_errors_name_the_expected_shapes():
+    model = FlowWorldModel(SMALL, WIDTH, TOKENS, FUTURE)
+    z0, trajectories, z1 = toy_problem()
+    with pytest.raises(ValueError, match=r"z_t must be \(B, Ns, D\) = \(B, 4, 8\), got \(16, 4, 7\)"):
+        model.rollout(z0[..., :7], trajectories)
+    with pytest.raises(ValueError, match=r"trajectories must be \(B, M, T, 3\) with B=16, T=3, got \(16, 3, 2, 3\)"):
+        model.rollout(z0, trajectories[:, :, :2])
+    with pytest.raises(ValueError, match=r"z_next must be \(B, Ns, D\)"):
+        model.flow_loss(z0, z1, trajectories)
+    with pytest.raises(ValueError, match=r"z_t must be \(B, Ns, D\)"):
+        StaticWorldModel(SMALL, WIDTH, TOKENS, FUTURE)(z0[0], trajectories)
