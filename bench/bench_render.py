@@ -1,6 +1,6 @@
 """Time the surround-view renderer and the LiDAR BEV on a busy synthetic frame (one core).
 
-Usage: ``python bench/bench_render.py [--frames 200] [--png /tmp/render_check.png]``. Prints the LiDAR
+Usage: ``python bench/bench_render.py [--frames 200] [--png render_check.png]``. Prints the LiDAR
 time, then ms/frame of 6 cameras at 64x112 with supersample 1 and 2 (the target figure, last).
 """
 
