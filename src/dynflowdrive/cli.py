@@ -103,11 +103,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     loader = make_loader(dataset, args.batch_size, shuffle=False, workers=data_config.workers)
     metrics = evaluate_open_loop(loader, predict, progress=not args.quiet, save_predictions=args.save_predictions)
     metrics.update({"planner": name, "data": {"path": str(root), "split": args.split}})
+    if args.out is not None:  # written before anything is printed, so a closed pipe cannot lose it
+        write_metrics(args.out, metrics)
     print(f"{name} on {root} ({args.split}, {metrics['samples']} valid samples)")
     print(format_metrics_table(metrics["open_loop"]))
     print(format_metrics_table(metrics["per_command"]))
     if args.out is not None:
-        write_metrics(args.out, metrics)
         print(f"metrics: {args.out}")
     return 0
 
