@@ -245,6 +245,9 @@ class WorldModelConfig:
     flow_weight: float = 0.1  # lambda_flow of the loss (paper, nuScenes)
     loss_modes: Literal["mean", "winner"] = "mean"  # L_rec, L_flow averaged over modes or on the winner only
     stop_gradient_target: bool = True  # z_w(t+delta) without gradient; otherwise the latent can collapse
+    # true (Dyn-WM): L_rec and L_flow also train the planner through its scene queries and trajectories;
+    # false (the paper's "MS only"): the world model reads them detached and only serves the selection of n*
+    planner_gradient: bool = True
     vae_path: str = ""  # a local save_pretrained folder; "" builds the small VAE of the vae section, untrained
     latent_pool: int = 2  # average-pool the VAE latent by this factor before the MLP (fewer tokens)
     feature_layers: int = 1  # scene queries <- VAE latent cross-attention layers

@@ -3,7 +3,9 @@
 The vanilla objective (no world model): L = L_traj + lambda_score L_score, where L_traj is the L1 error of
 the winner mode, the mode closest to the GT over the valid steps, and L_score the cross-entropy of the
 command's N scores against that mode. The world-model terms and the stability-aware winner n* plug into
-the same functions: :func:`winner_l1` and :func:`score_loss` take the winner as an argument.
+the same functions: :func:`winner_l1` and :func:`score_loss` take the winner as an argument;
+:func:`world_model_term` reduces L_rec / L_flow over modes and samples, :func:`total_loss` adds them up
+(DESIGN.md section 4: L = L_traj + lambda_score L_score + lambda_rec L_rec + lambda_flow L_flow).
 
 Dimensions: B batch, M modes, T waypoints. Poses are (x, y, yaw) in the ego frame at t, metres and radians.
 """
@@ -115,3 +117,47 @@ def vanilla_loss(trajectories: Tensor, scores: Tensor, gt: Tensor, mask: Tensor,
     score = score_loss(scores, winner, valid=mask.any(dim=1))
     return {"loss": trajectory + score_weight * score, "trajectory": trajectory, "score": score,
             "winner": winner}
+
+
+def world_model_term(per_mode: Tensor, valid: Tensor, winner: Tensor | None = None) -> Tensor:
+    """L_rec or L_flow of a batch: per sample the mean over modes (or the winner's value), then the mean
+    over the samples that have a world-model target.
+
+    Args:
+        per_mode: (B, M) the term per sample and mode (``selection.reconstruction_error``,
+            ``FlowWorldModel.flow_loss``).
+        valid: (B,) bool, ``batch.next_valid``; the other samples contribute nothing (not even gradient).
+        winner: optional (B,) int64; given, only that mode of each sample counts (``loss_modes: winner``).
+    Returns:
+        Scalar; 0 when no sample is valid.
+    """
+    if per_mode.ndim != 2 or valid.shape != per_mode.shape[:1]:
+        raise ValueError(f"per_mode must be (B, M) and valid (B,), got {tuple(per_mode.shape)} and "
+                         f"{tuple(valid.shape)}")
+    if winner is None:
+        per_sample = per_mode.mean(dim=1)  # (B,)
+    else:
+        if winner.shape != valid.shape:
+            raise ValueError(f"winner must be (B,) with B={len(valid)}, got {tuple(winner.shape)}")
+        per_sample = per_mode.gather(1, winner[:, None])[:, 0]  # (B,)
+    # where, not a multiplication: a non-finite value of an invalid sample must not leak in as NaN
+    per_sample = torch.where(valid, per_sample, torch.zeros_like(per_sample))
+    return per_sample.sum() / valid.sum().clamp(min=1).to(per_sample.dtype)
+
+
+def total_loss(trajectory: Tensor, score: Tensor, reconstruction: Tensor, flow: Tensor, score_weight: float,
+               rec_weight: float, flow_weight: float) -> Tensor:
+    """L = L_traj + lambda_score L_score + lambda_rec L_rec + lambda_flow L_flow (paper defaults 0.5 / 0.2 / 0.1).
+
+    Args:
+        trajectory: scalar L_traj (:func:`winner_l1`).
+        score: scalar L_score (:func:`score_loss`).
+        reconstruction: scalar L_rec (:func:`world_model_term`), 0 without a world model.
+        flow: scalar L_flow (:func:`world_model_term`), 0 without the flow world model.
+        score_weight: lambda_score.
+        rec_weight: lambda_rec.
+        flow_weight: lambda_flow.
+    Returns:
+        Scalar.
+    """
+    return trajectory + score_weight * score + rec_weight * reconstruction + flow_weight * flow

@@ -75,7 +75,7 @@ def train_ego_mlp(batches, out_dir: str | Path, steps: int = 2000, batch_size: i
     save_file(model.state_dict(), str(tmp))
     tmp.replace(weights)
     meta = {"kind": "ego_mlp", "status_dim": model.status_dim, "num_future": num_future, "hidden": model.hidden,
-            "steps": steps, "seed": seed, "final_loss": float(loss)}
+            "steps": steps, "seed": seed, "final_loss": loss.item()}
     atomic_write_text(out_dir / "ego_mlp.json", json.dumps(meta, indent=1))
     return weights
 

@@ -12,7 +12,7 @@ Latents can be cached per sample token (``cache_latents``) because the VAE is fr
 planner's scene encoder applied to ``next_images``.
 
 The VAE is read only from a local ``save_pretrained`` folder (never downloaded), or, with an empty
-``vae_path``, built small and untrained from the ``vae`` section with a fixed seed (tests; real runs point
+``vae_path``, built small and untrained from the ``vae`` section with the run's seed (tests; real runs point
 ``vae_path`` at the output of ``pretrain_vae`` or at an SD VAE). diffusers is imported on first use.
 
 Dimensions: B batch, V views, H x W pixels, C latent channels, h x w latent cells, Ns scene queries, D width.
@@ -64,7 +64,8 @@ def load_vae(path: str | Path) -> AutoencoderKL:
 
     folder = Path(path)
     if not (folder / "config.json").is_file():
-        raise FileNotFoundError(f"world_model.vae_path {folder}: not a save_pretrained folder (no config.json)")
+        raise FileNotFoundError(f"world_model.vae_path {folder}: not a save_pretrained folder (no config.json); "
+                                f"write one with `dynflowdrive pretrain-vae --data DIR --out {folder}`")
     return AutoencoderKL.from_pretrained(folder, local_files_only=True)
 
 
@@ -198,14 +199,17 @@ class VaeWorldFeatures(nn.Module):
             return self(next_images, queries.detach(), next_keys)
 
 
-def build_world_features(config: WorldModelConfig, vae_config: VaeConfig, width: int,
-                         max_views: int = 8) -> VaeWorldFeatures | None:
-    """The feature extractor of ``config.features``: VaeWorldFeatures for ``vae``, None for ``scene``."""
+def build_world_features(config: WorldModelConfig, vae_config: VaeConfig, width: int, max_views: int = 8,
+                         seed: int = 0) -> VaeWorldFeatures | None:
+    """The feature extractor of ``config.features``: VaeWorldFeatures for ``vae``, None for ``scene``.
+
+    An empty ``vae_path`` builds the small VAE of ``vae_config`` untrained, its weights drawn from ``seed``.
+    """
     if config.features == "scene":
         return None
     if config.features != "vae":
         raise ValueError(f"world_model.features must be 'vae' or 'scene', got {config.features!r}")
-    vae = load_vae(config.vae_path) if config.vae_path else build_small_vae(vae_config)
+    vae = load_vae(config.vae_path) if config.vae_path else build_small_vae(vae_config, seed)
     return VaeWorldFeatures(config, width, vae, max_views)
 
 

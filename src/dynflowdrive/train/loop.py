@@ -119,5 +119,6 @@ def train(config: Config, out_dir: str | Path, data_train: Dataset, data_val: Da
     val_loader = None if data_val is None else make_loader(data_val, batch_size, shuffle=False, workers=workers)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*LeafSpec.*", category=FutureWarning)
+        warnings.filterwarnings("ignore", message=r"Found \d+ module\(s\) in eval mode")  # the frozen VAE, on purpose
         trainer.fit(module, train_loader, val_loader)
     return checkpoints.directory / "last.safetensors"

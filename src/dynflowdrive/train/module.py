@@ -1,62 +1,178 @@
-"""LightningModule of the vanilla planner: wiring only (the math is in ``losses.py``).
+"""LightningModule of the planner and, for training only, the world model: wiring only.
 
-It builds the planner, calls the losses, logs, and sets up AdamW with linear warmup + cosine decay.
-Gradient clipping and bf16 autocast are the Trainer's (``train/loop.py``).
+The math is in ``losses.py`` and ``selection.py``. One training step (DESIGN.md sections 3.3-4):
+
+1. planner forward -> the command's N modes T_n, their scores and the scene queries;
+2. world latents z_w(t), z_w(t+delta) (``world_features.world_latents``: frozen-VAE features, or the scene
+   queries themselves with ``world_model.features: scene``);
+3. the world model per mode: ``flow`` conditions once, then L_flow and the K-step rollout share that
+   condition (L_rec,n from the rollout's end, the stability S_n under no_grad); ``static`` regresses
+   z_hat(t+delta) (L_rec,n only);
+4. the selection criterion C_n -> n* (no gradient); the score head is trained against n*, or against the
+   L2-closest mode with ``selection.criterion: none`` (the vanilla rule);
+5. L = L_traj + lambda_score L_score + lambda_rec L_rec + lambda_flow L_flow, L_rec and L_flow masked by
+   ``batch.next_valid`` and averaged over modes (or n* only, ``world_model.loss_modes: winner``).
+
+The VAE is frozen and never reaches the optimiser; the planner is the only part a checkpoint holds
+(``train/checkpoint.py``), so inference builds neither the VAE nor the world model.
+AdamW with linear warmup + cosine decay; gradient clipping and bf16 autocast are the Trainer's (``train/loop.py``).
+Dimensions: B batch, M (= N) modes, T waypoints, Ns latent tokens, D width.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import lightning as L
 import torch
+from torch import Tensor
 from torch.optim.lr_scheduler import LambdaLR
 
-from dynflowdrive.config import Config, config_to_dict
+from dynflowdrive.config import Config, WorldModelConfig, config_to_dict
 from dynflowdrive.data.sample import Batch
-from dynflowdrive.losses import trajectory_distance, vanilla_loss
+from dynflowdrive.losses import closest_mode, score_loss, total_loss, trajectory_distance, winner_l1, world_model_term
+from dynflowdrive.model.flow_world_model import FlowWorldModel
 from dynflowdrive.model.planner import PlannerOutput, build_planner
+from dynflowdrive.model.static_world_model import StaticWorldModel
+from dynflowdrive.model.world_features import build_world_features, world_latents
+from dynflowdrive.selection import reconstruction_error, selection_criterion, trajectory_error, winner_mode
 from dynflowdrive.train.schedule import warmup_cosine
+
+WORLD_MODEL_KINDS = ("none", "static", "flow")
+
+
+def build_world_model(config: WorldModelConfig, latent_width: int, num_tokens: int,
+                      num_future: int) -> FlowWorldModel | StaticWorldModel | None:
+    """The latent world model of ``config.kind``: None for the vanilla planner.
+
+    Args:
+        config: the world_model section.
+        latent_width: D of z_w (the planner's width).
+        num_tokens: Ns tokens of z_w (the planner's scene queries).
+        num_future: T waypoints.
+    """
+    if config.kind == "none":
+        return None
+    if config.kind == "static":
+        return StaticWorldModel(config, latent_width, num_tokens, num_future)
+    if config.kind == "flow":
+        return FlowWorldModel(config, latent_width, num_tokens, num_future)
+    raise ValueError(f"world_model.kind must be one of {', '.join(map(repr, WORLD_MODEL_KINDS))}, "
+                     f"got {config.kind!r}")
+
+
+@dataclass
+class WorldTerms:
+    """The world model's per-mode quantities of a batch.
+
+    Attributes:
+        reconstruction: (B, M) L_rec,n, differentiable.
+        flow: (B, M) L_flow per mode (flow only), differentiable.
+        stability: (B, M) S_n in radians (flow only), no gradient.
+    """
+
+    reconstruction: Tensor
+    flow: Tensor | None = None
+    stability: Tensor | None = None
 
 
 class PlannerModule(L.LightningModule):
-    """Trains :class:`~dynflowdrive.model.planner.Planner` with the vanilla loss."""
+    """Trains :class:`~dynflowdrive.model.planner.Planner`, with the world model of ``config.world_model``."""
 
     def __init__(self, config: Config) -> None:
         super().__init__()
         self.config = config
         self.save_hyperparameters(config_to_dict(config))  # plain containers only
-        self.planner = build_planner(config.model, config.data.num_future)
+        model, world = config.model, config.world_model
+        self.planner = build_planner(model, config.data.num_future)
+        self.world_features = None
+        if world.kind != "none":
+            self.world_features = build_world_features(world, config.vae, model.width, model.max_views, config.seed)
+        self.world_model = build_world_model(world, model.width, model.scene_queries, config.data.num_future)
 
-    def _losses(self, batch: Batch) -> tuple[PlannerOutput, dict[str, torch.Tensor]]:
+    def _world_terms(self, batch: Batch, output: PlannerOutput) -> WorldTerms | None:
+        """Steps 2-3 of the module docstring; None without a world model."""
+        world = self.config.world_model
+        if self.world_model is None:
+            return None
+        scene, trajectories = output.scene, output.trajectories  # (B, Ns, D), (B, M, T, 3)
+        if not world.planner_gradient:  # "MS only": the world model must not shape the planner
+            scene, trajectories = scene.detach(), trajectories.detach()
+        z_t, z_next = world_latents(self.world_features, batch, scene, self.planner.encoder,
+                                    world.stop_gradient_target)  # (B, Ns, D) each
+        if world.kind == "static":
+            predicted = self.world_model(z_t, trajectories)  # (B, M, Ns, D)
+            return WorldTerms(reconstruction_error(predicted, z_next))
+        condition = self.world_model.condition(z_t, trajectories)  # projected once, shared by loss and rollout
+        flow = self.world_model.flow_loss(z_t, z_next, trajectories, condition)  # (B, M)
+        rollout = self.world_model.rollout(z_t, trajectories, condition)
+        with torch.no_grad():
+            stability = rollout.stability  # (B, M), eq. 13
+        return WorldTerms(reconstruction_error(rollout.final, z_next), flow, stability)
+
+    def _losses(self, batch: Batch) -> tuple[PlannerOutput, dict[str, Tensor]]:
+        """The total loss and its parts; ``selected`` is n*, ``closest`` the L2-closest mode (both (B,))."""
+        config, selection = self.config, self.config.selection
         output = self.planner.forward_batch(batch)
-        losses = vanilla_loss(output.trajectories, output.scores, batch.gt_trajectory,
-                              batch.gt_trajectory_mask, self.config.loss.score_weight)
-        return output, losses
+        terms = self._world_terms(batch, output)
+        gt, mask, valid = batch.gt_trajectory, batch.gt_trajectory_mask, batch.next_valid
+        closest = closest_mode(output.trajectories, gt, mask)  # (B,)
+        if selection.criterion == "none":  # the vanilla rule
+            selected = closest
+        else:
+            errors = trajectory_error(output.trajectories.detach(), gt, mask, selection.trajectory_metric)  # (B, M)
+            criterion = selection_criterion(
+                selection.criterion, errors, None if terms is None else terms.reconstruction.detach(),
+                None if terms is None else terms.stability, valid, traj_weight=selection.traj_weight,
+                rec_weight=selection.rec_weight, stability_weight=selection.stability_weight)  # eq. 14
+            selected = winner_mode(criterion)
+        trajectory_winner = closest if selection.trajectory_winner == "closest" else selected
+        trajectory = winner_l1(output.trajectories, gt, mask, trajectory_winner)
+        score = score_loss(output.scores, selected, valid=mask.any(dim=1))
+        zero = trajectory.new_zeros(())
+        reconstruction = flow = stability = zero
+        if terms is not None:
+            only = selected if config.world_model.loss_modes == "winner" else None
+            reconstruction = world_model_term(terms.reconstruction, valid, only)
+            if terms.flow is not None:
+                flow = world_model_term(terms.flow, valid, only)
+                stability = world_model_term(terms.stability, valid)
+        loss = total_loss(trajectory, score, reconstruction, flow, config.loss.score_weight,
+                          config.world_model.rec_weight, config.world_model.flow_weight)
+        return output, {"loss": loss, "trajectory": trajectory, "score": score, "rec": reconstruction,
+                        "flow": flow, "stability": stability, "selected": selected, "closest": closest}
 
-    def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
+    def _log_terms(self, prefix: str, losses: dict[str, Tensor], batch_size: int) -> None:
+        names = ["loss", "trajectory", "score"]
+        if self.world_model is not None:
+            names += ["rec", "flow", "stability"] if self.config.world_model.kind == "flow" else ["rec"]
+        for name in names:
+            self.log(f"{prefix}/{name}", losses[name], batch_size=batch_size, prog_bar=name == "loss")
+        if self.config.selection.criterion != "none":
+            changed = (losses["selected"] != losses["closest"]).float().mean()
+            self.log(f"{prefix}/selection_changed", changed, batch_size=batch_size)
+
+    def training_step(self, batch: Batch, batch_idx: int) -> Tensor:
         """One optimiser step's loss; logs its parts."""
         _, losses = self._losses(batch)
-        self.log("train/loss", losses["loss"], batch_size=len(batch), prog_bar=True)
-        self.log("train/trajectory", losses["trajectory"], batch_size=len(batch))
-        self.log("train/score", losses["score"], batch_size=len(batch))
+        self._log_terms("train", losses, len(batch))
         return losses["loss"]
 
     def validation_step(self, batch: Batch, batch_idx: int) -> None:
         """Validation losses and L2 (mean over valid steps, metres) of the plan and of the closest mode."""
         output, losses = self._losses(batch)
-        gt, mask = batch.gt_trajectory, batch.gt_trajectory_mask
-        distances = trajectory_distance(output.trajectories, gt, mask)  # (B, N)
+        self._log_terms("val", losses, len(batch))
+        distances = trajectory_distance(output.trajectories, batch.gt_trajectory, batch.gt_trajectory_mask)  # (B, N)
         plan = distances.gather(1, output.best_mode[:, None])[:, 0]  # (B,)
-        metrics = {
-            "val/loss": losses["loss"], "val/trajectory": losses["trajectory"], "val/score": losses["score"],
-            "val/l2": plan.mean(), "val/min_l2": distances.min(dim=1).values.mean(),
-            "val/score_accuracy": (output.best_mode == losses["winner"]).float().mean(),
-        }
+        metrics = {"val/l2": plan.mean(), "val/min_l2": distances.min(dim=1).values.mean(),
+                   "val/score_accuracy": (output.best_mode == losses["selected"]).float().mean()}
         self.log_dict(metrics, batch_size=len(batch), prog_bar=False)
 
     def configure_optimizers(self) -> dict:
-        """AdamW with linear warmup + cosine decay, stepped every optimiser step."""
+        """AdamW over the planner, the world features' trainable part and the world model (not the VAE)."""
         train = self.config.train
-        optimizer = torch.optim.AdamW(self.planner.parameters(), lr=train.lr, weight_decay=train.weight_decay)
+        parameters = [p for p in self.parameters() if p.requires_grad]  # the frozen VAE has none
+        optimizer = torch.optim.AdamW(parameters, lr=train.lr, weight_decay=train.weight_decay)
         total = int(self.trainer.estimated_stepping_batches)
         schedule = LambdaLR(optimizer, lambda step: warmup_cosine(step, train.warmup_steps, total,
                                                                   train.min_lr_ratio))
