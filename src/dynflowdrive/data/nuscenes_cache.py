@@ -44,6 +44,7 @@ from dynflowdrive.data.store import (
     atomic_write_text,
     check_files,
     file_record,
+    parse_manifest,
     save_npz,
     sha256,
     staging_dir,
@@ -222,17 +223,7 @@ def read_cache_manifest(root: str | Path) -> dict:
     if not path.is_file():
         raise DatasetError(f"{path}: manifest is missing, so {root} is not a complete nuScenes cache "
                            "(rerun `dynflowdrive prepare-nuscenes`: it resumes)")
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as error:
-        raise DatasetError(f"{path}: not valid JSON ({error.msg} at line {error.lineno})") from None
-    found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
-    if found != FORMAT:
-        raise DatasetError(f"{path}: format must be {FORMAT!r}, got {found!r}")
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise DatasetError(f"{path}: format_version must be {FORMAT_VERSION}, got {manifest.get('format_version')!r}"
-                           " (prepare the cache again with this version of dynflowdrive)")
-    return manifest
+    return parse_manifest(path, FORMAT, FORMAT_VERSION, "prepare the cache again with this version of dynflowdrive")
 
 
 class _CachedScene:

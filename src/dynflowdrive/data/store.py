@@ -103,6 +103,30 @@ def staging_dir(final: Path) -> Iterator[Path]:
         shutil.rmtree(old, ignore_errors=True)
 
 
+def parse_manifest(path: Path, expected_format: str, expected_version: int, remedy: str) -> dict:
+    """Read a manifest JSON and check its format name and version; errors are one line naming the file.
+
+    Args:
+        path: the manifest file.
+        expected_format: the value its "format" field must have.
+        expected_version: the value its "format_version" field must have.
+        remedy: what the user should do about a version mismatch.
+    Returns:
+        The manifest.
+    """
+    try:
+        manifest = json.loads(Path(path).read_text())
+    except json.JSONDecodeError as error:
+        raise DatasetError(f"{path}: not valid JSON ({error.msg} at line {error.lineno})") from None
+    found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
+    if found != expected_format:
+        raise DatasetError(f"{path}: format must be {expected_format!r}, got {found!r}")
+    if manifest.get("format_version") != expected_version:
+        raise DatasetError(f"{path}: format_version must be {expected_version}, "
+                           f"got {manifest.get('format_version')!r} ({remedy})")
+    return manifest
+
+
 def read_manifest(root: Path) -> dict:
     """Read and check DIR/manifest.json; every problem is one line naming the file."""
     root = Path(root)
@@ -115,16 +139,7 @@ def read_manifest(root: Path) -> dict:
         if not any(root.iterdir()):
             raise DatasetError(f"{root}: dataset folder is empty (run `dynflowdrive generate --out {root}`)")
         raise DatasetError(f"{path}: manifest is missing, so {root} is not a complete dataset")
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as error:
-        raise DatasetError(f"{path}: not valid JSON ({error.msg} at line {error.lineno})") from None
-    found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
-    if found != FORMAT:
-        raise DatasetError(f"{path}: format must be {FORMAT!r}, got {found!r}")
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise DatasetError(f"{path}: format_version must be {FORMAT_VERSION}, got {manifest.get('format_version')!r}"
-                           " (regenerate the dataset with this version of dynflowdrive)")
+    manifest = parse_manifest(path, FORMAT, FORMAT_VERSION, "regenerate the dataset with this version of dynflowdrive")
     for key in ("splits", "files", "world", "seed"):
         if key not in manifest:
             raise DatasetError(f"{path}: field {key!r} is missing")
