@@ -34,7 +34,7 @@ def test_out_of_range_and_wrong_type_name_file_and_dotted_field(tmp_path):
         load_config(_write(tmp_path, "world:\n  image_height: 8\n"))
     with pytest.raises(ConfigError, match=r"run.yaml: data.num_future must be an integer, got 'six'"):
         load_config(_write(tmp_path, "data:\n  num_future: six\n"))
-    with pytest.raises(ConfigError, match=r"world.cameras must be one of 'nuscenes', 'front3', 'front', got 'fish'"):
+    with pytest.raises(ConfigError, match=r"world.cameras must be one of 'nuscenes', 'front3', 'front', 'ring', got"):
         load_config(_write(tmp_path, "world:\n  cameras: fish\n"))
 
 

@@ -189,3 +189,13 @@ def test_lidar_bev_is_stored_and_sees_the_road_users(tmp_path):
     row, col = int(32 - x), int(32 - y)
     assert sample.lidar_bev[0, max(row - 3, 0):row + 4, max(col - 3, 0):col + 4].sum() > 0
     assert collate([sample, dataset[4]]).lidar_bev.shape == (2, 1, 64, 64)
+
+
+def test_any_camera_count_with_the_ring_rig(tmp_path):
+    world = dataclasses.replace(TINY, cameras="ring", num_cameras=4, val_scenes=0, scene_seconds=2.0)
+    generate_dataset(tmp_path / "ring", world, seed=0, progress=False)
+    sample = SyntheticDataset(tmp_path / "ring", "train")[0]
+    assert sample.images.shape == (4, 3, 64, 112) and sample.intrinsics.shape == (4, 3, 3)
+    # camera k looks along yaw 90k degrees: its optical axis (camera z) in the ego frame
+    axes = sample.extrinsics[:, :3, 2]
+    np.testing.assert_allclose(axes[:, :2], [[1, 0], [0, 1], [-1, 0], [0, -1]], atol=1e-6)

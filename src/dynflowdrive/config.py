@@ -48,7 +48,8 @@ class WorldConfig:
     image_height: int = 64
     image_width: int = 112
     supersample: int = 2  # render at supersample x the size, then average down (anti-aliasing)
-    cameras: Literal["nuscenes", "front3", "front"] = "nuscenes"
+    cameras: Literal["nuscenes", "front3", "front", "ring"] = "nuscenes"
+    num_cameras: int = 6  # for cameras: ring (evenly spaced in yaw, any count)
     lanes_per_direction: tuple[int, ...] = (1, 2)
     vehicle_density: float = 0.6  # vehicles per 30 m of lane, roughly
     pedestrians_per_crosswalk: float = 1.0
@@ -74,6 +75,7 @@ class WorldConfig:
         _between(self.pedestrians_per_crosswalk, 0.0, 10.0, "pedestrians_per_crosswalk")
         _between(self.parked_car_probability, 0.0, 1.0, "parked_car_probability")
         _at_least(self.lidar_bev_size, 8, "lidar_bev_size")
+        _between(self.num_cameras, 1, 12, "num_cameras")
         _at_least(self.max_agents, 1, "max_agents")
         _at_least(self.workers, 1, "workers")
 

@@ -122,7 +122,7 @@ def generate_scene(world: WorldConfig, seed: int, split: str, index: int) -> Sce
     """Generate, check and render one scene."""
     road_map, log, attempts = simulate_scene(world, seed, split, index)
     keyframe_steps = np.arange(world.num_keyframes) * world.keyframe_every
-    rig = make_rig(world.cameras, world.image_height, world.image_width)
+    rig = make_rig(world.cameras, world.image_height, world.image_width, world.num_cameras)
     renderer = Renderer(rig, supersample=world.supersample)
     images, lidar = render_scene(world, road_map, log, keyframe_steps, renderer)
     return SceneData(road_map, log, keyframe_steps, images, lidar, rig.intrinsics, rig.extrinsics, rig.names,

@@ -88,25 +88,43 @@ def level_camera_to_ego(position: tuple[float, float, float], yaw: float) -> np.
     return transform
 
 
-def make_rig(preset: Literal["nuscenes", "front3", "front"], height: int, width: int) -> CameraRig:
+def ring_mounts(count: int) -> dict[str, tuple[tuple[float, float, float], float, float]]:
+    """``count`` cameras evenly spaced in yaw on the roof (the first looks forward), overlapping by 10 degrees."""
+    fov = min(360.0 / count + 10.0, 120.0)
+    mounts = {}
+    for k in range(count):
+        yaw = 360.0 * k / count
+        yaw = yaw - 360.0 if yaw > 180.0 else yaw
+        position = (1.0 + 0.6 * np.cos(np.radians(yaw)), 0.6 * np.sin(np.radians(yaw)), 1.6)
+        mounts[f"CAM_RING_{k}"] = (position, yaw, fov)
+    return mounts
+
+
+def make_rig(preset: Literal["nuscenes", "front3", "front", "ring"], height: int, width: int,
+             num_cameras: int = 6) -> CameraRig:
     """Build a rig with roughly the nuScenes mounting, square pixels and centred principal points.
 
     Args:
-        preset: "nuscenes" (6 surround cameras), "front3" (the three front ones, NavSim) or "front".
+        preset: "nuscenes" (6 surround cameras), "front3" (the three front ones, NavSim), "front", or
+            "ring" (``num_cameras`` cameras evenly spaced in yaw, any count).
         height: image height H in pixels, >= 16.
         width: image width W in pixels, >= 16.
+        num_cameras: how many cameras the "ring" preset has (ignored by the others).
     Returns:
-        The rig; CAM_BACK has a 110 degree horizontal FOV, the others 70 degrees.
+        The rig; in the nuScenes layout CAM_BACK has a 110 degree horizontal FOV, the others 70 degrees.
     """
-    if preset not in PRESETS:
-        raise ValueError(f"unknown camera preset {preset!r}; valid presets: {', '.join(PRESETS)}")
+    if preset not in (*PRESETS, "ring"):
+        raise ValueError(f"unknown camera preset {preset!r}; valid presets: {', '.join((*PRESETS, 'ring'))}")
     if height < 16 or width < 16:
         raise ValueError(f"image size must be at least 16x16, got {height}x{width}")
-    names = PRESETS[preset]
+    if preset == "ring" and num_cameras < 1:
+        raise ValueError(f"num_cameras must be >= 1, got {num_cameras}")
+    mounts = ring_mounts(num_cameras) if preset == "ring" else _MOUNTS
+    names = tuple(mounts) if preset == "ring" else PRESETS[preset]
     intrinsics = np.zeros((len(names), 3, 3), np.float32)
     extrinsics = np.zeros((len(names), 4, 4), np.float32)
     for view, name in enumerate(names):
-        position, yaw_deg, fov_deg = _MOUNTS[name]
+        position, yaw_deg, fov_deg = mounts[name]
         focal = (width / 2) / np.tan(np.radians(fov_deg) / 2)
         intrinsics[view] = [[focal, 0.0, width / 2], [0.0, focal, height / 2], [0.0, 0.0, 1.0]]
         extrinsics[view] = level_camera_to_ego(position, np.radians(yaw_deg))
