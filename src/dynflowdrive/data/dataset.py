@@ -19,7 +19,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from dynflowdrive.config import DataConfig
 from dynflowdrive.data.sample import Sample, collate, command_from_trajectory
-from dynflowdrive.data.store import DatasetError, check_files, read_manifest
+from dynflowdrive.data.store import DatasetError, LazyScenes, check_files, read_manifest
 from dynflowdrive.data.world import geometry as geo
 from dynflowdrive.data.world.raster import drivable_raster, sample_raster
 
@@ -42,7 +42,7 @@ class _Scene:
         self.route_s = geo.arc_length(self.route)
 
 
-class SyntheticDataset(Dataset):
+class SyntheticDataset(LazyScenes, Dataset):
     """Canonical samples of one split of a generated synthetic world.
 
     Args:
@@ -75,30 +75,13 @@ class SyntheticDataset(Dataset):
         if verify != "none":
             files = [n for n in self.manifest["files"] if n.startswith(f"{split}/")]
             check_files(self.root, self.manifest, files, checksums=verify == "full")
-        self.keyframes = world_keyframes = int(round(world["scene_seconds"] * world["keyframe_hz"]))
-        self.index = [(s, k) for s in range(len(names)) for k in range(world_keyframes)]
-        self._scenes: dict[int, _Scene] = {}
-
-    def __len__(self) -> int:
-        return len(self.index)
-
-    def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        state["_scenes"] = {}  # memory maps are reopened in each worker
-        return state
+        keyframes = int(round(world["scene_seconds"] * world["keyframe_hz"]))
+        self.index = [(s, k) for s in range(len(names)) for k in range(keyframes)]
 
     def scene(self, i: int) -> _Scene:
         """The loaded scene ``i`` (verified on first use unless verify="none")."""
-        if i not in self._scenes:
-            name = self.scene_names[i]
-            files = [f"{name}/{f}" for f in SCENE_FILES + (("lidar.npy",) if self.with_lidar else ())]
-            if self.verify != "none":
-                check_files(self.root, self.manifest, files, checksums=True)
-            try:
-                self._scenes[i] = _Scene(self.root / name, self.with_lidar)
-            except (OSError, ValueError, KeyError) as error:
-                raise DatasetError(f"{self.root / name}: cannot be read ({error})") from None
-        return self._scenes[i]
+        files = SCENE_FILES + (("lidar.npy",) if self.with_lidar else ())
+        return self._scene(i, self.scene_names[i], files, lambda folder: _Scene(folder, self.with_lidar))
 
     def __getitem__(self, item: int) -> Sample:
         scene_index, k = self.index[item]

@@ -41,6 +41,7 @@ from dynflowdrive.data.sample import Sample
 from dynflowdrive.data.store import (
     MANIFEST,
     DatasetError,
+    LazyScenes,
     atomic_write_text,
     check_files,
     file_record,
@@ -233,7 +234,7 @@ class _CachedScene:
             self.frames = {key: frames[key] for key in frames.files}
 
 
-class NuScenesCacheDataset(Dataset):
+class NuScenesCacheDataset(LazyScenes, Dataset):
     """Canonical samples of one split of a cache written by ``prepare_nuscenes``.
 
     Args:
@@ -268,27 +269,10 @@ class NuScenesCacheDataset(Dataset):
                         checksums=verify == "full")
         self.index = [(i, k) for i, name in enumerate(self.scene_names)
                       for k in range(self.manifest["scenes"][name]["samples"])]
-        self._scenes: dict[int, _CachedScene] = {}
-
-    def __len__(self) -> int:
-        return len(self.index)
-
-    def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        state["_scenes"] = {}  # memory maps are reopened in each worker
-        return state
 
     def scene(self, i: int) -> _CachedScene:
         """The loaded scene ``i`` (verified on first use unless verify="none")."""
-        if i not in self._scenes:
-            rel = f"{self.split}/{self.scene_names[i]}"
-            if self.verify != "none":
-                check_files(self.root, self.manifest, [f"{rel}/{f}" for f in SCENE_FILES], checksums=True)
-            try:
-                self._scenes[i] = _CachedScene(self.root / rel)
-            except (OSError, ValueError, KeyError) as error:
-                raise DatasetError(f"{self.root / rel}: cannot be read ({error})") from None
-        return self._scenes[i]
+        return self._scene(i, f"{self.split}/{self.scene_names[i]}", SCENE_FILES, _CachedScene)
 
     def _images(self, scene: _CachedScene, k: int) -> np.ndarray:
         return np.stack([decode_jpeg(scene.images[start:start + length])

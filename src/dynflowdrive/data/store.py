@@ -166,3 +166,34 @@ def check_files(root: Path, manifest: dict, names: list[str] | None = None, chec
             raise DatasetError(f"{path}: truncated or changed: {size} bytes, the manifest says {record['bytes']}")
         if checksums and sha256(path) != record["sha256"]:
             raise DatasetError(f"{path}: checksum mismatch, the file is corrupted")
+
+
+class LazyScenes:
+    """Mixin for datasets stored one folder per scene: each process opens (and, unless ``verify`` is
+    "none", checksums) a scene the first time it touches it. Subclasses set ``root``, ``manifest``,
+    ``verify`` and ``index`` and call ``_scene`` with the scene's folder, files and opener."""
+
+    root: Path
+    manifest: dict
+    verify: str
+    index: list
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_scenes"] = {}  # memory maps are reopened in each worker
+        return state
+
+    def _scene(self, i: int, rel: str, files: tuple[str, ...], open_scene: Any) -> Any:
+        scenes = self.__dict__.setdefault("_scenes", {})
+        if i not in scenes:
+            if self.verify != "none":
+                check_files(self.root, self.manifest, [f"{rel}/{f}" for f in files], checksums=True)
+            try:
+                scenes[i] = open_scene(self.root / rel)
+            except (OSError, ValueError, KeyError) as error:
+                raise DatasetError(f"{self.root / rel}: cannot be read ({error})") from None
+        return scenes[i]
+
