@@ -59,3 +59,10 @@ def test_exponent_without_dot_is_a_number():
     assert config.train.lr == 0.001
     with pytest.raises(ConfigError, match=r"train.lr must be a number, got 'fast'"):
         load_config(None, ["train.lr=fast"])
+
+
+def test_history_planner_needs_history_samples(tmp_path):
+    with pytest.raises(ConfigError, match="model.history needs data.history: true"):
+        load_config(_write(tmp_path, "model:\n  history: true\n"))
+    config = load_config(_write(tmp_path, "model:\n  history: true\ndata:\n  history: true\n"))
+    assert config.model.history and config.data.history

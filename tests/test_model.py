@@ -15,7 +15,7 @@ from safetensors.torch import save_file
 
 from dynflowdrive.config import ModelConfig
 from dynflowdrive.data.sample import collate
-from dynflowdrive.model.backbone import build_backbone
+from dynflowdrive.model.backbone import build_backbone, widen_input
 from dynflowdrive.model.planner import Planner, predict
 from dynflowdrive.model.positional import fourier_features, ray_directions, sine_embedding_2d
 from dynflowdrive.model.trajectory_decoder import select_command
@@ -169,3 +169,31 @@ def test_shape_errors_say_what_they_got():
     with pytest.raises(ValueError, match=r"3 views exceed model.max_views=2"):
         Planner(small_config(max_views=2), 6)(*[x[:, [0, 1, 1]] for x in (batch.images, batch.intrinsics,
                                                                          batch.extrinsics)], batch.command)
+
+
+def test_widened_first_convolution_first_computes_what_the_original_did():
+    torch.manual_seed(0)
+    conv = torch.nn.Conv2d(3, 8, 3, padding=1)
+    wide = widen_input(conv, 6)
+    x, extra = torch.randn(2, 3, 9, 9), torch.randn(2, 3, 9, 9)
+    torch.testing.assert_close(wide(torch.cat([x, extra], dim=1)), conv(x))
+    assert widen_input(conv, 3) is conv
+    backbone = build_backbone("resnet18", in_channels=6)
+    assert backbone(torch.randn(1, 6, 64, 64)).shape == (1, 512, 2, 2)
+    with pytest.raises(ValueError, match=r"images must be \(N, 6, H, W\), got \(1, 3, 64, 64\)"):
+        backbone(torch.randn(1, 3, 64, 64))
+
+
+def test_history_planner_sees_the_change_since_the_previous_frame():
+    torch.manual_seed(0)
+    batch = fake_batch()
+    still = dataclasses.replace(batch, prev_images=batch.images.clone())
+    moved = dataclasses.replace(batch, prev_images=batch.images.roll(5, dims=-1))
+    temporal = Planner(small_config(history=True), 6).eval()
+    assert not torch.allclose(temporal.forward_batch(still).all_trajectories,
+                              temporal.forward_batch(moved).all_trajectories)
+    with pytest.raises(ValueError, match="the batch has none: load the data with data.history: true"):
+        temporal.forward_batch(batch)
+    with pytest.raises(ValueError, match="prev_images must be given exactly when model.history is true"):
+        Planner(small_config(), 6)(batch.images, batch.intrinsics, batch.extrinsics, batch.command,
+                                   prev_images=batch.images)

@@ -431,6 +431,15 @@ def test_cache_resumes_after_an_interruption_and_matches_the_loader(exported, tm
         assert _close_images(b.images, a.images)
         if b.next_valid:
             np.testing.assert_array_equal(b.next_images, cached[i + 2].images)
+    past_cached = NuScenesCacheDataset(tmp_path / "clean", "train", DataConfig(history=True))
+    past_loader = NuScenesDataset(root, VERSION, "train", DataConfig(history=True), options)
+    assert len(past_cached) == len(past_loader) == 24 - len(cached.scene_names)  # no key frame 0
+    position = {cached[j].meta["token"]: j for j in range(len(cached))}
+    for i in (0, 5, 12):
+        a, b = past_loader[i], past_cached[i]
+        assert a.meta["token"] == b.meta["token"] and a.meta["keyframe"] >= 1
+        assert _close_images(b.prev_images, a.prev_images)
+        np.testing.assert_array_equal(b.prev_images, cached[position[b.meta["token"]] - 1].images)
     short = NuScenesCacheDataset(tmp_path / "clean", "train", DataConfig(num_future=2, max_agents=4))[3]
     assert short.gt_trajectory.shape == (2, 3) and short.agent_boxes_future.shape == (2, 4, 5)
     assert short.command == vad_command(short.gt_trajectory[:, :2], short.gt_trajectory_mask)

@@ -45,3 +45,13 @@ def test_collate_stacks_and_rejects_mixed_sizes():
     assert len(batch) == 2 and batch.lidar_bev is None
     with pytest.raises(ValueError, match=r"agent_boxes has different shapes across the batch"):
         collate([Sample(**_fields(A=4)), Sample(**_fields(A=5))])
+
+
+def test_prev_images_are_optional_and_must_match_images():
+    sample = Sample(**_fields(), prev_images=np.ones((2, 3, 16, 24), np.uint8))
+    batch = collate([sample, sample])
+    assert tuple(batch.prev_images.shape) == (2, 2, 3, 16, 24) and int(batch.prev_images.max()) == 1
+    with pytest.raises(ValueError, match=r"prev_images must be \(V, 3, H, W\) uint8 like images, got \(2, 3, 8, 24\)"):
+        Sample(**_fields(), prev_images=np.ones((2, 3, 8, 24), np.uint8))
+    with pytest.raises(ValueError, match="prev_images is present in some samples of the batch but not in others"):
+        collate([sample, Sample(**_fields())])

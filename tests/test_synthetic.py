@@ -117,6 +117,22 @@ def test_sample_fields_next_images_and_agents(default_subset):
     assert tuple(batch.agent_boxes_future.shape) == (4, 6, 48, 5)
 
 
+def test_history_adds_the_previous_key_frame_and_drops_the_first(default_subset):
+    plain = SyntheticDataset(default_subset, "train", DataConfig())
+    dataset = SyntheticDataset(default_subset, "train", DataConfig(history=True))
+    assert len(dataset) == len(plain) - 10  # ten scenes, each without its key frame 0
+    scene = dataset.scene(0)
+    first = dataset[0]
+    assert first.meta["keyframe"] == 1
+    np.testing.assert_array_equal(first.prev_images, scene.images[0])
+    np.testing.assert_array_equal(first.images, plain[1].images)
+    np.testing.assert_array_equal(first.gt_trajectory, plain[1].gt_trajectory)
+    assert plain[1].prev_images is None
+    assert tuple(collate([dataset[i] for i in range(3)]).prev_images.shape) == (3, 6, 3, 64, 112)
+    with pytest.raises(IndexError, match="key frame 0 has no earlier frame"):
+        dataset.compose(0, 0)
+
+
 def test_interrupted_generate_leaves_nothing_that_looks_whole(tmp_path, monkeypatch):
     calls = {"n": 0}
     real = synthetic.write_scene

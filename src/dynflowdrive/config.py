@@ -102,6 +102,8 @@ class DataConfig:
     drivable_cells: int = 64  # side of the ego-centred drivable-area raster
     drivable_resolution: float = 1.0  # metres per raster cell
     workers: int = 2  # DataLoader worker processes
+    history: bool = False  # samples carry prev_images, the cameras one key frame (0.5 s) earlier; a scene's
+    # first key frame has none and is left out
 
     def __post_init__(self) -> None:
         _between(self.num_future, 1, 16, "num_future")
@@ -134,6 +136,7 @@ class ModelConfig:
     max_views: int = 8  # rows of the per-camera embedding; V must not exceed it
     ego_status: bool = False  # the ◇ variant: ego status enters the trajectory queries
     ego_status_dim: int = 5  # E, see data.sample.EGO_STATUS_FIELDS
+    history: bool = False  # the backbone also sees the change since prev_images (needs data.history: true)
 
     def __post_init__(self) -> None:
         _at_least(self.width, 8, "width")
@@ -344,6 +347,11 @@ class Config:
                f"{criterion!r} needs a world model (world_model.kind static or flow), got world_model.kind 'none'")
         _check(kind == "flow" or criterion != "l2_rec_stability", "selection.criterion",
                f"'l2_rec_stability' needs world_model.kind 'flow' (stability comes from the flow), got {kind!r}")
+        _check(self.data.history or not self.model.history, "model.history",
+               "needs data.history: true (the samples must carry prev_images), got data.history false")
+        _check(not (self.model.history and kind != "none" and self.world_model.features == "scene"),
+               "world_model.features", "'scene' encodes next_images with the planner's encoder, which with "
+               "model.history would need the frame before them too: use 'vae' or model.history false")
 
 
 # --------------------------------------------------------------------------------------------------

@@ -3,7 +3,8 @@
 Images are memory-mapped; each scene's log is read (and its checksums verified) the first time a
 worker touches the scene. A sample at key frame k of a scene takes the T future key frames of the log
 as its GT (masked past the log's end), the agents present at t with their boxes at each future step,
-``next_images`` from key frame k + delta (masked when the scene has none), the command from the GT
+``next_images`` from key frame k + delta (masked when the scene has none), with ``data.history``
+``prev_images`` from key frame k - 1 (key frame 0 is then left out), the command from the GT
 end point (DESIGN.md section 2), an ego-centred drivable-area raster and the route ahead.
 """
 
@@ -76,7 +77,8 @@ class SyntheticDataset(LazyScenes, Dataset):
             files = [n for n in self.manifest["files"] if n.startswith(f"{split}/")]
             check_files(self.root, self.manifest, files, checksums=verify == "full")
         keyframes = int(round(world["scene_seconds"] * world["keyframe_hz"]))
-        self.index = [(s, k) for s in range(len(names)) for k in range(keyframes)]
+        first = 1 if self.data.history else 0  # a scene's first key frame has no earlier one
+        self.index = [(s, k) for s in range(len(names)) for k in range(first, keyframes)]
 
     def scene(self, i: int) -> _Scene:
         """The loaded scene ``i`` (verified on first use unless verify="none")."""
@@ -120,6 +122,9 @@ class SyntheticDataset(LazyScenes, Dataset):
         route_xy = np.stack([np.interp(route_s, scene.route_s, scene.route[:, 0]),
                              np.interp(route_s, scene.route_s, scene.route[:, 1])], axis=1)
         lidar = np.asarray(scene.lidar[k], np.float32) if scene.lidar is not None else None
+        if cfg.history and k == 0:
+            raise IndexError(f"{self.scene_names[scene_index]}: key frame 0 has no earlier frame (data.history)")
+        prev_images = np.asarray(scene.images[k - 1]) if cfg.history else None
         name = self.scene_names[scene_index].rsplit("/", 1)[-1]
         meta = {"scene": f"{self.split}/{name}", "token": f"{self.split}-{name}-{k:03d}", "keyframe": k,
                 "timestamp": t / (self.keyframe_every * self.manifest["world"]["keyframe_hz"])}
@@ -128,7 +133,7 @@ class SyntheticDataset(LazyScenes, Dataset):
             intrinsics=log["intrinsics"], extrinsics=log["extrinsics"], command=command,
             ego_status=ego_status, gt_trajectory=gt, gt_trajectory_mask=valid, **agents,
             drivable_area=drivable.astype(bool), route=geo.to_frame(route_xy, pose).astype(np.float32),
-            lidar_bev=lidar, meta=meta)
+            lidar_bev=lidar, prev_images=prev_images, meta=meta)
 
     def _agents(self, boxes: np.ndarray, present: np.ndarray, t: int, fut: np.ndarray, valid: np.ndarray,
                 pose: np.ndarray, types: np.ndarray) -> dict[str, np.ndarray]:

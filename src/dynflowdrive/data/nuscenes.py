@@ -307,7 +307,8 @@ class NuScenesDataset(Dataset):
                 tokens.append(current)
                 current = self.nusc.get("sample", current)["next"]
             self.scene_samples.append(tokens)
-            self.samples += [(i, k, t) for k, t in enumerate(tokens)]
+            first = 1 if self.data.history else 0  # with data.history the first key frame has no past input
+            self.samples += [(i, k, t) for k, t in enumerate(tokens) if k >= first]
         self.category_index = {c["token"]: i for i, c in enumerate(self.nusc.category)}
         self._chains: dict[int, dict] = {}
         self._maps: dict[str, tuple] = {}
@@ -378,6 +379,7 @@ class NuScenesDataset(Dataset):
         next_images = np.zeros_like(images)
         if next_valid and with_next:
             next_images = self._cameras(nusc.get("sample", tokens[kn]), frame)[0]
+        prev_images = self._cameras(nusc.get("sample", tokens[k - 1]), frame)[0] if cfg.history else None
         agents = self._agents(sample, future_tokens, frame)
         meta = {"scene": scene["name"], "token": sample_token, "keyframe": k, "timestamp": sample["timestamp"] * 1e-6,
                 "location": log["location"], "split": self.split, "camera_files": files}
@@ -385,7 +387,7 @@ class NuScenesDataset(Dataset):
             images=images, next_images=next_images, next_valid=bool(next_valid), intrinsics=intrinsics,
             extrinsics=extrinsics, command=vad_command(gt[:, :2], valid), ego_status=self._ego_status(scene, chain, j),
             gt_trajectory=gt, gt_trajectory_mask=valid, **agents, drivable_area=self._drivable(log, frame),
-            route=self._route(scene, chain, j, frame), meta=meta)
+            route=self._route(scene, chain, j, frame), prev_images=prev_images, meta=meta)
 
     def _trajectory(self, chain: dict, future: list[int], frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """GT (T, 3) as (x, y, yaw) of the origin at the future key frames (chain indices), and its (T,) mask."""

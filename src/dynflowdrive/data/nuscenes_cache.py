@@ -21,6 +21,8 @@ camera files read.
 
 from __future__ import annotations
 
+import dataclasses
+
 import hashlib
 import io
 import json
@@ -165,7 +167,9 @@ def prepare_nuscenes(dataroot: str | Path, version: str = "v1.0-trainval", out: 
     settings = cache_settings(options, data)
     records, jobs = {}, []
     for split in splits or tuple(SPLITS[version]):
-        dataset = NuScenesDataset(dataroot, version, split, data, options, nusc=nusc)
+        # every key frame is cached; data.history only changes how samples are composed from the cache
+        dataset = NuScenesDataset(dataroot, version, split, dataclasses.replace(data, history=False), options,
+                                  nusc=nusc)
         for i, scene in enumerate(dataset.scenes):
             folder = out / split / scene["name"]
             record = _finished(folder, settings, tables)
@@ -267,8 +271,9 @@ class NuScenesCacheDataset(LazyScenes, Dataset):
             prefix = f"{split}/"
             check_files(self.root, self.manifest, [n for n in self.manifest["files"] if n.startswith(prefix)],
                         checksums=verify == "full")
+        first = 1 if self.data.history else 0  # with data.history a scene's first key frame has no past input
         self.index = [(i, k) for i, name in enumerate(self.scene_names)
-                      for k in range(self.manifest["scenes"][name]["samples"])]
+                      for k in range(first, self.manifest["scenes"][name]["samples"])]
 
     def scene(self, i: int) -> _CachedScene:
         """The loaded scene ``i`` (verified on first use unless verify="none")."""
@@ -300,7 +305,8 @@ class NuScenesCacheDataset(LazyScenes, Dataset):
             agent_types=f["agent_types"][:agents], agent_mask=f["agent_mask"][:agents],
             agent_boxes_future=f["agent_boxes_future"][:steps, :agents],
             agent_future_mask=f["agent_future_mask"][:steps, :agents], drivable_area=f["drivable_area"],
-            route=f["route"][:cfg.route_points], meta=meta)
+            route=f["route"][:cfg.route_points], prev_images=self._images(scene, k - 1) if cfg.history else None,
+            meta=meta)
 
 
 def make_nuscenes_dataset(options: NuScenesConfig, data: DataConfig, split: str) -> Dataset:

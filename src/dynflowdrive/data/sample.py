@@ -85,6 +85,7 @@ SPEC: dict[str, tuple[str, tuple[str, ...]]] = {
     "drivable_area": ("XY", ("bool",)),
     "route": ("P2", FLOAT),
 }
+OPTIONAL = ("lidar_bev", "prev_images")  # fields a source may leave out (None in every sample of a batch)
 _EXPECTED = {
     "images": "(V, 3, H, W) uint8",
     "next_images": "(V, 3, H, W) uint8 like images",
@@ -115,6 +116,11 @@ def _validate(record: Any, batched: bool) -> None:
         _check_array("lidar_bev", record.lidar_bev, 3 + batched, FLOATS, "(C, Hb, Wb) float")
         if batched and record.lidar_bev.shape[0] != dims["B"]:
             raise _shape_error("lidar_bev", f"(B={dims['B']}, C, Hb, Wb)", record.lidar_bev.shape)
+    if record.prev_images is not None:
+        expected = ("(B, " if batched else "(") + "V, 3, H, W) uint8 like images"
+        _check_array("prev_images", record.prev_images, 4 + batched, ("uint8",), expected)
+        if tuple(record.prev_images.shape) != tuple(record.images.shape):
+            raise _shape_error("prev_images", expected, record.prev_images.shape)
 
 
 @dataclass
@@ -139,6 +145,8 @@ class Sample:
         drivable_area: (X, Y) bool raster centred on the ego; row 0 is the front, column 0 the left.
         route: (P, 2) route centreline ahead of the ego.
         lidar_bev: optional (C, Hb, Wb) LiDAR raster.
+        prev_images: optional (V, 3, H, W) uint8, the same cameras one key frame (0.5 s) before t: past
+            input for a planner with ``model.history`` (``data.history`` makes a source provide it).
         meta: scene id, sample token, timestamp and the like.
     """
 
@@ -159,6 +167,7 @@ class Sample:
     drivable_area: np.ndarray
     route: np.ndarray
     lidar_bev: np.ndarray | None = None
+    prev_images: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -188,6 +197,7 @@ class Batch:
     drivable_area: Tensor
     route: Tensor
     lidar_bev: Tensor | None = None
+    prev_images: Tensor | None = None
     meta: list[dict] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -231,9 +241,10 @@ def collate(samples: list[Sample]) -> Batch:
         stacked[name] = torch.from_numpy(np.stack(arrays))
     stacked["next_valid"] = torch.tensor([s.next_valid for s in samples], dtype=torch.bool)
     stacked["command"] = torch.tensor([s.command for s in samples], dtype=torch.int64)
-    lidar = [s.lidar_bev for s in samples]
-    if any(x is None for x in lidar) and not all(x is None for x in lidar):
-        raise ValueError("lidar_bev is present in some samples of the batch but not in others")
-    stacked["lidar_bev"] = None if lidar[0] is None else torch.from_numpy(np.stack(lidar))
+    for name in OPTIONAL:
+        arrays = [getattr(s, name) for s in samples]
+        if any(x is None for x in arrays) and not all(x is None for x in arrays):
+            raise ValueError(f"{name} is present in some samples of the batch but not in others")
+        stacked[name] = None if arrays[0] is None else torch.from_numpy(np.stack(arrays))
     stacked["meta"] = [s.meta for s in samples]
     return Batch(**stacked)

@@ -28,9 +28,11 @@ class Backbone(nn.Module):
         out_channels: C of the feature map.
     """
 
-    def __init__(self, body: nn.Module, out_channels: int, channels_last_output: bool = False) -> None:
+    def __init__(self, body: nn.Module, out_channels: int, channels_last_output: bool = False,
+                 in_channels: int = 3) -> None:
         super().__init__()
         self.body = body
+        self.in_channels = in_channels
         self.out_channels = out_channels
         self.channels_last_output = channels_last_output  # Swin returns (N, h, w, C)
 
@@ -38,12 +40,12 @@ class Backbone(nn.Module):
         """Feature maps of normalised images.
 
         Args:
-            images: (N, 3, H, W) float, normalised with IMAGE_MEAN / IMAGE_STD.
+            images: (N, in_channels, H, W) float, normalised with IMAGE_MEAN / IMAGE_STD.
         Returns:
             (N, C, h, w) features.
         """
-        if images.ndim != 4 or images.shape[1] != 3:
-            raise ValueError(f"images must be (N, 3, H, W), got {tuple(images.shape)}")
+        if images.ndim != 4 or images.shape[1] != self.in_channels:
+            raise ValueError(f"images must be (N, {self.in_channels}, H, W), got {tuple(images.shape)}")
         features = self.body(images)
         if self.channels_last_output:
             features = features.permute(0, 3, 1, 2)  # (N, h, w, C) -> (N, C, h, w)
@@ -56,13 +58,13 @@ def _conv(in_channels: int, out_channels: int, stride: int) -> list[nn.Module]:
             nn.GroupNorm(8, out_channels), nn.ReLU(inplace=True)]
 
 
-def small_cnn() -> nn.Sequential:
+def small_cnn(in_channels: int = 3) -> nn.Sequential:
     """Three stride-2 convolutions and one at stride 8 (128 channels): 64 x 112 images give 8 x 14 cells.
 
     The refinement happens only at the coarsest level, where it is cheap: forward + backward of 48
     images of 64 x 112 take about 0.14 s on two CPU cores.
     """
-    return nn.Sequential(*_conv(3, 32, 2), *_conv(32, 64, 2), *_conv(64, 128, 2), *_conv(128, 128, 1))
+    return nn.Sequential(*_conv(in_channels, 32, 2), *_conv(32, 64, 2), *_conv(64, 128, 2), *_conv(128, 128, 1))
 
 
 def _resnet_body(model: torchvision.models.ResNet) -> nn.Sequential:
@@ -100,13 +102,37 @@ def _load_weights(model: nn.Module, path: str | Path, classifier_prefixes: tuple
                          f"unexpected {result.unexpected_keys[:5]}")
 
 
-def build_backbone(name: str, weights: str = "none") -> Backbone:
-    """The backbone called ``name`` (one of BACKBONES) with ``weights`` "none" or a local file path."""
+def widen_input(conv: nn.Conv2d, in_channels: int, zero_new: bool = True) -> nn.Conv2d:
+    """A copy of ``conv`` taking ``in_channels`` inputs; the first ones keep their weights.
+
+    With ``zero_new`` (for loaded, pretrained weights) the added inputs start at zero, so the widened
+    network first computes what the pretrained one did; otherwise they keep a fresh random initialisation.
+    """
+    if in_channels == conv.in_channels:
+        return conv
+    wide = nn.Conv2d(in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding,
+                     conv.dilation, conv.groups, conv.bias is not None)
+    with torch.no_grad():
+        if zero_new:
+            wide.weight.zero_()
+        wide.weight[:, : conv.in_channels] = conv.weight
+        if conv.bias is not None:
+            wide.bias.copy_(conv.bias)
+    return wide
+
+
+def build_backbone(name: str, weights: str = "none", in_channels: int = 3) -> Backbone:
+    """The backbone called ``name`` (one of BACKBONES) with ``weights`` "none" or a local file path.
+
+    ``in_channels`` > 3 widens the first convolution after any weights are loaded (see :func:`widen_input`):
+    the planner with ``model.history`` feeds the change since the previous frame as three more channels.
+    """
     if name == "small_cnn":
         body = small_cnn()
         if weights != "none":
             _load_weights(body, weights, ())
-        return Backbone(body, out_channels=128)
+        body[0] = widen_input(body[0], in_channels, zero_new=weights != "none")
+        return Backbone(body, out_channels=128, in_channels=in_channels)
     constructors = {
         "resnet18": (torchvision.models.resnet18, 512),
         "resnet34": (torchvision.models.resnet34, 512),
@@ -120,5 +146,7 @@ def build_backbone(name: str, weights: str = "none") -> Backbone:
     if weights != "none":
         _load_weights(model, weights, ("fc.", "head.", "norm."))
     if name == "swin_t":
-        return Backbone(model.features, out_channels=channels, channels_last_output=True)
-    return Backbone(_resnet_body(model), out_channels=channels)
+        model.features[0][0] = widen_input(model.features[0][0], in_channels, zero_new=weights != "none")
+        return Backbone(model.features, out_channels=channels, channels_last_output=True, in_channels=in_channels)
+    model.conv1 = widen_input(model.conv1, in_channels, zero_new=weights != "none")
+    return Backbone(_resnet_body(model), out_channels=channels, in_channels=in_channels)

@@ -1,7 +1,7 @@
 """The planner: images -> scene queries -> multi-mode trajectories and scores (DESIGN.md sections 3.1-3.2).
 
-Inference reads only the current images, their calibration, the command and (in the ◇ variant) the ego
-status: :meth:`Planner.forward` takes exactly those tensors, so ``next_images`` and every other future
+Inference reads only the current images (with ``model.history`` also those one key frame earlier), their
+calibration, the command and (in the ◇ variant) the ego status: :meth:`Planner.forward` takes exactly those tensors, so ``next_images`` and every other future
 quantity cannot reach it. The output picks the command's N modes; training also reads every command's.
 
 Dimensions: B batch, V views, Nm commands, N modes, T waypoints, Ns scene queries, D width, E ego status.
@@ -72,7 +72,7 @@ class Planner(nn.Module):
         self.decoder = TrajectoryDecoder(config, num_future, anchors)
 
     def forward(self, images: Tensor, intrinsics: Tensor, extrinsics: Tensor, command: Tensor,
-                ego_status: Tensor | None = None) -> PlannerOutput:
+                ego_status: Tensor | None = None, prev_images: Tensor | None = None) -> PlannerOutput:
         """Plan from the current frame.
 
         Args:
@@ -81,12 +81,13 @@ class Planner(nn.Module):
             extrinsics: (B, V, 4, 4) camera-to-ego.
             command: (B,) int64, 0 right, 1 left, 2 straight.
             ego_status: (B, E), given exactly when model.ego_status is true.
+            prev_images: (B, V, 3, H, W) uint8 cameras one key frame before t, exactly when model.history.
         Returns:
             The command's and every command's trajectories and scores.
         """
         if command.shape != images.shape[:1]:
             raise ValueError(f"command must be (B,) with B={images.shape[0]}, got {tuple(command.shape)}")
-        scene = self.encoder(images, intrinsics, extrinsics)  # (B, Ns, D)
+        scene = self.encoder(images, intrinsics, extrinsics, prev_images)  # (B, Ns, D)
         all_trajectories, all_scores = self.decoder(scene, ego_status)  # (B, Nm, N, T, 3), (B, Nm, N)
         return PlannerOutput(
             trajectories=select_command(all_trajectories, command),
@@ -97,9 +98,15 @@ class Planner(nn.Module):
         )
 
     def forward_batch(self, batch: Batch) -> PlannerOutput:
-        """:meth:`forward` on the inputs of a Batch; the ego status only when the model uses it."""
+        """:meth:`forward` on the inputs of a Batch; ego status and past frames only when the model uses them."""
         ego_status = batch.ego_status if self.config.ego_status else None
-        return self(batch.images, batch.intrinsics, batch.extrinsics, batch.command, ego_status)
+        prev_images = None
+        if self.config.history:
+            if batch.prev_images is None:
+                raise ValueError("this planner reads prev_images (model.history) but the batch has none: "
+                                 "load the data with data.history: true")
+            prev_images = batch.prev_images
+        return self(batch.images, batch.intrinsics, batch.extrinsics, batch.command, ego_status, prev_images)
 
     def plan(self, batch: Batch) -> Tensor:
         """The planned trajectories (B, T, 3) of a Batch on the planner's device (``evaluate.PlannerFn``)."""

@@ -36,7 +36,8 @@ class SceneEncoder(nn.Module):
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
-        self.backbone = build_backbone(config.backbone, config.backbone_weights)
+        self.history = config.history
+        self.backbone = build_backbone(config.backbone, config.backbone_weights, 6 if config.history else 3)
         self.projection = nn.Conv2d(self.backbone.out_channels, config.width, kernel_size=1)
         # Unit-scale content next to the unit-scale positional embedding, so that attention can find a
         # view's salient cells by what they show, not only by where they are.
@@ -45,20 +46,32 @@ class SceneEncoder(nn.Module):
         self.scene_queries = nn.Parameter(torch.randn(config.scene_queries, config.width) * 0.02)  # (Ns, D)
         self.layers = attention_stack(config, config.encoder_layers)
 
-    def view_features(self, images: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> Tensor:
+    def view_features(self, images: Tensor, intrinsics: Tensor, extrinsics: Tensor,
+                      prev_images: Tensor | None = None) -> Tensor:
         """Per-view features with their positional embedding, F_pv.
 
         Args:
             images: (B, V, 3, H, W) uint8.
             intrinsics: (B, V, 3, 3).
             extrinsics: (B, V, 4, 4) camera-to-ego.
+            prev_images: (B, V, 3, H, W) uint8 one key frame earlier, given exactly when model.history is
+                true; the backbone then sees each view and its change since then (early fusion: motion
+                shows up at full resolution, and the ego speed becomes observable).
         Returns:
             (B, V * h * w, D) tokens, view-major.
         """
         if images.ndim != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be (B, V, 3, H, W), got {tuple(images.shape)}")
+        if (prev_images is not None) != self.history:
+            raise ValueError("prev_images must be given exactly when model.history is true "
+                             f"(model.history={self.history})")
         batch, views, _, height, width = images.shape
         flat = normalise_images(images.flatten(0, 1))  # (B*V, 3, H, W)
+        if prev_images is not None:
+            if prev_images.shape != images.shape:
+                raise ValueError(f"prev_images must be {tuple(images.shape)} like images, got "
+                                 f"{tuple(prev_images.shape)}")
+            flat = torch.cat([flat, flat - normalise_images(prev_images.flatten(0, 1))], dim=1)  # (B*V, 6, H, W)
         features = self.projection(self.backbone(flat))  # (B*V, D, h, w)
         grid = tuple(features.shape[-2:])
         tokens = self.token_norm(features.flatten(2).transpose(1, 2))  # (B*V, h*w, D)
@@ -66,8 +79,9 @@ class SceneEncoder(nn.Module):
         tokens = tokens + self.positional(intrinsics, extrinsics, grid, (height, width))
         return tokens.flatten(1, 2)  # (B, V*h*w, D)
 
-    def forward(self, images: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> Tensor:
+    def forward(self, images: Tensor, intrinsics: Tensor, extrinsics: Tensor,
+                prev_images: Tensor | None = None) -> Tensor:
         """Scene queries Q_scene (B, Ns, D) from the images (B, V, 3, H, W) uint8 and their calibration."""
-        memory = self.view_features(images, intrinsics, extrinsics)  # (B, V*h*w, D)
+        memory = self.view_features(images, intrinsics, extrinsics, prev_images)  # (B, V*h*w, D)
         queries = self.scene_queries.expand(memory.shape[0], -1, -1)  # (B, Ns, D)
         return self.layers(queries, memory)
