@@ -22,7 +22,6 @@ camera files read.
 from __future__ import annotations
 
 import dataclasses
-
 import hashlib
 import io
 import json

@@ -1,8 +1,9 @@
 """The planner: images -> scene queries -> multi-mode trajectories and scores (DESIGN.md sections 3.1-3.2).
 
 Inference reads only the current images (with ``model.history`` also those one key frame earlier), their
-calibration, the command and (in the ◇ variant) the ego status: :meth:`Planner.forward` takes exactly those tensors, so ``next_images`` and every other future
-quantity cannot reach it. The output picks the command's N modes; training also reads every command's.
+calibration, the command and (in the ◇ variant) the ego status: :meth:`Planner.forward` takes exactly those
+tensors, so ``next_images`` and every other future quantity cannot reach it. The output picks the command's
+N modes; training also reads every command's.
 
 Dimensions: B batch, V views, Nm commands, N modes, T waypoints, Ns scene queries, D width, E ego status.
 Trajectories are (x, y, yaw) in the ego frame at t (x forward, y left), metres and radians.
