@@ -115,6 +115,17 @@ def test_world_model_variants_train_and_log_finite_terms(trained, name):
         assert all(0.0 <= float(row["train/selection_changed"]) <= 1.0 for row in rows)
 
 
+@pytest.mark.parametrize("name", VARIANTS)
+def test_every_variant_loss_goes_down(name, tmp_path):
+    # 40 steps on 16 fixed fake samples: every term of the variant's loss is being fitted
+    config = tiny(name, "train.max_steps=40")
+    train(config, tmp_path, fake_data(16, seed=1), verbose=False)
+    with open(tmp_path / "csv" / "metrics.csv") as handle:
+        losses = [float(row["train/loss"]) for row in csv.DictReader(handle) if row.get("train/loss")]
+    first, last = np.mean(losses[:5]), np.mean(losses[-10:])
+    assert len(losses) == 40 and last < 0.7 * first, f"{name}: loss {first:.3f} -> {last:.3f}"
+
+
 @pytest.mark.parametrize("name", ["static_wm", "dynflowdrive", "dyn_wm_scene"])
 def test_world_model_gets_gradients_and_the_vae_none(name):
     torch.manual_seed(0)
