@@ -5,6 +5,7 @@ seed: 0
 world:
   train_scenes: 100      # 40 key frames each: 4,000 train samples
   val_scenes: 20         # 800 val samples, from disjoint maps
+  test_scenes: 20        # 800 held-out test samples: the ablation tables' final numbers, never tuned on
   scene_seconds: 20.0
   image_height: 64
   image_width: 112

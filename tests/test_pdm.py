@@ -295,3 +295,22 @@ def test_vectorised_scoring_equals_one_by_one(val_scene):
         for key in (*pdm.SCORE_KEYS, "progress"):
             assert getattr(single, key)[0] == getattr(batch, key)[i], (i, key)
     assert len(set(batch.pdms.round(6))) > 3  # the batch exercises different outcomes
+
+
+def test_expert_scores_at_least_90_pdms_on_the_synthetic_val_set(default_subset):
+    # Seeded reference (tests/conftest.py DEFAULT_SUBSET, seed 0: 2 val scenes, 80 key frames, the logged
+    # 8 poses): PDMS 94.57, NC 100, DAC 100, TTC 96.25, EP 92.22, C 96.25. On the full default val set
+    # (20 scenes, `dynflowdrive evaluate --config configs/navsim.yaml --planner expert`) the expert gets
+    # 87.3 (NC 98.6, DAC 99.2, TTC 93.0, EP 78.5, C 98.5): it yields at junctions where the IDM reference drives.
+    rows = []
+    for folder in sorted((default_subset / "val").iterdir()):
+        with np.load(folder / "log.npz") as log:
+            arrays = {key: log[key] for key in log.files}
+        map_data = json.loads((folder / "map.json").read_text())
+        for step in arrays["keyframe_steps"]:
+            scene = pdm.build_scene_from_log(arrays, map_data, int(step))
+            rows.append(pdm.score_trajectories(scene, pdm.expert_trajectory(arrays, int(step))[None]).row(0))
+    result = pdm.aggregate_pdm(rows)
+    assert result["scenes"] == 80
+    assert result["pdms"] >= 90.0 and result["nc"] == 100.0 and result["dac"] == 100.0
+    assert result["pdms"] == pytest.approx(94.57, abs=0.01)

@@ -30,7 +30,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
     config = _config(args)
     world = config.world
     changes = {k: v for k, v in (("train_scenes", args.train_scenes), ("val_scenes", args.val_scenes),
-                                 ("workers", args.workers)) if v is not None}
+                                 ("test_scenes", args.test_scenes), ("workers", args.workers)) if v is not None}
     world = dataclasses.replace(world, **changes)
     seed = config.seed if args.seed is None else args.seed
     out = Path(args.out) if args.out is not None else Path(config.data.path)
@@ -67,8 +67,12 @@ def cmd_train(args: argparse.Namespace) -> int:
     root = _data_root(args, config)
     data_train = SyntheticDataset(root, "train", config.data)
     data_val = SyntheticDataset(root, "val", config.data)
-    weights = train(config, args.out, data_train, data_val if len(data_val) else None, verbose=not args.quiet)
-    print(f"checkpoint: {weights}")
+    weights = train(config, args.out, data_train, data_val if len(data_val) else None, verbose=not args.quiet,
+                    resume=args.resume)
+    from lightning.pytorch.utilities import rank_zero_only
+
+    if rank_zero_only.rank == 0:  # under DDP every process returns here
+        print(f"checkpoint: {weights}")
     return 0
 
 
@@ -92,22 +96,34 @@ def _planner_fn(args: argparse.Namespace):
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    """Open-loop metrics of a planner (or a reference row) on a dataset split."""
+    """Open-loop metrics and the PDM score of a planner (or a reference row) on a dataset split."""
     from dynflowdrive.data.dataset import SyntheticDataset, make_loader
-    from dynflowdrive.evaluate import evaluate_open_loop, write_metrics
+    from dynflowdrive.distributed import evaluate_distributed, launched_world_size
+    from dynflowdrive.evaluate import evaluate_open_loop, pdm_logs, write_metrics
     from dynflowdrive.metrics import format_metrics_table
+    from dynflowdrive.metrics.closed_loop import format_pdm_table
 
     predict, name, data_config = _planner_fn(args)
     root = _data_root(args, _config(args))
     dataset = SyntheticDataset(root, args.split, data_config)
-    loader = make_loader(dataset, args.batch_size, shuffle=False, workers=data_config.workers)
-    metrics = evaluate_open_loop(loader, predict, progress=not args.quiet, save_predictions=args.save_predictions)
+    logs, pdm_note = (None, "PDM score skipped (--no-pdm)") if args.no_pdm else pdm_logs(dataset)
+    options = {"progress": not args.quiet, "save_predictions": args.save_predictions, "closed_loop": logs}
+    if launched_world_size() > 1:  # torchrun: each process plans its share of the batches, rank 0 scores all
+        metrics = evaluate_distributed(dataset, predict, args.batch_size, data_config.workers, **options)
+        if metrics is None:  # not rank 0
+            return 0
+    else:
+        loader = make_loader(dataset, args.batch_size, shuffle=False, workers=data_config.workers)
+        metrics = evaluate_open_loop(loader, predict, **options)
     metrics.update({"planner": name, "data": {"path": str(root), "split": args.split}})
+    if logs is None:
+        metrics["closed_loop_note"] = pdm_note
     if args.out is not None:  # written before anything is printed, so a closed pipe cannot lose it
         write_metrics(args.out, metrics)
     print(f"{name} on {root} ({args.split}, {metrics['samples']} valid samples)")
     print(format_metrics_table(metrics["open_loop"]))
     print(format_metrics_table(metrics["per_command"]))
+    print(format_pdm_table(metrics["closed_loop"]) if "closed_loop" in metrics else pdm_note)
     if args.out is not None:
         print(f"metrics: {args.out}")
     return 0
@@ -181,6 +197,61 @@ def cmd_export_nuscenes(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_visualize(args: argparse.Namespace) -> int:
+    """BEV, front-camera and flow-diagnostic PNGs of a checkpoint on samples of a dataset split."""
+    from dynflowdrive.visualize import visualize_checkpoint
+
+    pictures = visualize_checkpoint(args.checkpoint, args.data, args.out, args.samples, args.split,
+                                    progress=not args.quiet)
+    for note in pictures.notes:
+        print(f"note: {note}")
+    print(f"wrote {len(pictures.images)} images to {args.out}; index: {pictures.index}")
+    return 0
+
+
+def cmd_ablate(args: argparse.Namespace) -> int:
+    """The paper's ablation suite on the synthetic benchmark (resumable)."""
+    from dynflowdrive.experiments import ablate
+
+    if args.seeds < 1:
+        raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+    data = args.data if args.data is not None else Path(_config(args).data.path)
+    _ensure_dataset(args, data)
+    tables = ablate(args.suite, args.seeds, args.scale, data, args.out, pdm=not args.no_pdm,
+                    progress=not args.quiet, extra=tuple(args.overrides))
+    print(tables.read_text())
+    print(f"tables: {tables}")
+    return 0
+
+
+def cmd_main(args: argparse.Namespace) -> int:
+    """The main job: world, VAE, vanilla and DynFlowDrive trained and scored, a report with figures."""
+    import time
+
+    from dynflowdrive.config import default_config_path
+    from dynflowdrive.main_job import main_job
+
+    start = time.perf_counter()
+    config_path = args.config if args.config is not None else default_config_path()
+    report = main_job(config_path, args.out, pdm=not args.no_pdm, progress=not args.quiet,
+                      extra=tuple(args.overrides))
+    text = report.read_text()
+    table = [line for line in text.splitlines() if line.startswith("|")][:6]
+    print("\n".join(table))
+    print(f"report: {report} ({(time.perf_counter() - start) / 60:.1f} min)")
+    return 0
+
+
+def _ensure_dataset(args: argparse.Namespace, root: Path) -> None:
+    """Generate the config's synthetic world into ``root`` unless it is already there."""
+    from dynflowdrive.data.synthetic import generate_dataset, is_generated
+
+    config = _config(args)
+    if not is_generated(root, config.world, config.seed):
+        print(f"generating the synthetic world into {root} (once; later runs reuse it)")
+        generate_dataset(root, config.world, config.seed, progress=not args.quiet)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand."""
     parser = argparse.ArgumentParser(prog="dynflowdrive", description=__doc__.splitlines()[0])
@@ -198,6 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="dataset seed (default: the config's seed)")
     p.add_argument("--train-scenes", type=int, default=None)
     p.add_argument("--val-scenes", type=int, default=None)
+    p.add_argument("--test-scenes", type=int, default=None)
     p.add_argument("--workers", type=int, default=None, help="parallel processes")
     p.add_argument("--force", action="store_true", help="regenerate even if the folder holds this dataset")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -215,10 +287,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("overrides", nargs="*", metavar="section.key=value", help="config overrides")
     p.add_argument("--out", type=Path, required=True, help="run folder, e.g. runs/NAME")
     p.add_argument("--data", type=Path, default=None, help="dataset folder (default: data.path of the config)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from checkpoints/resume.safetensors (weights, optimiser, "
+                        "schedule, RNG states, data position)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("evaluate", help="open-loop metrics of a checkpoint or a reference planner")
+    p = sub.add_parser("evaluate", help="open-loop metrics and PDM score of a checkpoint or a reference planner")
     config_args(p)
     p.add_argument("--checkpoint", type=Path, default=None)
     p.add_argument("--planner", choices=("model", "expert", "constant_velocity", "ego_mlp"), default="model")
@@ -227,6 +302,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="metrics JSON")
     p.add_argument("--save-predictions", type=Path, default=None, help=".npz of predictions and GT")
     p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--no-pdm", action="store_true", help="skip the closed-loop PDM score (about 60 ms a sample)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_evaluate)
 
@@ -265,6 +341,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--version", default="v1.0-trainval")
     p.set_defaults(func=cmd_export_nuscenes)
+
+    p = sub.add_parser("visualize", help="BEV, camera and flow-diagnostic PNGs of a checkpoint's plans")
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--data", type=Path, required=True, help="synthetic dataset folder")
+    p.add_argument("--out", type=Path, required=True, help="folder for the PNGs and index.md")
+    p.add_argument("--samples", type=int, default=8, help="samples spread evenly over the split")
+    p.add_argument("--split", default="val")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_visualize)
+
+    p = sub.add_parser("main", help="the main job: generate, pretrain the VAE, train and score vanilla and "
+                       "DynFlowDrive, write a report (about 15 CPU minutes)")
+    config_args(p)
+    p.add_argument("--out", type=Path, default=Path("runs/main"), help="report, figures and the two runs")
+    p.add_argument("--no-pdm", action="store_true", help="skip the PDM score")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("overrides", nargs="*", default=[], help="section.key=value (world, data, and every run)")
+    p.set_defaults(func=cmd_main)
+
+    p = sub.add_parser("ablate", help="the paper's ablation suite on the synthetic benchmark (resumable)")
+    config_args(p)
+    p.add_argument("--suite", default="paper", help="which suite (paper)")
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--scale", default="default", choices=("small", "default"))
+    p.add_argument("--data", type=Path, default=None, help="synthetic dataset (default: the config's data.path; "
+                   "generated if missing)")
+    p.add_argument("--out", type=Path, default=Path("results"), help="tables, figures and the runs")
+    p.add_argument("--no-pdm", action="store_true", help="skip the PDM score")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("overrides", nargs="*", default=[], help="section.key=value applied to every run")
+    p.set_defaults(func=cmd_ablate)
     return parser
 
 
@@ -286,8 +393,18 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, RuntimeError) as error:
         if args.debug:
             raise
-        print(f"error: {error}", file=sys.stderr)
+        print(f"error: {one_line(error)}", file=sys.stderr)
         return 2
+
+
+def one_line(error: BaseException) -> str:
+    """The error's message on one line; for an error re-raised from a DataLoader worker (whose message is
+    the worker's traceback), the original error's own message."""
+    text = str(error).strip()
+    if "Original Traceback" in text:
+        last = text.splitlines()[-1]  # "dynflowdrive.data.store.DatasetError: <message>"
+        text = last.split(": ", 1)[1] if ": " in last else last
+    return " ".join(line.strip() for line in text.splitlines() if line.strip())
 
 
 if __name__ == "__main__":

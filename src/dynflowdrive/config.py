@@ -41,6 +41,7 @@ class WorldConfig:
 
     train_scenes: int = 100
     val_scenes: int = 20
+    test_scenes: int = 0  # a held-out split for final tables (configs/synthetic.yaml sets 20); 0 writes none
     scene_seconds: float = 20.0  # key frames are kept over this span; the log runs on for the futures
     future_seconds: float = 4.0  # extra log after the last key frame (8 waypoints for the NavSim setting)
     sim_hz: int = 10
@@ -62,6 +63,7 @@ class WorldConfig:
     def __post_init__(self) -> None:
         _at_least(self.train_scenes, 0, "train_scenes")
         _at_least(self.val_scenes, 0, "val_scenes")
+        _at_least(self.test_scenes, 0, "test_scenes")
         _at_least(self.scene_seconds, 1.0, "scene_seconds")
         _at_least(self.future_seconds, 0.0, "future_seconds")
         _check(self.sim_hz % self.keyframe_hz == 0, "sim_hz", f"must be a multiple of keyframe_hz, got {self.sim_hz}")
@@ -137,6 +139,8 @@ class ModelConfig:
     ego_status: bool = False  # the ◇ variant: ego status enters the trajectory queries
     ego_status_dim: int = 5  # E, see data.sample.EGO_STATUS_FIELDS
     history: bool = False  # the backbone also sees the change since prev_images (needs data.history: true)
+    lidar: bool = False  # LiDAR BEV tokens beside the camera tokens (NavSim setting; data with world.lidar: true)
+    lidar_channels: int = 1  # C of the lidar_bev raster
 
     def __post_init__(self) -> None:
         _at_least(self.width, 8, "width")
@@ -154,6 +158,7 @@ class ModelConfig:
         _check(self.trajectory_scale > 0, "trajectory_scale", f"must be > 0, got {self.trajectory_scale}")
         _at_least(self.max_views, 1, "max_views")
         _at_least(self.ego_status_dim, 1, "ego_status_dim")
+        _at_least(self.lidar_channels, 1, "lidar_channels")
 
 
 @dataclass(frozen=True)
@@ -176,12 +181,23 @@ class TrainConfig:
     min_lr_ratio: float = 0.01
     max_epochs: int = 12
     max_steps: int = -1  # -1: stop after max_epochs only
-    batch_size: int = 8
+    batch_size: int = 8  # samples per optimiser step over all processes; each takes batch_size / world_size
     grad_clip: float = 35.0  # max L2 norm of the gradients; 0 turns clipping off
     precision: Literal["auto", "32-true", "bf16-mixed"] = "auto"  # auto: bf16-mixed on a GPU, else 32-true
     accelerator: Literal["auto", "cpu", "gpu"] = "auto"
     log_every: int = 10  # optimiser steps between two logged training points
     val_every: int = 1  # epochs between two validations
+    resume_every: int = 100  # optimiser steps between writes of checkpoints/resume.safetensors (also at every
+    # epoch end); 0: at epoch ends only
+    devices: int = 1  # processes per node (GPUs, or CPU processes with accelerator: cpu)
+    num_nodes: int = 1
+    strategy: Literal["auto", "ddp", "ddp_find_unused_parameters_true"] = "auto"  # Lightning's; auto is DDP
+    # when devices * num_nodes > 1
+
+    @property
+    def world_size(self) -> int:
+        """Training processes in all: devices x num_nodes."""
+        return self.devices * self.num_nodes
 
     def __post_init__(self) -> None:
         _check(self.lr > 0, "lr", f"must be > 0, got {self.lr}")
@@ -194,6 +210,11 @@ class TrainConfig:
         _at_least(self.grad_clip, 0.0, "grad_clip")
         _at_least(self.log_every, 1, "log_every")
         _at_least(self.val_every, 1, "val_every")
+        _at_least(self.resume_every, 0, "resume_every")
+        _at_least(self.devices, 1, "devices")
+        _at_least(self.num_nodes, 1, "num_nodes")
+        _check(self.batch_size % self.world_size == 0, "batch_size", f"must be a multiple of devices x num_nodes = "
+               f"{self.world_size} (it is the global batch), got {self.batch_size}")
 
 
 @dataclass(frozen=True)
@@ -257,6 +278,8 @@ class WorldModelConfig:
     latent_pool: int = 2  # average-pool the VAE latent by this factor before the MLP (fewer tokens)
     feature_layers: int = 1  # scene queries <- VAE latent cross-attention layers
     cache_latents: bool = False  # keep VAE latents per sample token (the VAE is frozen)
+    latent_cache_dir: str = "runs/latent_cache"  # with cache_latents: encode each stored key frame once into a
+    # file here, shared by every run on the same data and VAE (model/latent_store.py); "" encodes lazily in memory
 
     def __post_init__(self) -> None:
         _between(self.alpha, 0.0, 1.0, "alpha")
@@ -352,6 +375,11 @@ class Config:
         _check(not (self.model.history and kind != "none" and self.world_model.features == "scene"),
                "world_model.features", "'scene' encodes next_images with the planner's encoder, which with "
                "model.history would need the frame before them too: use 'vae' or model.history false")
+        _check(not (self.model.lidar and kind != "none" and self.world_model.features == "scene"),
+               "world_model.features", "'scene' encodes next_images with the planner's encoder, which with "
+               "model.lidar would need the LiDAR at t + delta too: use 'vae' or model.lidar false")
+        _check(not (self.model.lidar and self.data_source == "synthetic" and not self.world.lidar), "model.lidar",
+               "needs world.lidar: true (the synthetic world writes lidar_bev only then), got world.lidar false")
 
 
 # --------------------------------------------------------------------------------------------------

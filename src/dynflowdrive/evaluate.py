@@ -1,4 +1,5 @@
-"""Open-loop evaluation of any planner over a dataset split, in the metrics.md JSON layout.
+"""Open-loop (and, where the data allows, closed-loop PDM) evaluation of any planner over a dataset split,
+in the metrics.md JSON layout.
 
 A planner here is a function from a Batch to predicted ego-frame poses (B, T, 3) or positions (B, T, 2).
 The reference rows are such functions too: the expert replays the GT, constant velocity drives
@@ -19,6 +20,7 @@ from tqdm import tqdm
 from dynflowdrive.data.sample import Batch
 from dynflowdrive.data.store import atomic_write_bytes, atomic_write_text
 from dynflowdrive.metrics import OpenLoopAccumulator
+from dynflowdrive.metrics.closed_loop import ClosedLoopAccumulator, SyntheticLogs
 
 PlannerFn = Callable[[Batch], Tensor]
 OPEN_LOOP_STEPS = 6  # the nuScenes-style metrics score 3 s at 0.5 s
@@ -48,8 +50,22 @@ def scored_agents(batch: Batch) -> Tensor:
     return batch.agent_future_mask[:, :OPEN_LOOP_STEPS] & window[:, None, :]
 
 
+def pdm_logs(dataset) -> tuple[SyntheticLogs | None, str]:
+    """The PDM scenes of a dataset when it carries what the score needs, and a note saying so or why not.
+
+    Args:
+        dataset: a SyntheticDataset (scene logs and maps on disk) or any other source of Samples.
+    """
+    from dynflowdrive.data.dataset import SyntheticDataset
+
+    if isinstance(dataset, SyntheticDataset):
+        return SyntheticLogs(dataset.root), "NavSim v1.1 PDM score on the stored scene logs and maps"
+    return None, (f"PDM score skipped: {type(dataset).__name__} carries no 10 Hz scene logs and maps "
+                  "(only the synthetic world does)")
+
+
 def evaluate_open_loop(batches, predict: PlannerFn, progress: bool = True,
-                       save_predictions: str | Path | None = None) -> dict:
+                       save_predictions: str | Path | None = None, closed_loop: SyntheticLogs | None = None) -> dict:
     """Score ``predict`` over every batch of ``batches`` (an iterable of Batch).
 
     Args:
@@ -57,10 +73,14 @@ def evaluate_open_loop(batches, predict: PlannerFn, progress: bool = True,
         predict: the planner.
         progress: show a progress bar.
         save_predictions: optional .npz path for the predictions, GT and sample tokens.
+        closed_loop: the split's PDM scenes (``pdm_logs``); every sample's plan is then also scored by the
+            PDM score at 4 s (``metrics.closed_loop`` says how a shorter horizon is extended).
     Returns:
-        {"open_loop": {protocol: metrics}, "per_command": {command: {protocol: metrics}}, "samples": int}.
+        {"open_loop": {protocol: metrics}, "per_command": {command: {protocol: metrics}}, "samples": int},
+        with ``closed_loop`` also "closed_loop" (PDMS and sub-scores, 0-100) and "closed_loop_per_scene".
     """
     accumulator = OpenLoopAccumulator()
+    pdm_accumulator = ClosedLoopAccumulator(closed_loop) if closed_loop is not None else None
     saved: dict[str, list] = {"pred": [], "gt": [], "valid": [], "command": [], "token": []}
     total = len(batches) if hasattr(batches, "__len__") else None
     for batch in tqdm(batches, total=total, desc="evaluating", unit="batch", disable=not progress):
@@ -68,7 +88,12 @@ def evaluate_open_loop(batches, predict: PlannerFn, progress: bool = True,
             raise ValueError(f"open-loop metrics need >= {OPEN_LOOP_STEPS} future steps, "
                              f"got {batch.gt_trajectory.shape[1]} (data.num_future)")
         with torch.no_grad():
-            pred = predict(batch)[:, :OPEN_LOOP_STEPS, :2].float().cpu()
+            plan = predict(batch).float().cpu()  # (B, T, 3) or (B, T, 2)
+        pred = plan[:, :OPEN_LOOP_STEPS, :2]
+        if pdm_accumulator is not None:
+            if plan.shape[-1] != 3:
+                raise ValueError(f"the PDM score needs poses (B, T, 3) with headings, got {tuple(plan.shape)}")
+            pdm_accumulator.update(plan.double().numpy(), batch.meta)
         gt = batch.gt_trajectory[:, :OPEN_LOOP_STEPS, :2]
         valid = batch.gt_trajectory_mask[:, :OPEN_LOOP_STEPS].all(dim=1)
         boxes = batch.agent_boxes_future[:, :OPEN_LOOP_STEPS]
@@ -84,8 +109,12 @@ def evaluate_open_loop(batches, predict: PlannerFn, progress: bool = True,
         arrays = {k: np.concatenate(v) if k != "token" else np.array(v) for k, v in saved.items()}
         np.savez(buffer, **arrays)
         atomic_write_bytes(Path(save_predictions), buffer.getvalue())
-    return {"open_loop": accumulator.compute(), "per_command": accumulator.compute_per_command(),
-            "samples": accumulator.samples}
+    result = {"open_loop": accumulator.compute(), "per_command": accumulator.compute_per_command(),
+              "samples": accumulator.samples}
+    if pdm_accumulator is not None:
+        result["closed_loop"] = pdm_accumulator.compute()
+        result["closed_loop_per_scene"] = pdm_accumulator.per_scene()
+    return result
 
 
 def write_metrics(path: str | Path, metrics: dict) -> None:

@@ -16,7 +16,7 @@ from typing import Literal
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 from dynflowdrive.config import DataConfig
 from dynflowdrive.data.sample import Sample, collate, command_from_trajectory
@@ -26,16 +26,43 @@ from dynflowdrive.data.world.raster import drivable_raster, sample_raster
 
 SCENE_FILES = ("images.npy", "log.npz", "map.json")
 DRIVABLE_RESOLUTION = 0.5  # metres per cell of the per-scene world mask
+FINITE_LOG_ARRAYS = ("ego", "boxes", "route", "intrinsics", "extrinsics")  # ego status and GT come from "ego"
+
+
+def check_scene(folder: Path, image_shape: tuple[int, ...], log: dict[str, np.ndarray], world: dict) -> None:
+    """Refuse a stored scene whose camera images do not have the manifest's size or whose log holds NaN or inf.
+
+    Args:
+        folder: the scene's folder (named in the message).
+        image_shape: shape of its images.npy, (K, V, 3, H, W).
+        log: the arrays of its log.npz.
+        world: the manifest's world config.
+    Raises:
+        DatasetError: one line naming the file and what was expected.
+    """
+    keyframes = int(round(world["scene_seconds"] * world["keyframe_hz"]))
+    expected = (keyframes, len(log["intrinsics"]), 3, world["image_height"], world["image_width"])
+    if tuple(image_shape) != expected:
+        raise DatasetError(f"{folder / 'images.npy'}: camera images are {tuple(image_shape)} (key frames, cameras, "
+                           f"3, H, W), expected {expected} from the manifest's world config and the log's cameras")
+    for key in FINITE_LOG_ARRAYS:
+        values = log[key]
+        bad = ~np.isfinite(values)
+        if bad.any():
+            row = int(np.argwhere(bad)[0][0])
+            raise DatasetError(f"{folder / 'log.npz'}: {key} holds NaN or inf (first at row {row}); "
+                               "ego status and trajectories must be finite")
 
 
 class _Scene:
-    """What one scene contributes to its samples, loaded once per process."""
+    """What one scene contributes to its samples, loaded (and checked) once per process."""
 
-    def __init__(self, folder: Path, with_lidar: bool):
+    def __init__(self, folder: Path, with_lidar: bool, world: dict):
         self.images = np.load(folder / "images.npy", mmap_mode="r")
         self.lidar = np.load(folder / "lidar.npy", mmap_mode="r") if with_lidar else None
         with np.load(folder / "log.npz", allow_pickle=False) as log:
             self.log = {key: log[key] for key in log.files}
+        check_scene(folder, self.images.shape, self.log, world)
         road_map = json.loads((folder / "map.json").read_text())
         self.drivable, self.origin = drivable_raster([np.asarray(p) for p in road_map["drivable_area"]],
                                                      DRIVABLE_RESOLUTION)
@@ -83,11 +110,16 @@ class SyntheticDataset(LazyScenes, Dataset):
     def scene(self, i: int) -> _Scene:
         """The loaded scene ``i`` (verified on first use unless verify="none")."""
         files = SCENE_FILES + (("lidar.npy",) if self.with_lidar else ())
-        return self._scene(i, self.scene_names[i], files, lambda folder: _Scene(folder, self.with_lidar))
+        return self._scene(i, self.scene_names[i], files,
+                           lambda folder: _Scene(folder, self.with_lidar, self.manifest["world"]))
 
     def __getitem__(self, item: int) -> Sample:
         scene_index, k = self.index[item]
         return self.compose(scene_index, k)
+
+    def token(self, scene_index: int, k: int) -> str:
+        """The sample token of key frame ``k`` of scene ``scene_index`` (unique across splits)."""
+        return f"{self.split}-{self.scene_names[scene_index].rsplit('/', 1)[-1]}-{k:03d}"
 
     def compose(self, scene_index: int, k: int) -> Sample:
         """The canonical sample at key frame ``k`` of scene ``scene_index``."""
@@ -126,7 +158,7 @@ class SyntheticDataset(LazyScenes, Dataset):
             raise IndexError(f"{self.scene_names[scene_index]}: key frame 0 has no earlier frame (data.history)")
         prev_images = np.asarray(scene.images[k - 1]) if cfg.history else None
         name = self.scene_names[scene_index].rsplit("/", 1)[-1]
-        meta = {"scene": f"{self.split}/{name}", "token": f"{self.split}-{name}-{k:03d}", "keyframe": k,
+        meta = {"scene": f"{self.split}/{name}", "token": self.token(scene_index, k), "keyframe": k,
                 "timestamp": t / (self.keyframe_every * self.manifest["world"]["keyframe_hz"])}
         return Sample(
             images=images, next_images=next_images, next_valid=bool(next_valid),
@@ -167,14 +199,17 @@ class SyntheticDataset(LazyScenes, Dataset):
 
 
 def make_loader(dataset: Dataset, batch_size: int, shuffle: bool, workers: int, seed: int = 0,
-                drop_last: bool = False, pin_memory: bool = False) -> DataLoader:
-    """A DataLoader of collated Batches with a seeded shuffle.
+                drop_last: bool = False, pin_memory: bool = False, sampler: Sampler | None = None) -> DataLoader:
+    """A DataLoader of collated Batches with a seeded shuffle, or the order of ``sampler`` when given
+    (training passes a ``data.sampler.EpochSampler``, which also shards and resumes).
 
     Worker processes hand batches over through files in shared memory ("file_system" sharing): with
     a batch of some twenty tensors this is several times faster than passing a descriptor per tensor.
     """
     if workers > 0:
         torch.multiprocessing.set_sharing_strategy("file_system")
-    return DataLoader(dataset, batch_size=batch_size, shuffle=shuffle, num_workers=workers, collate_fn=collate,
-                      persistent_workers=workers > 0, drop_last=drop_last, pin_memory=pin_memory,
+    if sampler is not None:
+        shuffle = False
+    return DataLoader(dataset, batch_size=batch_size, shuffle=shuffle, sampler=sampler, num_workers=workers,
+                      collate_fn=collate, persistent_workers=workers > 0, drop_last=drop_last, pin_memory=pin_memory,
                       generator=torch.Generator().manual_seed(seed))

@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
 import numpy as np
 
 from dynflowdrive.config import DataConfig
 from dynflowdrive.data.dataset import SyntheticDataset
-from dynflowdrive.data.sample import AGENT_TYPES, COMMAND_NAMES, Sample
-from dynflowdrive.data.store import atomic_write_bytes, read_manifest
+from dynflowdrive.data.sample import COMMAND_NAMES, Sample
+from dynflowdrive.data.store import read_manifest
 
 SPEED_BINS = (0.0, 0.5, 3.0, 6.0, 9.0, 12.0, 20.0)
 
@@ -63,10 +62,8 @@ def contact_sheet(sample: Sample, camera_names: tuple[str, ...], path: Path, cel
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.colors import ListedColormap
-    from matplotlib.patches import Polygon as PolygonPatch
 
-    from dynflowdrive.data.world.geometry import box_corners
+    from dynflowdrive import plotting
     from dynflowdrive.render.cameras import tile_views
 
     fig = plt.figure(figsize=(15, 5.6))
@@ -75,32 +72,19 @@ def contact_sheet(sample: Sample, camera_names: tuple[str, ...], path: Path, cel
     ax_cam.set_title(f"{sample.meta.get('token', '')}: cameras at t", fontsize=10)
     ax_cam.axis("off")
     ax = fig.add_axes([0.66, 0.08, 0.32, 0.84])
-    half = sample.drivable_area.shape[0] / 2 * cell_size
-    # BEV axes: x forward is up, y left is left
-    ground = ListedColormap(["#e9e4d8", "#a9a9ad"])  # off-road, drivable
-    ax.imshow(sample.drivable_area, cmap=ground, vmin=0, vmax=1, extent=(half, -half, -half, half))
-    colours = {0: "tab:blue", 1: "tab:red", 2: "dimgray"}
-    for box, kind, ok in zip(sample.agent_boxes, sample.agent_types, sample.agent_mask, strict=True):
-        if ok:
-            corners = box_corners(box.astype(np.float64))
-            ax.add_patch(PolygonPatch(corners[:, ::-1], closed=True, color=colours[int(kind)], alpha=0.8))
-    ax.plot(sample.route[:, 1], sample.route[:, 0], "--", color="tab:green", lw=1.5, label="route", zorder=3)
+    half = plotting.draw_drivable(ax, sample.drivable_area, cell_size)
+    plotting.draw_boxes(ax, sample.agent_boxes, sample.agent_types, sample.agent_mask)
+    plotting.draw_path(ax, sample.route, "--", color="tab:green", lw=1.5, label="route", zorder=3)
     gt = sample.gt_trajectory[sample.gt_trajectory_mask]
-    ax.plot(np.r_[0, gt[:, 1]], np.r_[0, gt[:, 0]], "o-", color="tab:orange", ms=3, label="ego future (GT)", zorder=5)
-    ego = box_corners(np.array([1.4, 0.0, 4.8, 1.9, 0.0]))
-    ax.add_patch(PolygonPatch(ego[:, ::-1], closed=True, color="black", zorder=4))
-    handles = [PolygonPatch(np.zeros((3, 2)), color=colours[i], label=AGENT_TYPES[i]) for i in range(3)]
-    ax.legend(handles=handles + ax.get_lines(), loc="lower left", fontsize=7)
-    ax.set_xlim(half, -half)
-    ax.set_ylim(-half, half)
-    ax.set_xlabel("y (left), m")
-    ax.set_ylabel("x (forward), m")
+    plotting.draw_path(ax, np.r_[np.zeros((1, 2)), gt[:, :2]], "o-", color="tab:orange", ms=3,
+                       label="ego future (GT)", zorder=5)
+    plotting.draw_ego(ax)
+    ax.legend(handles=plotting.agent_handles() + ax.get_lines(), loc="lower left", fontsize=7)
+    plotting.set_bev_axes(ax, half)
     command = ("right", "left", "straight")[sample.command]
     ax.set_title(f"BEV, command: {command}, speed {sample.ego_status[0]:.1f} m/s", fontsize=10)
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=110)
+    plotting.save_png(fig, path, dpi=110)
     plt.close(fig)
-    atomic_write_bytes(path, buffer.getvalue())
 
 
 def inspect_dataset(root: str | Path, png: str | Path | None = None, sample_index: int | None = None,

@@ -85,6 +85,7 @@ SPEC: dict[str, tuple[str, tuple[str, ...]]] = {
     "drivable_area": ("XY", ("bool",)),
     "route": ("P2", FLOAT),
 }
+FINITE_FIELDS = ("ego_status", "gt_trajectory", "intrinsics", "extrinsics")
 OPTIONAL = ("lidar_bev", "prev_images")  # fields a source may leave out (None in every sample of a batch)
 _EXPECTED = {
     "images": "(V, 3, H, W) uint8",
@@ -174,6 +175,11 @@ class Sample:
         _validate(self, batched=False)
         if self.command not in (TURN_RIGHT, TURN_LEFT, GO_STRAIGHT):
             raise ValueError(f"command must be 0 (right), 1 (left) or 2 (straight), got {self.command}")
+        for name in FINITE_FIELDS:  # a NaN here would become a NaN loss many steps later
+            value = np.asarray(getattr(self, name))
+            if not np.isfinite(value).all():
+                where = f" (sample {self.meta['token']})" if "token" in self.meta else ""
+                raise ValueError(f"{name} must be finite, got NaN or inf{where}: {value.tolist()}")
 
 
 @dataclass

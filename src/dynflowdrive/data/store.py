@@ -193,6 +193,8 @@ class LazyScenes:
                 check_files(self.root, self.manifest, [f"{rel}/{f}" for f in files], checksums=True)
             try:
                 scenes[i] = open_scene(self.root / rel)
+            except DatasetError:  # already one line naming the file
+                raise
             except (OSError, ValueError, KeyError) as error:
                 raise DatasetError(f"{self.root / rel}: cannot be read ({error})") from None
         return scenes[i]

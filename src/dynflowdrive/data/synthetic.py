@@ -40,7 +40,7 @@ from dynflowdrive.render.cameras import make_rig
 from dynflowdrive.render.lidar import lidar_bev
 from dynflowdrive.render.renderer import Renderer
 
-SPLITS = ("train", "val")
+SPLITS = ("train", "val", "test")  # the index seeds each split's scene streams: append, never reorder
 MAX_SPEED = 14.0  # the highest speed limit, m/s
 MAX_ATTEMPTS = 8
 
@@ -193,7 +193,7 @@ def generate_dataset(out: str | Path, world: WorldConfig, seed: int = 0, progres
                 bar.update()
         bar.close()
         results.sort(key=lambda r: (SPLITS.index(r[0]), r[1]))
-        splits = {s: {"scenes": 0, "keyframes": 0} for s in SPLITS}
+        splits = {s: {"scenes": 0, "keyframes": 0} for s in SPLITS if s != "test" or world.test_scenes}
         files: dict[str, dict] = {}
         redrawn = 0
         for split, _index, counts, scene_files in results:

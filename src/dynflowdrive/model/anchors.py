@@ -12,6 +12,7 @@ metres and radians. Only trajectories whose T steps are all valid are used.
 
 from __future__ import annotations
 
+import io
 import json
 from collections.abc import Iterable
 from pathlib import Path
@@ -19,10 +20,11 @@ from pathlib import Path
 import numpy as np
 import torch
 from safetensors import safe_open
-from safetensors.numpy import save_file
+from safetensors.numpy import save as save_safetensors
 from sklearn.cluster import KMeans
 
 from dynflowdrive.data.sample import COMMAND_NAMES, Sample
+from dynflowdrive.data.store import atomic_write_bytes, atomic_write_text
 
 FORMAT = "dynflowdrive-anchors-v1"
 FRAME = "ego frame at t: x forward, y left, metres; yaw radians; 0.5 s steps"
@@ -112,12 +114,14 @@ def save_anchors(path: str | Path, anchors: np.ndarray, metadata: dict) -> Path:
     anchors = np.ascontiguousarray(anchors, dtype=np.float32)
     if anchors.ndim != 4 or anchors.shape[0] != len(COMMAND_NAMES) or anchors.shape[3] != 3:
         raise ValueError(f"anchors must be (Nm={len(COMMAND_NAMES)}, N, T, 3), got {anchors.shape}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix == ".safetensors":
-        save_file({"anchors": anchors}, str(path), metadata={"dynflowdrive": json.dumps(metadata)})
+    if path.suffix == ".safetensors":  # written through a temporary file and a rename, as every artefact
+        data = save_safetensors({"anchors": anchors}, metadata={"dynflowdrive": json.dumps(metadata)})
+        atomic_write_bytes(path, data)
     elif path.suffix == ".npy":
-        np.save(path, anchors)
-        path.with_suffix(".json").write_text(json.dumps(metadata, indent=2) + "\n")
+        buffer = io.BytesIO()
+        np.save(buffer, anchors)
+        atomic_write_bytes(path, buffer.getvalue())
+        atomic_write_text(path.with_suffix(".json"), json.dumps(metadata, indent=2) + "\n")
     else:
         raise ValueError(f"anchor file must end in .safetensors or .npy, got {path.name}")
     return path

@@ -7,11 +7,11 @@ Dimensions: N images, C channels, h x w feature cells.
 
 from __future__ import annotations
 
+import pickle
 from pathlib import Path
 
 import torch
 import torchvision
-from safetensors.torch import load_file
 from torch import Tensor, nn
 
 BACKBONES = ("small_cnn", "resnet18", "resnet34", "resnet50", "swin_t")
@@ -82,8 +82,16 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
     if not path.is_file():
         raise FileNotFoundError(f"weight file {path} does not exist (weights are never downloaded)")
     if path.suffix == ".safetensors":
-        return load_file(str(path))
-    data = torch.load(path, map_location="cpu", weights_only=True)
+        from dynflowdrive.train.checkpoint import read_safetensors  # refuses pickles, truncated and corrupted files
+
+        return read_safetensors(path)[0]
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as error:  # weights_only refuses anything but tensors and plain containers
+        reason = str(error).strip().splitlines()[0]
+        raise ValueError(f"{path}: refused, the pickle holds more than tensors and plain data ({reason})") from None
+    except (RuntimeError, EOFError) as error:
+        raise ValueError(f"{path}: not a readable weight file ({error}); it is truncated or corrupted") from None
     for key in ("state_dict", "model"):
         if isinstance(data, dict) and isinstance(data.get(key), dict):
             data = data[key]

@@ -1,9 +1,9 @@
 """The planner: images -> scene queries -> multi-mode trajectories and scores (DESIGN.md sections 3.1-3.2).
 
 Inference reads only the current images (with ``model.history`` also those one key frame earlier), their
-calibration, the command and (in the ◇ variant) the ego status: :meth:`Planner.forward` takes exactly those
-tensors, so ``next_images`` and every other future quantity cannot reach it. The output picks the command's
-N modes; training also reads every command's.
+calibration, the command, (in the ◇ variant) the ego status and (with ``model.lidar``) the LiDAR raster:
+:meth:`Planner.forward` takes exactly those tensors, so ``next_images`` and every other future quantity
+cannot reach it. The output picks the command's N modes; training also reads every command's.
 
 Dimensions: B batch, V views, Nm commands, N modes, T waypoints, Ns scene queries, D width, E ego status.
 Trajectories are (x, y, yaw) in the ego frame at t (x forward, y left), metres and radians.
@@ -73,7 +73,8 @@ class Planner(nn.Module):
         self.decoder = TrajectoryDecoder(config, num_future, anchors)
 
     def forward(self, images: Tensor, intrinsics: Tensor, extrinsics: Tensor, command: Tensor,
-                ego_status: Tensor | None = None, prev_images: Tensor | None = None) -> PlannerOutput:
+                ego_status: Tensor | None = None, prev_images: Tensor | None = None,
+                lidar_bev: Tensor | None = None) -> PlannerOutput:
         """Plan from the current frame.
 
         Args:
@@ -83,12 +84,13 @@ class Planner(nn.Module):
             command: (B,) int64, 0 right, 1 left, 2 straight.
             ego_status: (B, E), given exactly when model.ego_status is true.
             prev_images: (B, V, 3, H, W) uint8 cameras one key frame before t, exactly when model.history.
+            lidar_bev: (B, C, Hb, Wb) LiDAR raster at t, exactly when model.lidar.
         Returns:
             The command's and every command's trajectories and scores.
         """
         if command.shape != images.shape[:1]:
             raise ValueError(f"command must be (B,) with B={images.shape[0]}, got {tuple(command.shape)}")
-        scene = self.encoder(images, intrinsics, extrinsics, prev_images)  # (B, Ns, D)
+        scene = self.encoder(images, intrinsics, extrinsics, prev_images, lidar_bev)  # (B, Ns, D)
         all_trajectories, all_scores = self.decoder(scene, ego_status)  # (B, Nm, N, T, 3), (B, Nm, N)
         return PlannerOutput(
             trajectories=select_command(all_trajectories, command),
@@ -99,7 +101,7 @@ class Planner(nn.Module):
         )
 
     def forward_batch(self, batch: Batch) -> PlannerOutput:
-        """:meth:`forward` on the inputs of a Batch; ego status and past frames only when the model uses them."""
+        """:meth:`forward` on the inputs of a Batch; ego status, past frames, LiDAR only when the model uses them."""
         ego_status = batch.ego_status if self.config.ego_status else None
         prev_images = None
         if self.config.history:
@@ -107,7 +109,14 @@ class Planner(nn.Module):
                 raise ValueError("this planner reads prev_images (model.history) but the batch has none: "
                                  "load the data with data.history: true")
             prev_images = batch.prev_images
-        return self(batch.images, batch.intrinsics, batch.extrinsics, batch.command, ego_status, prev_images)
+        lidar_bev = None
+        if self.config.lidar:
+            if batch.lidar_bev is None:
+                raise ValueError("this planner reads lidar_bev (model.lidar) but the batch has none: "
+                                 "use data generated with world.lidar: true")
+            lidar_bev = batch.lidar_bev
+        return self(batch.images, batch.intrinsics, batch.extrinsics, batch.command, ego_status, prev_images,
+                    lidar_bev)
 
     def plan(self, batch: Batch) -> Tensor:
         """The planned trajectories (B, T, 3) of a Batch on the planner's device (``evaluate.PlannerFn``)."""

@@ -2,7 +2,8 @@
 
 Each view goes through the backbone and a 1x1 projection to D, gets its camera-aware positional
 embedding, and the Ns learnable scene queries cross-attend to the cells of all views together:
-Q_scene = CrossAttn(Q_scene, F_pv), a few layers (each also with self-attention and an MLP).
+Q_scene = CrossAttn(Q_scene, F_pv), a few layers (each also with self-attention and an MLP). With
+``model.lidar`` the memory also holds the LiDAR BEV tokens (``model/lidar_encoder.py``, NavSim setting).
 
 Dimensions: B batch, V views, H x W pixels, h x w feature cells, Ns scene queries, D width.
 """
@@ -14,6 +15,7 @@ from torch import Tensor, nn
 
 from dynflowdrive.config import ModelConfig
 from dynflowdrive.model.backbone import IMAGE_MEAN, IMAGE_STD, build_backbone
+from dynflowdrive.model.lidar_encoder import LidarEncoder
 from dynflowdrive.model.positional import build_positional
 
 
@@ -45,6 +47,7 @@ class SceneEncoder(nn.Module):
         self.positional = build_positional(config.positional, config.width, config.max_views)
         self.scene_queries = nn.Parameter(torch.randn(config.scene_queries, config.width) * 0.02)  # (Ns, D)
         self.layers = attention_stack(config, config.encoder_layers)
+        self.lidar = LidarEncoder(config) if config.lidar else None
 
     def view_features(self, images: Tensor, intrinsics: Tensor, extrinsics: Tensor,
                       prev_images: Tensor | None = None) -> Tensor:
@@ -80,8 +83,21 @@ class SceneEncoder(nn.Module):
         return tokens.flatten(1, 2)  # (B, V*h*w, D)
 
     def forward(self, images: Tensor, intrinsics: Tensor, extrinsics: Tensor,
-                prev_images: Tensor | None = None) -> Tensor:
-        """Scene queries Q_scene (B, Ns, D) from the images (B, V, 3, H, W) uint8 and their calibration."""
+                prev_images: Tensor | None = None, lidar_bev: Tensor | None = None) -> Tensor:
+        """Scene queries Q_scene (B, Ns, D).
+
+        Args:
+            images: (B, V, 3, H, W) uint8.
+            intrinsics: (B, V, 3, 3).
+            extrinsics: (B, V, 4, 4) camera-to-ego.
+            prev_images: (B, V, 3, H, W) uint8, exactly when model.history is true.
+            lidar_bev: (B, C, Hb, Wb) LiDAR raster, exactly when model.lidar is true.
+        """
+        if (lidar_bev is not None) != (self.lidar is not None):
+            raise ValueError("lidar_bev must be given exactly when model.lidar is true "
+                             f"(model.lidar={self.lidar is not None})")
         memory = self.view_features(images, intrinsics, extrinsics, prev_images)  # (B, V*h*w, D)
+        if self.lidar is not None:
+            memory = torch.cat([memory, self.lidar(lidar_bev)], dim=1)  # (B, V*h*w + hb*wb, D)
         queries = self.scene_queries.expand(memory.shape[0], -1, -1)  # (B, Ns, D)
         return self.layers(queries, memory)

@@ -181,6 +181,25 @@ def lidar_bev(
         (1, size, size) float32 in [0, 1]; row 0 is the front (+x), column 0 the left (+y).
     """
     points = lidar_points(ego_pose, boxes, kerbs, sensor, radius=extent * np.sqrt(2) + 1.0)
+    return bev_histogram(points, size, extent, min_height, max_count)
+
+
+def bev_histogram(points: np.ndarray, size: int = 128, extent: float = 32.0, min_height: float = 0.2,
+                  max_count: int = 5) -> np.ndarray:
+    """The LiDAR BEV raster of a point cloud (also what the NavSim agent makes of NavSim's merged LiDAR).
+
+    Args:
+        points: (P, 3) ego-frame x, y, z (z up from the ground), metres.
+        size: cells per side of the raster.
+        extent: metres from the ego to each side of the raster.
+        min_height: points at or below this height (the ground) are dropped, metres.
+        max_count: counts are clipped here and divided by it.
+    Returns:
+        (1, size, size) float32 in [0, 1]; row 0 is the front (+x), column 0 the left (+y).
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (P, 3), got {points.shape}")
     points = points[points[:, 2] > min_height]
     cell = 2 * extent / size
     row = np.floor((extent - points[:, 0]) / cell).astype(np.int64)

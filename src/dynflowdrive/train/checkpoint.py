@@ -4,10 +4,20 @@
 model). ``NAME.json`` beside it holds the resolved config (``config_to_dict``), the git revision, the
 metrics so far, the epoch and the step. Nothing is pickled, so loading runs no code; weight files that
 are pickled (torchvision ``.pth``) are only ever read with ``torch.load(weights_only=True)``.
+
+``NAME.world.safetensors``, written beside it by training runs with a world model, holds the training-time
+world model and world-feature weights (not the frozen VAE, which ``world_model.vae_path`` or the seed
+rebuilds). Inference never reads it; ``dynflowdrive visualize`` does, for the flow diagnostics.
+
+Every file is written to a temporary name and renamed into place, so a crash leaves the old file or the
+new one, never half of one. The sidecar records the SHA-256 of its weights file; reading checks it, and
+a truncated, corrupted or pickled file (``torch.save``, a Lightning ``.ckpt``) is refused with one line
+(:class:`CheckpointError`) before any tensor is used. Weights that hold NaN or inf are never written.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import subprocess
 from importlib.metadata import version
@@ -15,13 +25,74 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load, save
 
 import dynflowdrive
 from dynflowdrive.config import Config, config_from_dict, config_to_dict
+from dynflowdrive.data.store import atomic_write_bytes, atomic_write_text
 from dynflowdrive.model.planner import Planner, empty_anchors
+from dynflowdrive.train.faults import check_finite_state
 
 FORMAT = "dynflowdrive-checkpoint-v1"
+PICKLE_SIGNATURES = (b"PK\x03\x04", b"\x80")  # torch.save's zip archive, a raw pickle (protocol >= 2)
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is truncated, corrupted, pickled, or does not fit its config."""
+
+
+def write_safetensors(path: str | Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> str:
+    """Write tensors as one safetensors file through a temporary file and a rename.
+
+    Args:
+        path: the target file (its folder is created).
+        tensors: contiguous CPU tensors that share no memory.
+        metadata: string entries of the file's header.
+    Returns:
+        The hex SHA-256 of the written file.
+    """
+    data = save(tensors, metadata=metadata)
+    atomic_write_bytes(Path(path), data)
+    return hashlib.sha256(data).hexdigest()
+
+
+def read_safetensors(path: str | Path, sha256: str | None = None,
+                     origin: str = "") -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """The tensors and header metadata of a safetensors file, refusing anything else.
+
+    The file is read whole and checked before any tensor is built: a pickle is refused without being
+    unpickled (unpickling can run code), a wrong checksum or a header that does not cover the file means
+    truncation or corruption.
+
+    Args:
+        path: the file.
+        sha256: the expected hex SHA-256 of the whole file (from a sidecar), or None.
+        origin: what recorded ``sha256``, for the message (e.g. the sidecar's path).
+    Raises:
+        FileNotFoundError: the file does not exist.
+        CheckpointError: one line naming the file and what is wrong with it.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint file {path} does not exist")
+    data = path.read_bytes()
+    if data.startswith(PICKLE_SIGNATURES) and data[8:9] != b"{":  # a safetensors header is JSON from byte 8
+        raise CheckpointError(f"{path}: holds a pickle (torch.save or a Lightning .ckpt), which is never loaded "
+                              "because unpickling can run code; checkpoints of this package are safetensors")
+    if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
+        raise CheckpointError(f"{path}: SHA-256 differs from the one in {origin or 'its sidecar'}: the file is "
+                              "truncated, corrupted or from another run")
+    try:
+        size = int.from_bytes(data[:8], "little")
+        if len(data) < 8 or size > len(data) - 8:
+            raise ValueError(f"its header claims {size} bytes, the file has {len(data)}")
+        header = json.loads(data[8:8 + size])
+        tensors = load(data)
+    except Exception as error:  # safetensors raises its own error types; any of them means the same here
+        reason = str(error).splitlines()[0] if str(error) else type(error).__name__
+        raise CheckpointError(f"{path}: not a readable safetensors file ({reason}); it is truncated, corrupted "
+                              "or not a checkpoint") from None
+    return tensors, dict(header.get("__metadata__") or {})
 
 
 def checkpoint_paths(path: str | Path) -> tuple[Path, Path]:
@@ -58,26 +129,48 @@ def save_checkpoint(path: str | Path, planner: Planner, config: Config, metrics:
         **extra: more JSON-serialisable sidecar entries (epoch, step, history, ...).
     """
     weights, sidecar = checkpoint_paths(path)
-    weights.parent.mkdir(parents=True, exist_ok=True)
     state = {name: tensor.detach().cpu().contiguous() for name, tensor in planner.state_dict().items()}
-    save_file(state, str(weights), metadata={"format": FORMAT})
+    check_finite_state(state, weights)  # before anything is written: a good checkpoint stays
+    digest = write_safetensors(weights, state, {"format": FORMAT})
     record = {"format": FORMAT, "config": config_to_dict(config), "git": git_revision(),
               "metrics": metrics or {}, "versions": {"dynflowdrive": version("dynflowdrive"),
-                                                     "torch": torch.__version__}, **extra}
-    sidecar.write_text(json.dumps(record, indent=2) + "\n")
+                                                     "torch": torch.__version__}, "sha256": digest, **extra}
+    atomic_write_text(sidecar, json.dumps(record, indent=2) + "\n")
     return weights
 
 
 def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """The state dict and the sidecar record of a checkpoint."""
+    """The state dict and the sidecar record of a checkpoint, after checking the weights' SHA-256.
+
+    Raises:
+        FileNotFoundError: a file is missing.
+        CheckpointError: the sidecar is not valid JSON or of another format, or the weights are truncated,
+            corrupted or pickled.
+    """
     weights, sidecar = checkpoint_paths(path)
     for file in (weights, sidecar):
         if not file.is_file():
             raise FileNotFoundError(f"checkpoint file {file} does not exist")
-    record = json.loads(sidecar.read_text())
-    if record.get("format") != FORMAT:
-        raise ValueError(f"{sidecar} is not a {FORMAT} sidecar (format {record.get('format')!r})")
-    return load_file(str(weights)), record
+    try:
+        record = json.loads(sidecar.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise CheckpointError(f"{sidecar}: not valid JSON ({error}); the sidecar is truncated or corrupted") from None
+    if not isinstance(record, dict) or record.get("format") != FORMAT:
+        found = record.get("format") if isinstance(record, dict) else type(record).__name__
+        raise CheckpointError(f"{sidecar} is not a {FORMAT} sidecar (format {found!r})")
+    state, _ = read_safetensors(weights, record.get("sha256"), origin=str(sidecar))  # older sidecars hold no sha256
+    return state, record
+
+
+def _fit_problems(model: torch.nn.Module, state: dict[str, torch.Tensor]) -> list[str]:
+    """What keeps ``state`` from loading into ``model`` (missing, unexpected and mis-shaped tensors)."""
+    expected = model.state_dict()
+    problems = [f"{name} has shape {tuple(state[name].shape)}, the config builds {tuple(tensor.shape)}"
+                for name, tensor in expected.items() if name in state and state[name].shape != tensor.shape]
+    missing, unexpected = sorted(set(expected) - set(state)), sorted(set(state) - set(expected))
+    problems += [f"{len(missing)} tensors missing ({missing[0]}, ...)"] if missing else []
+    problems += [f"{len(unexpected)} unexpected tensors ({unexpected[0]}, ...)"] if unexpected else []
+    return problems
 
 
 def load_planner(path: str | Path, device: str | torch.device = "cpu") -> tuple[Planner, Config]:
@@ -86,7 +179,53 @@ def load_planner(path: str | Path, device: str | torch.device = "cpu") -> tuple[
     The anchors come from the weights, so the k-means file need not exist any more.
     """
     state, record = read_checkpoint(path)
-    config = config_from_dict(record["config"])
+    weights, sidecar = checkpoint_paths(path)
+    try:
+        config = config_from_dict(record["config"])
+    except (KeyError, ValueError) as error:
+        raise CheckpointError(f"{sidecar}: the recorded config is not valid for this version ({error})") from None
     planner = Planner(config.model, config.data.num_future, empty_anchors(config.model, config.data.num_future))
+    problems = _fit_problems(planner, state)
+    if problems:
+        raise CheckpointError(f"{weights}: the weights do not fit the config in {sidecar.name} "
+                              f"({'; '.join(problems[:3])}): a checkpoint from an incompatible config")
     planner.load_state_dict(state, strict=True)
     return planner.to(device).eval(), config
+
+
+WORLD_FORMAT = "dynflowdrive-world-v1"
+WORLD_PREFIXES = ("world_features.", "world_model.")  # PlannerModule attributes of the training-time world model
+FROZEN_VAE_PREFIX = "world_features.vae."  # rebuilt from world_model.vae_path or the seed, never copied
+
+
+def world_weights_path(path: str | Path) -> Path:
+    """``NAME.world.safetensors`` beside the checkpoint named by ``path`` (either file or the stem)."""
+    weights, _ = checkpoint_paths(path)
+    return weights.with_name(weights.name.removesuffix(".safetensors") + ".world.safetensors")
+
+
+def save_world_weights(path: str | Path, module_state: dict[str, torch.Tensor]) -> Path | None:
+    """Write the world-model part of a PlannerModule state dict beside the checkpoint ``path`` (atomically).
+
+    Args:
+        path: the checkpoint, as for :func:`save_checkpoint`.
+        module_state: the training module's state dict; keys under WORLD_PREFIXES are kept, the frozen VAE's not.
+    Returns:
+        The written file, or None (and nothing written) when the module has no world model.
+    """
+    state = {name: tensor.detach().cpu().contiguous() for name, tensor in module_state.items()
+             if name.startswith(WORLD_PREFIXES) and not name.startswith(FROZEN_VAE_PREFIX)}
+    if not state:
+        return None
+    target = world_weights_path(path)
+    check_finite_state(state, target)
+    write_safetensors(target, state, {"format": WORLD_FORMAT})
+    return target
+
+
+def read_world_weights(path: str | Path) -> dict[str, torch.Tensor] | None:
+    """The state dict of :func:`save_world_weights` beside checkpoint ``path``, or None when there is no such file."""
+    target = world_weights_path(path)
+    if not target.is_file():
+        return None
+    return read_safetensors(target)[0]

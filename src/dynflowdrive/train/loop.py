@@ -1,13 +1,20 @@
 """`train(config, out_dir, data_train, data_val)`: the library function behind `dynflowdrive train`.
 
-It seeds everything, builds the DataLoaders (``data.dataset.make_loader``, seeded shuffle), the
+It seeds everything, builds the DataLoaders (``data.dataset.make_loader`` with an
+``data.sampler.EpochSampler``: a seeded order per epoch, sharded over processes, resumable), the
 :class:`PlannerModule` and a Lightning Trainer (bf16 autocast only when a GPU is used, gradient clipping
 by norm, TensorBoard + CSV loggers, a tqdm progress bar), and writes safetensors checkpoints with their
 JSON sidecar after every epoch. Layout under ``out_dir``::
 
     checkpoints/last.safetensors, last.json   the latest weights, config, git revision, metrics so far
     checkpoints/best.safetensors, best.json   the epoch with the lowest val/l2 (when there is validation)
+    checkpoints/NAME.world.safetensors        with a world model: its training-time weights (for `visualize`)
+    checkpoints/resume.safetensors            the whole training state, for ``resume=True`` (train/resume.py)
     tensorboard/   csv/metrics.csv
+
+More processes are a config change: ``train.devices`` x ``train.num_nodes`` processes under Lightning's DDP
+(``train.strategy``), launched by Lightning itself, torchrun or SLURM (README, "Multi-GPU and multi-node").
+``train.batch_size`` is the global batch, so the optimisation is the same on any number of processes.
 """
 
 from __future__ import annotations
@@ -25,8 +32,16 @@ from torch.utils.data import Dataset
 
 from dynflowdrive.config import Config, TrainConfig
 from dynflowdrive.data.dataset import make_loader
-from dynflowdrive.train.checkpoint import save_checkpoint
+from dynflowdrive.data.sampler import EpochSampler
+from dynflowdrive.train.checkpoint import save_checkpoint, save_world_weights
 from dynflowdrive.train.module import PlannerModule
+from dynflowdrive.train.resume import (
+    RESUME_FILE,
+    ResumeState,
+    SafetensorsCheckpointIO,
+    load_for_resume,
+    read_csv_rows,
+)
 
 BEST_METRIC = "val/l2"
 
@@ -44,7 +59,8 @@ def resolve_precision(train: TrainConfig) -> str:
 
 
 class SafetensorsCheckpoint(L.Callback):
-    """Writes ``last`` after every epoch and at the end of training, and ``best`` by val/l2."""
+    """Writes ``last`` after every epoch and at the end of training, and ``best`` by val/l2 (rank 0 only);
+    its history and best value travel in the resume state."""
 
     def __init__(self, directory: Path, config: Config) -> None:
         self.directory = directory
@@ -53,8 +69,19 @@ class SafetensorsCheckpoint(L.Callback):
         self.best = math.inf
         self.saved_step = -1
 
+    def state_dict(self) -> dict:
+        """History, best val/l2 and the step of the last write, for the resume state."""
+        return {"history": self.history, "best": self.best, "saved_step": self.saved_step}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        """Continue the history and the best value of the interrupted run."""
+        self.history, self.best, self.saved_step = state_dict["history"], state_dict["best"], state_dict["saved_step"]
+
     def _save(self, trainer: L.Trainer, module: PlannerModule, name: str) -> Path:
+        if not trainer.is_global_zero:
+            return self.directory / f"{name}.safetensors"
         metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
+        save_world_weights(self.directory / name, module.state_dict())  # for `visualize`; none without a world model
         return save_checkpoint(self.directory / name, module.planner, self.config, metrics,
                                epoch=trainer.current_epoch, step=trainer.global_step, history=self.history)
 
@@ -75,8 +102,21 @@ class SafetensorsCheckpoint(L.Callback):
             self.saved_step = trainer.global_step
 
 
+def prepare_world_latents(module: PlannerModule, config: Config, data_train: Dataset, verbose: bool) -> None:
+    """With ``world_model.cache_latents`` and a latent cache folder, encode the training key frames once
+    (or read them from an earlier run) and fill the world features' cache (model/latent_store.py)."""
+    world = config.world_model
+    if module.world_features is None or not world.cache_latents or not world.latent_cache_dir:
+        return
+    if not hasattr(data_train, "token"):  # only stored synthetic worlds know their key frames
+        return
+    from dynflowdrive.model.latent_store import prepare_latents
+
+    prepare_latents(module.world_features, data_train, world.latent_cache_dir, progress=verbose)
+
+
 def train(config: Config, out_dir: str | Path, data_train: Dataset, data_val: Dataset | None = None, *,
-          verbose: bool = True, callbacks: Sequence[L.Callback] = ()) -> Path:
+          verbose: bool = True, callbacks: Sequence[L.Callback] = (), resume: bool = False) -> Path:
     """Train the planner and return the path of the final checkpoint's weights.
 
     Args:
@@ -86,19 +126,43 @@ def train(config: Config, out_dir: str | Path, data_train: Dataset, data_val: Da
         data_val: optional validation dataset, evaluated every ``train.val_every`` epochs.
         verbose: show the progress bar and the model summary.
         callbacks: extra Lightning callbacks (tests use them to look at the trained module).
+        resume: continue the run in ``out_dir`` from ``checkpoints/resume.safetensors``: weights, optimiser,
+            schedule, RNG states and data position, so that it ends as the uninterrupted run would.
     Returns:
         ``out_dir/checkpoints/last.safetensors``.
+    Raises:
+        CheckpointError: ``resume`` with a corrupted state, or with a config that differs from the run's.
+        NonFiniteLossError: a loss term became NaN or inf; the checkpoints on disk are the last good ones.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    train_config, workers = config.train, config.data.workers
+    resume_path = out_dir / "checkpoints" / RESUME_FILE
+    restored = load_for_resume(resume_path, config) if resume else None
+    if data_val is not None and len(data_val) < train_config.world_size:
+        raise ValueError(f"the validation set has {len(data_val)} samples, fewer than the "
+                         f"{train_config.world_size} processes of train.devices x train.num_nodes")
     L.seed_everything(config.seed, workers=True, verbose=False)
     module = PlannerModule(config)
+    prepare_world_latents(module, config, data_train, verbose)
+    local_batch = train_config.batch_size // train_config.world_size
+    sampler = EpochSampler(len(data_train), shuffle=True, seed=config.seed)
+    train_loader = make_loader(data_train, local_batch, shuffle=True, workers=workers, seed=config.seed,
+                               pin_memory=uses_gpu(train_config), sampler=sampler)
+    val_loader = None if data_val is None else make_loader(
+        data_val, local_batch, shuffle=False, workers=workers, sampler=EpochSampler(len(data_val), False, pad=False))
     checkpoints = SafetensorsCheckpoint(out_dir / "checkpoints", config)
+    csv_rows = None if restored is None else read_csv_rows(out_dir / "csv" / "metrics.csv", restored["global_step"])
+    state = ResumeState(resume_path, train_config.resume_every, sampler, train_config.batch_size, csv_rows)
     extra = [TQDMProgressBar(refresh_rate=config.train.log_every)] if verbose else []
     trainer = L.Trainer(
         default_root_dir=out_dir,
         accelerator=config.train.accelerator,
-        devices=1,
+        devices=train_config.devices,
+        num_nodes=train_config.num_nodes,
+        strategy=train_config.strategy,
+        plugins=[SafetensorsCheckpointIO(None if restored is None else (resume_path, restored))],
+        use_distributed_sampler=False,  # EpochSampler shards: same global batches as one process, resumable
         precision=resolve_precision(config.train),
         max_epochs=config.train.max_epochs,
         max_steps=config.train.max_steps,
@@ -106,19 +170,18 @@ def train(config: Config, out_dir: str | Path, data_train: Dataset, data_val: Da
         gradient_clip_algorithm="norm",
         logger=[TensorBoardLogger(out_dir, name="tensorboard", version=""),
                 CSVLogger(out_dir, name="csv", version="")],
-        callbacks=[checkpoints, *extra, *callbacks],
+        callbacks=[checkpoints, state, *extra, *callbacks],  # state writes after last / best at epoch ends
         enable_checkpointing=False,  # Lightning's checkpoints are pickles; ours are safetensors
         enable_progress_bar=verbose,
         enable_model_summary=verbose,
         log_every_n_steps=config.train.log_every,
         check_val_every_n_epoch=config.train.val_every,
     )
-    batch_size, workers = config.train.batch_size, config.data.workers
-    train_loader = make_loader(data_train, batch_size, shuffle=True, workers=workers, seed=config.seed,
-                               pin_memory=uses_gpu(config.train))
-    val_loader = None if data_val is None else make_loader(data_val, batch_size, shuffle=False, workers=workers)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*LeafSpec.*", category=FutureWarning)
         warnings.filterwarnings("ignore", message=r"Found \d+ module\(s\) in eval mode")  # the frozen VAE, on purpose
-        trainer.fit(module, train_loader, val_loader)
+        # resuming: EpochSampler restores the data position and ResumeState the CSV rows, unlike these warn
+        warnings.filterwarnings("ignore", message=".*your dataloader is not resumable")
+        warnings.filterwarnings("ignore", message=r"Experiment logs directory .* exists and is not empty")
+        trainer.fit(module, train_loader, val_loader, ckpt_path=resume_path if restored is not None else None)
     return checkpoints.directory / "last.safetensors"

@@ -13,6 +13,10 @@ The math is in ``losses.py`` and ``selection.py``. One training step (DESIGN.md 
 5. L = L_traj + lambda_score L_score + lambda_rec L_rec + lambda_flow L_flow, L_rec and L_flow masked by
    ``batch.next_valid`` and averaged over modes (or n* only, ``world_model.loss_modes: winner``).
 
+A NaN or inf in any loss term stops training at that step, before the optimiser steps on it
+(``train/faults.py``). Under DDP the logged values are averaged over the processes, so the curves are those
+of the global batch.
+
 The VAE is frozen and never reaches the optimiser; the planner is the only part a checkpoint holds
 (``train/checkpoint.py``), so inference builds neither the VAE nor the world model.
 AdamW with linear warmup + cosine decay; gradient clipping and bf16 autocast are the Trainer's (``train/loop.py``).
@@ -36,6 +40,7 @@ from dynflowdrive.model.planner import PlannerOutput, build_planner
 from dynflowdrive.model.static_world_model import StaticWorldModel
 from dynflowdrive.model.world_features import build_world_features, world_latents
 from dynflowdrive.selection import reconstruction_error, selection_criterion, trajectory_error, winner_mode
+from dynflowdrive.train.faults import CHECKED_TERMS, NonFiniteLossError, non_finite_flags, non_finite_loss_message
 from dynflowdrive.train.schedule import warmup_cosine
 
 WORLD_MODEL_KINDS = ("none", "static", "flow")
@@ -110,10 +115,13 @@ class PlannerModule(L.LightningModule):
             stability = rollout.stability  # (B, M), eq. 13
         return WorldTerms(reconstruction_error(rollout.final, z_next), flow, stability)
 
-    def _losses(self, batch: Batch) -> tuple[PlannerOutput, dict[str, Tensor]]:
-        """The total loss and its parts; ``selected`` is n*, ``closest`` the L2-closest mode (both (B,))."""
+    def _losses(self, batch: Batch, output: PlannerOutput | None = None) -> tuple[PlannerOutput, dict[str, Tensor]]:
+        """The total loss and its parts; ``selected`` is n*, ``closest`` the L2-closest mode (both (B,)).
+
+        ``output`` is the planner's output of ``batch`` when the caller already has it (the NavSim agent).
+        """
         config, selection = self.config, self.config.selection
-        output = self.planner.forward_batch(batch)
+        output = self.planner.forward_batch(batch) if output is None else output
         terms = self._world_terms(batch, output)
         gt, mask, valid = batch.gt_trajectory, batch.gt_trajectory_mask, batch.next_valid
         closest = closest_mode(output.trajectories, gt, mask)  # (B,)
@@ -142,19 +150,36 @@ class PlannerModule(L.LightningModule):
         return output, {"loss": loss, "trajectory": trajectory, "score": score, "rec": reconstruction,
                         "flow": flow, "stability": stability, "selected": selected, "closest": closest}
 
+    @property
+    def _distributed(self) -> bool:
+        return self._trainer is not None and self.trainer.world_size > 1
+
     def _log_terms(self, prefix: str, losses: dict[str, Tensor], batch_size: int) -> None:
         names = ["loss", "trajectory", "score"]
         if self.world_model is not None:
             names += ["rec", "flow", "stability"] if self.config.world_model.kind == "flow" else ["rec"]
+        sync = self._distributed  # the mean over processes: the global batch's value
         for name in names:
-            self.log(f"{prefix}/{name}", losses[name], batch_size=batch_size, prog_bar=name == "loss")
+            self.log(f"{prefix}/{name}", losses[name], batch_size=batch_size, prog_bar=name == "loss", sync_dist=sync)
         if self.config.selection.criterion != "none":
             changed = (losses["selected"] != losses["closest"]).float().mean()
-            self.log(f"{prefix}/selection_changed", changed, batch_size=batch_size)
+            self.log(f"{prefix}/selection_changed", changed, batch_size=batch_size, sync_dist=sync)
+
+    def _stop_on_non_finite(self, losses: dict[str, Tensor], batch: Batch, batch_idx: int) -> None:
+        """Raise NonFiniteLossError when a loss term is NaN or inf on any process (all of them raise)."""
+        flags = non_finite_flags(losses)  # (len(CHECKED_TERMS),)
+        if self._distributed:
+            flags = self.trainer.strategy.reduce(flags, reduce_op="sum")
+        if bool(flags.any()):
+            bad = [name for name, flag in zip(CHECKED_TERMS, flags.tolist(), strict=True) if flag]
+            samples = [m.get("token", m.get("index", "?")) for m in batch.meta]
+            raise NonFiniteLossError(non_finite_loss_message(losses, bad, self.trainer.global_step,
+                                                             self.current_epoch, batch_idx, samples))
 
     def training_step(self, batch: Batch, batch_idx: int) -> Tensor:
-        """One optimiser step's loss; logs its parts."""
+        """One optimiser step's loss; logs its parts and stops on a NaN or inf."""
         _, losses = self._losses(batch)
+        self._stop_on_non_finite(losses, batch, batch_idx)
         self._log_terms("train", losses, len(batch))
         return losses["loss"]
 
@@ -166,7 +191,7 @@ class PlannerModule(L.LightningModule):
         plan = distances.gather(1, output.best_mode[:, None])[:, 0]  # (B,)
         metrics = {"val/l2": plan.mean(), "val/min_l2": distances.min(dim=1).values.mean(),
                    "val/score_accuracy": (output.best_mode == losses["selected"]).float().mean()}
-        self.log_dict(metrics, batch_size=len(batch), prog_bar=False)
+        self.log_dict(metrics, batch_size=len(batch), prog_bar=False, sync_dist=self._distributed)  # weighted mean
 
     def configure_optimizers(self) -> dict:
         """AdamW over the planner, the world features' trainable part and the world model (not the VAE)."""

@@ -1,0 +1,133 @@
+data:
+  delta: 3
+  drivable_cells: 64
+  drivable_resolution: 1.0
+  history: false
+  max_agents: 48
+  num_future: 6
+  path: data/synthetic
+  route_points: 32
+  workers: 2
+data_source: synthetic
+loss:
+  score_weight: 0.5
+model:
+  anchors: learned
+  anchors_path: ''
+  backbone: small_cnn
+  backbone_weights: none
+  decoder_layers: 2
+  dropout: 0.0
+  ego_status: true
+  ego_status_dim: 5
+  encoder_layers: 2
+  feedforward: 256
+  heads: 4
+  history: false
+  lidar: false
+  lidar_channels: 1
+  max_views: 8
+  num_modes: 6
+  positional: sine
+  scene_queries: 16
+  trajectory_scale: 10.0
+  width: 128
+nuscenes:
+  box_filter: vad
+  cache: data/nuscenes_cache
+  can_bus: false
+  categories: by_name
+  dataroot: data/nuscenes
+  image_height: 360
+  image_width: 640
+  jpeg_quality: 95
+  min_lidar_points: 1
+  origin: lidar
+  version: v1.0-trainval
+seed: 0
+selection:
+  criterion: none
+  rec_weight: 1.0
+  stability_weight: 0.1
+  traj_weight: 1.0
+  trajectory_metric: l2
+  trajectory_winner: closest
+train:
+  accelerator: auto
+  batch_size: 8
+  devices: 1
+  grad_clip: 35.0
+  log_every: 10
+  lr: 0.0005
+  max_epochs: 1000
+  max_steps: 400
+  min_lr_ratio: 0.01
+  num_nodes: 1
+  precision: auto
+  resume_every: 100
+  strategy: auto
+  val_every: 1000
+  warmup_steps: 40
+  weight_decay: 0.01
+vae:
+  batch_size: 6
+  block_out_channels:
+  - 32
+  - 64
+  kl_weight: 0.001
+  latent_channels: 4
+  layers_per_block: 1
+  lr: 0.001
+  mid_block_attention: false
+  norm_num_groups: 32
+  preview_images: 6
+  steps: 300
+world:
+  cameras: nuscenes
+  future_seconds: 4.0
+  image_height: 64
+  image_width: 112
+  keyframe_hz: 2
+  lanes_per_direction:
+  - 1
+  - 2
+  lidar: false
+  lidar_bev_size: 128
+  max_agents: 96
+  num_cameras: 6
+  parked_car_probability: 0.35
+  pedestrians_per_crosswalk: 1.0
+  scene_seconds: 20.0
+  sim_hz: 10
+  supersample: 2
+  test_scenes: 0
+  train_scenes: 100
+  val_scenes: 20
+  vehicle_density: 0.6
+  workers: 2
+world_model:
+  alpha: 0.1
+  cache_latents: true
+  feature_layers: 1
+  features: vae
+  feedforward: 256
+  flow_weight: 0.1
+  heads: 4
+  kind: none
+  lambda_T: 1.0
+  lambda_z: 1.0
+  latent_cache_dir: runs/latent_cache
+  latent_pool: 2
+  layers: 2
+  loss_modes: mean
+  min_remaining: 0.01
+  num_steps: 5
+  planner_gradient: true
+  rec_weight: 0.2
+  rollout_start: current
+  solver: euler
+  stop_gradient_target: true
+  target: displacement
+  trajectory_scale: 10.0
+  vae_path: ''
+  width: 128

@@ -1,0 +1,338 @@
+"""The paper's ablations on the synthetic benchmark (`dynflowdrive ablate`) and the runs they are made of.
+
+A *variant* is a variant config plus overrides (configs/*.yaml); a *run* is one variant at one seed and
+scale, trained with :func:`dynflowdrive.train.loop.train` and scored on the val and test splits with the
+open-loop metrics (VAD protocol) and the PDM score. Runs resume: a run whose ``metrics.json`` exists is
+read, not redone. A suite's tables report mean ± std over seeds of the *test* split (never tuned on);
+the retuned vanilla baseline picks its learning rate on *val*.
+
+All variants run in the ◇ setting (ego status on, ``SETTING``): a single frame of the synthetic world does
+not show the ego speed, and without it no planner beats constant velocity (see docs/experiments.md).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+import warnings
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dynflowdrive.config import Config, load_config
+from dynflowdrive.data.store import atomic_write_text
+
+SETTING = ("model.ego_status=true",)
+# Steps of every run and the learning rate of every variant (the CPU-budget stand-in for the paper's
+# 12 epochs at 1e-4; the retuned baseline searches around it).
+SCALES: dict[str, tuple[str, ...]] = {
+    "default": ("train.max_steps=400", "train.lr=5e-4", "train.warmup_steps=40", "train.batch_size=8",
+                "train.max_epochs=1000", "train.val_every=1000", "world_model.cache_latents=true"),
+    "small": ("train.max_steps=30", "train.lr=1e-3", "train.warmup_steps=5", "train.batch_size=4",
+              "train.max_epochs=1000", "train.val_every=1000", "world_model.cache_latents=true",
+              "model.width=32", "model.scene_queries=4", "model.heads=2", "model.feedforward=64",
+              "model.encoder_layers=1", "model.decoder_layers=1", "world_model.width=32", "world_model.heads=2",
+              "world_model.feedforward=64", "world_model.layers=1", "data.workers=0"),
+}
+SCALES["main"] = SCALES["default"]  # the main job's two runs: the suite's budget
+RETUNE_LR = (1.5e-4, 1.5e-3)  # with the scale's own lr: the vanilla planner's grid, chosen on val
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One configuration of the suite: ``configs/<config>.yaml`` plus overrides."""
+
+    key: str
+    config: str
+    overrides: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Table:
+    """Rows (label, variant key) and the paper's nuScenes numbers (L2 avg m, CR avg %) for orientation."""
+
+    name: str
+    title: str
+    rows: tuple[tuple[str, str], ...]
+    paper: dict[str, tuple[float, float]] = field(default_factory=dict)
+
+
+VARIANTS = {v.key: v for v in (
+    Variant("vanilla", "vanilla"),
+    Variant("static_wm", "static_wm"),
+    Variant("dyn_wm", "dyn_wm"),
+    Variant("ms_only", "ms_only"),
+    Variant("dynflowdrive", "dynflowdrive"),
+    Variant("dyn_wm_scene", "dyn_wm_scene"),
+    Variant("k1", "dynflowdrive", ("world_model.num_steps=1",)),
+    Variant("k3", "dynflowdrive", ("world_model.num_steps=3",)),
+    Variant("k10", "dynflowdrive", ("world_model.num_steps=10",)),
+    Variant("select_rec", "dynflowdrive", ("selection.criterion=l2_rec",)),
+    *(Variant(f"vanilla_lr{lr:g}", "vanilla", (f"train.lr={lr:g}",)) for lr in RETUNE_LR),
+)}
+RETUNED = "vanilla_retuned"  # not a run: the vanilla run (of the grid) with the best val L2
+
+PAPER_TABLES = (
+    Table("components", "Component ablation (paper Table 3)",
+          (("Vanilla", "vanilla"), ("Static-WM", "static_wm"), ("Dyn-WM", "dyn_wm"), ("MS", "ms_only"),
+           ("Dyn-WM + MS (DynFlowDrive)", "dynflowdrive")),
+          {"vanilla": (0.69, 0.37), "static_wm": (0.61, 0.30), "dyn_wm": (0.59, 0.26), "ms_only": (0.58, 0.25),
+           "dynflowdrive": (0.57, 0.22)}),
+    Table("world_model", "World-model design (paper Table 4)",
+          (("Static WM", "static_wm"), ("Flow WM on planner features", "dyn_wm_scene"),
+           ("Flow WM on frozen-VAE world features", "dyn_wm")),
+          {"static_wm": (0.61, 0.30), "dyn_wm_scene": (0.59, 0.26), "dyn_wm": (0.57, 0.22)}),
+    Table("steps", "Flow integration steps K (paper Table 5a), DynFlowDrive",
+          (("K = 1", "k1"), ("K = 3", "k3"), ("K = 5", "dynflowdrive"), ("K = 10", "k10")),
+          {"k1": (0.60, 0.28), "k3": (0.59, 0.23), "dynflowdrive": (0.57, 0.22), "k10": (0.59, 0.24)}),
+    Table("selection", "Selection criteria (paper Table 5b), flow WM on world features",
+          (("/ (closest mode by L2; here also 'L2 only')", "dyn_wm"), ("+ Recons.", "select_rec"),
+           ("+ Flow Stab. (DynFlowDrive)", "dynflowdrive")),
+          {"dyn_wm": (0.61, 0.30), "select_rec": (0.58, 0.22), "dynflowdrive": (0.57, 0.22)}),
+    Table("retuned", "Against a retuned baseline",
+          (("Vanilla (suite lr)", "vanilla"), ("Vanilla, lr retuned on val", RETUNED),
+           ("DynFlowDrive (suite lr)", "dynflowdrive")),
+          {"vanilla": (0.69, 0.37), "dynflowdrive": (0.57, 0.22)}),
+)
+SUITES = {"paper": PAPER_TABLES}
+
+
+def suite_variants(tables: tuple[Table, ...]) -> list[str]:
+    """The variant keys a suite trains, in first-use order (the retuned row adds the lr grid)."""
+    keys: list[str] = []
+    for table in tables:
+        for _, key in table.rows:
+            wanted = ["vanilla", *(f"vanilla_lr{lr:g}" for lr in RETUNE_LR)] if key == RETUNED else [key]
+            keys += [k for k in wanted if k not in keys]
+    return keys
+
+
+def run_config(variant: Variant, scale: str, seed: int, extra: tuple[str, ...] = ()) -> Config:
+    """The resolved config of one run: the variant file, the ◇ setting, the scale, the variant's overrides,
+    the seed, then ``extra`` (e.g. where the VAE is)."""
+    if scale not in SCALES:
+        raise ValueError(f"unknown scale {scale!r}; valid: {', '.join(SCALES)}")
+    path = Path("configs") / f"{variant.config}.yaml"
+    return load_config(path, [*SETTING, *SCALES[scale], *variant.overrides, f"seed={seed}", *extra])
+
+
+def ensure_vae(config: Config, data_root: Path, progress: bool = True) -> None:
+    """Pretrain the world VAE into ``world_model.vae_path`` unless a VAE is already there (or none is used)."""
+    path = config.world_model.vae_path
+    if config.world_model.kind == "none" or config.world_model.features != "vae" or not path:
+        return
+    if (Path(path) / "config.json").is_file():
+        return
+    from dynflowdrive.train.pretrain_vae import pretrain_vae
+
+    if progress:
+        print(f"pretraining the world VAE on {data_root} into {path}")
+    pretrain_vae(data_root, path, config.vae, seed=config.seed)
+
+
+@contextmanager
+def quiet_lightning(quiet: bool):
+    """Silence Lightning's per-run banners (accelerator, tips) while many runs go by under one progress bar."""
+    logger = logging.getLogger("lightning.pytorch")
+    level = logger.level
+    if quiet:
+        logger.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            if quiet:
+                warnings.filterwarnings("ignore", module="lightning")
+            yield
+    finally:
+        logger.setLevel(level)
+
+
+def evaluate_run(weights: Path, data_root: Path, split: str, pdm: bool) -> dict:
+    """Open-loop (and, with ``pdm``, closed-loop) metrics of a checkpoint on one split."""
+    from dynflowdrive.data.dataset import SyntheticDataset, make_loader
+    from dynflowdrive.evaluate import evaluate_open_loop, pdm_logs
+    from dynflowdrive.train.checkpoint import load_planner
+
+    planner, config = load_planner(weights)
+    dataset = SyntheticDataset(data_root, split, config.data)
+    logs = pdm_logs(dataset)[0] if pdm else None
+    loader = make_loader(dataset, 32, shuffle=False, workers=0)
+    return evaluate_open_loop(loader, planner.plan, progress=False, closed_loop=logs)
+
+
+def run_one(variant: Variant, seed: int, scale: str, data_root: Path, out: Path, pdm: bool = True,
+            extra: tuple[str, ...] = (), progress: bool = False) -> dict:
+    """Train and score one run in ``out`` (resumes: an existing ``metrics.json`` is returned as is)."""
+    from dynflowdrive.data.dataset import SyntheticDataset
+    from dynflowdrive.train.loop import train
+
+    done = out / "metrics.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    from dynflowdrive.data.store import read_manifest
+
+    if "test" not in read_manifest(data_root)["splits"]:
+        raise ValueError(f"{data_root}: no test split; generate the world with world.test_scenes > 0 "
+                         "(configs/synthetic.yaml has 20)")
+    config = run_config(variant, scale, seed, extra=extra)
+    ensure_vae(config, data_root, progress)
+    start = time.perf_counter()
+    with quiet_lightning(not progress):
+        weights = train(config, out, SyntheticDataset(data_root, "train", config.data), verbose=progress)
+    trained = time.perf_counter() - start
+    record = {"variant": variant.key, "seed": seed, "scale": scale, "train_seconds": round(trained, 1),
+              "checkpoint": str(weights)}
+    for split in ("val", "test"):
+        metrics = evaluate_run(weights, data_root, split, pdm)
+        record[split] = {"l2_avg": metrics["open_loop"]["vad"]["l2_avg"],
+                         "collision_avg": metrics["open_loop"]["vad"]["collision_avg"],
+                         "samples": metrics["samples"],
+                         **({"pdms": metrics["closed_loop"]["pdms"]} if "closed_loop" in metrics else {})}
+    record["seconds"] = round(time.perf_counter() - start, 1)
+    atomic_write_text(done, json.dumps(record, indent=1))
+    return record
+
+
+# ------------------------------------------------------------------------------------------ tables
+
+
+def _stats(values: list[float]) -> tuple[float, float]:
+    array = np.asarray(values, dtype=np.float64)
+    return float(array.mean()), float(array.std(ddof=1)) if len(array) > 1 else 0.0
+
+
+def retuned_runs(results: dict[str, list[dict]]) -> tuple[str, list[dict]]:
+    """The vanilla learning rate with the lowest mean val L2 over seeds, and its runs."""
+    grid = [k for k in ("vanilla", *(f"vanilla_lr{lr:g}" for lr in RETUNE_LR)) if results.get(k)]
+    best = min(grid, key=lambda k: _stats([r["val"]["l2_avg"] for r in results[k]])[0])
+    return best, results[best]
+
+
+def summarise(tables: tuple[Table, ...], results: dict[str, list[dict]]) -> dict[str, list[dict]]:
+    """Per table, per row: mean and std over seeds of the test (and val) metrics."""
+    out: dict[str, list[dict]] = {}
+    for table in tables:
+        rows = []
+        for label, key in table.rows:
+            source, runs = (retuned_runs(results) if key == RETUNED else (key, results.get(key, [])))
+            if not runs:
+                continue
+            row = {"label": label, "key": key, "source": source, "seeds": len(runs),
+                   "paper": table.paper.get(key)}
+            for split in ("val", "test"):
+                for metric in ("l2_avg", "collision_avg", "pdms"):
+                    values = [r[split][metric] for r in runs if metric in r[split]]
+                    if values:
+                        row[f"{split}_{metric}"] = _stats(values)
+            rows.append(row)
+        out[table.name] = rows
+    return out
+
+
+def _cell(stat: tuple[float, float] | None, digits: int) -> str:
+    return "—" if stat is None else f"{stat[0]:.{digits}f} ± {stat[1]:.{digits}f}"
+
+
+def markdown_tables(tables: tuple[Table, ...], summary: dict[str, list[dict]]) -> str:
+    """The suite's tables: test L2 / CR / PDMS mean ± std, val L2, and the paper's nuScenes row."""
+    lines = []
+    for table in tables:
+        lines += [f"### {table.title}", "",
+                  "| variant | test L2 avg (m) | test CR avg (%) | test PDMS | val L2 avg (m) | seeds | "
+                  "paper, nuScenes: L2 / CR |", "|---|---|---|---|---|---|---|"]
+        for row in summary.get(table.name, []):
+            paper = "—" if row["paper"] is None else f"{row['paper'][0]:.2f} / {row['paper'][1]:.2f}"
+            label = row["label"] + (f" ({row['source']})" if row["key"] == RETUNED else "")
+            lines.append(f"| {label} | {_cell(row.get('test_l2_avg'), 3)} | {_cell(row.get('test_collision_avg'), 2)}"
+                         f" | {_cell(row.get('test_pdms'), 1)} | {_cell(row.get('val_l2_avg'), 3)} | {row['seeds']} "
+                         f"| {paper} |")
+        lines.append("")
+    lines.append("The paper's columns are real nuScenes (a different dataset, different model scale), printed only "
+                 "for orientation; our numbers are the synthetic world's held-out test split.")
+    return "\n".join(lines) + "\n"
+
+
+def ordering_verdict(summary: dict[str, list[dict]]) -> str:
+    """Whether the paper's order (Dyn-WM + MS < Dyn-WM, MS < Static-WM < vanilla on L2) holds, and by how much
+    beyond seed noise (difference of means over the standard error of that difference)."""
+    rows = {row["key"]: row for row in summary.get("components", []) if "test_l2_avg" in row}
+    if len(rows) < 2:
+        return "not enough component rows to compare\n"
+    ranked = sorted(rows.values(), key=lambda r: r["test_l2_avg"][0])
+    lines = ["Test L2 avg, best first: " + " < ".join(f"{r['label']} {r['test_l2_avg'][0]:.3f}" for r in ranked)]
+    paper = ["dynflowdrive", "ms_only", "dyn_wm", "static_wm", "vanilla"]
+    ours = [r["key"] for r in ranked]
+    lines.append("paper order reproduced" if [k for k in paper if k in ours] == ours else "paper order NOT reproduced")
+    base = rows.get("vanilla")
+    for key, row in rows.items():
+        if key == "vanilla" or base is None:
+            continue
+        (m1, s1), (m0, s0) = row["test_l2_avg"], base["test_l2_avg"]
+        error = math.sqrt(s1 ** 2 / row["seeds"] + s0 ** 2 / base["seeds"])
+        z = (m0 - m1) / error if error > 0 else float("inf") * np.sign(m0 - m1)
+        lines.append(f"- {row['label']} vs vanilla: {m0 - m1:+.3f} m better ({z:+.1f} standard errors of the "
+                     "difference)")
+    return "\n".join(lines) + "\n"
+
+
+def bar_chart(table: Table, rows: list[dict], path: Path) -> Path:
+    """Test L2 and CR (mean ± std over seeds) per row of one table, as a PNG."""
+    from matplotlib.figure import Figure
+
+    from dynflowdrive.plotting import save_png
+
+    fig = Figure(figsize=(3.0 + 1.1 * len(rows), 3.6), layout="constrained")
+    labels = [row["label"].split(" (")[0] for row in rows]
+    for i, (metric, unit) in enumerate((("test_l2_avg", "L2 avg (m)"), ("test_collision_avg", "CR avg (%)"))):
+        ax = fig.add_subplot(1, 2, i + 1)
+        means = [row[metric][0] for row in rows]
+        stds = [row[metric][1] for row in rows]
+        ax.bar(range(len(rows)), means, yerr=stds, capsize=3, color=["#8c8c8c"] + ["#3b75af"] * (len(rows) - 1))
+        ax.set_xticks(range(len(rows)), labels, rotation=30, ha="right", fontsize=7)
+        ax.set_ylabel(f"test {unit}")
+    fig.suptitle(table.title, fontsize=9)
+    return save_png(fig, path)
+
+
+def write_results(out: Path, tables: tuple[Table, ...], results: dict[str, list[dict]], header: str) -> Path:
+    """``out/tables.md``, ``out/summary.json`` and a bar chart per table."""
+    summary = summarise(tables, results)
+    figures = []
+    for table in tables:
+        rows = [r for r in summary.get(table.name, []) if "test_l2_avg" in r]
+        if rows:
+            figures.append(bar_chart(table, rows, out / f"{table.name}.png").name)
+    text = header + "\n## Tables\n\n" + markdown_tables(tables, summary) + "\n## Ordering\n\n" + \
+        ordering_verdict(summary) + "\n" + "".join(f"![{name}]({name})\n" for name in figures)
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
+    atomic_write_text(out / "tables.md", text)
+    return out / "tables.md"
+
+
+def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str | Path, pdm: bool = True,
+           progress: bool = True, extra: tuple[str, ...] = ()) -> Path:
+    """Run (or resume) every run of a suite and write its tables; returns ``out/tables.md``."""
+    from tqdm import tqdm
+
+    if suite not in SUITES:
+        raise ValueError(f"unknown suite {suite!r}; valid: {', '.join(SUITES)}")
+    tables, out, data_root = SUITES[suite], Path(out), Path(data_root)
+    jobs = [(key, seed) for seed in range(seeds) for key in suite_variants(tables)]
+    results: dict[str, list[dict]] = {}
+    start = time.perf_counter()
+    bar = tqdm(jobs, desc=f"ablate {suite}", unit="run", disable=not progress)
+    for key, seed in bar:
+        bar.set_postfix_str(f"{key} seed {seed}")
+        record = run_one(VARIANTS[key], seed, scale, data_root, out / "runs" / key / f"seed{seed}", pdm, extra)
+        results.setdefault(key, []).append(record)
+    wall = time.perf_counter() - start
+    trained = sum(r["seconds"] for runs in results.values() for r in runs)
+    header = (f"# Ablation suite `{suite}` — scale `{scale}`, {seeds} seeds\n\n"
+              f"Data: `{data_root}`. Runs: {len(jobs)}; their own time {trained / 60:.1f} min "
+              f"(this invocation {wall / 60:.1f} min; finished runs are read, not redone).\n"
+              f"Command: `dynflowdrive ablate --suite {suite} --seeds {seeds} --scale {scale} --data {data_root} "
+              f"--out {out}`\n")
+    return write_results(out, tables, results, header)

@@ -1,0 +1,121 @@
+"""The main job (`dynflowdrive main`, the README's first command): the whole method on the embedded world.
+
+It generates the default synthetic world (once; later runs reuse it), pretrains the world VAE (once),
+trains the vanilla planner and DynFlowDrive with the same budget and seed, scores both and the reference
+rows on the val and held-out test splits (open loop, VAD protocol, and the PDM score), and writes
+``<out>/report.md`` with the comparison table, a bar chart and pictures of DynFlowDrive's plans. Each step
+shows progress; finished steps are read, not redone.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from pathlib import Path
+
+import torch
+
+from dynflowdrive.config import Config, load_config
+from dynflowdrive.data.store import atomic_write_text
+from dynflowdrive.experiments import VARIANTS, Table, bar_chart, run_one, summarise
+
+# The main job's budget: about 15 minutes on two CPU cores in all (bench/RESULTS.md has the figures).
+MAIN_SCALE = "main"
+MAIN_ROWS = (("Vanilla", "vanilla"), ("DynFlowDrive (Dyn-WM + MS)", "dynflowdrive"))
+
+
+def reference_rows(data_root: Path, config: Config, pdm: bool) -> dict[str, dict]:
+    """Expert and constant velocity on val and test, scored by the same code as the planners."""
+    from dynflowdrive import evaluate
+    from dynflowdrive.data.dataset import SyntheticDataset, make_loader
+
+    rows = {}
+    for name in ("expert", "constant_velocity"):
+        row = {}
+        for split in ("val", "test"):
+            dataset = SyntheticDataset(data_root, split, config.data)
+            logs = evaluate.pdm_logs(dataset)[0] if pdm else None
+            metrics = evaluate.evaluate_open_loop(make_loader(dataset, 32, shuffle=False, workers=0),
+                                                  getattr(evaluate, name), progress=False, closed_loop=logs)
+            vad = metrics["open_loop"]["vad"]
+            row[split] = {"l2_avg": vad["l2_avg"], "collision_avg": vad["collision_avg"],
+                          **({"pdms": metrics["closed_loop"]["pdms"]} if "closed_loop" in metrics else {})}
+        rows[name] = row
+    return rows
+
+
+def _line(label: str, record: dict) -> str:
+    cells = []
+    for split in ("test", "val"):
+        values = record[split]
+        pdms = f"{values['pdms']:.1f}" if "pdms" in values else "—"
+        cells += [f"{values['l2_avg']:.3f}", f"{values['collision_avg']:.2f}", pdms]
+    return f"| {label} | " + " | ".join(cells) + " |"
+
+
+def write_report(out: Path, records: dict[str, dict], references: dict[str, dict], pictures: list[str],
+                 seconds: dict[str, float], command: str) -> Path:
+    """``out/report.md``: the comparison table, the chart, the pictures, the steps' wall times."""
+    lines = ["# DynFlowDrive on the synthetic world", "",
+             f"Command: `{command}` — {platform.machine()}, {torch.get_num_threads()} torch threads, "
+             f"torch {torch.__version__}, {time.strftime('%Y-%m-%d')}.", "",
+             "Open loop: VAD protocol (L2 and collision averaged over the steps up to 1, 2, 3 s, then over the "
+             "three horizons). Closed loop: NavSim v1.1 PDM score (non-reactive) on the stored scene logs.", "",
+             "| planner | test L2 avg (m) | test CR avg (%) | test PDMS | val L2 avg (m) | val CR avg (%) | val PDMS |",
+             "|---|---|---|---|---|---|---|"]
+    lines += [_line(name.replace("_", " "), row) for name, row in references.items()]
+    lines += [_line(label, records[key]) for label, key in MAIN_ROWS]
+    lines += ["", "Both planners: the ◇ setting (ego status on; one synthetic frame does not show the ego speed), "
+              "the same seed, steps and learning rate. One seed: for seed noise see the ablation suite "
+              "(`dynflowdrive ablate`, results/).", "", "![comparison](comparison.png)", ""]
+    lines += ["## DynFlowDrive's plans", ""] + [f"![{p}]({p})" for p in pictures] + [""]
+    lines += ["## Wall time", "", "| step | seconds |", "|---|---|"]
+    lines += [f"| {step} | {value:.0f} |" for step, value in seconds.items()]
+    path = out / "report.md"
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return path
+
+
+def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, progress: bool = True,
+             pictures: int = 3, extra: tuple[str, ...] = ()) -> Path:
+    """Run the main job into ``out``; returns the report's path."""
+    from dynflowdrive.data.synthetic import generate_dataset, is_generated
+    from dynflowdrive.visualize import visualize_checkpoint
+
+    out = Path(out)
+    config = load_config(config_path, list(extra)) if config_path else load_config(None, list(extra))
+    data_root = Path(config.data.path)
+    seconds: dict[str, float] = {}
+    start = time.perf_counter()
+    if not is_generated(data_root, config.world, config.seed):
+        print(f"[1/5] generating the synthetic world into {data_root} (once)")
+        generate_dataset(data_root, config.world, config.seed, progress=progress)
+    else:
+        print(f"[1/5] synthetic world: {data_root} (already generated)")
+    seconds["generate the world"] = time.perf_counter() - start
+    records = {}
+    for step, (label, key) in enumerate(MAIN_ROWS, start=2):
+        print(f"[{step}/5] {label}: train and evaluate" + (" (the VAE is pretrained first)" if step == 3 else ""))
+        t = time.perf_counter()
+        records[key] = run_one(VARIANTS[key], config.seed, MAIN_SCALE, data_root, out / "runs" / key, pdm, extra,
+                               progress=progress)
+        seconds[f"{label}: train + evaluate"] = time.perf_counter() - t
+    print("[4/5] reference rows: expert, constant velocity")
+    t = time.perf_counter()
+    references = reference_rows(data_root, config, pdm)
+    seconds["reference rows"] = time.perf_counter() - t
+    print("[5/5] report and pictures")
+    t = time.perf_counter()
+    summary = summarise((Table("main", "", MAIN_ROWS),), {k: [v] for k, v in records.items()})["main"]
+    bar_chart(Table("main", "Vanilla vs DynFlowDrive (test split, one seed)", MAIN_ROWS), summary,
+              out / "comparison.png")
+    shown = visualize_checkpoint(records["dynflowdrive"]["checkpoint"], data_root, out / "pictures", pictures,
+                                 "test", progress=False)
+    names = [str(Path(p).relative_to(out)) for p in shown.images]
+    seconds["report and pictures"] = time.perf_counter() - t
+    seconds["total"] = time.perf_counter() - start
+    report = write_report(out, records, references, names, seconds, "dynflowdrive main")
+    atomic_write_text(out / "main.json", json.dumps({"runs": records, "references": references,
+                                                     "seconds": seconds}, indent=1))
+    return report

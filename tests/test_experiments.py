@@ -1,0 +1,89 @@
+"""The ablation runner: which runs a suite needs, resumable runs, mean ± std tables, the ordering verdict."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+
+from dynflowdrive import experiments
+from dynflowdrive.cli import main
+from dynflowdrive.config import WorldConfig
+from dynflowdrive.data.synthetic import generate_dataset
+from dynflowdrive.experiments import PAPER_TABLES, RETUNED, Table, ordering_verdict, suite_variants, summarise
+
+TINY_RUN = ("world_model.vae_path=", "vae.block_out_channels=[8,16]", "vae.norm_num_groups=8",
+            "train.max_steps=4")
+
+
+def record(l2_val: float, l2_test: float, cr_test: float = 0.1) -> dict:
+    return {"val": {"l2_avg": l2_val, "collision_avg": 0.0}, "test": {"l2_avg": l2_test, "collision_avg": cr_test}}
+
+
+def test_the_paper_suite_trains_each_variant_once():
+    keys = suite_variants(PAPER_TABLES)
+    assert len(keys) == len(set(keys)) == 12
+    assert keys[:5] == ["vanilla", "static_wm", "dyn_wm", "ms_only", "dynflowdrive"]
+    assert {"k1", "k3", "k10", "dyn_wm_scene", "select_rec", "vanilla_lr0.00015", "vanilla_lr0.0015"} <= set(keys)
+    config = experiments.run_config(experiments.VARIANTS["k10"], "default", seed=2)
+    assert (config.world_model.num_steps, config.seed, config.model.ego_status) == (10, 2, True)
+    assert config.selection.criterion == "l2_rec_stability" and config.train.max_steps == 400
+
+
+def test_mean_and_sample_std_over_seeds_and_the_retuned_row():
+    results = {"vanilla": [record(1.0, 1.0), record(1.2, 2.0), record(1.4, 3.0)],
+               "vanilla_lr0.00015": [record(2.0, 0.1)],
+               "vanilla_lr0.0015": [record(0.9, 5.0), record(0.9, 7.0)],
+               "dynflowdrive": [record(0.5, 0.5)]}
+    table = Table("t", "t", (("Vanilla", "vanilla"), ("retuned", RETUNED), ("DFD", "dynflowdrive")))
+    rows = summarise((table,), results)["t"]
+    assert rows[0]["test_l2_avg"] == pytest.approx((2.0, 1.0))  # mean and the ddof=1 std of 1, 2, 3
+    # the retuned row takes the lr with the lowest *val* L2 (0.9), not the one with the lowest test L2
+    assert rows[1]["source"] == "vanilla_lr0.0015" and rows[1]["test_l2_avg"] == pytest.approx((6.0, 2 ** 0.5))
+    assert rows[2]["test_l2_avg"] == (0.5, 0.0) and "test_pdms" not in rows[2]
+    text = experiments.markdown_tables((table,), {"t": rows})
+    assert "| Vanilla | 2.000 ± 1.000 | 0.10 ± 0.00 | — |" in text
+
+
+def test_ordering_verdict_and_distance_in_standard_errors():
+    keys = ["dynflowdrive", "ms_only", "dyn_wm", "static_wm", "vanilla"]
+    ordered = {k: [record(0, 1.0 + 0.1 * i), record(0, 1.2 + 0.1 * i)] for i, k in enumerate(keys)}
+    verdict = ordering_verdict(summarise(PAPER_TABLES[:1], ordered))
+    assert "paper order reproduced" in verdict
+    # DynFlowDrive 1.1 vs vanilla 1.5 with std 0.1414 each over 2 seeds: 0.4 / 0.1414 = 2.8 standard errors
+    assert "Dyn-WM + MS (DynFlowDrive) vs vanilla: +0.400 m better (+2.8 standard errors" in verdict
+    swapped = {**ordered, "vanilla": ordered["dynflowdrive"], "dynflowdrive": ordered["vanilla"]}
+    assert "paper order NOT reproduced" in ordering_verdict(summarise(PAPER_TABLES[:1], swapped))
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ablate") / "world"
+    generate_dataset(root, dataclasses.replace(WorldConfig(), train_scenes=1, val_scenes=1, test_scenes=1,
+                                               scene_seconds=4.0, cameras="front", workers=1), seed=0,
+                     progress=False)
+    return root
+
+
+def test_a_run_is_scored_on_val_and_test_and_never_redone(world, tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    extra = (*TINY_RUN, f"world_model.latent_cache_dir={tmp_path / 'latents'}")
+    first = experiments.run_one(experiments.VARIANTS["dynflowdrive"], 0, "small", world, out, pdm=True, extra=extra)
+    assert first["val"]["samples"] == first["test"]["samples"] == 8
+    assert 0 <= first["test"]["pdms"] <= 100 and first["test"]["l2_avg"] > 0
+    assert json.loads((out / "metrics.json").read_text()) == first
+    assert list((tmp_path / "latents").glob("latents-train-*.safetensors"))  # the VAE ran once, into the file
+    monkeypatch.setattr("dynflowdrive.train.loop.train", lambda *a, **k: pytest.fail("trained again"))
+    assert experiments.run_one(experiments.VARIANTS["dynflowdrive"], 0, "small", world, out, extra=extra) == first
+
+
+def test_a_world_without_test_split_is_refused(tmp_path, tiny_dataset):
+    root, _ = tiny_dataset
+    with pytest.raises(ValueError, match="no test split; generate the world with world.test_scenes > 0"):
+        experiments.run_one(experiments.VARIANTS["vanilla"], 0, "small", root, tmp_path / "run")
+
+
+def test_ablate_command_errors_are_one_line(capsys, tmp_path):
+    assert main(["ablate", "--seeds", "0", "--out", str(tmp_path)]) == 2
+    assert capsys.readouterr().err.strip().endswith("--seeds must be >= 1, got 0")
