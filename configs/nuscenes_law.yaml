@@ -41,8 +41,9 @@ loss:
 train:
   lr: 1.0e-4
   max_epochs: 12
-  batch_size: 1                 # per GPU, 8 GPUs in the paper
-  # number of GPUs: 8 in the paper; TrainConfig has no key for the device count yet (launch 8 processes).
+  batch_size: 8                 # global: 8 GPUs in the paper with 1 sample each
+  devices: 8                    # GPUs per node (Lightning DDP)
+  num_nodes: 1
   grad_clip: 35.0               # LAW's gradient clipping
   accelerator: gpu
   precision: auto

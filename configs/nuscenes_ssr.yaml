@@ -40,8 +40,9 @@ loss:
 train:
   lr: 1.0e-4                    # AdamW
   max_epochs: 12
-  batch_size: 1                 # per GPU: the paper trains on 8 RTX 4090 with 1 sample each (8 in total)
-  # number of GPUs: 8 in the paper; TrainConfig has no key for the device count yet, so launch 8 processes
-  # (e.g. torchrun --nproc-per-node 8) until it does. A per-parameter backbone lr multiplier does not exist either.
+  batch_size: 8                 # global: the paper trains on 8 RTX 4090 with 1 sample each
+  devices: 8                    # GPUs per node (Lightning DDP); batch per GPU = batch_size / (devices x num_nodes)
+  num_nodes: 1
+  # A per-parameter backbone lr multiplier does not exist.
   accelerator: gpu
   precision: auto               # bf16-mixed on a GPU

@@ -501,7 +501,30 @@ def test_paper_configs_load_with_the_paper_settings():
         config = load_config(path)
         assert config.data_source == "nuscenes" and config.model.backbone == backbone
         assert (config.nuscenes.image_width, config.nuscenes.image_height) == (640, 360)
-        assert (config.train.lr, config.train.max_epochs, config.train.batch_size) == (1e-4, 12, 1)
+        assert (config.train.lr, config.train.max_epochs, config.train.batch_size) == (1e-4, 12, 8)
+        assert (config.train.devices, config.train.num_nodes, config.train.batch_size // config.train.world_size) == (
+            8, 1, 1)  # 8 GPUs with a batch of 1 each
         assert (config.loss.score_weight, config.world_model.rec_weight, config.world_model.flow_weight) == (
             0.5, 0.2, 0.1)
         assert config.world_model.kind == "flow" and config.selection.criterion == "l2_rec_stability"
+
+
+def test_train_and_evaluate_read_nuscenes_when_the_config_says_so(exported, tmp_path, capsys):
+    from dynflowdrive.cli import main
+
+    _, root, _ = exported
+    prepare_nuscenes(root, VERSION, tmp_path / "cache", options=NuScenesConfig(**NATIVE), progress=False)
+    config = tmp_path / "ns.yaml"
+    config.write_text(f"data_source: nuscenes\nnuscenes:\n  dataroot: {root}\n  cache: {tmp_path / 'cache'}\n"
+                      "  image_height: 0\n  image_width: 0\ndata:\n  workers: 0\n")
+    tiny = ["model.width=32", "model.scene_queries=4", "model.heads=2", "model.feedforward=64", "train.max_steps=2",
+            "train.batch_size=2", "train.val_every=100", "train.max_epochs=100"]
+    assert main(["train", "--config", str(config), "--out", str(tmp_path / "run"), "--quiet", *tiny]) == 0
+    checkpoint = tmp_path / "run" / "checkpoints" / "last.safetensors"
+    assert main(["evaluate", "--checkpoint", str(checkpoint), "--data", "unused", "--quiet",
+                 "--out", str(tmp_path / "m.json")]) == 0
+    metrics = json.loads((tmp_path / "m.json").read_text())
+    val = NuScenesCacheDataset(tmp_path / "cache", "val", DataConfig())
+    assert metrics["samples"] == sum(bool(val[i].gt_trajectory_mask.all()) for i in range(len(val)))
+    assert "closed_loop" not in metrics and "PDM score skipped" in metrics["closed_loop_note"]
+    capsys.readouterr()
