@@ -58,15 +58,26 @@ def _data_root(args: argparse.Namespace, config) -> Path:
     return Path(args.data) if getattr(args, "data", None) is not None else Path(config.data.path)
 
 
-def cmd_train(args: argparse.Namespace) -> int:
-    """Train a planner on a generated dataset."""
+def _open_split(config, root: Path, split: str):
+    """The split a run reads: the synthetic world at ``root``, or nuScenes when ``data_source`` says so
+    (the ``nuscenes`` section then names the cache or the devkit tables; ``--data`` is not used)."""
+    if config.data_source == "nuscenes":
+        from dynflowdrive.data.nuscenes_cache import make_nuscenes_dataset
+
+        return make_nuscenes_dataset(config.nuscenes, config.data, split)
     from dynflowdrive.data.dataset import SyntheticDataset
+
+    return SyntheticDataset(root, split, config.data)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train a planner on a generated dataset (or nuScenes, with ``data_source: nuscenes``)."""
     from dynflowdrive.train.loop import train
 
     config = _config(args)
     root = _data_root(args, config)
-    data_train = SyntheticDataset(root, "train", config.data)
-    data_val = SyntheticDataset(root, "val", config.data)
+    data_train = _open_split(config, root, "train")
+    data_val = _open_split(config, root, "val")
     weights = train(config, args.out, data_train, data_val if len(data_val) else None, verbose=not args.quiet,
                     resume=args.resume)
     from lightning.pytorch.utilities import rank_zero_only
@@ -77,35 +88,37 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def _planner_fn(args: argparse.Namespace):
-    """(planner function, its name, the data config to compose samples with)."""
+    """(planner function, its name, the config whose data source and data section compose the samples:
+    the checkpoint's for a trained planner, else ``--config``)."""
     from dynflowdrive import evaluate
 
     if args.planner in ("expert", "constant_velocity"):
-        return getattr(evaluate, args.planner), args.planner, _config(args).data
+        return getattr(evaluate, args.planner), args.planner, _config(args)
     if args.checkpoint is None:
         raise ValueError(f"--planner {args.planner} needs --checkpoint")
     if args.planner == "ego_mlp":
         from dynflowdrive.model.ego_mlp import load_ego_mlp
 
         mlp = load_ego_mlp(args.checkpoint)
-        return mlp.plan, "ego_mlp", _config(args).data
+        return mlp.plan, "ego_mlp", _config(args)
     from dynflowdrive.train.checkpoint import load_planner
 
     planner, config = load_planner(args.checkpoint)
-    return planner.plan, f"model:{args.checkpoint}", config.data
+    return planner.plan, f"model:{args.checkpoint}", config
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """Open-loop metrics and the PDM score of a planner (or a reference row) on a dataset split."""
-    from dynflowdrive.data.dataset import SyntheticDataset, make_loader
+    from dynflowdrive.data.dataset import make_loader
     from dynflowdrive.distributed import evaluate_distributed, launched_world_size
     from dynflowdrive.evaluate import evaluate_open_loop, pdm_logs, write_metrics
     from dynflowdrive.metrics import format_metrics_table
     from dynflowdrive.metrics.closed_loop import format_pdm_table
 
-    predict, name, data_config = _planner_fn(args)
+    predict, name, source = _planner_fn(args)
+    data_config = source.data
     root = _data_root(args, _config(args))
-    dataset = SyntheticDataset(root, args.split, data_config)
+    dataset = _open_split(source, root, args.split)
     logs, pdm_note = (None, "PDM score skipped (--no-pdm)") if args.no_pdm else pdm_logs(dataset)
     options = {"progress": not args.quiet, "save_predictions": args.save_predictions, "closed_loop": logs}
     if launched_world_size() > 1:  # torchrun: each process plans its share of the batches, rank 0 scores all
