@@ -28,7 +28,7 @@ def test_the_paper_suite_trains_each_variant_once():
     assert {"k1", "k3", "k10", "dyn_wm_scene", "select_rec", "vanilla_lr0.00015", "vanilla_lr0.0015"} <= set(keys)
     config = experiments.run_config(experiments.VARIANTS["k10"], "default", seed=2)
     assert (config.world_model.num_steps, config.seed, config.model.ego_status) == (10, 2, True)
-    assert config.selection.criterion == "l2_rec_stability" and config.train.max_steps == 400
+    assert config.selection.criterion == "l2_rec_stability" and config.train.max_steps == 300
 
 
 def test_mean_and_sample_std_over_seeds_and_the_retuned_row():

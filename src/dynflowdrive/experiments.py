@@ -30,7 +30,7 @@ SETTING = ("model.ego_status=true",)
 # Steps of every run and the learning rate of every variant (the CPU-budget stand-in for the paper's
 # 12 epochs at 1e-4; the retuned baseline searches around it).
 SCALES: dict[str, tuple[str, ...]] = {
-    "default": ("train.max_steps=400", "train.lr=5e-4", "train.warmup_steps=40", "train.batch_size=8",
+    "default": ("train.max_steps=300", "train.lr=5e-4", "train.warmup_steps=30", "train.batch_size=8",
                 "train.max_epochs=1000", "train.val_every=1000", "world_model.cache_latents=true"),
     "small": ("train.max_steps=30", "train.lr=1e-3", "train.warmup_steps=5", "train.batch_size=4",
               "train.max_epochs=1000", "train.val_every=1000", "world_model.cache_latents=true",
