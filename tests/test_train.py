@@ -2,9 +2,10 @@
 
 One module-scoped run of 300 CPU steps (batch 8, the front camera at 64 x 112, the default model, lr 1e-3
 with 20 warmup steps) backs the learning, baseline and checkpoint tests. Reference values of that run
-(torch 2.14.1 CPU, seed 0, measured by running the fixture's code): mean training loss 3.75 over the
-first 10 steps and 0.47 over the last 50; val L2 0.77 m against 1.66 m for constant velocity, and 2.57 m
-when each sample gets another sample's images. The bounds below leave margin for other CPUs.
+(torch 2.14.1 CPU, seed 0, measured by running the fixture's code, with the per-epoch sample order of
+``data.sampler.EpochSampler``): mean training loss 3.69 over the first 10 steps and 0.65 over the last 50;
+val L2 0.84 m against 1.66 m for constant velocity, and 2.53 m when each sample gets another sample's
+images. The bounds below leave margin for other CPUs.
 """
 
 from __future__ import annotations

@@ -199,8 +199,9 @@ def _csv_logger(trainer: L.Trainer) -> CSVLogger | None:
 def read_csv_rows(path: Path, before_step: int) -> list[dict[str, str]] | None:
     """The rows of a metrics CSV logged before optimiser step ``before_step`` (None without a file).
 
-    A state saved at global step G is followed, in the uninterrupted run, by rows of step G - 1 (the
-    training row of the step just taken) and later; the resumed run logs those again, so they are dropped.
+    A state written at global step G is followed by the training row of step G - 1 (the step just taken;
+    Lightning logs it after the write and :class:`ResumeState` flushes it at the next batch), which is kept,
+    and by rows of steps >= G, which the resumed run logs again and are dropped.
     """
     if not path.is_file():
         return None
