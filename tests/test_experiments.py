@@ -87,3 +87,25 @@ def test_a_world_without_test_split_is_refused(tmp_path, tiny_dataset):
 def test_ablate_command_errors_are_one_line(capsys, tmp_path):
     assert main(["ablate", "--seeds", "0", "--out", str(tmp_path)]) == 2
     assert capsys.readouterr().err.strip().endswith("--seeds must be >= 1, got 0")
+
+
+def test_main_job_writes_the_report_and_reuses_its_runs(tmp_path, monkeypatch):
+    from dynflowdrive.main_job import main_job
+
+    config = tmp_path / "world.yaml"
+    config.write_text(f"world:\n  train_scenes: 1\n  val_scenes: 1\n  test_scenes: 1\n  scene_seconds: 4.0\n"
+                      f"  cameras: front\n  workers: 1\ndata:\n  path: {tmp_path / 'data'}\n")
+    extra = (*TINY_RUN, f"world_model.latent_cache_dir={tmp_path / 'latents'}")
+    report = main_job(config, tmp_path / "main", progress=False, pictures=1, extra=extra, scale="small")
+    text = report.read_text()
+    for row in ("| expert | 0.000 | 0.00 |", "| constant velocity |", "| Vanilla |", "| DynFlowDrive (Dyn-WM + MS) |"):
+        assert row in text
+    assert "## Closed loop on the test split" in text and "![comparison](comparison.png)" in text
+    assert (tmp_path / "main" / "comparison.png").stat().st_size > 5000
+    pictures = [line for line in text.splitlines() if line.startswith("![") and "pictures/" in line]
+    assert pictures and all((tmp_path / "main" / line.split("(")[1].rstrip(")")).is_file() for line in pictures)
+    monkeypatch.setattr("dynflowdrive.train.loop.train", lambda *a, **k: pytest.fail("trained again"))
+    main_job(config, tmp_path / "main", progress=False, pictures=1, extra=extra, scale="small")
+    with pytest.raises(ValueError, match="holds a run of another config"):
+        main_job(config, tmp_path / "main", progress=False, pictures=1, extra=(*extra, "train.lr=0.01"),
+                 scale="small")

@@ -247,7 +247,7 @@ def cmd_main(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     config_path = args.config if args.config is not None else default_config_path()
     report = main_job(config_path, args.out, pdm=not args.no_pdm, progress=not args.quiet,
-                      extra=tuple(args.overrides))
+                      extra=tuple(args.overrides), runs=args.runs)
     text = report.read_text()
     table = [line for line in text.splitlines() if line.startswith("|")][:6]
     print("\n".join(table))
@@ -368,6 +368,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "DynFlowDrive, write a report (about 15 CPU minutes)")
     config_args(p)
     p.add_argument("--out", type=Path, default=Path("runs/main"), help="report, figures and the two runs")
+    p.add_argument("--runs", type=Path, default=None, help="where the runs live (default OUT/runs); a suite's "
+                   "results/runs reuses its seed runs of the same config")
     p.add_argument("--no-pdm", action="store_true", help="skip the PDM score")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("overrides", nargs="*", default=[], help="section.key=value (world, data, and every run)")

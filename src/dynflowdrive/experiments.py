@@ -150,6 +150,22 @@ def quiet_lightning(quiet: bool):
         logger.setLevel(level)
 
 
+def check_same_config(out: Path, record: dict, config: Config) -> None:
+    """Refuse to reuse a finished run whose resolved config (its checkpoint's sidecar) is another one."""
+    from dynflowdrive.config import config_to_dict
+
+    sidecar = Path(record["checkpoint"]).with_suffix(".json")
+    if not sidecar.is_file():
+        raise ValueError(f"{out}: finished run without its checkpoint record {sidecar}; remove the folder to redo it")
+    stored = json.loads(sidecar.read_text())["config"]
+    wanted = config_to_dict(config)
+    if stored != wanted:
+        keys = sorted(f"{section}.{key}" for section in wanted if isinstance(wanted[section], dict)
+                      for key in wanted[section] if stored.get(section, {}).get(key) != wanted[section][key])
+        raise ValueError(f"{out}: holds a run of another config (differs in {', '.join(keys[:4]) or 'seed'}); "
+                         "remove it or write elsewhere")
+
+
 def evaluate_run(weights: Path, data_root: Path, split: str, pdm: bool) -> dict:
     """Open-loop (and, with ``pdm``, closed-loop) metrics of a checkpoint on one split."""
     from dynflowdrive.data.dataset import SyntheticDataset, make_loader
@@ -169,15 +185,17 @@ def run_one(variant: Variant, seed: int, scale: str, data_root: Path, out: Path,
     from dynflowdrive.data.dataset import SyntheticDataset
     from dynflowdrive.train.loop import train
 
+    config = run_config(variant, scale, seed, extra=extra)
     done = out / "metrics.json"
     if done.is_file():
-        return json.loads(done.read_text())
+        record = json.loads(done.read_text())
+        check_same_config(out, record, config)
+        return record
     from dynflowdrive.data.store import read_manifest
 
     if "test" not in read_manifest(data_root)["splits"]:
         raise ValueError(f"{data_root}: no test split; generate the world with world.test_scenes > 0 "
                          "(configs/synthetic.yaml has 20)")
-    config = run_config(variant, scale, seed, extra=extra)
     ensure_vae(config, data_root, progress)
     start = time.perf_counter()
     with quiet_lightning(not progress):

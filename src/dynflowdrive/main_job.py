@@ -35,23 +35,34 @@ def reference_rows(data_root: Path, config: Config, pdm: bool) -> dict[str, dict
         row = {}
         for split in ("val", "test"):
             dataset = SyntheticDataset(data_root, split, config.data)
-            logs = evaluate.pdm_logs(dataset)[0] if pdm else None
+            logs = evaluate.pdm_logs(dataset)[0] if pdm and split == "test" else None
             metrics = evaluate.evaluate_open_loop(make_loader(dataset, 32, shuffle=False, workers=0),
                                                   getattr(evaluate, name), progress=False, closed_loop=logs)
             vad = metrics["open_loop"]["vad"]
-            row[split] = {"l2_avg": vad["l2_avg"], "collision_avg": vad["collision_avg"],
-                          **({"pdms": metrics["closed_loop"]["pdms"]} if "closed_loop" in metrics else {})}
+            row[split] = {"l2_avg": vad["l2_avg"], "collision_avg": vad["collision_avg"]}
+            if "closed_loop" in metrics:
+                row[split].update(pdms=metrics["closed_loop"]["pdms"], closed_loop=metrics["closed_loop"])
         rows[name] = row
     return rows
 
 
 def _line(label: str, record: dict) -> str:
-    cells = []
-    for split in ("test", "val"):
-        values = record[split]
-        pdms = f"{values['pdms']:.1f}" if "pdms" in values else "—"
-        cells += [f"{values['l2_avg']:.3f}", f"{values['collision_avg']:.2f}", pdms]
+    test, val = record["test"], record["val"]
+    pdms = f"{test['pdms']:.1f}" if "pdms" in test else "—"
+    cells = [f"{test['l2_avg']:.3f}", f"{test['collision_avg']:.2f}", pdms, f"{val['l2_avg']:.3f}",
+             f"{val['collision_avg']:.2f}"]
     return f"| {label} | " + " | ".join(cells) + " |"
+
+
+def with_test_pdms(record: dict, data_root: Path) -> dict:
+    """The run's record with the test split's PDMS (and sub-scores) added when the run was scored without."""
+    from dynflowdrive.experiments import evaluate_run
+
+    if "pdms" in record["test"]:
+        return record
+    metrics = evaluate_run(Path(record["checkpoint"]), data_root, "test", pdm=True)
+    return {**record, "test": {**record["test"], "pdms": metrics["closed_loop"]["pdms"],
+                               "closed_loop": metrics["closed_loop"]}}
 
 
 def write_report(out: Path, records: dict[str, dict], references: dict[str, dict], pictures: list[str],
@@ -62,13 +73,23 @@ def write_report(out: Path, records: dict[str, dict], references: dict[str, dict
              f"torch {torch.__version__}, {time.strftime('%Y-%m-%d')}.", "",
              "Open loop: VAD protocol (L2 and collision averaged over the steps up to 1, 2, 3 s, then over the "
              "three horizons). Closed loop: NavSim v1.1 PDM score (non-reactive) on the stored scene logs.", "",
-             "| planner | test L2 avg (m) | test CR avg (%) | test PDMS | val L2 avg (m) | val CR avg (%) | val PDMS |",
-             "|---|---|---|---|---|---|---|"]
+             "| planner | test L2 avg (m) | test CR avg (%) | test PDMS | val L2 avg (m) | val CR avg (%) |",
+             "|---|---|---|---|---|---|"]
     lines += [_line(name.replace("_", " "), row) for name, row in references.items()]
     lines += [_line(label, records[key]) for label, key in MAIN_ROWS]
     lines += ["", "Both planners: the ◇ setting (ego status on; one synthetic frame does not show the ego speed), "
               "the same seed, steps and learning rate. One seed: for seed noise see the ablation suite "
               "(`dynflowdrive ablate`, results/).", "", "![comparison](comparison.png)", ""]
+    scored = [(name.replace("_", " "), row) for name, row in references.items()]
+    scored += [(label, records[key]) for label, key in MAIN_ROWS]
+    scored = [(label, row["test"]["closed_loop"]) for label, row in scored if "closed_loop" in row["test"]]
+    if scored:
+        lines += ["## Closed loop on the test split (NavSim v1.1 PDM score, 0-100)", "",
+                  "| planner | PDMS | NC | DAC | TTC | EP | C |", "|---|---|---|---|---|---|---|"]
+        lines += [f"| {label} | " + " | ".join(f"{scores[k]:.1f}" for k in ("pdms", "nc", "dac", "ttc", "ep", "c"))
+                  + " |" for label, scores in scored]
+        lines += ["", "Plans of 6 waypoints (3 s), the expert's GT too, are extended to the PDM score's 4 s by "
+                  "repeating their last step (metrics/closed_loop.py).", ""]
     lines += ["## DynFlowDrive's plans", ""] + [f"![{p}]({p})" for p in pictures] + [""]
     lines += ["## Wall time", "", "| step | seconds |", "|---|---|"]
     lines += [f"| {step} | {value:.0f} |" for step, value in seconds.items()]
@@ -78,8 +99,13 @@ def write_report(out: Path, records: dict[str, dict], references: dict[str, dict
 
 
 def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, progress: bool = True,
-             pictures: int = 3, extra: tuple[str, ...] = ()) -> Path:
-    """Run the main job into ``out``; returns the report's path."""
+             pictures: int = 3, extra: tuple[str, ...] = (), runs: str | Path | None = None,
+             scale: str = MAIN_SCALE) -> Path:
+    """Run the main job into ``out``; returns the report's path.
+
+    ``runs`` is where the two runs live, as ``RUNS/VARIANT/seedN`` like the ablation suite's: pointing it at
+    a suite's ``results/runs`` reuses that suite's seed runs of the same config instead of training again.
+    """
     from dynflowdrive.data.synthetic import generate_dataset, is_generated
     from dynflowdrive.visualize import visualize_checkpoint
 
@@ -95,11 +121,13 @@ def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, 
         print(f"[1/5] synthetic world: {data_root} (already generated)")
     seconds["generate the world"] = time.perf_counter() - start
     records = {}
+    runs = Path(runs) if runs is not None else out / "runs"
     for step, (label, key) in enumerate(MAIN_ROWS, start=2):
         print(f"[{step}/5] {label}: train and evaluate" + (" (the VAE is pretrained first)" if step == 3 else ""))
         t = time.perf_counter()
-        records[key] = run_one(VARIANTS[key], config.seed, MAIN_SCALE, data_root, out / "runs" / key, pdm, extra,
-                               progress=progress)
+        record = run_one(VARIANTS[key], config.seed, scale, data_root, runs / key / f"seed{config.seed}",
+                         pdm=False, extra=extra, progress=progress)
+        records[key] = with_test_pdms(record, data_root) if pdm else record
         seconds[f"{label}: train + evaluate"] = time.perf_counter() - t
     print("[4/5] reference rows: expert, constant velocity")
     t = time.perf_counter()
