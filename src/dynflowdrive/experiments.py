@@ -338,7 +338,12 @@ def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str |
     if suite not in SUITES:
         raise ValueError(f"unknown suite {suite!r}; valid: {', '.join(SUITES)}")
     tables, out, data_root = SUITES[suite], Path(out), Path(data_root)
-    jobs = [(key, seed) for seed in range(seeds) for key in suite_variants(tables)]
+    # seed 0 of everything first, then the other seeds of the first (headline) table, then the rest: an
+    # interrupted suite has every row, and seed noise where it matters most
+    keys, headline = suite_variants(tables), suite_variants(tables[:1])
+    jobs = [(key, 0) for key in keys]
+    jobs += [(key, seed) for seed in range(1, seeds) for key in headline]
+    jobs += [(key, seed) for seed in range(1, seeds) for key in keys if key not in headline]
     results: dict[str, list[dict]] = {}
     start = time.perf_counter()
     bar = tqdm(jobs, desc=f"ablate {suite}", unit="run", disable=not progress)

@@ -50,7 +50,7 @@ def euler_rollout(velocity: VelocityFn, z0: Tensor, num_steps: int) -> tuple[Ten
     step = 1.0 / num_steps
     z, velocities = z0, []
     for k in range(num_steps):
-        s = torch.tensor(k * step, dtype=z0.dtype, device=z0.device)
+        s = torch.full((), k * step, dtype=z0.dtype, device=z0.device)  # made on the device: no host copy
         v = _checked_velocity(velocity, z, s)
         z = z + step * v  # eq. 12
         velocities.append(v)

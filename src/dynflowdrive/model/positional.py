@@ -19,7 +19,8 @@ import torch
 from torch import Tensor, nn
 
 
-def sine_embedding_2d(height: int, width: int, dim: int, temperature: float = 10000.0) -> Tensor:
+def sine_embedding_2d(height: int, width: int, dim: int, temperature: float = 10000.0,
+                      device: torch.device | str | None = None) -> Tensor:
     """Fixed 2D sine embedding of an h x w grid (the DETR recipe).
 
     The cell centres' normalised coordinates (row + 0.5) / h and (col + 0.5) / w, scaled by 2 pi, each get
@@ -30,15 +31,16 @@ def sine_embedding_2d(height: int, width: int, dim: int, temperature: float = 10
         width: w cells.
         dim: D, a multiple of 4.
         temperature: the longest wavelength's base.
+        device: where to compute it (on a GPU: made there, no host copy and no sync).
     Returns:
         (h * w, D), row-major over the grid.
     """
     if dim % 4 != 0:
         raise ValueError(f"dim must be a multiple of 4, got {dim}")
     quarter = dim // 4
-    frequencies = temperature ** (-torch.arange(quarter, dtype=torch.float32) / quarter)  # (D/4,)
-    ys = (torch.arange(height, dtype=torch.float32) + 0.5) / height * 2 * math.pi
-    xs = (torch.arange(width, dtype=torch.float32) + 0.5) / width * 2 * math.pi
+    frequencies = temperature ** (-torch.arange(quarter, dtype=torch.float32, device=device) / quarter)  # (D/4,)
+    ys = (torch.arange(height, dtype=torch.float32, device=device) + 0.5) / height * 2 * math.pi
+    xs = (torch.arange(width, dtype=torch.float32, device=device) + 0.5) / width * 2 * math.pi
     grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")  # (h, w) each
     angle_y = grid_y.reshape(-1, 1) * frequencies  # (h*w, D/4)
     angle_x = grid_x.reshape(-1, 1) * frequencies
@@ -108,7 +110,7 @@ class CameraSineEmbedding(nn.Module):
         batch, views = intrinsics.shape[:2]
         if views > self.camera.num_embeddings:
             raise ValueError(f"{views} views exceed model.max_views={self.camera.num_embeddings}")
-        sine = sine_embedding_2d(*grid, self.width).to(self.camera.weight)  # (h*w, D)
+        sine = sine_embedding_2d(*grid, self.width, device=self.camera.weight.device)  # (h*w, D)
         camera = self.camera.weight[:views]  # (V, D)
         embedding = camera[:, None, :] + sine[None, :, :]  # (V, h*w, D)
         return embedding.expand(batch, -1, -1, -1)  # (B, V, h*w, D)

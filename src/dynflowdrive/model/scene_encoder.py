@@ -28,8 +28,9 @@ def attention_stack(config: ModelConfig, num_layers: int) -> nn.TransformerDecod
 
 def normalise_images(images: Tensor) -> Tensor:
     """uint8 images (..., 3, H, W) -> float, scaled to [0, 1] and standardised with the ImageNet statistics."""
-    mean = torch.tensor(IMAGE_MEAN, device=images.device).view(3, 1, 1)
-    std = torch.tensor(IMAGE_STD, device=images.device).view(3, 1, 1)
+    # non_blocking: a blocking host-to-GPU copy would wait for all queued work (a sync in every forward)
+    mean = torch.tensor(IMAGE_MEAN).view(3, 1, 1).to(images.device, non_blocking=True)
+    std = torch.tensor(IMAGE_STD).view(3, 1, 1).to(images.device, non_blocking=True)
     return (images.float() / 255.0 - mean) / std
 
 

@@ -42,7 +42,9 @@ def select_command(values: Tensor, command: Tensor) -> Tensor:
     if command.ndim != 1 or values.ndim < 2 or values.shape[0] != command.shape[0]:
         raise ValueError(f"values must be (B, Nm, ...) and command (B,), got {tuple(values.shape)} "
                          f"and {tuple(command.shape)}")
-    if command.numel() and (command.min() < 0 or command.max() >= values.shape[1]):
+    # checked on the CPU only: on a GPU reading min / max would stall the stream in every forward, and an
+    # out-of-range index fails in the indexing below anyway
+    if command.device.type == "cpu" and command.numel() and (command.min() < 0 or command.max() >= values.shape[1]):
         raise ValueError(f"command must be in [0, {values.shape[1]}), got {command.tolist()}")
     return values[torch.arange(command.shape[0], device=command.device), command]
 

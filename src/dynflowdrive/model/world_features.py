@@ -147,7 +147,10 @@ class VaeWorldFeatures(nn.Module):
             fresh = encode_views(self.vae, images[missing], pool)  # (B', V, C, h, w)
             for i, latent in zip(missing, fresh, strict=True):
                 self.cache[keys[i]] = latent.cpu()
-        return torch.stack([self.cache[key] for key in keys]).to(images.device)
+        latents = torch.stack([self.cache[key] for key in keys])  # (B, V, C, h, w) on the CPU
+        if images.device.type == "cuda":
+            latents = latents.pin_memory()  # so that the copy is asynchronous: no wait for the queued work
+        return latents.to(images.device, non_blocking=True)
 
     def tokens(self, latents: Tensor) -> Tensor:
         """Per-cell tokens MLP(latent) + view embedding + 2D sine embedding.
@@ -161,7 +164,7 @@ class VaeWorldFeatures(nn.Module):
         if views > self.view_embedding.shape[0]:
             raise ValueError(f"at most {self.view_embedding.shape[0]} views, got {views}")
         cells = latents.flatten(3).transpose(2, 3)  # (B, V, h*w, C)
-        position = sine_embedding_2d(height, width, self.view_embedding.shape[1]).to(latents.device)  # (h*w, D)
+        position = sine_embedding_2d(height, width, self.view_embedding.shape[1], device=latents.device)  # (h*w, D)
         tokens = self.latent_mlp(cells) + self.view_embedding[:views, None] + position  # (B, V, h*w, D)
         return tokens.flatten(1, 2)
 
