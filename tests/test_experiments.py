@@ -109,3 +109,19 @@ def test_main_job_writes_the_report_and_reuses_its_runs(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="holds a run of another config"):
         main_job(config, tmp_path / "main", progress=False, pictures=1, extra=(*extra, "train.lr=0.01"),
                  scale="small")
+
+
+def test_run_lock_excludes_a_second_process_and_is_taken_over_from_a_dead_one(tmp_path):
+    import os
+
+    from dynflowdrive.experiments import run_lock
+
+    with run_lock(tmp_path / "a") as mine:
+        assert mine and (tmp_path / "a" / ".lock").read_text() == str(os.getpid())
+        with run_lock(tmp_path / "a") as other:  # the same pid is alive: the run is busy
+            assert not other
+    assert not (tmp_path / "a" / ".lock").exists()
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / ".lock").write_text("999999999")  # no such process
+    with run_lock(tmp_path / "b") as mine:
+        assert mine

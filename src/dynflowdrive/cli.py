@@ -228,6 +228,10 @@ def cmd_ablate(args: argparse.Namespace) -> int:
 
     if args.seeds < 1:
         raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(args.threads)
     data = args.data if args.data is not None else Path(_config(args).data.path)
     _ensure_dataset(args, data)
     tables = ablate(args.suite, args.seeds, args.scale, data, args.out, pdm=not args.no_pdm,
@@ -377,13 +381,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("ablate", help="the paper's ablation suite on the synthetic benchmark (resumable)")
     config_args(p)
-    p.add_argument("--suite", default="paper", help="which suite (paper)")
+    p.add_argument("--suite", default="paper", choices=("paper", "components"),
+                   help="paper: every table; components: the component ablation and the retuned baseline")
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--scale", default="default", choices=("small", "default"))
     p.add_argument("--data", type=Path, default=None, help="synthetic dataset (default: the config's data.path; "
                    "generated if missing)")
     p.add_argument("--out", type=Path, default=Path("results"), help="tables, figures and the runs")
     p.add_argument("--no-pdm", action="store_true", help="skip the PDM score")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (e.g. 1 per process when several "
+                   "ablate processes share a suite; they split its runs between them)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("overrides", nargs="*", default=[], help="section.key=value applied to every run")
     p.set_defaults(func=cmd_ablate)

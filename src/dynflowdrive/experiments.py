@@ -98,7 +98,8 @@ PAPER_TABLES = (
            ("DynFlowDrive (suite lr)", "dynflowdrive")),
           {"vanilla": (0.69, 0.37), "dynflowdrive": (0.57, 0.22)}),
 )
-SUITES = {"paper": PAPER_TABLES}
+# "paper": every table; "components": the headline component ablation and the retuned baseline only
+SUITES = {"paper": PAPER_TABLES, "components": (PAPER_TABLES[0], PAPER_TABLES[4])}
 
 
 def suite_variants(tables: tuple[Table, ...]) -> list[str]:
@@ -330,6 +331,39 @@ def write_results(out: Path, tables: tuple[Table, ...], results: dict[str, list[
     return out / "tables.md"
 
 
+@contextmanager
+def run_lock(folder: Path):
+    """Whether this process may work on the run in ``folder``: a lock file holding the owner's pid, taken
+    over when that process is gone. Several `ablate` processes (one thread each) can share a suite."""
+    import os
+
+    folder.mkdir(parents=True, exist_ok=True)
+    lock = folder / ".lock"
+    if (folder / "metrics.json").is_file():
+        yield True
+        return
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                owner = int(lock.read_text() or 0)
+                os.kill(owner, 0)
+            except (ValueError, ProcessLookupError, FileNotFoundError):
+                lock.unlink(missing_ok=True)  # its owner died: take it over
+                continue
+            yield False
+            return
+        os.write(fd, str(os.getpid()).encode())
+        os.close(fd)
+        try:
+            yield True
+        finally:
+            lock.unlink(missing_ok=True)
+        return
+    yield False
+
+
 def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str | Path, pdm: bool = True,
            progress: bool = True, extra: tuple[str, ...] = ()) -> Path:
     """Run (or resume) every run of a suite and write its tables; returns ``out/tables.md``."""
@@ -347,10 +381,18 @@ def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str |
     results: dict[str, list[dict]] = {}
     start = time.perf_counter()
     bar = tqdm(jobs, desc=f"ablate {suite}", unit="run", disable=not progress)
+    busy = []
     for key, seed in bar:
         bar.set_postfix_str(f"{key} seed {seed}")
-        record = run_one(VARIANTS[key], seed, scale, data_root, out / "runs" / key / f"seed{seed}", pdm, extra)
+        folder = out / "runs" / key / f"seed{seed}"
+        with run_lock(folder) as mine:
+            if not mine:  # another `ablate` process is training it: its result is read next time
+                busy.append(f"{key}/seed{seed}")
+                continue
+            record = run_one(VARIANTS[key], seed, scale, data_root, folder, pdm, extra)
         results.setdefault(key, []).append(record)
+    if busy:
+        print(f"left to other ablate processes (rerun the command to read them): {', '.join(busy)}")
     wall = time.perf_counter() - start
     trained = sum(r["seconds"] for runs in results.values() for r in runs)
     header = (f"# Ablation suite `{suite}` — scale `{scale}`, {seeds} seeds\n\n"
