@@ -1,7 +1,7 @@
 """Loader throughput: samples/s of the DataLoader over a generated dataset with N workers.
 
 Usage: python bench/bench_loader.py DATA [--workers 2] [--batch-size 8] [--batches 150]
-The last line is samples/s. Compare with what a training step consumes (bench/bench_train_step.py).
+The last line is samples/s. bench/bench_data_vs_step.py sets it against what a training step consumes.
 """
 
 from __future__ import annotations

@@ -26,7 +26,7 @@ import contextlib
 import statistics
 import time
 import warnings
-from collections import defaultdict
+from collections import Counter, defaultdict
 from unittest import mock
 
 import torch
@@ -206,8 +206,13 @@ def main() -> None:
                         for name in args.variants[1:]))
     if args.sync_debug and device.type == "cuda":
         for name in args.variants:
-            syncs = step_syncs(*runs[name][:3], args.bf16)
-            print(f"host-device syncs in one {name} step: {len(syncs)}" + (f" at {', '.join(syncs)}" if syncs else ""))
+            try:
+                syncs = Counter(step_syncs(*runs[name][:3], args.bf16))
+            except Exception as error:  # a debugging aid must not cost the timings printed below
+                print(f"host-device syncs of {name}: not counted ({error!r})")
+                continue
+            places = ", ".join(f"{place} x{count}" for place, count in syncs.items())
+            print(f"host-device syncs in one {name} step: {sum(syncs.values())}" + (f" at {places}" if syncs else ""))
     if args.profile:
         module, optimizer, batch, _ = runs[args.variants[-1]]
         activities = [torch.profiler.ProfilerActivity.CPU]

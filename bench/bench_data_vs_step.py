@@ -1,0 +1,102 @@
+"""Loader samples/s vs what a training step consumes (batch / step time), and their ratio.
+
+The loader is the training loop's own (``make_loader`` over a stored world's train split, shuffled, the
+config's worker count unless ``--workers``, pinned memory on a GPU); it is timed alone over ``--batches``
+batches after ``--skip`` warm-up batches (the workers start and open their first scenes). By default the scenes'
+checksums are not verified (``--verify none``): training verifies each scene once per worker in its first epoch
+(``--verify size``, slower) and composes samples like this in every later one. Then the training
+step of each variant (vanilla and DynFlowDrive with cached latents, as bench/bench_train_step.py) is timed
+on the loader's first batch, the variants alternating. Training consumes batch / step samples/s; the
+loader should deliver at least 10x that. The smallest ratio (the fastest step) is printed last.
+
+On a machine whose cores also run the training, the loader's workers and the step share them: the two
+figures are measured apart, so the ratio is what the loader could deliver, not what a run gets.
+
+Usage: PYTHONPATH=. python bench/bench_data_vs_step.py DATA [--workers N] [--batch 8] [--batches 60] [--steps 5]
+       [--variants vanilla dynflowdrive] [--set KEY=VALUE ...] [--device cuda --bf16]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from bench_train_step import train_step
+from common import CACHED, build_module, machine, synchronizer
+from dynflowdrive.config import load_config
+from dynflowdrive.data.dataset import SyntheticDataset, make_loader
+
+
+def loader_rate(dataset: SyntheticDataset, batch: int, workers: int, batches: int, skip: int,
+                pin_memory: bool) -> tuple[float, object]:
+    """Samples/s of ``batches`` batches after ``skip`` warm-up ones, and the first batch."""
+    loader = make_loader(dataset, batch, shuffle=True, workers=workers, pin_memory=pin_memory)
+
+    def forever():  # a small world: epoch after epoch (the workers persist)
+        while True:
+            yield from loader
+
+    iterator = forever()
+    first = next(iterator)
+    for _ in range(skip):
+        next(iterator)
+    start, seen = time.perf_counter(), 0
+    for _ in range(batches):
+        seen += len(next(iterator))
+    return seen / (time.perf_counter() - start), first
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("data", help="a stored world (dynflowdrive generate)")
+    parser.add_argument("--workers", type=int, default=None, help="DataLoader workers (default: data.workers)")
+    parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--batches", type=int, default=60)
+    parser.add_argument("--skip", type=int, default=10)
+    parser.add_argument("--verify", choices=["none", "size", "full"], default="none",
+                        help="SyntheticDataset verify: none = a later epoch, size = the first one of training")
+    parser.add_argument("--steps", type=int, default=5)
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--variants", nargs="+", default=["vanilla", "dynflowdrive"])
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides, every variant")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--bf16", action="store_true", help="bf16 autocast (as the Trainer on a GPU)")
+    args = parser.parse_args()
+    device = torch.device(args.device)
+    sync = synchronizer(device)
+    config = load_config(f"configs/{args.variants[0]}.yaml", args.set)
+    workers = config.data.workers if args.workers is None else args.workers
+    dataset = SyntheticDataset(args.data, "train", config.data, verify=args.verify)
+    rate, batch = loader_rate(dataset, args.batch, workers, args.batches, args.skip, device.type == "cuda")
+    batch = batch.to(device)
+    runs = {}
+    for name in args.variants:
+        module = build_module(name, [*CACHED, *args.set], device)
+        optimizer = torch.optim.AdamW([p for p in module.parameters() if p.requires_grad], lr=1e-4)
+        runs[name] = (module, optimizer, [])
+    for step in range(args.warmup + args.steps):
+        for module, optimizer, times in runs.values():
+            sync()
+            start = time.perf_counter()
+            train_step(module, optimizer, batch, args.bf16)
+            sync()
+            if step >= args.warmup:
+                times.append(time.perf_counter() - start)
+    print(machine(device))
+    print(f"{args.data}: {len(dataset)} train samples; loader: {workers} workers, batch {args.batch}, verify "
+          f"{args.verify}, {args.batches} batches after {args.skip}: {rate:.0f} samples/s")
+    ratios = {}
+    for name, (_, _, times) in runs.items():
+        consumed = args.batch / statistics.median(times)
+        ratios[name] = rate / consumed
+        print(f"{name}: step {statistics.median(times) * 1000:.0f} ms (median of {args.steps}), consumes "
+              f"{consumed:.1f} samples/s; loader / consumption {ratios[name]:.1f}x")
+    fastest = min(ratios, key=ratios.get)
+    print(f"ratio loader / training consumption ({fastest}, the hungriest): {ratios[fastest]:.1f}x")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,60 @@
+"""What the benchmarks share: the machine line, a batch (fake or stored), the variants' modules, timing.
+
+Run the benchmarks from the repository root with ``PYTHONPATH=.`` (they read ``tests/fakes.py`` and
+``configs/``); this folder is on ``sys.path`` when a benchmark runs as ``python bench/NAME.py``.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from collections.abc import Callable
+
+import torch
+from tests.fakes import CueDataset
+
+from dynflowdrive.config import DataConfig, load_config
+from dynflowdrive.data.dataset import SyntheticDataset
+from dynflowdrive.data.sample import Batch, collate
+from dynflowdrive.train.module import PlannerModule
+
+# latents cached in memory per sample token (the VAE is frozen): the first step encodes, later steps read them,
+# as a run with world_model.cache_latents reads the file train/loop.py prepare_world_latents filled
+CACHED = ["world_model.cache_latents=true", "world_model.latent_cache_dir="]
+UNTRAINED_VAE = ["world_model.vae_path="]  # the small VAE built from the seed: the compute of a pretrained one
+
+
+def machine(device: torch.device) -> str:
+    """One line naming the machine, torch, the threads and the device."""
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+    return (f"machine: {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+            f"{torch.get_num_threads()} threads, device {name}, {time.strftime('%Y-%m-%d %H:%M')}")
+
+
+def synchronizer(device: torch.device) -> Callable[[], None]:
+    """``torch.cuda.synchronize`` on a GPU (so that a clock reading means the work is done), else a no-op."""
+    return torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+
+
+def make_batch(size: int, data: str = "", views: int = 6, height: int = 64, width: int = 112,
+               data_config: DataConfig | None = None) -> Batch:
+    """``size`` samples collated: the first ones of a stored world's train split, or fakes (tests/fakes.py).
+
+    Every sample carries a ``token``, so that cached latents apply to fakes too.
+    """
+    if data:
+        dataset = SyntheticDataset(data, "train", data_config)
+        return collate([dataset[i % len(dataset)] for i in range(size)])
+    fakes = CueDataset(size, seed=0, views=views, height=height, width=width)
+    batch = collate([fakes[i] for i in range(size)])
+    for i, meta in enumerate(batch.meta):
+        meta["token"] = f"fake-{i}"
+    return batch
+
+
+def build_module(variant: str, overrides: list[str], device: torch.device, seed: int = 0) -> PlannerModule:
+    """The training module of ``configs/VARIANT.yaml`` with the overrides, in train mode on ``device``."""
+    torch.manual_seed(seed)
+    config = load_config(f"configs/{variant}.yaml", [*UNTRAINED_VAE, *overrides])
+    return PlannerModule(config).train().to(device)
