@@ -125,3 +125,9 @@ def test_run_lock_excludes_a_second_process_and_is_taken_over_from_a_dead_one(tm
     (tmp_path / "b" / ".lock").write_text("999999999")  # no such process
     with run_lock(tmp_path / "b") as mine:
         assert mine
+
+
+def test_tables_only_trains_nothing_and_says_what_is_missing(world, tmp_path, monkeypatch):
+    monkeypatch.setattr("dynflowdrive.train.loop.train", lambda *a, **k: pytest.fail("trained"))
+    text = experiments.ablate("components", 2, "small", world, tmp_path, progress=False, train=False).read_text()
+    assert "**14 of the 14 runs are not finished yet**" in text  # 7 variants (with the lr grid) x 2 seeds

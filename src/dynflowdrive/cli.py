@@ -235,7 +235,7 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     data = args.data if args.data is not None else Path(_config(args).data.path)
     _ensure_dataset(args, data)
     tables = ablate(args.suite, args.seeds, args.scale, data, args.out, pdm=not args.no_pdm,
-                    progress=not args.quiet, extra=tuple(args.overrides))
+                    progress=not args.quiet, extra=tuple(args.overrides), train=not args.tables_only)
     print(tables.read_text())
     print(f"tables: {tables}")
     return 0
@@ -389,6 +389,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "generated if missing)")
     p.add_argument("--out", type=Path, default=Path("results"), help="tables, figures and the runs")
     p.add_argument("--no-pdm", action="store_true", help="skip the PDM score")
+    p.add_argument("--tables-only", action="store_true", help="tabulate the finished runs; train nothing")
     p.add_argument("--threads", type=int, default=None, help="torch threads (e.g. 1 per process when several "
                    "ablate processes share a suite; they split its runs between them)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")

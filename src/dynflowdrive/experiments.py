@@ -236,6 +236,8 @@ def summarise(tables: tuple[Table, ...], results: dict[str, list[dict]]) -> dict
     for table in tables:
         rows = []
         for label, key in table.rows:
+            if key == RETUNED and not results.get("vanilla"):
+                continue
             source, runs = (retuned_runs(results) if key == RETUNED else (key, results.get(key, [])))
             if not runs:
                 continue
@@ -365,8 +367,11 @@ def run_lock(folder: Path):
 
 
 def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str | Path, pdm: bool = True,
-           progress: bool = True, extra: tuple[str, ...] = ()) -> Path:
-    """Run (or resume) every run of a suite and write its tables; returns ``out/tables.md``."""
+           progress: bool = True, extra: tuple[str, ...] = (), train: bool = True) -> Path:
+    """Run (or resume) every run of a suite and write its tables; returns ``out/tables.md``.
+
+    With ``train`` false only the finished runs are read and tabulated (nothing is trained).
+    """
     from tqdm import tqdm
 
     if suite not in SUITES:
@@ -385,6 +390,8 @@ def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str |
     for key, seed in bar:
         bar.set_postfix_str(f"{key} seed {seed}")
         folder = out / "runs" / key / f"seed{seed}"
+        if not train and not (folder / "metrics.json").is_file():
+            continue
         with run_lock(folder) as mine:
             if not mine:  # another `ablate` process is training it: its result is read next time
                 busy.append(f"{key}/seed{seed}")
@@ -395,7 +402,10 @@ def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str |
         print(f"left to other ablate processes (rerun the command to read them): {', '.join(busy)}")
     wall = time.perf_counter() - start
     trained = sum(r["seconds"] for runs in results.values() for r in runs)
-    header = (f"# Ablation suite `{suite}` — scale `{scale}`, {seeds} seeds\n\n"
+    missing = len(jobs) - sum(len(runs) for runs in results.values())
+    note = (f"**{missing} of the {len(jobs)} runs are not finished yet**: rows show the seeds they have.\n\n"
+            if missing else "")
+    header = (f"# Ablation suite `{suite}` — scale `{scale}`, {seeds} seeds\n\n{note}"
               f"Data: `{data_root}`. Runs: {len(jobs)}; their own time {trained / 60:.1f} min "
               f"(this invocation {wall / 60:.1f} min; finished runs are read, not redone).\n"
               f"Command: `dynflowdrive ablate --suite {suite} --seeds {seeds} --scale {scale} --data {data_root} "

@@ -66,7 +66,8 @@ def load_vae(path: str | Path) -> AutoencoderKL:
     if not (folder / "config.json").is_file():
         raise FileNotFoundError(f"world_model.vae_path {folder}: not a save_pretrained folder (no config.json); "
                                 f"write one with `dynflowdrive pretrain-vae --data DIR --out {folder}`")
-    return AutoencoderKL.from_pretrained(folder, local_files_only=True)
+    # low_cpu_mem_usage=False: the default would want `accelerate` and warn without it; the VAE is small
+    return AutoencoderKL.from_pretrained(folder, local_files_only=True, low_cpu_mem_usage=False)
 
 
 def vae_input(images: Tensor) -> Tensor:
