@@ -17,8 +17,9 @@ TINY_RUN = ("world_model.vae_path=", "vae.block_out_channels=[8,16]", "vae.norm_
             "train.max_steps=4")
 
 
-def record(l2_val: float, l2_test: float, cr_test: float = 0.1) -> dict:
-    return {"val": {"l2_avg": l2_val, "collision_avg": 0.0}, "test": {"l2_avg": l2_test, "collision_avg": cr_test}}
+def record(l2_val: float, l2_test: float, cr_test: float = 0.1, seed: int = 0) -> dict:
+    return {"seed": seed, "val": {"l2_avg": l2_val, "collision_avg": 0.0},
+            "test": {"l2_avg": l2_test, "collision_avg": cr_test}}
 
 
 def test_the_paper_suite_trains_each_variant_once():
@@ -32,14 +33,15 @@ def test_the_paper_suite_trains_each_variant_once():
 
 
 def test_mean_and_sample_std_over_seeds_and_the_retuned_row():
-    results = {"vanilla": [record(1.0, 1.0), record(1.2, 2.0), record(1.4, 3.0)],
+    results = {"vanilla": [record(1.0, 1.0), record(1.2, 2.0, seed=1), record(1.4, 3.0, seed=2)],
                "vanilla_lr0.00015": [record(2.0, 0.1)],
-               "vanilla_lr0.0015": [record(0.9, 5.0), record(0.9, 7.0)],
+               "vanilla_lr0.0015": [record(0.9, 5.0), record(0.1, 7.0, seed=1)],
                "dynflowdrive": [record(0.5, 0.5)]}
     table = Table("t", "t", (("Vanilla", "vanilla"), ("retuned", RETUNED), ("DFD", "dynflowdrive")))
     rows = summarise((table,), results)["t"]
     assert rows[0]["test_l2_avg"] == pytest.approx((2.0, 1.0))  # mean and the ddof=1 std of 1, 2, 3
-    # the retuned row takes the lr with the lowest *val* L2 (0.9), not the one with the lowest test L2
+    # the retuned row takes the lr with the lowest *val* L2 over the seeds all candidates have (seed 0: 0.9 < 1.0
+    # < 2.0), not the one with the lowest test L2
     assert rows[1]["source"] == "vanilla_lr0.0015" and rows[1]["test_l2_avg"] == pytest.approx((6.0, 2 ** 0.5))
     assert rows[2]["test_l2_avg"] == (0.5, 0.0) and "test_pdms" not in rows[2]
     text = experiments.markdown_tables((table,), {"t": rows})

@@ -224,9 +224,14 @@ def _stats(values: list[float]) -> tuple[float, float]:
 
 
 def retuned_runs(results: dict[str, list[dict]]) -> tuple[str, list[dict]]:
-    """The vanilla learning rate with the lowest mean val L2 over seeds, and its runs."""
+    """The vanilla learning rate with the lowest mean val L2 over the seeds every candidate has, and its runs."""
     grid = [k for k in ("vanilla", *(f"vanilla_lr{lr:g}" for lr in RETUNE_LR)) if results.get(k)]
-    best = min(grid, key=lambda k: _stats([r["val"]["l2_avg"] for r in results[k]])[0])
+    common = set.intersection(*({r["seed"] for r in results[k]} for k in grid))  # compare like with like
+
+    def val_l2(key: str) -> float:
+        return _stats([r["val"]["l2_avg"] for r in results[key] if r["seed"] in common])[0]
+
+    best = min(grid, key=val_l2)
     return best, results[best]
 
 
