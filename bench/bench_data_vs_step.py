@@ -24,7 +24,7 @@ import time
 
 import torch
 
-from bench_train_step import train_step
+from bench_train_step import interleaved_steps
 from common import CACHED, build_module, machine, synchronizer
 from dynflowdrive.config import load_config
 from dynflowdrive.data.dataset import SyntheticDataset, make_loader
@@ -77,14 +77,8 @@ def main() -> None:
         module = build_module(name, [*CACHED, *args.set], device)
         optimizer = torch.optim.AdamW([p for p in module.parameters() if p.requires_grad], lr=1e-4)
         runs[name] = (module, optimizer, [])
-    for step in range(args.warmup + args.steps):
-        for module, optimizer, times in runs.values():
-            sync()
-            start = time.perf_counter()
-            train_step(module, optimizer, batch, args.bf16)
-            sync()
-            if step >= args.warmup:
-                times.append(time.perf_counter() - start)
+    interleaved_steps([(module, optimizer, batch, times) for module, optimizer, times in runs.values()], args.warmup,
+                      args.steps, args.bf16, sync)
     print(machine(device))
     print(f"{args.data}: {len(dataset)} train samples; loader: {workers} workers, batch {args.batch}, verify "
           f"{args.verify}, {args.batches} batches after {args.skip}: {rate:.0f} samples/s")

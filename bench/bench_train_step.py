@@ -82,6 +82,19 @@ class Stopwatch:
         return stack
 
 
+def interleaved_steps(runs: list[tuple], warmup: int, steps: int, autocast: bool, sync) -> None:
+    """Alternate one training step of each (module, optimizer, batch, times) run, ``warmup + steps`` rounds,
+    appending the timed rounds' seconds to each run's ``times``: every variant sees the same machine load."""
+    for step in range(warmup + steps):
+        for module, optimizer, batch, times in runs:
+            sync()
+            start = time.perf_counter()
+            train_step(module, optimizer, batch, autocast)
+            sync()
+            if step >= warmup:
+                times.append(time.perf_counter() - start)
+
+
 def train_step(module: PlannerModule, optimizer: torch.optim.Optimizer, batch, autocast: bool,
                watch: Stopwatch | None = None) -> None:
     """One optimiser step on ``batch``; with a stopwatch, forward, backward and optimiser are timed apart."""
@@ -172,14 +185,7 @@ def main() -> None:
         batch = make_batch(args.batch, args.data, args.views, args.height, args.width, module.config.data)
         optimizer = torch.optim.AdamW([p for p in module.parameters() if p.requires_grad], lr=1e-4)
         runs[name] = (module, optimizer, batch.to(device), [])
-    for step in range(args.warmup + args.steps):
-        for module, optimizer, batch, times in runs.values():
-            sync()
-            start = time.perf_counter()
-            train_step(module, optimizer, batch, args.bf16)
-            sync()
-            if step >= args.warmup:
-                times.append(time.perf_counter() - start)
+    interleaved_steps(list(runs.values()), args.warmup, args.steps, args.bf16, sync)
     print(machine(device))
     print(f"batch {args.batch}, {'stored samples of ' + args.data if args.data else 'fake samples'}, latents "
           f"{'encoded every step' if args.no_cache else 'cached'}, {'bf16 autocast' if args.bf16 else 'fp32'}"

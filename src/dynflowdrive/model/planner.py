@@ -103,18 +103,10 @@ class Planner(nn.Module):
     def forward_batch(self, batch: Batch) -> PlannerOutput:
         """:meth:`forward` on the inputs of a Batch; ego status, past frames, LiDAR only when the model uses them."""
         ego_status = batch.ego_status if self.config.ego_status else None
-        prev_images = None
-        if self.config.history:
-            if batch.prev_images is None:
-                raise ValueError("this planner reads prev_images (model.history) but the batch has none: "
-                                 "load the data with data.history: true")
-            prev_images = batch.prev_images
-        lidar_bev = None
-        if self.config.lidar:
-            if batch.lidar_bev is None:
-                raise ValueError("this planner reads lidar_bev (model.lidar) but the batch has none: "
-                                 "use data generated with world.lidar: true")
-            lidar_bev = batch.lidar_bev
+        prev_images = _input(batch, "prev_images", self.config.history, "model.history",
+                             "load the data with data.history: true")
+        lidar_bev = _input(batch, "lidar_bev", self.config.lidar, "model.lidar",
+                           "use data generated with world.lidar: true")
         return self(batch.images, batch.intrinsics, batch.extrinsics, batch.command, ego_status, prev_images,
                     lidar_bev)
 
@@ -122,6 +114,16 @@ class Planner(nn.Module):
         """The planned trajectories (B, T, 3) of a Batch on the planner's device (``evaluate.PlannerFn``)."""
         device = next(self.parameters()).device
         return self.forward_batch(batch.to(device)).best_trajectory
+
+
+def _input(batch: Batch, name: str, used: bool, switch: str, remedy: str) -> Tensor | None:
+    """The optional Batch field ``name`` when the planner reads it (``used``), with a clear error if it is absent."""
+    if not used:
+        return None
+    value = getattr(batch, name)
+    if value is None:
+        raise ValueError(f"this planner reads {name} ({switch}) but the batch has none: {remedy}")
+    return value
 
 
 def build_planner(config: ModelConfig, num_future: int) -> Planner:
