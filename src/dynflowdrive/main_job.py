@@ -93,7 +93,8 @@ def write_report(out: Path, records: dict[str, dict], references: dict[str, dict
     lines += ["## DynFlowDrive's plans", ""] + [f"![{p}]({p})" for p in pictures] + [""]
     lines += ["## Wall time", "", "| step | seconds |", "|---|---|"]
     lines += [f"| {step} | {value:.0f} |" for step, value in seconds.items()]
-    lines += ["", "Training time of each run as its own record says (0 s above means the run was read, not redone):",
+    lines += ["", "Each run's own training and scoring time, from its record (a run read, not redone, costs only its "
+              "PDM scoring above):",
               ""] + [f"- {label}: trained in {records[key]['train_seconds']:.0f} s, scored in "
                      f"{records[key]['seconds'] - records[key]['train_seconds']:.0f} s" for label, key in MAIN_ROWS]
     path = out / "report.md"
