@@ -33,6 +33,7 @@ from torch.utils.data import Dataset
 from dynflowdrive import plotting
 from dynflowdrive.config import Config
 from dynflowdrive.data.sample import COMMAND_NAMES, Batch, Sample, collate
+from dynflowdrive.data.store import atomic_write_text
 from dynflowdrive.data.world import geometry as geo
 from dynflowdrive.losses import trajectory_distance
 from dynflowdrive.model.planner import Planner, PlannerOutput
@@ -461,7 +462,7 @@ def _write_index(out: Path, rows: list, result: Pictures, checkpoint: str | Path
         lines += ["## all samples", "", "![flow_stability_vs_l2](flow_stability_vs_l2.png)", ""]
     lines += ["## files", ""] + [f"- [{p.name}]({p.name})" for p in result.images]
     path = out / "index.md"
-    path.write_text("\n".join(lines) + "\n")
+    atomic_write_text(path, "\n".join(lines) + "\n")
     return path
 
 
