@@ -18,6 +18,15 @@ DEFAULT_SUBSET = dataclasses.replace(WorldConfig(), train_scenes=10, val_scenes=
 TINY = dataclasses.replace(WorldConfig(), train_scenes=1, val_scenes=1, scene_seconds=4.0, workers=1)
 
 
+@pytest.fixture(scope="module")
+def one_thread():
+    """Tiny models run faster on one torch thread, above all on a shared machine (modules opt in)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="session")
 def default_subset(tmp_path_factory: pytest.TempPathFactory):
     """Ten train and two val scenes of the default world config (seed 0)."""

@@ -52,7 +52,8 @@ from dynflowdrive.train.checkpoint import save_checkpoint
 from dynflowdrive.train.faults import NonFiniteWeightsError
 from dynflowdrive.train.resume import RESUME_FILE, read_resume_state
 
-pytestmark = pytest.mark.filterwarnings("ignore:.*does not have many workers:UserWarning")
+pytestmark = [pytest.mark.filterwarnings("ignore:.*does not have many workers:UserWarning"),
+              pytest.mark.usefixtures("one_thread")]
 
 WORLD = dataclasses.replace(WorldConfig(), train_scenes=2, val_scenes=1, scene_seconds=3.5, workers=1,
                             cameras="front", image_height=32, image_width=48)
@@ -62,14 +63,6 @@ TINY = ["data.workers=0", "train.accelerator=cpu", "train.max_epochs=3", "train.
 FLOW = ["world_model.kind=flow", "world_model.features=scene", "world_model.width=16", "world_model.heads=2",
         "world_model.feedforward=16", "world_model.layers=1", "selection.criterion=l2_rec_stability"]
 RUN = [*TINY, *FLOW, "train.batch_size=2", "train.resume_every=4"]  # 7 steps per epoch, states at 4, 7, 8, 12, ...
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")

@@ -43,7 +43,8 @@ from dynflowdrive.visualize import (
 from tests.fakes import CueDataset, rig
 from tests.test_train import KeepModule
 
-pytestmark = [pytest.mark.filterwarnings("ignore:.*does not have many workers:UserWarning"),
+pytestmark = [pytest.mark.usefixtures("one_thread"),
+              pytest.mark.filterwarnings("ignore:.*does not have many workers:UserWarning"),
               pytest.mark.filterwarnings("ignore:You defined a `validation_step` but have no `val_dataloader`")]
 
 TINY = ["model.width=32", "model.scene_queries=4", "model.heads=2", "model.feedforward=64",
@@ -52,15 +53,6 @@ TINY = ["model.width=32", "model.scene_queries=4", "model.heads=2", "model.feedf
         "vae.block_out_channels=[8,16]", "vae.norm_num_groups=8", "data.workers=0", "train.batch_size=4",
         "train.lr=0.001", "train.warmup_steps=2", "train.log_every=1", "train.max_epochs=100"]
 H, W = 64, 112  # the fake rig: fx = fy = 56, principal point (56, 32)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny models run faster on one thread, above all on a shared machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
