@@ -30,7 +30,8 @@ from dynflowdrive.train.module import PlannerModule
 from tests.fakes import CueDataset
 from tests.test_train import KeepModule
 
-pytestmark = [pytest.mark.filterwarnings("ignore:.*does not have many workers:UserWarning"),
+pytestmark = [pytest.mark.usefixtures("one_thread"),
+              pytest.mark.filterwarnings("ignore:.*does not have many workers:UserWarning"),
               pytest.mark.filterwarnings("ignore:You defined a `validation_step` but have no `val_dataloader`")]
 
 VARIANTS = ("vanilla", "static_wm", "dyn_wm", "ms_only", "dynflowdrive", "dynflowdrive_ego", "dyn_wm_scene")
@@ -40,14 +41,6 @@ TINY = ["model.width=32", "model.scene_queries=4", "model.heads=2", "model.feedf
         "vae.block_out_channels=[8,16]", "vae.norm_num_groups=8", "data.workers=0", "train.batch_size=4",
         "train.lr=0.001", "train.warmup_steps=2", "train.log_every=1", "train.max_epochs=100"]
 STEPS = 8
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def tiny(name: str, *overrides: str):

@@ -26,14 +26,7 @@ STEPS = 400
 FLOW_LOSS_BOUND = 0.05
 RECONSTRUCTION_RATIO = 0.1
 
-
-@pytest.fixture(autouse=True)
-def single_thread():
-    """These models are tiny: one thread is faster than two and immune to a busy machine's oversubscription."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tiny models: one thread is faster
 
 
 def toy_problem(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
