@@ -52,6 +52,19 @@ def test_the_file_is_reused_and_names_the_vae(tiny_dataset, tmp_path, monkeypatc
     assert latent_store.store_path(tmp_path, build_world_features(pooled, TINY_VAE, 32), dataset) != path
 
 
+def test_the_file_name_follows_the_images_not_the_logs(tiny_dataset, tmp_path):
+    root, _ = tiny_dataset
+    dataset = SyntheticDataset(root, "train", DataConfig())
+    path = latent_store.store_path(tmp_path, features(), dataset)
+    files = dataset.manifest["files"]
+    log = next(name for name in files if name.startswith("train/") and name.endswith("log.npz"))
+    image = next(name for name in files if name.startswith("train/") and name.endswith("images.npy"))
+    dataset.manifest["files"] = {**files, log: {**files[log], "sha256": "0" * 64}}
+    assert latent_store.store_path(tmp_path, features(), dataset) == path  # a new log keeps the latents
+    dataset.manifest["files"] = {**files, image: {**files[image], "sha256": "0" * 64}}
+    assert latent_store.store_path(tmp_path, features(), dataset) != path
+
+
 def test_a_filled_cache_never_runs_the_vae(tiny_dataset, tmp_path, monkeypatch):
     root, _ = tiny_dataset
     dataset = SyntheticDataset(root, "train", DataConfig())

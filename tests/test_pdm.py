@@ -141,6 +141,35 @@ def test_ttc_fires_for_a_projection_into_a_stopped_car():
     assert pdm.score_trajectories(straight_scene(agents=[far]), constant_speed(10.0)).ttc[0] == 1.0
 
 
+def test_the_reference_stops_at_a_red_light():
+    free = straight_scene(speed=10.0, speed_limit=10.0)
+    red = dataclasses.replace(free, red_lights=np.array([[30.0, 0.0]]))  # a stop line 30 m ahead of the rear axle
+    go, stop = pdm_reference.reference_trajectory(free), pdm_reference.reference_trajectory(red)
+    assert go[-1, 0] == pytest.approx(40.0, abs=1e-6)
+    front = stop[:, 0] + sim.EGO_FRONT
+    assert front.max() <= 30.0 + 0.05 and stop[-1, 0] < 27.0  # its front bumper halts at the line
+    assert np.diff(stop[:, 0]).min() >= -1e-9  # no reversing
+    # the ego that stops there too now earns full progress; the one that runs the light still does
+    halt = braking(10.0, 2.0)  # stops after 25 m of rear-axle travel, its front bumper 1 m short of the line
+    scores = pdm.score_trajectories(red, np.concatenate([halt, constant_speed(10.0)]))
+    assert scores.reference_progress < 27.0  # simulated (LQR + bicycle), it overshoots the plan by < 2 m
+    assert scores.ep[0] > 0.95 and scores.ep[1] == 1.0
+    assert pdm.score_trajectories(free, halt).ep[0] < 0.7
+    behind = dataclasses.replace(free, red_lights=np.array([[2.0, 0.0]]))  # already under the front bumper
+    assert pdm_reference.reference_trajectory(behind)[-1, 0] == pytest.approx(40.0, abs=1e-6)
+
+
+def test_the_scene_ego_box_decides_a_close_pass():
+    # a parked car whose near side is 1.05 m from the ego's centreline: NavSim's 2.297 m wide box touches
+    # it, the synthetic world's 1.9 m box passes with 0.1 m to spare
+    parked = (20.0, -2.0, 0.0, 4.5, 1.9, 0.0, 0.0, False)
+    navsim = straight_scene(agents=[parked])
+    synthetic = dataclasses.replace(navsim, ego_shape=sim.EgoShape(4.8, 1.9, 1.4))
+    assert pdm.score_trajectories(navsim, constant_speed(10.0)).nc[0] == 0.0
+    assert pdm.score_trajectories(synthetic, constant_speed(10.0)).nc[0] == 1.0
+    assert synthetic.ego_shape.front == pytest.approx(3.8)
+
+
 def test_harsh_brake_and_fast_yaw_fail_comfort():
     scene = straight_scene(speed=10.0)
     assert pdm.score_trajectories(scene, braking(10.0, 2.0)).c[0] == 1.0
@@ -297,11 +326,27 @@ def test_vectorised_scoring_equals_one_by_one(val_scene):
     assert len(set(batch.pdms.round(6))) > 3  # the batch exercises different outcomes
 
 
+def test_the_synthetic_log_keeps_the_ego_box_and_its_red_lights(default_subset):
+    seen = 0
+    for folder in sorted((default_subset / "train").iterdir()):
+        with np.load(folder / "log.npz") as log:
+            ego, red, shape = log["ego"], log["ego_red_light"], log["ego_shape"]
+        np.testing.assert_allclose(shape, [4.8, 1.9, 1.4])
+        waiting = np.nonzero(np.isfinite(red[:, 0]))[0]
+        seen += len(waiting)
+        heading = np.stack([np.cos(ego[waiting, 2]), np.sin(ego[waiting, 2])], axis=1)
+        ahead = ((red[waiting] - ego[waiting, :2]) * heading).sum(axis=1) - 3.8  # stop line to front bumper
+        assert (ahead > -0.5).all(), folder.name  # the ego never runs a red light
+        assert (np.isnan(red) == np.isnan(red[:, :1])).all()
+    assert seen > 0  # some junction made the ego wait
+
+
 def test_expert_scores_at_least_90_pdms_on_the_synthetic_val_set(default_subset):
     # Seeded reference (tests/conftest.py DEFAULT_SUBSET, seed 0: 2 val scenes, 80 key frames, the logged
-    # 8 poses): PDMS 94.57, NC 100, DAC 100, TTC 96.25, EP 92.22, C 96.25. On the full default val set
+    # 8 poses): PDMS 94.24, NC 100, DAC 100, TTC 96.25, EP 91.42, C 96.25. On the full default val set
     # (20 scenes, `dynflowdrive evaluate --config configs/navsim.yaml --planner expert`) the expert gets
-    # 87.3 (NC 98.6, DAC 99.2, TTC 93.0, EP 78.5, C 98.5): it yields at junctions where the IDM reference drives.
+    # 90.8 (NC 99.5, DAC 99.9, TTC 95.3, EP 83.7, C 98.5), scored with its own 4.8 x 1.9 m box and with the
+    # EP reference stopping at its red lights; NavSim's box and no red lights gave 87.3 (EP 78.5).
     rows = []
     for folder in sorted((default_subset / "val").iterdir()):
         with np.load(folder / "log.npz") as log:
@@ -313,4 +358,4 @@ def test_expert_scores_at_least_90_pdms_on_the_synthetic_val_set(default_subset)
     result = pdm.aggregate_pdm(rows)
     assert result["scenes"] == 80
     assert result["pdms"] >= 90.0 and result["nc"] == 100.0 and result["dac"] == 100.0
-    assert result["pdms"] == pytest.approx(94.57, abs=0.01)
+    assert result["pdms"] == pytest.approx(94.24, abs=0.01)

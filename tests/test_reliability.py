@@ -362,7 +362,7 @@ def _case(name: str, world: Path, reference: Path, tmp_path: Path) -> tuple[list
     if name == "dataset of another format version":
         manifest = json.loads((root / "manifest.json").read_text())
         (root / "manifest.json").write_text(json.dumps({**manifest, "format_version": 99}))
-        return [*train, "--data", str(root)], "manifest.json: format_version must be 1, got 99 (regenerate"
+        return [*train, "--data", str(root)], "manifest.json: format_version must be 2, got 99 (regenerate"
     if name == "missing camera image":
         (root / scene / "images.npy").unlink()
         return [*train, "--data", str(root)], f"{scene}/images.npy: file is missing"

@@ -181,7 +181,7 @@ def test_missing_manifest_other_version_and_empty_folder(copy_of_tiny, tmp_path)
     data = json.loads(manifest.read_text())
     data["format_version"] = 99
     manifest.write_text(json.dumps(data))
-    with pytest.raises(DatasetError, match=r"manifest.json: format_version must be 1, got 99"):
+    with pytest.raises(DatasetError, match=r"manifest.json: format_version must be 2, got 99"):
         SyntheticDataset(copy_of_tiny)
     manifest.unlink()
     with pytest.raises(DatasetError, match=r"manifest is missing"):

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 FORMAT = "dynflowdrive-synthetic"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: log.npz records ego_red_light
 MANIFEST = "manifest.json"
 
 

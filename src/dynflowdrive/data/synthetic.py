@@ -138,7 +138,9 @@ def write_scene(folder: Path, scene: SceneData) -> dict[str, int]:
     log = scene.log
     save_npz(folder / "log.npz", ego=log.ego.astype(np.float64), ego_s=log.ego_s.astype(np.float64),
              boxes=log.boxes, present=log.present, types=log.types, colours=log.colours,
-             route=log.route.astype(np.float64), keyframe_steps=scene.keyframe_steps,
+             route=log.route.astype(np.float64), ego_red_light=log.ego_red_light.astype(np.float64),
+             ego_shape=np.array([EGO_LENGTH, EGO_WIDTH, EGO_CENTRE_AHEAD]),
+             keyframe_steps=scene.keyframe_steps,
              intrinsics=scene.intrinsics.astype(np.float32), extrinsics=scene.extrinsics.astype(np.float32),
              camera_names=np.array(scene.camera_names))
     (folder / "map.json").write_text(json.dumps(map_to_dict(scene.road_map), separators=(",", ":")))

@@ -27,14 +27,14 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import shapely
 from scipy.signal import savgol_filter
 
 from dynflowdrive.metrics import pdm_sim as sim
-from dynflowdrive.metrics.pdm_sim import AX, AY, DT, EGO_LENGTH, EGO_WIDTH, NUM_STATES, YAW, V
+from dynflowdrive.metrics.pdm_sim import AX, AY, DT, NAVSIM_EGO, NUM_STATES, YAW, EgoShape, V
 
 VERSION = "v1.1"
 NUM_FRAMES = 51  # agent frames over 0..5 s
@@ -75,6 +75,9 @@ class PDMScene:
         intersections: junction polygons.
         centreline: (P, 2) the route centreline in the travel direction.
         speed_limit: m/s of the route lane the ego starts on (the reference planner's IDM target).
+        red_lights: (R, 2) stop lines on the route the ego may not pass (a junction entry refused at t = 0);
+            only the EP reference stops at them, as PDM-Closed stops at red lights.
+        ego_shape: the ego's box (NavSim's vehicle unless the scene's log says otherwise).
     """
 
     ego_pose: np.ndarray
@@ -90,9 +93,12 @@ class PDMScene:
     intersections: tuple[shapely.Geometry, ...]
     centreline: np.ndarray
     speed_limit: float
+    red_lights: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    ego_shape: EgoShape = NAVSIM_EGO
 
     def __post_init__(self) -> None:
-        for name in ("ego_pose", "ego_velocity", "ego_acceleration", "agent_boxes", "agent_velocity", "centreline"):
+        for name in ("ego_pose", "ego_velocity", "ego_acceleration", "agent_boxes", "agent_velocity", "centreline",
+                     "red_lights"):
             object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=np.float64))  # float64 throughout
         for name in ("agent_present", "agent_static", "route_lanes"):
             object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=bool))
@@ -106,6 +112,8 @@ class PDMScene:
         for name, shape in expected.items():
             if np.shape(getattr(self, name)) != shape:
                 raise ValueError(f"PDMScene.{name} must be {shape}, got {np.shape(getattr(self, name))}")
+        if np.ndim(self.red_lights) != 2 or np.shape(self.red_lights)[1] != 2:
+            raise ValueError(f"PDMScene.red_lights must be (R, 2), got {np.shape(self.red_lights)}")
         if np.ndim(self.centreline) != 2 or np.shape(self.centreline)[1] != 2 or len(self.centreline) < 2:
             raise ValueError(f"PDMScene.centreline must be (P >= 2, 2), got {np.shape(self.centreline)}")
         for group in (self.drivable_area, self.lanes, self.intersections):
@@ -177,7 +185,7 @@ def multiple_lanes(lanes: Sequence[shapely.Geometry], corners: np.ndarray) -> np
 # ---------------------------------------------------------------------------------------- road users
 def relevant_agents(scene: PDMScene, centres: np.ndarray, speed: np.ndarray) -> np.ndarray:
     """Indices of the road users that can touch any ego box or its TTC projections (a conservative cull)."""
-    reach = np.hypot(EGO_LENGTH, EGO_WIDTH) / 2 + np.abs(speed).max() * TTC_OFFSETS[-1] * DT
+    reach = scene.ego_shape.radius + np.abs(speed).max() * TTC_OFFSETS[-1] * DT
     low, high = centres.reshape(-1, 2).min(axis=0) - reach, centres.reshape(-1, 2).max(axis=0) + reach
     boxes = scene.agent_boxes
     radius = np.hypot(boxes[..., 3], boxes[..., 4]) / 2
@@ -204,7 +212,8 @@ def overlaps(scene: PDMScene, agents: np.ndarray, centres: np.ndarray, yaw: np.n
     """
     boxes = scene.agent_boxes[frames][:, agents]  # (T, M', 5)
     present = scene.agent_present[frames][:, agents]
-    ego_radius = np.hypot(EGO_LENGTH, EGO_WIDTH) / 2
+    shape = scene.ego_shape
+    ego_radius = shape.radius
     radius = np.hypot(boxes[..., 3], boxes[..., 4]) / 2  # (T, M')
     low = np.where(present[..., None], boxes[..., :2] - radius[..., None], np.inf).min(axis=0)  # (M', 2)
     high = np.where(present[..., None], boxes[..., :2] + radius[..., None], -np.inf).max(axis=0)
@@ -214,7 +223,7 @@ def overlaps(scene: PDMScene, agents: np.ndarray, centres: np.ndarray, yaw: np.n
     dy = centres[n, :, 1] - boxes[:, j, 1].T
     pair, t = np.nonzero((dx * dx + dy * dy <= (ego_radius + radius[:, j].T) ** 2) & present[:, j].T)
     n, j = n[pair], j[pair]
-    hit = sim.boxes_intersect(centres[n, t], yaw[n, t], np.array([EGO_LENGTH, EGO_WIDTH]) / 2, boxes[t, j, :2],
+    hit = sim.boxes_intersect(centres[n, t], yaw[n, t], np.array([shape.length, shape.width]) / 2, boxes[t, j, :2],
                               boxes[t, j, 2], boxes[t, j, 3:5] / 2)
     return n[hit], t[hit], agents[j[hit]]
 
@@ -375,7 +384,7 @@ def score_states(scene: PDMScene, states: np.ndarray) -> dict[str, np.ndarray]:
     Returns:
         nc, dac, ddc, ttc, c and progress (metres), (N,) each.
     """
-    centres, corners = sim.ego_footprint(states)
+    centres, corners = sim.ego_footprint(states, scene.ego_shape)
     off_road = ~inside_polygons(scene.drivable_area, corners.reshape(-1, 2)).any(axis=1)
     off_road = off_road.reshape(corners.shape[:3]).any(axis=-1)  # (N, T) some corner outside every polygon
     agents = relevant_agents(scene, centres, states[..., V])
@@ -497,31 +506,69 @@ def _roadblock_lanes(lanes: Sequence[Mapping], route: Sequence[int]) -> np.ndarr
     return np.array([lane["id"] in on_route for lane in lanes])
 
 
-def _start_speed_limit(lanes: Sequence[Mapping], route: Sequence[int], pose: np.ndarray) -> float:
+def _start_speed_limit(road: LogMap, pose: np.ndarray) -> float:
     """Speed limit of the route lane holding the rear axle with the smallest heading error, else the nearest."""
-    by_id = {lane["id"]: lane for lane in lanes}
+    index = {lane["id"]: i for i, lane in enumerate(road.lanes)}
     keys = []
-    for lane_id in route:
-        points = np.asarray(by_id[lane_id]["centreline"])
+    for lane_id in road.route:
+        lane = road.lanes[index[lane_id]]
+        points = np.asarray(lane["centreline"])
         ahead = _direction_at(points, pose[:2])
         error = abs(float(sim.wrap(np.arctan2(ahead[1], ahead[0]) - pose[2])))
-        inside = bool(shapely.contains_xy(_polygon(by_id[lane_id]["polygon"]), pose[0], pose[1]))
+        inside = bool(shapely.contains_xy(road.lane_polygons[index[lane_id]], pose[0], pose[1]))
         distance = float(np.sqrt(((points - pose[:2]) ** 2).sum(axis=1).min()))
         keys.append((not inside, error if inside else distance, lane_id))
-    return float(by_id[min(keys)[2]]["speed_limit"])
+    return float(road.lanes[index[min(keys)[2]]]["speed_limit"])
 
 
-def build_scene_from_log(log_arrays: Mapping[str, np.ndarray], map_data: Mapping, step: int) -> PDMScene:
+@dataclass(frozen=True, eq=False)
+class LogMap:
+    """A scene's ``map.json`` parsed once into the polygons every step of its log shares.
+
+    Attributes:
+        lanes: the lane dicts of the map, in file order.
+        lane_polygons: (L,) their polygons.
+        route_lanes: (L,) which lanes belong to the route's roadblocks.
+        route: the route's lane ids, in travel order.
+        drivable_area: drivable polygons.
+        intersections: junction polygons.
+        centreline: (P, 2) the route centreline.
+    """
+
+    lanes: tuple[Mapping, ...]
+    lane_polygons: tuple[shapely.Geometry, ...]
+    route_lanes: np.ndarray
+    route: tuple[int, ...]
+    drivable_area: tuple[shapely.Geometry, ...]
+    intersections: tuple[shapely.Geometry, ...]
+    centreline: np.ndarray
+
+    @classmethod
+    def from_dict(cls, map_data: Mapping) -> LogMap:
+        """Parse a ``roads.map_to_dict`` record."""
+        lanes = tuple(map_data["lanes"])
+        return cls(lanes=lanes, lane_polygons=tuple(_polygon(lane["polygon"]) for lane in lanes),
+                   route_lanes=_roadblock_lanes(lanes, map_data["route_lanes"]),
+                   route=tuple(map_data["route_lanes"]),
+                   drivable_area=tuple(map(_polygon, map_data["drivable_area"])),
+                   intersections=tuple(_polygon(junction["polygon"]) for junction in map_data["junctions"]),
+                   centreline=np.asarray(map_data["route"], dtype=np.float64))
+
+
+def build_scene_from_log(log_arrays: Mapping[str, np.ndarray], map_data: Mapping | LogMap, step: int) -> PDMScene:
     """The PDM scene of a stored synthetic scene at a 10 Hz step of its log.
 
     Args:
         log_arrays: a scene's ``log.npz`` as arrays (ego (S, 7), boxes (S, M, 9), present (S, M), ...).
-        map_data: the scene's parsed ``map.json`` (``roads.map_to_dict``).
+        map_data: the scene's parsed ``map.json`` (``roads.map_to_dict``), or its :class:`LogMap` (parse it
+            once to build many steps of one scene).
         step: the 10 Hz index of t = 0 in the log.
     Returns:
-        The scene: the road users over the next 5 s (moved on at constant velocity past the log's end)
-        and the map polygons within 100 m of the ego.
+        The scene: the road users over the next 5 s (moved on at constant velocity past the log's end),
+        the map polygons within 100 m of the ego, and from format version 2 logs the ego's red light at
+        t = 0 and the ego's own box.
     """
+    road = map_data if isinstance(map_data, LogMap) else LogMap.from_dict(map_data)
     ego = np.asarray(log_arrays["ego"], dtype=np.float64)
     if not 0 <= step < len(ego):
         raise ValueError(f"step must be in [0, {len(ego)}), got {step}")
@@ -533,23 +580,23 @@ def build_scene_from_log(log_arrays: Mapping[str, np.ndarray], map_data: Mapping
                       logged[..., 6], logged[..., 3], logged[..., 4]], axis=-1)
     pose = ego[step, :3]
     point = shapely.Point(pose[:2])
-    lane_polygons = [_polygon(lane["polygon"]) for lane in map_data["lanes"]]
-    keep = [i for i, polygon in enumerate(lane_polygons) if shapely.dwithin(polygon, point, MAP_RADIUS)]
-    route = _roadblock_lanes(map_data["lanes"], map_data["route_lanes"])
+    keep = [i for i, polygon in enumerate(road.lane_polygons) if shapely.dwithin(polygon, point, MAP_RADIUS)]
 
-    def near(rings: Sequence) -> tuple[shapely.Geometry, ...]:
-        return tuple(p for p in map(_polygon, rings) if shapely.dwithin(p, point, MAP_RADIUS))
+    def near(polygons: Sequence[shapely.Geometry]) -> tuple[shapely.Geometry, ...]:
+        return tuple(p for p in polygons if shapely.dwithin(p, point, MAP_RADIUS))
 
     v, a, yaw_rate = ego[step, 3:6]
+    red = np.asarray(log_arrays.get("ego_red_light", np.full((len(ego), 2), np.nan)), dtype=np.float64)[step]
+    shape = EgoShape(*map(float, log_arrays["ego_shape"])) if "ego_shape" in log_arrays else NAVSIM_EGO
     return PDMScene(
         ego_pose=pose, ego_velocity=np.array([v, 0.0]), ego_acceleration=np.array([a, v * yaw_rate]),
         agent_boxes=boxes, agent_velocity=logged[..., 7:9].copy(),
         agent_present=np.asarray(log_arrays["present"], bool)[np.minimum(frames, last)],
-        agent_static=np.zeros(logged.shape[1], bool), drivable_area=near(map_data["drivable_area"]),
-        lanes=tuple(lane_polygons[i] for i in keep), route_lanes=route[keep],
-        intersections=near([junction["polygon"] for junction in map_data["junctions"]]),
-        centreline=np.asarray(map_data["route"], dtype=np.float64),
-        speed_limit=_start_speed_limit(map_data["lanes"], map_data["route_lanes"], pose))
+        agent_static=np.zeros(logged.shape[1], bool), drivable_area=near(road.drivable_area),
+        lanes=tuple(road.lane_polygons[i] for i in keep), route_lanes=road.route_lanes[keep],
+        intersections=near(road.intersections), centreline=road.centreline,
+        speed_limit=_start_speed_limit(road, pose), red_lights=red[None] if np.isfinite(red).all() else np.zeros((0, 2)),
+        ego_shape=shape)
 
 
 def expert_trajectory(log_arrays: Mapping[str, np.ndarray], step: int) -> np.ndarray:

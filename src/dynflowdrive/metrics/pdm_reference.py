@@ -10,7 +10,10 @@ Choices where the notes leave room: the leading road user is the nearest one who
 ego-width corridor along the proposal's path ahead of the front bumper, its speed projected on the path;
 the IDM integrates with forward Euler at 0.1 s (speed clipped at 0); the proposal's first pose is the
 current ego pose and the next 40 lie on its path; the path runs 150 m ahead and its end is no obstacle
-(our routes outlast every scene); PDM-Closed's emergency brake is left out.
+(our routes outlast every scene); PDM-Closed's emergency brake is left out. A red light (the scene's
+``red_lights``: the stop line of a junction entry refused to the ego at t = 0, kept for the whole
+horizon as PDM-Closed keeps the light states of t = 0) is a standing leader at its arc length on every
+path, from its stop line on; once the front bumper is past a stop line, it no longer applies.
 
 Dimensions: R = 15 proposals (paths outer: offsets 0, -1, +1 m; speed fractions inner, so ties go to
 the centreline and the slower profile), P path points, M road users. World frame, metres, seconds.
@@ -25,7 +28,6 @@ import shapely
 
 from dynflowdrive.metrics import pdm_sim as sim
 from dynflowdrive.metrics.pdm import PDMScene, normalised_progress, pdm_score, score_states
-from dynflowdrive.metrics.pdm_sim import EGO_FRONT, EGO_WIDTH
 
 SPEED_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
 LATERAL_OFFSETS = (0.0, -1.0, 1.0)  # metres, positive to the left
@@ -99,7 +101,7 @@ def corridor_agents(forecast: PDMScene, paths: np.ndarray) -> np.ndarray:
     points = paths[..., :2].reshape(-1, 2)
     dx, dy = boxes[:, None, 0] - points[None, :, 0], boxes[:, None, 1] - points[None, :, 1]
     distance = np.sqrt((dx * dx + dy * dy).min(axis=1))
-    reach = EGO_WIDTH / 2 + PATH_SPACING + np.hypot(boxes[:, 3], boxes[:, 4]) / 2 + speed * sim.DT * sim.NUM_STATES
+    reach = forecast.ego_shape.width / 2 + PATH_SPACING + np.hypot(boxes[:, 3], boxes[:, 4]) / 2 + speed * sim.DT * sim.NUM_STATES
     return np.nonzero(distance <= reach)[0]
 
 
@@ -117,19 +119,19 @@ def _leaders(forecast: PDMScene, agents: np.ndarray, paths: np.ndarray, arc: np.
     Returns:
         gap (R,) (inf when the path ahead is free) and lead speed (R,).
     """
-    per_path = len(SPEED_FRACTIONS)
+    per_path, half_width = len(SPEED_FRACTIONS), forecast.ego_shape.width / 2
     gap, lead = np.full(len(front), np.inf), np.zeros(len(front))
     boxes, velocity = forecast.agent_boxes[frame, agents], forecast.agent_velocity[frame, agents]
     corners = sim.box_corners(boxes[:, :2], boxes[:, 2], boxes[:, 3], boxes[:, 4])  # (M', 4, 2)
     for p in range(len(paths)):
         ends = slice(p * per_path, (p + 1) * per_path)
         _, centre_offset = project(boxes[:, :2], paths[p, :, :2], arc[p])
-        near = np.nonzero(np.abs(centre_offset) <= EGO_WIDTH / 2 + np.hypot(boxes[:, 3], boxes[:, 4]) / 2)[0]
+        near = np.nonzero(np.abs(centre_offset) <= half_width + np.hypot(boxes[:, 3], boxes[:, 4]) / 2)[0]
         if not len(near):
             continue
         s, d = project(corners[near].reshape(-1, 2), paths[p, :, :2], arc[p])
         s, d = s.reshape(-1, 4), d.reshape(-1, 4)
-        in_corridor = (d.min(axis=1) <= EGO_WIDTH / 2) & (d.max(axis=1) >= -EGO_WIDTH / 2)
+        in_corridor = (d.min(axis=1) <= half_width) & (d.max(axis=1) >= -half_width)
         idx = np.minimum(np.searchsorted(arc[p], s.min(axis=1)), arc.shape[1] - 1)
         along = velocity[near, 0] * np.cos(paths[p, idx, 2]) + velocity[near, 1] * np.sin(paths[p, idx, 2])
         ahead = in_corridor[None] & (s.max(axis=1)[None] > front[ends, None])  # (per_path, M)
@@ -139,6 +141,13 @@ def _leaders(forecast: PDMScene, agents: np.ndarray, paths: np.ndarray, arc: np.
         gap[ends] = np.where(closer, gaps[np.arange(per_path), first], gap[ends])
         lead[ends] = np.where(closer, np.maximum(along[first], 0.0), 0.0)
     return gap, lead
+
+
+def red_light_arcs(scene: PDMScene, paths: np.ndarray, arc: np.ndarray) -> np.ndarray:
+    """(3, lights) arc length of each red light's stop line on each offset path."""
+    if not len(scene.red_lights):
+        return np.zeros((len(paths), 0))
+    return np.stack([project(scene.red_lights, paths[p, :, :2], arc[p])[0] for p in range(len(paths))])
 
 
 def idm_acceleration(v: np.ndarray, target: np.ndarray, gap: np.ndarray, lead: np.ndarray) -> np.ndarray:
@@ -167,11 +176,16 @@ def idm_proposals(scene: PDMScene, forecast: PDMScene) -> np.ndarray:
     limit = scene.speed_limit if scene.speed_limit > 0 else FALLBACK_SPEED
     target = np.tile(np.asarray(SPEED_FRACTIONS) * limit, len(paths))
     v = np.full(len(progress), float(scene.ego_velocity[0]))
+    red = red_light_arcs(scene, paths, arc)[path_of]  # (R, lights)
+    front = scene.ego_shape.front
     history = np.empty((sim.NUM_STATES, len(progress)))
     history[0] = progress
     for step in range(sim.NUM_STATES - 1):
         if step % LEAD_UPDATE_EVERY == 0:
-            gap, lead = _leaders(forecast, agents, paths, arc, step, progress + EGO_FRONT)
+            gap, lead = _leaders(forecast, agents, paths, arc, step, progress + front)
+            to_red = np.where(red >= (progress + front)[:, None], red - (progress + front)[:, None], np.inf)
+            nearer = to_red.min(axis=1, initial=np.inf) < gap
+            gap, lead = np.where(nearer, to_red.min(axis=1, initial=np.inf), gap), np.where(nearer, 0.0, lead)
         else:
             gap = gap - v * sim.DT + lead * sim.DT  # the leader and the ego moved since the update
         accel = idm_acceleration(v, target, gap, lead)

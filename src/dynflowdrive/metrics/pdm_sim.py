@@ -13,6 +13,7 @@ y left). A state row is (x, y, yaw, v, a_x, a_y, steering angle), indexed by the
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -42,6 +43,33 @@ STOPPING_GAIN = 0.5
 EGO_LENGTH, EGO_WIDTH = 5.176, 2.297
 EGO_REAR_AXLE_TO_CENTRE = 1.461
 EGO_FRONT = EGO_REAR_AXLE_TO_CENTRE + EGO_LENGTH / 2  # rear axle to front bumper, 4.049 m
+
+
+@dataclass(frozen=True)
+class EgoShape:
+    """The ego's box: length and width, and how far its centre lies ahead of the rear axle (metres).
+
+    NavSim scores with its data's vehicle (``NAVSIM_EGO``); a scene of another vehicle carries its own,
+    so that NC, DAC and TTC test the car that was actually driven. The bicycle model's constants stay
+    NavSim's either way.
+    """
+
+    length: float
+    width: float
+    rear_axle_to_centre: float
+
+    @property
+    def front(self) -> float:
+        """Rear axle to front bumper."""
+        return self.rear_axle_to_centre + self.length / 2
+
+    @property
+    def radius(self) -> float:
+        """Half the box diagonal."""
+        return float(np.hypot(self.length, self.width)) / 2
+
+
+NAVSIM_EGO = EgoShape(EGO_LENGTH, EGO_WIDTH, EGO_REAR_AXLE_TO_CENTRE)
 
 X, Y, YAW, V, AX, AY, STEER = range(7)
 STATE_SIZE = 7
@@ -303,11 +331,11 @@ def box_corners(centre: np.ndarray, yaw: np.ndarray, length: np.ndarray | float,
     return np.stack([x, y], axis=-1)
 
 
-def ego_footprint(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def ego_footprint(states: np.ndarray, shape: EgoShape = NAVSIM_EGO) -> tuple[np.ndarray, np.ndarray]:
     """Box centres (..., 2) and corners (..., 4, 2) of rear-axle states (..., 7); the front edge is FL-FR."""
     yaw = states[..., YAW]
-    centre = states[..., :2] + EGO_REAR_AXLE_TO_CENTRE * np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
-    return centre, box_corners(centre, yaw, EGO_LENGTH, EGO_WIDTH)
+    centre = states[..., :2] + shape.rear_axle_to_centre * np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
+    return centre, box_corners(centre, yaw, shape.length, shape.width)
 
 
 def boxes_intersect(centre_a: np.ndarray, yaw_a: np.ndarray, half_a: np.ndarray, centre_b: np.ndarray,

@@ -38,8 +38,14 @@ def vae_digest(features: VaeWorldFeatures) -> str:
 
 
 def store_path(cache_dir: str | Path, features: VaeWorldFeatures, dataset) -> Path:
-    """Where the latents of ``dataset`` (a SyntheticDataset) under this VAE and pooling live."""
-    manifest = json.dumps(dataset.manifest["files"], sort_keys=True).encode()
+    """Where the latents of ``dataset`` (a SyntheticDataset) under this VAE and pooling live.
+
+    The name hashes the split's image files only (their checksums in the manifest): latents depend on
+    nothing else, so a dataset whose logs change (a new format version) keeps its latents.
+    """
+    images = {name: record for name, record in dataset.manifest["files"].items()
+              if name.startswith(f"{dataset.split}/") and name.endswith("/images.npy")}
+    manifest = json.dumps(images, sort_keys=True).encode()
     key = hashlib.sha256(f"{vae_digest(features)}|{features.config.latent_pool}|{dataset.split}|".encode()
                          + manifest).hexdigest()[:20]
     return Path(cache_dir) / f"latents-{dataset.split}-{key}.safetensors"

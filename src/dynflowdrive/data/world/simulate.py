@@ -43,6 +43,8 @@ class SceneLog:
         types: (M,) index into AGENT_TYPES.
         colours: (M, 3) uint8 base colour.
         route: (n, 2) the ego's path centreline.
+        ego_red_light: (S, 2) where the ego's stop line lies while its junction entry is not granted
+            (the junction's "red light" for the ego), NaN while it is free to go.
     """
 
     ego: np.ndarray
@@ -52,6 +54,7 @@ class SceneLog:
     types: np.ndarray
     colours: np.ndarray
     route: np.ndarray
+    ego_red_light: np.ndarray
 
 
 def _random_colour(rng: np.random.Generator) -> np.ndarray:
@@ -72,6 +75,7 @@ class Simulator:
         self.crossing: list[list[Pedestrian]] = [[] for _ in road_map.crosswalks]
         # junction -> {track: connector lane} of vehicles allowed through, and {track: (since, connector)}
         self.grants: dict[int, dict[int, int]] = {}
+        self.ego_red_light = np.full(2, np.nan)  # the ego's stop line while its junction entry is refused
         self.waiting: dict[int, dict[int, tuple[float, int]]] = {}
         self._conflicts: dict[tuple[int, int], bool] = {}
         self.vehicles: list[Vehicle] = []
@@ -269,6 +273,8 @@ class Simulator:
                 continue
             margin = 5.0 if any(s_enter - 6.0 < c[1] < s_enter for c in vh.path.crosswalks) else 1.0
             stop = min(stop, s_enter - margin - front)
+            if vh.is_ego:
+                self.ego_red_light = vh.path.pose(s_enter - margin)[:2]
             break
         for cw, s_enter, _s_exit, middle in vh.path.crosswalks:
             if s_enter - front > -0.5 and self.crossing[cw] and self._pedestrian_crossing(cw, middle):
@@ -300,6 +306,8 @@ class Simulator:
         return False
 
     def _drive(self, vh: Vehicle, gap: float, lead_v: float, v0: float) -> None:
+        if vh.is_ego:
+            self.ego_red_light = np.full(2, np.nan)
         stop = self._stop_lines(vh)
         if stop < gap:
             gap, lead_v = stop, 0.0
@@ -403,13 +411,14 @@ class Simulator:
         """Warm up, then record ``steps`` steps (the first one at the end of the warm-up)."""
         for _ in range(int(round(WARMUP_SECONDS / self.dt))):
             self.step()
-        ego_rows, ego_s, snapshots = [], [], []
+        ego_rows, ego_s, red_lights, snapshots = [], [], [], []
         for k in range(steps):
             if k:
                 self.step()
             ego_row, rows = self._snapshot()
             ego_rows.append(ego_row)
             ego_s.append(self.ego.s)
+            red_lights.append(self.ego_red_light.copy())
             snapshots.append(rows)
         tracks = sorted({t for rows in snapshots for t in rows})
         column = {t: j for j, t in enumerate(tracks)}
@@ -429,4 +438,4 @@ class Simulator:
         for j in parked_tracks:
             colours[j] = _random_colour(rng)
         return SceneLog(np.array(ego_rows), np.array(ego_s), boxes, present, types, colours,
-                        self.ego.path.points.copy())
+                        self.ego.path.points.copy(), np.array(red_lights))
