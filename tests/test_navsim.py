@@ -109,6 +109,17 @@ def test_evaluate_reports_the_pdm_score_of_every_sample(expert_closed_loop):
     assert SyntheticLogs(default_subset).scene(sample.meta).agent_boxes.shape[0] == pdm.NUM_FRAMES
 
 
+def test_a_second_planner_reuses_the_scenes_references(expert_closed_loop, monkeypatch):
+    metrics, dataset, default_subset = expert_closed_loop
+    from dynflowdrive.metrics import pdm_reference
+
+    monkeypatch.setattr(pdm_reference, "reference_trajectory", lambda scene: pytest.fail("planned again"))
+    logs, _ = pdm_logs(dataset)
+    again = evaluate_open_loop(make_loader(dataset, 16, shuffle=False, workers=0), expert, progress=False,
+                               closed_loop=logs)
+    assert again["closed_loop_per_scene"] == metrics["closed_loop_per_scene"]
+
+
 def test_pdm_is_skipped_without_scene_logs():
     logs, note = pdm_logs([])  # any source of samples that is not the stored synthetic world
     assert logs is None and "skipped" in note and "list" in note

@@ -74,26 +74,48 @@ def horizon_rule(num_future: int) -> str:
 class SyntheticLogs:
     """The PDM scenes of a stored synthetic split; one scene's log and map are kept in memory at a time.
 
+    The EP reference of a scene depends on the scene alone, so it is planned once per process and reused
+    by every planner scored on it (the main job scores four on one split); the cache is keyed by the log
+    file and its modification time.
+
     Args:
         root: the dataset folder (``dynflowdrive generate``).
     """
+
+    _references: dict[tuple[str, int, int], np.ndarray] = {}
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
         self._name: str | None = None
         self._log: dict[str, np.ndarray] = {}
-        self._map: dict = {}
+        self._map: pdm.LogMap | None = None
+        self._stamp: tuple[str, int] = ("", 0)
+
+    def _load(self, name: str) -> None:
+        if name == self._name:
+            return
+        folder = self.root / name
+        with np.load(folder / "log.npz", allow_pickle=False) as log:
+            self._log = {key: log[key] for key in log.files}
+        self._map = pdm.LogMap.from_dict(json.loads((folder / "map.json").read_text()))
+        path = (folder / "log.npz").resolve()
+        self._stamp = (str(path), path.stat().st_mtime_ns)
+        self._name = name
 
     def scene(self, meta: dict) -> pdm.PDMScene:
         """The PDM scene of a sample, from its ``meta`` ("scene": "val/scene_00000", "keyframe": k)."""
-        name, keyframe = meta["scene"], int(meta["keyframe"])
-        if name != self._name:
-            folder = self.root / name
-            with np.load(folder / "log.npz", allow_pickle=False) as log:
-                self._log = {key: log[key] for key in log.files}
-            self._map = json.loads((folder / "map.json").read_text())
-            self._name = name
-        return pdm.build_scene_from_log(self._log, self._map, int(self._log["keyframe_steps"][keyframe]))
+        self._load(meta["scene"])
+        return pdm.build_scene_from_log(self._log, self._map, int(self._log["keyframe_steps"][int(meta["keyframe"])]))
+
+    def scene_and_reference(self, meta: dict) -> tuple[pdm.PDMScene, np.ndarray]:
+        """The sample's PDM scene and its EP reference (41, 3), planned at the first request only."""
+        from dynflowdrive.metrics.pdm_reference import reference_trajectory
+
+        scene = self.scene(meta)
+        key = (*self._stamp, int(meta["keyframe"]))
+        if key not in self._references:
+            self._references[key] = reference_trajectory(scene)
+        return scene, self._references[key]
 
 
 class ClosedLoopAccumulator:
@@ -125,7 +147,8 @@ class ClosedLoopAccumulator:
         self.num_future = trajectories.shape[1]
         start = time.perf_counter()
         for plan, sample in zip(extend_to_pdm_horizon(trajectories), meta, strict=True):
-            self.rows.append(pdm.score_trajectories(self.logs.scene(sample), plan[None]).row(0))
+            scene, reference = self.logs.scene_and_reference(sample)
+            self.rows.append(pdm.score_trajectories(scene, plan[None], reference).row(0))
             self.tokens.append(str(sample.get("token", "")))
         self.seconds += time.perf_counter() - start
 
