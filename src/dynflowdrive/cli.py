@@ -171,7 +171,7 @@ def cmd_pretrain_vae(args: argparse.Namespace) -> int:
     from dynflowdrive.train.pretrain_vae import pretrain_vae
 
     config = _config(args)
-    metrics = pretrain_vae(args.data, args.out, config.vae, seed=config.seed)
+    metrics = pretrain_vae(args.data, args.out, config.vae, seed=config.seed, progress=True)
     figures = ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if isinstance(v, float))
     print(f"VAE written to {args.out} ({figures})")
     return 0

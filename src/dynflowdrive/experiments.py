@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dynflowdrive.config import Config, load_config
+from dynflowdrive.config import Config, config_to_dict, load_config
 from dynflowdrive.data.store import atomic_write_text
 
 SETTING = ("model.ego_status=true",)
@@ -38,7 +38,11 @@ SCALES: dict[str, tuple[str, ...]] = {
               "model.encoder_layers=1", "model.decoder_layers=1", "world_model.width=32", "world_model.heads=2",
               "world_model.feedforward=64", "world_model.layers=1", "data.workers=0"),
 }
-SCALES["main"] = SCALES["default"]  # the main job's two runs: the suite's budget
+# The main job's two runs: the suite's training budget, with a lighter world VAE (a quarter of the default's
+# convolution width squared: pretraining and encoding every training frame fit the job's 15 minutes) kept
+# in a folder of its own so the suite's VAE is never replaced by it.
+SCALES["main"] = (*SCALES["default"], "vae.block_out_channels=[16,32]", "vae.norm_num_groups=16",
+                  "world_model.vae_path=runs/vae_main")
 RETUNE_LR = (1.5e-4, 1.5e-3)  # with the scale's own lr: the vanilla planner's grid, chosen on val
 
 
@@ -122,17 +126,31 @@ def run_config(variant: Variant, scale: str, seed: int, extra: tuple[str, ...] =
 
 
 def ensure_vae(config: Config, data_root: Path, progress: bool = True) -> None:
-    """Pretrain the world VAE into ``world_model.vae_path`` unless a VAE is already there (or none is used)."""
+    """Pretrain the world VAE into ``world_model.vae_path`` unless a VAE is already there (or none is used).
+
+    Raises:
+        ValueError: the folder holds a VAE this package pretrained with another ``vae`` section.
+    """
     path = config.world_model.vae_path
     if config.world_model.kind == "none" or config.world_model.features != "vae" or not path:
         return
-    if (Path(path) / "config.json").is_file():
-        return
-    from dynflowdrive.train.pretrain_vae import pretrain_vae
+    from dynflowdrive.train.pretrain_vae import METRICS_NAME, pretrain_vae
 
+    if (Path(path) / "config.json").is_file():
+        record = Path(path) / METRICS_NAME
+        wanted = config_to_dict(config.vae)
+        if record.is_file():
+            found = json.loads(record.read_text()).get("vae", wanted)
+            architecture = ("block_out_channels", "layers_per_block", "latent_channels", "norm_num_groups",
+                            "mid_block_attention")
+            if any(found.get(key) != wanted[key] for key in architecture):
+                raise ValueError(f"{record}: the VAE there was pretrained with block_out_channels "
+                                 f"{found.get('block_out_channels')}, the config asks for "
+                                 f"{wanted['block_out_channels']}; point world_model.vae_path at another folder")
+        return
     if progress:
         print(f"pretraining the world VAE on {data_root} into {path}")
-    pretrain_vae(data_root, path, config.vae, seed=config.seed)
+    pretrain_vae(data_root, path, config.vae, seed=config.seed, progress=progress)
 
 
 @contextmanager

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 from torch.nn import functional as F
+from tqdm import tqdm
 
 from dynflowdrive.config import VaeConfig, config_to_dict
 from dynflowdrive.data.dataset import SyntheticDataset
@@ -122,7 +123,7 @@ def write_png(path: Path, image: np.ndarray) -> None:
 
 
 def pretrain_vae(data_root: str | Path, out_dir: str | Path, config: VaeConfig | None = None, *, seed: int = 0,
-                 split: str = "train") -> dict[str, Any]:
+                 split: str = "train", progress: bool = False) -> dict[str, Any]:
     """Train a small AutoencoderKL on a synthetic dataset's camera images and save it.
 
     Args:
@@ -131,6 +132,7 @@ def pretrain_vae(data_root: str | Path, out_dir: str | Path, config: VaeConfig |
         config: the vae section (architecture, steps, batch size, lr, kl_weight); defaults if None.
         seed: initial weights, batch order and latent samples.
         split: which split's images to train on.
+        progress: show a progress bar with the running loss.
     Returns:
         The metrics written to ``pretrain_vae.json``: reconstruction (per-pixel MSE of the posterior mean
         on a fixed preview batch) before and after, kl after, steps, seconds, scaling_factor, seed.
@@ -149,13 +151,16 @@ def pretrain_vae(data_root: str | Path, out_dir: str | Path, config: VaeConfig |
     with torch.no_grad():
         before, _ = vae_losses(vae, preview, sample=False)
     vae.train()
-    for _ in range(config.steps):
+    bar = tqdm(range(config.steps), desc="VAE pretraining", unit="step", disable=not progress)
+    for step in bar:
         batch = images.get(rng.integers(0, len(images), config.batch_size))
         reconstruction, kl = vae_losses(vae, batch, generator)
         loss = reconstruction + config.kl_weight * kl
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+        if step % 10 == 0:
+            bar.set_postfix(mse=f"{reconstruction.item():.4f}")
     vae.eval()
     with torch.no_grad():
         after, kl_after = vae_losses(vae, preview, sample=False)
