@@ -15,6 +15,7 @@ from dynflowdrive.model.world_features import (
     encode_views,
     load_vae,
     sample_keys,
+    world_latent_tokens,
     world_latents,
 )
 from tests.fakes import CueDataset
@@ -72,6 +73,41 @@ def test_vae_stays_frozen_through_a_training_step(vae_folder, batch):
     assert all(torch.equal(features.vae.state_dict()[k], v) for k, v in state.items())
     assert all(p.grad is None for p in features.vae.parameters())
     assert not torch.equal(features.latent_mlp[0].weight, mlp_before)
+
+
+def test_frozen_features_keep_their_initial_projection_and_pass_gradient_to_the_queries(vae_folder, batch):
+    folder, _ = vae_folder
+    torch.manual_seed(0)
+    learned = features_from(folder)
+    torch.manual_seed(0)
+    frozen = features_from(folder, feature_training="frozen")
+    assert all(p.requires_grad for p in learned.attention.parameters())
+    assert not any(p.requires_grad for p in frozen.parameters())
+    assert all(torch.equal(a, b) for a, b in zip(learned.state_dict().values(), frozen.state_dict().values()))
+    scene = queries(requires_grad=True)
+    z_t, z_next = frozen(batch.images, scene), frozen.target(batch.next_images, scene)
+    (z_t - z_next).pow(2).mean().backward()
+    assert scene.grad is not None and scene.grad.abs().sum() > 0  # the planner still learns through z_w
+
+
+def test_grid_features_are_the_pooled_latents_lifted_without_loss(vae_folder, batch):
+    folder, _ = vae_folder
+    grid = features_from(folder, features="grid", grid=(2, 3))
+    assert not [p for p in grid.parameters() if p.requires_grad]  # nothing to learn, nothing to collapse
+    z_t, z_next = grid(batch.images), grid.target(batch.next_images, queries())
+    assert z_t.shape == (2, 2 * 2 * 3, WIDTH) and world_latent_tokens(grid.config, QUERIES, views=2) == 12
+    latents = grid.latents(batch.images)  # (B, V, C, h, w)
+    cells = torch.nn.functional.adaptive_avg_pool2d(latents.flatten(0, 1), (2, 3)).reshape(2, 2, -1, 6)
+    # the lift has orthonormal directions: the latent cells come back exactly
+    scale = (WIDTH / latents.shape[2]) ** 0.5
+    recovered = (z_t @ grid.lift.T) / scale**2  # (B, V*6, C)
+    torch.testing.assert_close(recovered, cells.transpose(2, 3).reshape(2, 12, -1), atol=1e-5, rtol=1e-5)
+    # unlike the paper's extractor at initialisation, t and t + delta give clearly different latents
+    vae_features = features_from(folder)
+    scene = queries()
+    paper = (vae_features(batch.images, scene) - vae_features.target(batch.next_images, scene)).pow(2).mean()
+    ours = (z_t - z_next).pow(2).mean()
+    assert ours / z_t.var() > 100 * paper / vae_features(batch.images, scene).var()
 
 
 def test_latents_are_the_scaled_pooled_posterior_mean(vae_folder, batch):

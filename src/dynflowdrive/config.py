@@ -253,7 +253,9 @@ class WorldModelConfig:
     """World features and the latent world model, training only (DESIGN.md sections 3.3-3.5)."""
 
     kind: Literal["none", "static", "flow"] = "none"  # none: the vanilla planner
-    features: Literal["vae", "scene"] = "vae"  # frozen-VAE world features, or the planner's own scene queries
+    # vae: frozen-VAE latents read by the scene queries (the paper); grid: the frozen-VAE latent grid itself,
+    # each view pooled to grid cells (no learned part, so it cannot collapse); scene: the planner's own queries
+    features: Literal["vae", "grid", "scene"] = "vae"
     alpha: float = 0.1  # anchor noise a = (1 - alpha) z_t + alpha eps; a rollout from z_w(t) degrades as it grows
     num_steps: int = 5  # K integration steps
     target: Literal["displacement", "velocity"] = "displacement"  # (1-s)(z1-a) as in the paper, or z1-a
@@ -277,6 +279,11 @@ class WorldModelConfig:
     vae_path: str = ""  # a local save_pretrained folder; "" builds the small VAE of the vae section, untrained
     latent_pool: int = 2  # average-pool the VAE latent by this factor before the MLP (fewer tokens)
     feature_layers: int = 1  # scene queries <- VAE latent cross-attention layers
+    # learned (the paper): the world-feature MLP and cross-attention train with L_rec and L_flow, which they
+    # can drive to 0 by ignoring the frame (z_w(t) = z_w(t+delta)); frozen: they keep their seeded initial
+    # weights, a fixed projection of the frame that cannot learn to drop it
+    feature_training: Literal["learned", "frozen"] = "learned"
+    grid: tuple[int, int] = (2, 4)  # with features grid: latent cells per view (rows, columns), V x rows x columns tokens
     cache_latents: bool = False  # keep VAE latents per sample token (the VAE is frozen)
     latent_cache_dir: str = "runs/latent_cache"  # with cache_latents: encode each stored key frame once into a
     # file here, shared by every run on the same data and VAE (model/latent_store.py); "" encodes lazily in memory
@@ -297,6 +304,7 @@ class WorldModelConfig:
         _at_least(self.flow_weight, 0.0, "flow_weight")
         _at_least(self.latent_pool, 1, "latent_pool")
         _at_least(self.feature_layers, 1, "feature_layers")
+        _check(len(self.grid) == 2 and min(self.grid) >= 1, "grid", f"must be [rows, columns] >= 1, got {list(self.grid)}")
 
 
 @dataclass(frozen=True)

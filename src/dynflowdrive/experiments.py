@@ -76,6 +76,8 @@ VARIANTS = {v.key: v for v in (
     Variant("k3", "dynflowdrive", ("world_model.num_steps=3",)),
     Variant("k10", "dynflowdrive", ("world_model.num_steps=10",)),
     Variant("select_rec", "dynflowdrive", ("selection.criterion=l2_rec",)),
+    Variant("dyn_wm_grid", "dyn_wm", ("world_model.features=grid",)),
+    Variant("dfd_grid", "dynflowdrive", ("world_model.features=grid",)),
     *(Variant(f"vanilla_lr{lr:g}", "vanilla", (f"train.lr={lr:g}",)) for lr in RETUNE_LR),
 )}
 RETUNED = "vanilla_retuned"  # not a run: the vanilla run (of the grid) with the best val L2
@@ -102,8 +104,15 @@ PAPER_TABLES = (
            ("DynFlowDrive (suite lr)", "dynflowdrive")),
           {"vanilla": (0.69, 0.37), "dynflowdrive": (0.57, 0.22)}),
 )
-# "paper": every table; "components": the headline component ablation and the retuned baseline only
-SUITES = {"paper": PAPER_TABLES, "components": (PAPER_TABLES[0], PAPER_TABLES[4])}
+# Not in the paper: the world latent that does not collapse (world_model.features grid), against the paper's
+# extractor, which the world model's own losses train to ignore the frame (results/README.md)
+FEATURE_TABLE = Table("features", "World latent: the paper's extractor vs the frozen latent grid (ours)",
+                      (("Vanilla", "vanilla"), ("Dyn-WM, paper extractor", "dyn_wm"),
+                       ("Dyn-WM, latent grid", "dyn_wm_grid"), ("Dyn-WM + MS, paper extractor", "dynflowdrive"),
+                       ("Dyn-WM + MS, latent grid", "dfd_grid")))
+# "paper": every table; "components": the headline component ablation and the retuned baseline only;
+# "features": the world-latent diagnosis
+SUITES = {"paper": PAPER_TABLES, "components": (PAPER_TABLES[0], PAPER_TABLES[4]), "features": (FEATURE_TABLE,)}
 
 
 def suite_variants(tables: tuple[Table, ...]) -> list[str]:
@@ -132,7 +141,7 @@ def ensure_vae(config: Config, data_root: Path, progress: bool = True) -> None:
         ValueError: the folder holds a VAE this package pretrained with another ``vae`` section.
     """
     path = config.world_model.vae_path
-    if config.world_model.kind == "none" or config.world_model.features != "vae" or not path:
+    if config.world_model.kind == "none" or config.world_model.features == "scene" or not path:
         return
     from dynflowdrive.train.pretrain_vae import METRICS_NAME, pretrain_vae
 
@@ -170,13 +179,17 @@ def quiet_lightning(quiet: bool):
 
 
 def check_same_config(out: Path, record: dict, config: Config) -> None:
-    """Refuse to reuse a finished run whose resolved config (its checkpoint's sidecar) is another one."""
-    from dynflowdrive.config import config_to_dict
+    """Refuse to reuse a finished run whose resolved config (its checkpoint's sidecar) is another one.
+
+    The stored config is read with today's defaults filled in, so a switch added since the run was made
+    counts as its default, which is what the run used.
+    """
+    from dynflowdrive.config import config_from_dict
 
     sidecar = Path(record["checkpoint"]).with_suffix(".json")
     if not sidecar.is_file():
         raise ValueError(f"{out}: finished run without its checkpoint record {sidecar}; remove the folder to redo it")
-    stored = json.loads(sidecar.read_text())["config"]
+    stored = config_to_dict(config_from_dict(json.loads(sidecar.read_text())["config"]))
     wanted = config_to_dict(config)
     if stored != wanted:
         keys = sorted(f"{section}.{key}" for section in wanted if isinstance(wanted[section], dict)
@@ -341,19 +354,23 @@ def bar_chart(table: Table, rows: list[dict], path: Path) -> Path:
     return save_png(fig, path)
 
 
-def write_results(out: Path, tables: tuple[Table, ...], results: dict[str, list[dict]], header: str) -> Path:
-    """``out/tables.md``, ``out/summary.json`` and a bar chart per table."""
+def write_results(out: Path, tables: tuple[Table, ...], results: dict[str, list[dict]], header: str,
+                  suite: str = "paper") -> Path:
+    """``out/tables.md``, ``out/summary.json`` and a bar chart per table (``tables_SUITE.md`` and
+    ``summary_SUITE.json`` for a suite other than ``paper``, so suites sharing ``out`` keep their own)."""
+    suffix = "" if suite == "paper" else f"_{suite}"
     summary = summarise(tables, results)
     figures = []
     for table in tables:
         rows = [r for r in summary.get(table.name, []) if "test_l2_avg" in r]
         if rows:
             figures.append(bar_chart(table, rows, out / f"{table.name}.png").name)
-    text = header + "\n## Tables\n\n" + markdown_tables(tables, summary) + "\n## Ordering\n\n" + \
-        ordering_verdict(summary) + "\n" + "".join(f"![{name}]({name})\n" for name in figures)
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
-    atomic_write_text(out / "tables.md", text)
-    return out / "tables.md"
+    verdict = "\n## Ordering\n\n" + ordering_verdict(summary) if "components" in summary else ""
+    text = header + "\n## Tables\n\n" + markdown_tables(tables, summary) + verdict + "\n" + \
+        "".join(f"![{name}]({name})\n" for name in figures)
+    atomic_write_text(out / f"summary{suffix}.json", json.dumps(summary, indent=1))
+    atomic_write_text(out / f"tables{suffix}.md", text)
+    return out / f"tables{suffix}.md"
 
 
 @contextmanager
@@ -433,4 +450,4 @@ def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str |
               f"(this invocation {wall / 60:.1f} min; finished runs are read, not redone).\n"
               f"Command: `dynflowdrive ablate --suite {suite} --seeds {seeds} --scale {scale} --data {data_root} "
               f"--out {out}`\n")
-    return write_results(out, tables, results, header)
+    return write_results(out, tables, results, header, suite)

@@ -22,12 +22,12 @@ from safetensors.torch import save
 from tqdm import tqdm
 
 from dynflowdrive.data.store import atomic_write_bytes
-from dynflowdrive.model.world_features import NEXT_SUFFIX, VaeWorldFeatures, encode_views
+from dynflowdrive.model.world_features import NEXT_SUFFIX, FrozenVaeLatents, encode_views
 
 FORMAT = 1
 
 
-def vae_digest(features: VaeWorldFeatures) -> str:
+def vae_digest(features: FrozenVaeLatents) -> str:
     """sha256 over the VAE's weights (names, shapes and values): one file per distinct VAE."""
     digest = hashlib.sha256()
     for name, tensor in sorted(features.vae.state_dict().items()):
@@ -37,7 +37,7 @@ def vae_digest(features: VaeWorldFeatures) -> str:
     return digest.hexdigest()
 
 
-def store_path(cache_dir: str | Path, features: VaeWorldFeatures, dataset) -> Path:
+def store_path(cache_dir: str | Path, features: FrozenVaeLatents, dataset) -> Path:
     """Where the latents of ``dataset`` (a SyntheticDataset) under this VAE and pooling live.
 
     The name hashes the split's image files only (their checksums in the manifest): latents depend on
@@ -51,7 +51,7 @@ def store_path(cache_dir: str | Path, features: VaeWorldFeatures, dataset) -> Pa
     return Path(cache_dir) / f"latents-{dataset.split}-{key}.safetensors"
 
 
-def encode_dataset(features: VaeWorldFeatures, dataset, batch_size: int = 16,
+def encode_dataset(features: FrozenVaeLatents, dataset, batch_size: int = 16,
                    progress: bool = True) -> dict[str, torch.Tensor]:
     """Latents (K, V, C, h, w) of every key frame of every scene of ``dataset``, by scene name."""
     out = {}
@@ -64,7 +64,7 @@ def encode_dataset(features: VaeWorldFeatures, dataset, batch_size: int = 16,
     return out
 
 
-def load_or_encode(features: VaeWorldFeatures, dataset, cache_dir: str | Path,
+def load_or_encode(features: FrozenVaeLatents, dataset, cache_dir: str | Path,
                    progress: bool = True) -> tuple[Path, bool]:
     """The latent file of ``dataset``: read when present, else encoded and written atomically.
 
@@ -80,7 +80,7 @@ def load_or_encode(features: VaeWorldFeatures, dataset, cache_dir: str | Path,
     return path, True
 
 
-def fill_cache(features: VaeWorldFeatures, dataset, path: str | Path) -> int:
+def fill_cache(features: FrozenVaeLatents, dataset, path: str | Path) -> int:
     """Fill ``features.cache`` with the current and next latents of every sample of ``dataset``.
 
     Returns:
@@ -100,7 +100,7 @@ def fill_cache(features: VaeWorldFeatures, dataset, path: str | Path) -> int:
     return filled
 
 
-def prepare_latents(features: VaeWorldFeatures, dataset, cache_dir: str | Path, progress: bool = True) -> Path:
+def prepare_latents(features: FrozenVaeLatents, dataset, cache_dir: str | Path, progress: bool = True) -> Path:
     """:func:`load_or_encode` then :func:`fill_cache`: what a run with ``cache_latents`` does before training."""
     path, _ = load_or_encode(features, dataset, cache_dir, progress)
     fill_cache(features, dataset, path)

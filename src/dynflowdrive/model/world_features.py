@@ -8,6 +8,13 @@ z_w = CrossAttn(Q_scene, {MLP(E_vae(I_v))}), (B, Ns, D). The target z_w(t+delta)
 ``next_images``, without gradient by default (``stop_gradient_target``), else the latent can collapse.
 Latents can be cached per sample token (``cache_latents``) because the VAE is frozen.
 
+``features: grid``: the same frozen, scaled latents, each view average-pooled to ``grid`` cells and lifted
+from C to D channels by a fixed (seeded, never trained) orthonormal map, are z_w: (B, V * rows * columns,
+D) with no learned part. The paper's extractor is trained only by the
+world model's losses, which it can lower by ignoring the frame (and at initialisation it already averages
+thousands of cells into nearly the same vector for t and t + delta); the grid keeps where things are and
+cannot learn to drop them. The planner then shapes the world model only through its trajectories.
+
 ``features: scene`` (the ablation): the flow runs on the planner's own scene queries; the target is the
 planner's scene encoder applied to ``next_images``.
 
@@ -98,32 +105,16 @@ def encode_views(vae: AutoencoderKL, images: Tensor, pool: int = 1) -> Tensor:
     return latent.reshape(batch, views, *latent.shape[1:])
 
 
-class VaeWorldFeatures(nn.Module):
-    """Frozen VAE per view -> MLP -> cross-attention with the scene queries -> z_w (B, Ns, D)."""
+class FrozenVaeLatents(nn.Module):
+    """A frozen VAE and its per-sample latent cache: what every VAE-based world feature shares."""
 
-    def __init__(self, config: WorldModelConfig, width: int, vae: AutoencoderKL, max_views: int = 8) -> None:
-        """Wrap a VAE.
-
-        Args:
-            config: the world_model section (latent_pool, feature_layers, heads, feedforward, cache_latents).
-            width: D, the planner's width (a multiple of 4), also the width of z_w.
-            vae: the autoencoder; it is frozen here (no gradient, always in eval mode).
-            max_views: rows of the per-view embedding.
-        """
+    def __init__(self, config: WorldModelConfig, vae: AutoencoderKL) -> None:
         super().__init__()
-        if width % 4 != 0 or width % config.heads != 0:
-            raise ValueError(f"width must be a multiple of 4 and of world_model.heads={config.heads}, got {width}")
         self.config = config
         self.vae = vae.requires_grad_(False).eval()
-        channels = int(vae.config.latent_channels)
-        self.latent_mlp = nn.Sequential(nn.Linear(channels, width), nn.GELU(), nn.Linear(width, width))
-        self.view_embedding = nn.Parameter(torch.randn(max_views, width) * 0.02)  # (V_max, D)
-        layer = nn.TransformerDecoderLayer(width, config.heads, dim_feedforward=config.feedforward, dropout=0.0,
-                                           batch_first=True, norm_first=True)
-        self.attention = nn.TransformerDecoder(layer, config.feature_layers, norm=nn.LayerNorm(width))
         self.cache: dict[str, Tensor] = {}  # sample key -> (V, C, h, w) latents on the CPU
 
-    def train(self, mode: bool = True) -> VaeWorldFeatures:
+    def train(self, mode: bool = True) -> FrozenVaeLatents:
         """Set the training mode of the trainable parts; the VAE stays in eval mode."""
         super().train(mode)
         self.vae.eval()
@@ -152,6 +143,82 @@ class VaeWorldFeatures(nn.Module):
         if images.device.type == "cuda":
             latents = latents.pin_memory()  # so that the copy is asynchronous: no wait for the queued work
         return latents.to(images.device, non_blocking=True)
+
+    def target(self, next_images: Tensor, queries: Tensor, keys: list[str] | None = None,
+               stop_gradient: bool = True) -> Tensor:
+        """z_w(t+delta) by the same procedure as ``forward``.
+
+        Args:
+            next_images: (B, V, 3, H, W) uint8.
+            queries: (B, Ns, D) scene queries (those of t; detached under stop-gradient).
+            keys: optional B cache keys of the current frames (the next frames get a suffix).
+            stop_gradient: compute it without gradient (``world_model.stop_gradient_target``).
+        Returns:
+            z_w(t+delta), shaped as ``forward``'s output.
+        """
+        next_keys = None if keys is None else [key + NEXT_SUFFIX for key in keys]
+        if not stop_gradient:
+            return self(next_images, queries, next_keys)
+        with torch.no_grad():
+            return self(next_images, queries.detach(), next_keys)
+
+
+class GridWorldFeatures(FrozenVaeLatents):
+    """``features: grid``: z_w = the frozen VAE latents, each view pooled to ``grid`` cells, (B, V*r*c, D)."""
+
+    def __init__(self, config: WorldModelConfig, width: int, vae: AutoencoderKL, seed: int = 0) -> None:
+        super().__init__(config, vae)
+        channels = int(vae.config.latent_channels)
+        if width < channels:
+            raise ValueError(f"width {width} must be at least the VAE's {channels} latent channels")
+        generator = torch.Generator().manual_seed(seed)
+        basis, _ = torch.linalg.qr(torch.randn(width, channels, generator=generator))  # (D, C) orthonormal columns
+        # unit-variance latents stay unit-variance per feature; the map is injective, so nothing is lost
+        self.register_buffer("lift", basis.T * (width / channels) ** 0.5, persistent=False)  # (C, D)
+
+    def forward(self, images: Tensor, queries: Tensor | None = None, keys: list[str] | None = None) -> Tensor:
+        """The latent grid of every view, view-major then row-major; ``queries`` are not read.
+
+        Args:
+            images: (B, V, 3, H, W) uint8.
+            queries: unused (the signature of the other world features).
+            keys: optional B cache keys.
+        Returns:
+            (B, V * rows * columns, D), no gradient.
+        """
+        latents = self.latents(images, keys)  # (B, V, C, h, w)
+        batch = latents.shape[0]
+        cells = F.adaptive_avg_pool2d(latents.flatten(0, 1), tuple(self.config.grid))  # (B*V, C, rows, columns)
+        tokens = cells.flatten(2).transpose(1, 2).reshape(batch, -1, cells.shape[1])  # (B, V*rows*columns, C)
+        dtype = queries.dtype if queries is not None else tokens.dtype
+        return (tokens @ self.lift.to(tokens.device)).to(dtype)
+
+
+class VaeWorldFeatures(FrozenVaeLatents):
+    """Frozen VAE per view -> MLP -> cross-attention with the scene queries -> z_w (B, Ns, D)."""
+
+    def __init__(self, config: WorldModelConfig, width: int, vae: AutoencoderKL, max_views: int = 8) -> None:
+        """Wrap a VAE.
+
+        Args:
+            config: the world_model section (latent_pool, feature_layers, heads, feedforward, cache_latents).
+            width: D, the planner's width (a multiple of 4), also the width of z_w.
+            vae: the autoencoder; it is frozen here (no gradient, always in eval mode).
+            max_views: rows of the per-view embedding.
+        """
+        if width % 4 != 0 or width % config.heads != 0:
+            raise ValueError(f"width must be a multiple of 4 and of world_model.heads={config.heads}, got {width}")
+        super().__init__(config, vae)
+        channels = int(vae.config.latent_channels)
+        self.latent_mlp = nn.Sequential(nn.Linear(channels, width), nn.GELU(), nn.Linear(width, width))
+        self.view_embedding = nn.Parameter(torch.randn(max_views, width) * 0.02)  # (V_max, D)
+        layer = nn.TransformerDecoderLayer(width, config.heads, dim_feedforward=config.feedforward, dropout=0.0,
+                                           batch_first=True, norm_first=True)
+        self.attention = nn.TransformerDecoder(layer, config.feature_layers, norm=nn.LayerNorm(width))
+        if config.feature_training == "frozen":  # a fixed projection of the frame (config.py explains)
+            for part in (self.latent_mlp, self.attention):
+                part.requires_grad_(False)
+            self.view_embedding.requires_grad_(False)
 
     def tokens(self, latents: Tensor) -> Tensor:
         """Per-cell tokens MLP(latent) + view embedding + 2D sine embedding.
@@ -184,37 +251,27 @@ class VaeWorldFeatures(nn.Module):
         memory = self.tokens(self.latents(images, keys))  # (B, V*h*w, D)
         return self.attention(queries, memory.to(queries.dtype))
 
-    def target(self, next_images: Tensor, queries: Tensor, keys: list[str] | None = None,
-               stop_gradient: bool = True) -> Tensor:
-        """z_w(t+delta) by the same procedure.
-
-        Args:
-            next_images: (B, V, 3, H, W) uint8.
-            queries: (B, Ns, D) scene queries (those of t; detached under stop-gradient).
-            keys: optional B cache keys of the current frames (the next frames get a suffix).
-            stop_gradient: compute it without gradient (``world_model.stop_gradient_target``).
-        Returns:
-            (B, Ns, D).
-        """
-        next_keys = None if keys is None else [key + NEXT_SUFFIX for key in keys]
-        if not stop_gradient:
-            return self(next_images, queries, next_keys)
-        with torch.no_grad():
-            return self(next_images, queries.detach(), next_keys)
-
 
 def build_world_features(config: WorldModelConfig, vae_config: VaeConfig, width: int, max_views: int = 8,
-                         seed: int = 0) -> VaeWorldFeatures | None:
-    """The feature extractor of ``config.features``: VaeWorldFeatures for ``vae``, None for ``scene``.
+                         seed: int = 0) -> FrozenVaeLatents | None:
+    """The feature extractor of ``config.features``: VaeWorldFeatures for ``vae``, GridWorldFeatures for
+    ``grid``, None for ``scene``.
 
     An empty ``vae_path`` builds the small VAE of ``vae_config`` untrained, its weights drawn from ``seed``.
     """
     if config.features == "scene":
         return None
-    if config.features != "vae":
-        raise ValueError(f"world_model.features must be 'vae' or 'scene', got {config.features!r}")
+    if config.features not in ("vae", "grid"):
+        raise ValueError(f"world_model.features must be 'vae', 'grid' or 'scene', got {config.features!r}")
     vae = load_vae(config.vae_path) if config.vae_path else build_small_vae(vae_config, seed)
+    if config.features == "grid":
+        return GridWorldFeatures(config, width, vae, seed)
     return VaeWorldFeatures(config, width, vae, max_views)
+
+
+def world_latent_tokens(config: WorldModelConfig, scene_queries: int, views: int) -> int:
+    """Ns, the tokens of z_w: the planner's scene queries, or for ``grid`` ``views`` x rows x columns cells."""
+    return views * config.grid[0] * config.grid[1] if config.features == "grid" else scene_queries
 
 
 def sample_keys(batch: Batch) -> list[str] | None:
@@ -225,7 +282,7 @@ def sample_keys(batch: Batch) -> list[str] | None:
     return keys
 
 
-def world_latents(features: VaeWorldFeatures | None, batch: Batch, scene: Tensor, encode_scene: SceneEncoderFn,
+def world_latents(features: FrozenVaeLatents | None, batch: Batch, scene: Tensor, encode_scene: SceneEncoderFn,
                   stop_gradient_target: bool = True) -> tuple[Tensor, Tensor]:
     """The current world latent and its target for a training batch.
 

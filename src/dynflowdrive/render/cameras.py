@@ -42,6 +42,11 @@ PRESETS: dict[str, tuple[str, ...]] = {
 }
 
 
+def camera_count(world) -> int:
+    """How many cameras the rig of a world config (``config.WorldConfig``) has."""
+    return world.num_cameras if world.cameras == "ring" else len(PRESETS[world.cameras])
+
+
 @dataclass(frozen=True)
 class CameraRig:
     """V pinhole cameras rigidly mounted on the ego car.

@@ -38,7 +38,8 @@ from dynflowdrive.losses import closest_mode, score_loss, total_loss, trajectory
 from dynflowdrive.model.flow_world_model import FlowWorldModel
 from dynflowdrive.model.planner import PlannerOutput, build_planner
 from dynflowdrive.model.static_world_model import StaticWorldModel
-from dynflowdrive.model.world_features import build_world_features, world_latents
+from dynflowdrive.model.world_features import build_world_features, world_latent_tokens, world_latents
+from dynflowdrive.render.cameras import camera_count
 from dynflowdrive.selection import reconstruction_error, selection_criterion, trajectory_error, winner_mode
 from dynflowdrive.train.faults import CHECKED_TERMS, NonFiniteLossError, non_finite_flags, non_finite_loss_message
 from dynflowdrive.train.schedule import warmup_cosine
@@ -74,11 +75,14 @@ class WorldTerms:
         reconstruction: (B, M) L_rec,n, differentiable.
         flow: (B, M) L_flow per mode (flow only), differentiable.
         stability: (B, M) S_n in radians (flow only), no gradient.
+        change: () how much the world latent moves from t to t + delta, ||z_next - z_t||^2 over the
+            spread of z_t across samples and tokens (no gradient); near 0, the world features ignore the frame.
     """
 
     reconstruction: Tensor
     flow: Tensor | None = None
     stability: Tensor | None = None
+    change: Tensor | None = None
 
 
 class PlannerModule(L.LightningModule):
@@ -93,7 +97,8 @@ class PlannerModule(L.LightningModule):
         self.world_features = None
         if world.kind != "none":
             self.world_features = build_world_features(world, config.vae, model.width, model.max_views, config.seed)
-        self.world_model = build_world_model(world, model.width, model.scene_queries, config.data.num_future)
+        tokens = world_latent_tokens(world, model.scene_queries, camera_count(config.world))
+        self.world_model = build_world_model(world, model.width, tokens, config.data.num_future)
 
     def _world_terms(self, batch: Batch, output: PlannerOutput) -> WorldTerms | None:
         """Steps 2-3 of the module docstring; None without a world model."""
@@ -105,15 +110,17 @@ class PlannerModule(L.LightningModule):
             scene, trajectories = scene.detach(), trajectories.detach()
         z_t, z_next = world_latents(self.world_features, batch, scene, self.planner.encoder,
                                     world.stop_gradient_target)  # (B, Ns, D) each
+        with torch.no_grad():
+            change = (z_next - z_t).pow(2).mean() / z_t.flatten(0, 1).var(dim=0).mean().clamp(min=1e-12)
         if world.kind == "static":
             predicted = self.world_model(z_t, trajectories)  # (B, M, Ns, D)
-            return WorldTerms(reconstruction_error(predicted, z_next))
+            return WorldTerms(reconstruction_error(predicted, z_next), change=change)
         condition = self.world_model.condition(z_t, trajectories)  # projected once, shared by loss and rollout
         flow = self.world_model.flow_loss(z_t, z_next, trajectories, condition)  # (B, M)
         rollout = self.world_model.rollout(z_t, trajectories, condition)
         with torch.no_grad():
             stability = rollout.stability  # (B, M), eq. 13
-        return WorldTerms(reconstruction_error(rollout.final, z_next), flow, stability)
+        return WorldTerms(reconstruction_error(rollout.final, z_next), flow, stability, change)
 
     def _losses(self, batch: Batch, output: PlannerOutput | None = None) -> tuple[PlannerOutput, dict[str, Tensor]]:
         """The total loss and its parts; ``selected`` is n*, ``closest`` the L2-closest mode (both (B,)).
@@ -138,8 +145,9 @@ class PlannerModule(L.LightningModule):
         trajectory = winner_l1(output.trajectories, gt, mask, trajectory_winner)
         score = score_loss(output.scores, selected, valid=mask.any(dim=1))
         zero = trajectory.new_zeros(())
-        reconstruction = flow = stability = zero
+        reconstruction = flow = stability = change = zero
         if terms is not None:
+            change = terms.change
             only = selected if config.world_model.loss_modes == "winner" else None
             reconstruction = world_model_term(terms.reconstruction, valid, only)
             if terms.flow is not None:
@@ -148,7 +156,8 @@ class PlannerModule(L.LightningModule):
         loss = total_loss(trajectory, score, reconstruction, flow, config.loss.score_weight,
                           config.world_model.rec_weight, config.world_model.flow_weight)
         return output, {"loss": loss, "trajectory": trajectory, "score": score, "rec": reconstruction,
-                        "flow": flow, "stability": stability, "selected": selected, "closest": closest}
+                        "flow": flow, "stability": stability, "latent_change": change, "selected": selected,
+                        "closest": closest}
 
     @property
     def _distributed(self) -> bool:
@@ -158,6 +167,7 @@ class PlannerModule(L.LightningModule):
         names = ["loss", "trajectory", "score"]
         if self.world_model is not None:
             names += ["rec", "flow", "stability"] if self.config.world_model.kind == "flow" else ["rec"]
+            names.append("latent_change")
         sync = self._distributed  # the mean over processes: the global batch's value
         for name in names:
             self.log(f"{prefix}/{name}", losses[name], batch_size=batch_size, prog_bar=name == "loss", sync_dist=sync)
