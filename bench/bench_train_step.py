@@ -14,6 +14,9 @@ the forward, backward, optimiser); with ``--flops`` the floating-point operation
 ``--sync-debug`` (GPU) the host-device synchronisations of one step; with ``--profile`` the torch.profiler
 table of the last variant. The step-time ratio of the last variant to the first is printed last.
 
+A variant is a config name, optionally with overrides of its own after ``+`` signs
+(``dynflowdrive+world_model.features=grid``).
+
 Usage: PYTHONPATH=. python bench/bench_train_step.py [--steps 10] [--variants vanilla dynflowdrive]
        [--no-cache] [--batch 8] [--data DIR] [--set KEY=VALUE ...] [--flops] [--profile]
        [--device cuda --bf16 --channels-last --sync-debug]

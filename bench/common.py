@@ -54,7 +54,11 @@ def make_batch(size: int, data: str = "", views: int = 6, height: int = 64, widt
 
 
 def build_module(variant: str, overrides: list[str], device: torch.device, seed: int = 0) -> PlannerModule:
-    """The training module of ``configs/VARIANT.yaml`` with the overrides, in train mode on ``device``."""
+    """The training module of ``configs/VARIANT.yaml`` with the overrides, in train mode on ``device``.
+
+    ``variant`` may carry overrides of its own after ``+`` signs: ``dynflowdrive+world_model.features=grid``.
+    """
     torch.manual_seed(seed)
-    config = load_config(f"configs/{variant}.yaml", [*UNTRAINED_VAE, *overrides])
+    name, *own = variant.split("+")
+    config = load_config(f"configs/{name}.yaml", [*UNTRAINED_VAE, *overrides, *own])
     return PlannerModule(config).train().to(device)
