@@ -78,6 +78,8 @@ VARIANTS = {v.key: v for v in (
     Variant("select_rec", "dynflowdrive", ("selection.criterion=l2_rec",)),
     Variant("dyn_wm_grid", "dyn_wm", ("world_model.features=grid",)),
     Variant("dfd_grid", "dynflowdrive", ("world_model.features=grid",)),
+    Variant("dfd_winner", "dynflowdrive", ("world_model.loss_modes=winner",)),
+    Variant("dfd_grid_winner", "dynflowdrive", ("world_model.features=grid", "world_model.loss_modes=winner")),
     *(Variant(f"vanilla_lr{lr:g}", "vanilla", (f"train.lr={lr:g}",)) for lr in RETUNE_LR),
 )}
 RETUNED = "vanilla_retuned"  # not a run: the vanilla run (of the grid) with the best val L2
@@ -109,7 +111,9 @@ PAPER_TABLES = (
 FEATURE_TABLE = Table("features", "World latent: the paper's extractor vs the frozen latent grid (ours)",
                       (("Vanilla", "vanilla"), ("Dyn-WM, paper extractor", "dyn_wm"),
                        ("Dyn-WM, latent grid", "dyn_wm_grid"), ("Dyn-WM + MS, paper extractor", "dynflowdrive"),
-                       ("Dyn-WM + MS, latent grid", "dfd_grid")))
+                       ("Dyn-WM + MS, latent grid", "dfd_grid"),
+                       ("Dyn-WM + MS, world losses on n* only", "dfd_winner"),
+                       ("Dyn-WM + MS, latent grid, world losses on n* only", "dfd_grid_winner")))
 # "paper": every table; "components": the headline component ablation and the retuned baseline only;
 # "features": the world-latent diagnosis
 SUITES = {"paper": PAPER_TABLES, "components": (PAPER_TABLES[0], PAPER_TABLES[4]), "features": (FEATURE_TABLE,)}

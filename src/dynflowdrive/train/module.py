@@ -75,8 +75,9 @@ class WorldTerms:
         reconstruction: (B, M) L_rec,n, differentiable.
         flow: (B, M) L_flow per mode (flow only), differentiable.
         stability: (B, M) S_n in radians (flow only), no gradient.
-        change: () how much the world latent moves from t to t + delta, ||z_next - z_t||^2 over the
-            spread of z_t across samples and tokens (no gradient); near 0, the world features ignore the frame.
+        change: () how much the world latent moves from t to t + delta: the mean ||z_next - z_t||^2 of the
+            samples with a next frame over the spread of z_t across samples and tokens (no gradient); near 0,
+            the world features ignore the frame.
     """
 
     reconstruction: Tensor
@@ -110,8 +111,11 @@ class PlannerModule(L.LightningModule):
             scene, trajectories = scene.detach(), trajectories.detach()
         z_t, z_next = world_latents(self.world_features, batch, scene, self.planner.encoder,
                                     world.stop_gradient_target)  # (B, Ns, D) each
-        with torch.no_grad():
-            change = (z_next - z_t).pow(2).mean() / z_t.flatten(0, 1).var(dim=0).mean().clamp(min=1e-12)
+        with torch.no_grad():  # over the samples with a next frame
+            valid = batch.next_valid.to(z_t.device)
+            moved = (z_next - z_t).pow(2).mean(dim=(1, 2))  # (B,)
+            spread = z_t.flatten(0, 1).var(dim=0).mean().clamp(min=1e-12)
+            change = (moved * valid).sum() / valid.sum().clamp(min=1) / spread
         if world.kind == "static":
             predicted = self.world_model(z_t, trajectories)  # (B, M, Ns, D)
             return WorldTerms(reconstruction_error(predicted, z_next), change=change)
