@@ -133,3 +133,45 @@ def test_tables_only_trains_nothing_and_says_what_is_missing(world, tmp_path, mo
     monkeypatch.setattr("dynflowdrive.train.loop.train", lambda *a, **k: pytest.fail("trained"))
     text = experiments.ablate("components", 2, "small", world, tmp_path, progress=False, train=False).read_text()
     assert "**14 of the 14 runs are not finished yet**" in text  # 7 variants (with the lr grid) x 2 seeds
+
+
+def test_a_vae_folder_of_another_architecture_is_refused(tmp_path, monkeypatch):
+    from dynflowdrive.config import load_config
+
+    folder = tmp_path / "vae"
+    folder.mkdir()
+    (folder / "config.json").write_text("{}")
+    record = {"vae": {"block_out_channels": [32, 64], "layers_per_block": 1, "latent_channels": 4,
+                      "norm_num_groups": 32, "mid_block_attention": False}}
+    (folder / "pretrain_vae.json").write_text(json.dumps(record))
+    monkeypatch.setattr("dynflowdrive.train.pretrain_vae.pretrain_vae", lambda *a, **k: pytest.fail("pretrained"))
+    same = load_config("configs/dynflowdrive.yaml", [f"world_model.vae_path={folder}"])
+    experiments.ensure_vae(same, tmp_path, progress=False)  # the folder's VAE fits: kept
+    other = load_config("configs/dynflowdrive.yaml", [f"world_model.vae_path={folder}",
+                                                      "vae.block_out_channels=[16,32]", "vae.norm_num_groups=16"])
+    with pytest.raises(ValueError, match=r"pretrain_vae.json: the VAE there was pretrained with block_out_channels "
+                                         r"\[32, 64\], the config asks for \[16, 32\]"):
+        experiments.ensure_vae(other, tmp_path, progress=False)
+
+
+def test_a_run_from_before_a_new_switch_still_matches(tmp_path):
+    from dynflowdrive.config import config_to_dict
+
+    config = experiments.run_config(experiments.VARIANTS["dynflowdrive"], "small", 0)
+    stored = config_to_dict(config)
+    del stored["world_model"]["feature_training"]  # a run made before the switch existed
+    weights = tmp_path / "last.safetensors"
+    weights.with_suffix(".json").write_text(json.dumps({"config": stored}))
+    experiments.check_same_config(tmp_path, {"checkpoint": str(weights)}, config)
+    stored["world_model"]["alpha"] = 0.5
+    weights.with_suffix(".json").write_text(json.dumps({"config": stored}))
+    with pytest.raises(ValueError, match=r"differs in world_model.alpha"):
+        experiments.check_same_config(tmp_path, {"checkpoint": str(weights)}, config)
+
+
+def test_a_suite_other_than_paper_keeps_its_own_tables(tmp_path):
+    table = experiments.SUITES["features"][0]
+    results = {"vanilla": [record(0.5, 0.6)], "dfd_grid": [record(0.4, 0.5)]}
+    path = experiments.write_results(tmp_path, (table,), results, "# header\n", "features")
+    assert path.name == "tables_features.md" and (tmp_path / "summary_features.json").is_file()
+    assert not (tmp_path / "tables.md").exists() and "Ordering" not in path.read_text()

@@ -243,3 +243,18 @@ def test_missing_vae_folder_is_a_one_line_error_naming_the_field(tmp_path):
     message = str(error.value)
     assert message.startswith("world_model.vae_path ") and "dynflowdrive pretrain-vae" in message
     assert "\n" not in message
+
+
+def test_the_grid_world_trains_the_planner_through_its_trajectories_and_reports_the_latent_change():
+    torch.manual_seed(0)
+    module = PlannerModule(tiny("dynflowdrive", "world_model.features=grid", "world_model.grid=[2,2]",
+                                "world.cameras=ring", "world.num_cameras=2"))  # the fake batch has 2 views
+    batch = fake_batch()
+    assert module.world_model.num_tokens == 2 * 2 * 2  # 2 views x 2 x 2 cells
+    _, losses = module._losses(batch)
+    (losses["rec"] + losses["flow"]).backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.planner.parameters())
+    assert not [p for p in module.world_features.parameters() if p.requires_grad]
+    assert losses["latent_change"] > 0.01
+    still = dataclasses.replace(batch, next_images=batch.images)  # a world where nothing moves
+    assert module._losses(still)[1]["latent_change"] == 0.0
