@@ -29,6 +29,9 @@ from dynflowdrive.train.loop import train
 from dynflowdrive.visualize import (
     CHOSEN_COLOUR,
     GT_COLOUR,
+    FlowModes,
+    flow_health,
+    format_flow_health,
     front_view,
     ground_polyline,
     load_flow_world,
@@ -200,7 +203,8 @@ def test_cli_writes_every_picture_and_the_index(flow_run, tmp_path, capsys):
     out = tmp_path / "pictures"
     assert main(["visualize", "--checkpoint", str(flow_run.path), "--data", str(flow_run.root), "--out", str(out),
                  "--samples", "2", "--quiet"]) == 0
-    assert f"wrote 7 images to {out}" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert f"wrote 7 images to {out}" in printed and "world-model health over" in printed
     dataset = SyntheticDataset(flow_run.root, "val", flow_run.config.data)
     stems = [f"{rank:03d}_{dataset[i].meta['token']}" for rank, i in enumerate(sample_indices(len(dataset), 2))]
     expected = {f"{stem}_{kind}.png" for stem in stems for kind in ("bev", "camera", "flow")}
@@ -213,6 +217,24 @@ def test_cli_writes_every_picture_and_the_index(flow_run, tmp_path, capsys):
     for stem in stems:
         assert colour_pixels(out / f"{stem}_bev.png", CHOSEN_COLOUR) > 20  # the chosen mode is drawn
         assert colour_pixels(out / f"{stem}_bev.png", GT_COLOUR) > 20
+
+
+def test_flow_health_on_hand_made_modes():
+    def modes(l2, stability, reconstruction, winner, change=0.2):
+        return FlowModes(stability=np.array(stability), l2=np.array(l2), winner=winner, path=np.zeros((len(l2), 2, 1)),
+                         target=np.zeros(1), reconstruction=np.array(reconstruction), change=change)
+
+    blind = [modes([0.5, 1.0, 2.0], [0.3, 0.3, 0.3], [0.01, 0.01, 0.01], 0, 0.001),
+             modes([1.0, 0.2, 0.4], [0.3, 0.3, 0.3], [0.01, 0.01, 0.01], 1, 0.003)]
+    health = flow_health(blind + [modes([1.0, 2.0], [0.1, 0.1], [0.0, 0.0], 0, None)])  # no next frame: left out
+    assert health["samples"] == 2 and health["latent_change"] == pytest.approx(0.002)
+    assert health["stability_spread"] == 0.0 and health["reconstruction_spread"] == 0.0
+    assert health["l2_gap"] == pytest.approx(0.35) and health["changed"] == 0.0
+    steering = modes([0.5, 0.6], [0.9, 0.1], [0.4, 0.0], 1)
+    health = flow_health([steering])
+    assert health["changed"] == 1.0 and health["stability_spread"] == pytest.approx(0.4)
+    assert "n* differs from the L2-closest mode in 100%" in format_flow_health(health)
+    assert flow_health([])["samples"] == 0
 
 
 def test_cli_missing_checkpoint_is_one_line(tmp_path, capsys):

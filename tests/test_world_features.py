@@ -83,7 +83,7 @@ def test_frozen_features_keep_their_initial_projection_and_pass_gradient_to_the_
     frozen = features_from(folder, feature_training="frozen")
     assert all(p.requires_grad for p in learned.attention.parameters())
     assert not any(p.requires_grad for p in frozen.parameters())
-    assert all(torch.equal(a, b) for a, b in zip(learned.state_dict().values(), frozen.state_dict().values()))
+    assert all(torch.equal(a, b) for a, b in zip(learned.state_dict().values(), frozen.state_dict().values(), strict=True))
     scene = queries(requires_grad=True)
     z_t, z_next = frozen(batch.images, scene), frozen.target(batch.next_images, scene)
     (z_t - z_next).pow(2).mean().backward()

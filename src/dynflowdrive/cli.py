@@ -212,12 +212,14 @@ def cmd_export_nuscenes(args: argparse.Namespace) -> int:
 
 def cmd_visualize(args: argparse.Namespace) -> int:
     """BEV, front-camera and flow-diagnostic PNGs of a checkpoint on samples of a dataset split."""
-    from dynflowdrive.visualize import visualize_checkpoint
+    from dynflowdrive.visualize import format_flow_health, visualize_checkpoint
 
     pictures = visualize_checkpoint(args.checkpoint, args.data, args.out, args.samples, args.split,
                                     progress=not args.quiet)
     for note in pictures.notes:
         print(f"note: {note}")
+    if pictures.health is not None:
+        print(format_flow_health(pictures.health))
     print(f"wrote {len(pictures.images)} images to {args.out}; index: {pictures.index}")
     return 0
 

@@ -283,7 +283,7 @@ class WorldModelConfig:
     # can drive to 0 by ignoring the frame (z_w(t) = z_w(t+delta)); frozen: they keep their seeded initial
     # weights, a fixed projection of the frame that cannot learn to drop it
     feature_training: Literal["learned", "frozen"] = "learned"
-    grid: tuple[int, int] = (2, 4)  # with features grid: latent cells per view (rows, columns), V x rows x columns tokens
+    grid: tuple[int, int] = (2, 4)  # features grid: latent cells per view (rows, columns); V x rows x columns tokens
     cache_latents: bool = False  # keep VAE latents per sample token (the VAE is frozen)
     latent_cache_dir: str = "runs/latent_cache"  # with cache_latents: encode each stored key frame once into a
     # file here, shared by every run on the same data and VAE (model/latent_store.py); "" encodes lazily in memory
@@ -304,7 +304,8 @@ class WorldModelConfig:
         _at_least(self.flow_weight, 0.0, "flow_weight")
         _at_least(self.latent_pool, 1, "latent_pool")
         _at_least(self.feature_layers, 1, "feature_layers")
-        _check(len(self.grid) == 2 and min(self.grid) >= 1, "grid", f"must be [rows, columns] >= 1, got {list(self.grid)}")
+        _check(len(self.grid) == 2 and min(self.grid) >= 1, "grid",
+               f"must be [rows, columns] >= 1, got {list(self.grid)}")
 
 
 @dataclass(frozen=True)

@@ -595,7 +595,8 @@ def build_scene_from_log(log_arrays: Mapping[str, np.ndarray], map_data: Mapping
         agent_static=np.zeros(logged.shape[1], bool), drivable_area=near(road.drivable_area),
         lanes=tuple(road.lane_polygons[i] for i in keep), route_lanes=road.route_lanes[keep],
         intersections=near(road.intersections), centreline=road.centreline,
-        speed_limit=_start_speed_limit(road, pose), red_lights=red[None] if np.isfinite(red).all() else np.zeros((0, 2)),
+        speed_limit=_start_speed_limit(road, pose),
+        red_lights=red[None] if np.isfinite(red).all() else np.zeros((0, 2)),
         ego_shape=shape)
 
 

@@ -101,7 +101,8 @@ def corridor_agents(forecast: PDMScene, paths: np.ndarray) -> np.ndarray:
     points = paths[..., :2].reshape(-1, 2)
     dx, dy = boxes[:, None, 0] - points[None, :, 0], boxes[:, None, 1] - points[None, :, 1]
     distance = np.sqrt((dx * dx + dy * dy).min(axis=1))
-    reach = forecast.ego_shape.width / 2 + PATH_SPACING + np.hypot(boxes[:, 3], boxes[:, 4]) / 2 + speed * sim.DT * sim.NUM_STATES
+    reach = (forecast.ego_shape.width / 2 + PATH_SPACING + np.hypot(boxes[:, 3], boxes[:, 4]) / 2
+             + speed * sim.DT * sim.NUM_STATES)
     return np.nonzero(distance <= reach)[0]
 
 
