@@ -359,3 +359,24 @@ def test_expert_scores_at_least_90_pdms_on_the_synthetic_val_set(default_subset)
     assert result["scenes"] == 80
     assert result["pdms"] >= 90.0 and result["nc"] == 100.0 and result["dac"] == 100.0
     assert result["pdms"] == pytest.approx(94.24, abs=0.01)
+
+
+def test_expert_scores_at_least_90_pdms_on_the_full_default_val_set():
+    # The 20 val scenes of the default world (seed 0: data/synthetic's val split), simulated without
+    # rendering, 800 key frames: PDMS 90.83 (NC 99.5, DAC 99.9, TTC 95.25, EP 83.7, C 98.5)
+    from dynflowdrive.config import WorldConfig
+    from dynflowdrive.data.synthetic import log_arrays, simulate_scene
+    from dynflowdrive.data.world.roads import map_to_dict
+
+    world, rows = WorldConfig(), []
+    keyframes = np.arange(world.num_keyframes) * world.keyframe_every
+    for index in range(world.val_scenes):
+        road_map, log, _ = simulate_scene(world, 0, "val", index)
+        arrays, road = log_arrays(log, keyframes), pdm.LogMap.from_dict(map_to_dict(road_map))
+        for step in keyframes:
+            scene = pdm.build_scene_from_log(arrays, road, int(step))
+            rows.append(pdm.score_trajectories(scene, pdm.expert_trajectory(arrays, int(step))[None]).row(0))
+    result = pdm.aggregate_pdm(rows)
+    assert result["scenes"] == 800
+    assert result["pdms"] >= 90.0
+    assert result["pdms"] == pytest.approx(90.83, abs=0.01) and result["ep"] == pytest.approx(83.71, abs=0.01)

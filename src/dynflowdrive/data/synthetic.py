@@ -129,18 +129,21 @@ def generate_scene(world: WorldConfig, seed: int, split: str, index: int) -> Sce
                      attempts)
 
 
+def log_arrays(log: SceneLog, keyframe_steps: np.ndarray) -> dict[str, np.ndarray]:
+    """The arrays of ``log.npz`` that come from the simulation (the calibration is added by ``write_scene``)."""
+    return {"ego": log.ego.astype(np.float64), "ego_s": log.ego_s.astype(np.float64), "boxes": log.boxes,
+            "present": log.present, "types": log.types, "colours": log.colours, "route": log.route.astype(np.float64),
+            "ego_red_light": log.ego_red_light.astype(np.float64),
+            "ego_shape": np.array([EGO_LENGTH, EGO_WIDTH, EGO_CENTRE_AHEAD]), "keyframe_steps": keyframe_steps}
+
+
 def write_scene(folder: Path, scene: SceneData) -> dict[str, int]:
     """Write one scene's files into ``folder``; returns counts for the manifest."""
     folder.mkdir(parents=True, exist_ok=True)
     np.save(folder / "images.npy", scene.images)
     if scene.lidar is not None:
         np.save(folder / "lidar.npy", scene.lidar)
-    log = scene.log
-    save_npz(folder / "log.npz", ego=log.ego.astype(np.float64), ego_s=log.ego_s.astype(np.float64),
-             boxes=log.boxes, present=log.present, types=log.types, colours=log.colours,
-             route=log.route.astype(np.float64), ego_red_light=log.ego_red_light.astype(np.float64),
-             ego_shape=np.array([EGO_LENGTH, EGO_WIDTH, EGO_CENTRE_AHEAD]),
-             keyframe_steps=scene.keyframe_steps,
+    save_npz(folder / "log.npz", **log_arrays(scene.log, scene.keyframe_steps),
              intrinsics=scene.intrinsics.astype(np.float32), extrinsics=scene.extrinsics.astype(np.float32),
              camera_names=np.array(scene.camera_names))
     (folder / "map.json").write_text(json.dumps(map_to_dict(scene.road_map), separators=(",", ":")))
