@@ -20,7 +20,7 @@ from dynflowdrive.config import Config, load_config
 from dynflowdrive.data.store import atomic_write_text
 from dynflowdrive.experiments import VARIANTS, Table, bar_chart, run_one, summarise
 
-# The main job's budget: about 15 minutes on two CPU cores in all (bench/RESULTS.md has the figures).
+# The main job's budget: at most 15 minutes on two CPU cores in all; 9.9 measured from nothing (bench/RESULTS.md).
 MAIN_SCALE = "main"
 MAIN_ROWS = (("Vanilla", "vanilla"), ("DynFlowDrive (Dyn-WM + MS)", "dynflowdrive"))
 
