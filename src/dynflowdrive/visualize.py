@@ -241,10 +241,9 @@ def load_flow_world(checkpoint: str | Path, config: Config) -> tuple[FlowWorld |
     world, model = config.world_model, config.model
     if world.kind != "flow":
         return None, f"no flow diagnostics: the checkpoint's world_model.kind is {world.kind!r}, not 'flow'"
-    from dynflowdrive.model.world_features import build_world_features, world_latent_tokens
-    from dynflowdrive.render.cameras import camera_count
+    from dynflowdrive.model.world_features import build_world_features
     from dynflowdrive.train.checkpoint import FROZEN_VAE_PREFIX, read_world_weights, world_weights_path
-    from dynflowdrive.train.module import build_world_model
+    from dynflowdrive.train.module import world_model_of
 
     path = world_weights_path(checkpoint)
     state = read_world_weights(checkpoint)
@@ -255,8 +254,7 @@ def load_flow_world(checkpoint: str | Path, config: Config) -> tuple[FlowWorld |
         features = build_world_features(world, config.vae, model.width, model.max_views, config.seed)
     except (FileNotFoundError, OSError) as error:
         return None, f"no flow diagnostics: the frozen VAE cannot be rebuilt ({error})"
-    tokens = world_latent_tokens(world, model.scene_queries, camera_count(config.world))
-    world_model = build_world_model(world, model.width, tokens, config.data.num_future)
+    world_model = world_model_of(config)
     parts = nn.ModuleDict({"world_model": world_model} | ({"world_features": features} if features else {}))
     missing, unexpected = parts.load_state_dict(state, strict=False)
     missing = [name for name in missing if not name.startswith(FROZEN_VAE_PREFIX)]

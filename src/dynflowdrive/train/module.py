@@ -67,6 +67,13 @@ def build_world_model(config: WorldModelConfig, latent_width: int, num_tokens: i
                      f"got {config.kind!r}")
 
 
+def world_model_of(config: Config) -> FlowWorldModel | StaticWorldModel | None:
+    """The world model of a run's config: z_w is D = model.width wide, with the planner's scene queries as
+    tokens, or the latent grid's cells of every camera (``world_model.features: grid``)."""
+    tokens = world_latent_tokens(config.world_model, config.model.scene_queries, camera_count(config.world))
+    return build_world_model(config.world_model, config.model.width, tokens, config.data.num_future)
+
+
 @dataclass
 class WorldTerms:
     """The world model's per-mode quantities of a batch.
@@ -98,8 +105,7 @@ class PlannerModule(L.LightningModule):
         self.world_features = None
         if world.kind != "none":
             self.world_features = build_world_features(world, config.vae, model.width, model.max_views, config.seed)
-        tokens = world_latent_tokens(world, model.scene_queries, camera_count(config.world))
-        self.world_model = build_world_model(world, model.width, tokens, config.data.num_future)
+        self.world_model = world_model_of(config)
 
     def _world_terms(self, batch: Batch, output: PlannerOutput) -> WorldTerms | None:
         """Steps 2-3 of the module docstring; None without a world model."""
