@@ -66,7 +66,7 @@ def with_test_pdms(record: dict, data_root: Path) -> dict:
 
 
 def write_report(out: Path, records: dict[str, dict], references: dict[str, dict], pictures: list[str],
-                 seconds: dict[str, float], command: str) -> Path:
+                 seconds: dict[str, float], command: str, health: str | None = None) -> Path:
     """``out/report.md``: the comparison table, the chart, the pictures, the steps' wall times."""
     lines = ["# DynFlowDrive on the synthetic world", "",
              f"Command: `{command}` — {platform.machine()}, {torch.get_num_threads()} torch threads, "
@@ -91,6 +91,8 @@ def write_report(out: Path, records: dict[str, dict], references: dict[str, dict
         lines += ["", "Plans of 6 waypoints (3 s), the expert's GT too, are extended to the PDM score's 4 s by "
                   "repeating their last step (metrics/closed_loop.py).", ""]
     lines += ["## DynFlowDrive's plans", ""] + [f"![{p}]({p})" for p in pictures] + [""]
+    if health:
+        lines += [f"DynFlowDrive's {health} (test samples above; results/README.md explains what these say).", ""]
     lines += ["## Wall time", "", "| step | seconds |", "|---|---|"]
     lines += [f"| {step} | {value:.0f} |" for step, value in seconds.items()]
     lines += ["", "Each run's own training and scoring time, from its record (a run read, not redone, costs only its "
@@ -111,7 +113,7 @@ def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, 
     a suite's ``results/runs`` reuses that suite's seed runs of the same config instead of training again.
     """
     from dynflowdrive.data.synthetic import generate_dataset, is_generated
-    from dynflowdrive.visualize import visualize_checkpoint
+    from dynflowdrive.visualize import format_flow_health, visualize_checkpoint
 
     out = Path(out)
     config = load_config(config_path, list(extra)) if config_path else load_config(None, list(extra))
@@ -147,7 +149,8 @@ def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, 
     names = [str(Path(p).relative_to(out)) for p in shown.images]
     seconds["report and pictures"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - start
-    report = write_report(out, records, references, names, seconds, "dynflowdrive main")
+    health = format_flow_health(shown.health) if shown.health is not None else None
+    report = write_report(out, records, references, names, seconds, "dynflowdrive main", health)
     atomic_write_text(out / "main.json", json.dumps({"runs": records, "references": references,
                                                      "seconds": seconds}, indent=1))
     return report
