@@ -453,5 +453,5 @@ def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str |
               f"Data: `{data_root}`. Runs: {len(jobs)}; their own time {trained / 60:.1f} min "
               f"(this invocation {wall / 60:.1f} min; finished runs are read, not redone).\n"
               f"Command: `dynflowdrive ablate --suite {suite} --seeds {seeds} --scale {scale} --data {data_root} "
-              f"--out {out}`\n")
+              f"--out {out}{'' if pdm else ' --no-pdm'}`\n")
     return write_results(out, tables, results, header, suite)
