@@ -184,9 +184,9 @@ def idm_proposals(scene: PDMScene, forecast: PDMScene) -> np.ndarray:
     for step in range(sim.NUM_STATES - 1):
         if step % LEAD_UPDATE_EVERY == 0:
             gap, lead = _leaders(forecast, agents, paths, arc, step, progress + front)
-            to_red = np.where(red >= (progress + front)[:, None], red - (progress + front)[:, None], np.inf)
-            nearer = to_red.min(axis=1, initial=np.inf) < gap
-            gap, lead = np.where(nearer, to_red.min(axis=1, initial=np.inf), gap), np.where(nearer, 0.0, lead)
+            ahead = red - (progress + front)[:, None]  # (R, lights) front bumper to each stop line
+            red_gap = np.where(ahead >= 0.0, ahead, np.inf).min(axis=1, initial=np.inf)
+            gap, lead = np.minimum(gap, red_gap), np.where(red_gap < gap, 0.0, lead)
         else:
             gap = gap - v * sim.DT + lead * sim.DT  # the leader and the ego moved since the update
         accel = idm_acceleration(v, target, gap, lead)
