@@ -180,7 +180,7 @@ class FlowWorld:
     @torch.inference_mode()
     def modes(self, batch: Batch, output: PlannerOutput, planner: Planner) -> FlowModes:
         """Rollout, stability and criterion winner of every mode of a one-sample batch."""
-        from dynflowdrive.model.world_features import world_latents
+        from dynflowdrive.model.world_features import latent_change, world_latents
         from dynflowdrive.selection import reconstruction_error, selection_criterion, trajectory_error, winner_mode
 
         selection = self.config.selection
@@ -194,7 +194,7 @@ class FlowWorld:
                                         rec_weight=selection.rec_weight, stability_weight=selection.stability_weight)
         path = rollout_path(rollout.final, rollout.velocities)[:, 0]  # (K+1, M, Ns, D)
         valid = bool(batch.next_valid[0])
-        change = float((z_next - z_t).pow(2).mean() / z_t[0].var(dim=0).mean().clamp(min=1e-12)) if valid else None
+        change = float(latent_change(z_t, z_next, batch.next_valid)) if valid else None
         return FlowModes(stability=rollout.stability[0].numpy(),
                          l2=trajectory_distance(output.trajectories, gt, mask)[0].numpy(),
                          winner=int(winner_mode(criterion)[0]), path=path.transpose(0, 1).flatten(2).numpy(),

@@ -274,6 +274,24 @@ def world_latent_tokens(config: WorldModelConfig, scene_queries: int, views: int
     return views * config.grid[0] * config.grid[1] if config.features == "grid" else scene_queries
 
 
+def latent_change(z_t: Tensor, z_next: Tensor, valid: Tensor) -> Tensor:
+    """How far the world latent moves from t to t + delta, no gradient: the mean ||z_next - z_t||^2 of the
+    samples with a next frame over the spread of z_t across samples and tokens; near 0, z_w ignores the frame.
+
+    Args:
+        z_t: (B, Ns, D) the current world latent.
+        z_next: (B, Ns, D) the latent at t + delta.
+        valid: (B,) whether each sample has a frame at t + delta.
+    Returns:
+        () the ratio (0 when no sample is valid).
+    """
+    with torch.no_grad():
+        valid = valid.to(z_t.device)
+        moved = (z_next - z_t).pow(2).mean(dim=(1, 2))  # (B,)
+        spread = z_t.flatten(0, 1).var(dim=0).mean().clamp(min=1e-12)
+        return (moved * valid).sum() / valid.sum().clamp(min=1) / spread
+
+
 def sample_keys(batch: Batch) -> list[str] | None:
     """The batch's sample tokens (``meta["token"]``), or None when any sample lacks one."""
     keys = [meta.get("token") for meta in batch.meta]

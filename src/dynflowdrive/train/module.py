@@ -38,7 +38,7 @@ from dynflowdrive.losses import closest_mode, score_loss, total_loss, trajectory
 from dynflowdrive.model.flow_world_model import FlowWorldModel
 from dynflowdrive.model.planner import PlannerOutput, build_planner
 from dynflowdrive.model.static_world_model import StaticWorldModel
-from dynflowdrive.model.world_features import build_world_features, world_latent_tokens, world_latents
+from dynflowdrive.model.world_features import build_world_features, latent_change, world_latent_tokens, world_latents
 from dynflowdrive.render.cameras import camera_count
 from dynflowdrive.selection import reconstruction_error, selection_criterion, trajectory_error, winner_mode
 from dynflowdrive.train.faults import CHECKED_TERMS, NonFiniteLossError, non_finite_flags, non_finite_loss_message
@@ -117,11 +117,7 @@ class PlannerModule(L.LightningModule):
             scene, trajectories = scene.detach(), trajectories.detach()
         z_t, z_next = world_latents(self.world_features, batch, scene, self.planner.encoder,
                                     world.stop_gradient_target)  # (B, Ns, D) each
-        with torch.no_grad():  # over the samples with a next frame
-            valid = batch.next_valid.to(z_t.device)
-            moved = (z_next - z_t).pow(2).mean(dim=(1, 2))  # (B,)
-            spread = z_t.flatten(0, 1).var(dim=0).mean().clamp(min=1e-12)
-            change = (moved * valid).sum() / valid.sum().clamp(min=1) / spread
+        change = latent_change(z_t, z_next, batch.next_valid)
         if world.kind == "static":
             predicted = self.world_model(z_t, trajectories)  # (B, M, Ns, D)
             return WorldTerms(reconstruction_error(predicted, z_next), change=change)
