@@ -28,6 +28,7 @@ from bench_train_step import interleaved_steps
 from common import CACHED, build_module, machine, synchronizer
 from dynflowdrive.config import load_config
 from dynflowdrive.data.dataset import SyntheticDataset, make_loader
+from dynflowdrive.train.schedule import adamw
 
 
 def loader_rate(dataset: SyntheticDataset, batch: int, workers: int, batches: int, skip: int,
@@ -75,7 +76,7 @@ def main() -> None:
     runs = {}
     for name in args.variants:
         module = build_module(name, [*CACHED, *args.set], device)
-        optimizer = torch.optim.AdamW([p for p in module.parameters() if p.requires_grad], lr=1e-4)
+        optimizer = adamw(module.parameters(), module.config.train.lr, module.config.train.weight_decay)
         runs[name] = (module, optimizer, [])
     interleaved_steps([(module, optimizer, batch, times) for module, optimizer, times in runs.values()], args.warmup,
                       args.steps, args.bf16, sync)

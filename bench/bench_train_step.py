@@ -38,6 +38,7 @@ import dynflowdrive.train.module as module_namespace
 from common import CACHED, build_module, machine, make_batch, synchronizer
 from dynflowdrive.model.flow_world_model import FlowRollout
 from dynflowdrive.train.module import PlannerModule
+from dynflowdrive.train.schedule import adamw
 
 STAGES = ("backbone", "scene encoder", "decoder", "VAE features", "flow: condition h_n", "flow: L_flow",
           "flow rollout", "selection", "losses and the rest", "backward", "optimiser step")
@@ -186,7 +187,7 @@ def main() -> None:
         if args.channels_last:
             module.planner.encoder.backbone.to(memory_format=torch.channels_last)
         batch = make_batch(args.batch, args.data, args.views, args.height, args.width, module.config.data)
-        optimizer = torch.optim.AdamW([p for p in module.parameters() if p.requires_grad], lr=1e-4)
+        optimizer = adamw(module.parameters(), module.config.train.lr, module.config.train.weight_decay)
         runs[name] = (module, optimizer, batch.to(device), [])
     interleaved_steps(list(runs.values()), args.warmup, args.steps, args.bf16, sync)
     print(machine(device))

@@ -28,7 +28,7 @@ from dynflowdrive.model.anchors import save_anchors
 from dynflowdrive.model.planner import build_planner, predict
 from dynflowdrive.train.checkpoint import load_planner, read_checkpoint, save_checkpoint
 from dynflowdrive.train.loop import resolve_precision, train
-from dynflowdrive.train.schedule import warmup_cosine
+from dynflowdrive.train.schedule import adamw, warmup_cosine
 from tests.fakes import CueDataset, Modified, constant_velocity
 
 pytestmark = [pytest.mark.filterwarnings("ignore:.*does not have many workers:UserWarning"),
@@ -148,6 +148,23 @@ def test_warmup_cosine_schedule_by_hand():
     assert warmup_cosine(110, 10, 110, 0.01) == pytest.approx(0.01)
     assert warmup_cosine(500, 10, 110, 0.01) == pytest.approx(0.01)
     assert warmup_cosine(35, 0, 70, 0.0) == pytest.approx(0.5 * (1 + math.cos(math.pi / 2)))
+
+
+def test_fused_adamw_steps_as_the_reference_loop_and_leaves_frozen_tensors_out():
+    generator = torch.Generator().manual_seed(0)
+    weights = [torch.randn(5, 3, generator=generator, requires_grad=True), torch.randn(7, generator=generator)]
+    start = weights[0].detach().clone()
+    copies = [start.clone().requires_grad_(True)]
+    fused = adamw(weights, lr=1e-2, weight_decay=0.1)
+    reference = torch.optim.AdamW(copies, lr=1e-2, weight_decay=0.1, foreach=False)
+    assert fused.defaults["fused"] and len(fused.param_groups[0]["params"]) == 1  # the frozen tensor is left out
+    for _ in range(4):
+        gradient = torch.randn(5, 3, generator=generator)
+        weights[0].grad, copies[0].grad = gradient.clone(), gradient.clone()
+        fused.step()
+        reference.step()
+    assert (weights[0] - start).abs().max() > 2e-2  # 4 steps of up to lr each
+    assert torch.allclose(weights[0], copies[0], atol=1e-6)
 
 
 def test_precision_policy(monkeypatch):

@@ -37,6 +37,7 @@ from dynflowdrive.config import Config, load_config
 from dynflowdrive.data.sample import GO_STRAIGHT, TURN_LEFT, TURN_RIGHT, Batch, Sample
 from dynflowdrive.model.planner import Planner, PlannerOutput, build_planner
 from dynflowdrive.render.lidar import bev_histogram
+from dynflowdrive.train.schedule import adamw
 
 try:  # the devkit is optional: github.com/autonomousvision/navsim, installed from source
     from navsim.agents.abstract_agent import AbstractAgent
@@ -369,9 +370,8 @@ class AgentCore(nn.Module):
         return self.module._losses(batch_from_features(features, targets), output)[1]["loss"]
 
     def get_optimizers(self) -> torch.optim.Optimizer:
-        """AdamW at train.lr and train.weight_decay (configs/navsim*.yaml: 1e-4 and 0, i.e. Adam 1e-4)."""
-        parameters = [p for p in self.parameters() if p.requires_grad]  # the frozen VAE has none
-        return torch.optim.AdamW(parameters, lr=self.config.train.lr, weight_decay=self.config.train.weight_decay)
+        """Fused AdamW at train.lr and train.weight_decay (configs/navsim*.yaml: 1e-4 and 0, i.e. Adam 1e-4)."""
+        return adamw(self.parameters(), self.config.train.lr, self.config.train.weight_decay)  # not the frozen VAE
 
 
 if NAVSIM_IMPORT_ERROR is None:

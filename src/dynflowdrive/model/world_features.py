@@ -37,6 +37,7 @@ from torch.nn import functional as F
 
 from dynflowdrive.config import VaeConfig, WorldModelConfig
 from dynflowdrive.data.sample import Batch
+from dynflowdrive.model.cell_attention import attend_cells
 from dynflowdrive.model.positional import sine_embedding_2d
 
 if TYPE_CHECKING:
@@ -220,24 +221,39 @@ class VaeWorldFeatures(FrozenVaeLatents):
                 part.requires_grad_(False)
             self.view_embedding.requires_grad_(False)
 
+    def cells(self, latents: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """What the attention reads of every cell: the MLP's hidden activations and the two embeddings.
+
+        Args:
+            latents: (B, V, C, h, w).
+        Returns:
+            hidden: (B, V*h*w, D) GELU(W_1 latent + b_1), view-major; view: (V, D) the per-view embedding;
+            position: (h*w, D) the 2D sine embedding of a view's cells.
+        """
+        views, _, height, width = latents.shape[1:]
+        if views > self.view_embedding.shape[0]:
+            raise ValueError(f"at most {self.view_embedding.shape[0]} views, got {views}")
+        cells = latents.flatten(3).transpose(2, 3).flatten(1, 2)  # (B, V*h*w, C)
+        hidden = self.latent_mlp[1](self.latent_mlp[0](cells))  # (B, V*h*w, D)
+        position = sine_embedding_2d(height, width, self.view_embedding.shape[1], device=latents.device)  # (h*w, D)
+        return hidden, self.view_embedding[:views], position
+
     def tokens(self, latents: Tensor) -> Tensor:
-        """Per-cell tokens MLP(latent) + view embedding + 2D sine embedding.
+        """Per-cell tokens MLP(latent) + view embedding + 2D sine embedding: the memory of eq. 5, which
+        ``forward`` attends to without forming it (model/cell_attention.py).
 
         Args:
             latents: (B, V, C, h, w).
         Returns:
             (B, V*h*w, D), view-major.
         """
-        views, _, height, width = latents.shape[1:]
-        if views > self.view_embedding.shape[0]:
-            raise ValueError(f"at most {self.view_embedding.shape[0]} views, got {views}")
-        cells = latents.flatten(3).transpose(2, 3)  # (B, V, h*w, C)
-        position = sine_embedding_2d(height, width, self.view_embedding.shape[1], device=latents.device)  # (h*w, D)
-        tokens = self.latent_mlp(cells) + self.view_embedding[:views, None] + position  # (B, V, h*w, D)
-        return tokens.flatten(1, 2)
+        hidden, view, position = self.cells(latents)
+        memory = self.latent_mlp[2](hidden).unflatten(1, (view.shape[0], -1)) + view[:, None] + position
+        return memory.flatten(1, 2)  # (B, V*h*w, D)
 
     def forward(self, images: Tensor, queries: Tensor, keys: list[str] | None = None) -> Tensor:
-        """z_w = CrossAttn(Q_scene, {MLP(E_vae(I_v))}) (eq. 5).
+        """z_w = CrossAttn(Q_scene, {MLP(E_vae(I_v))}) (eq. 5): ``self.attention(queries, self.tokens(latents))``
+        to rounding, with each layer's cross-attention formed from the MLP's hidden activations.
 
         Args:
             images: (B, V, 3, H, W) uint8.
@@ -248,8 +264,15 @@ class VaeWorldFeatures(FrozenVaeLatents):
         """
         if queries.ndim != 3 or queries.shape[0] != images.shape[0]:
             raise ValueError(f"queries must be (B, Ns, D) with B={images.shape[0]}, got {tuple(queries.shape)}")
-        memory = self.tokens(self.latents(images, keys))  # (B, V*h*w, D)
-        return self.attention(queries, memory.to(queries.dtype))
+        hidden, view, position = self.cells(self.latents(images, keys))
+        hidden = hidden.to(queries.dtype)
+        x = queries
+        for layer in self.attention.layers:  # nn.TransformerDecoderLayer: norm first, no dropout
+            h = layer.norm1(x)
+            x = x + layer.self_attn(h, h, h, need_weights=False)[0]
+            x = x + attend_cells(layer.multihead_attn, layer.norm2(x), hidden, self.latent_mlp[2], view, position)
+            x = x + layer.linear2(layer.activation(layer.linear1(layer.norm3(x))))
+        return self.attention.norm(x)
 
 
 def build_world_features(config: WorldModelConfig, vae_config: VaeConfig, width: int, max_views: int = 8,

@@ -42,7 +42,7 @@ from dynflowdrive.model.world_features import build_world_features, latent_chang
 from dynflowdrive.render.cameras import camera_count
 from dynflowdrive.selection import reconstruction_error, selection_criterion, trajectory_error, winner_mode
 from dynflowdrive.train.faults import CHECKED_TERMS, NonFiniteLossError, non_finite_flags, non_finite_loss_message
-from dynflowdrive.train.schedule import warmup_cosine
+from dynflowdrive.train.schedule import adamw, warmup_cosine
 
 WORLD_MODEL_KINDS = ("none", "static", "flow")
 
@@ -212,8 +212,7 @@ class PlannerModule(L.LightningModule):
     def configure_optimizers(self) -> dict:
         """AdamW over the planner, the world features' trainable part and the world model (not the VAE)."""
         train = self.config.train
-        parameters = [p for p in self.parameters() if p.requires_grad]  # the frozen VAE has none
-        optimizer = torch.optim.AdamW(parameters, lr=train.lr, weight_decay=train.weight_decay)
+        optimizer = adamw(self.parameters(), train.lr, train.weight_decay)  # the frozen VAE's are left out
         total = int(self.trainer.estimated_stepping_batches)
         schedule = LambdaLR(optimizer, lambda step: warmup_cosine(step, train.warmup_steps, total,
                                                                   train.min_lr_ratio))

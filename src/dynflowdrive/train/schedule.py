@@ -1,8 +1,23 @@
-"""Learning-rate schedule: linear warmup, then cosine decay (a pure function of the step)."""
+"""The optimiser and its learning-rate schedule: fused AdamW, linear warmup, then cosine decay."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
+
+import torch
+from torch import Tensor
+
+
+def adamw(parameters: Iterable[Tensor], lr: float, weight_decay: float) -> torch.optim.AdamW:
+    """AdamW over the trainable ``parameters`` with torch's fused kernel.
+
+    One fused call updates every tensor: on the CPU default (108 tensors for the vanilla planner, 189 with the
+    world model) a step takes 2.0 and 6.0 ms instead of 8.0 and 14.5 ms with the per-tensor loop
+    (bench/RESULTS.md), and on a GPU it is the fastest AdamW torch has. The update is AdamW's.
+    """
+    return torch.optim.AdamW([p for p in parameters if p.requires_grad], lr=lr, weight_decay=weight_decay,
+                             fused=True)
 
 
 def warmup_cosine(step: int, warmup_steps: int, total_steps: int, min_ratio: float) -> float:
