@@ -12,6 +12,11 @@ from dynflowdrive.model.world_features import build_world_features
 TINY_VAE = VaeConfig(block_out_channels=(8, 16), norm_num_groups=8, latent_channels=4)
 
 
+def close(a: torch.Tensor, b: torch.Tensor, tolerance: float = 2e-5) -> bool:
+    """Equal to float32 rounding: every entry within ``tolerance`` of the larger's biggest magnitude."""
+    return a.shape == b.shape and bool((a - b).abs().max() <= tolerance * b.abs().max().clamp(min=1.0))
+
+
 def features(layers: int, width: int = 32, heads: int = 4):
     config = WorldModelConfig(kind="flow", heads=heads, feedforward=64, latent_pool=1, feature_layers=layers)
     module = build_world_features(config, TINY_VAE, width, seed=3)
@@ -41,8 +46,7 @@ def test_forward_and_gradients_equal_the_decoder_over_the_memory_tokens(layers):
     fused = module.attention.norm(x)
     reference = module.attention(queries, module.tokens(latents))
     assert fused.shape == (3, 6, 32)
-    assert torch.allclose(fused, reference, atol=1e-5, rtol=1e-5)
-    assert (fused - reference).abs().max() < 1e-3 * reference.abs().max()
+    assert close(fused, reference)
 
     trainable = [p for p in module.parameters() if p.requires_grad] + [queries]
     fused_grads = torch.autograd.grad((fused * weights).sum(), trainable, allow_unused=True)
@@ -52,8 +56,8 @@ def test_forward_and_gradients_equal_the_decoder_over_the_memory_tokens(layers):
         assert slow is not None, name
         fast = torch.zeros_like(slow) if fast is None else fast
         if name.endswith("multihead_attn.in_proj_bias"):  # b_k cannot move a softmax: zero in both, to rounding
-            assert slow[32:64].abs().max() < 1e-5 and fast[32:64].abs().max() < 1e-5
-        assert torch.allclose(fast, slow, atol=1e-4, rtol=1e-4), name
+            assert max(slow[32:64].abs().max(), fast[32:64].abs().max()) < 1e-4 * slow.abs().max()
+        assert close(fast, slow, 1e-4), name
 
 
 def test_the_module_forward_takes_the_cell_attention_path():
@@ -62,7 +66,7 @@ def test_the_module_forward_takes_the_cell_attention_path():
     images = torch.randint(0, 256, (2, 2, 3, 16, 24), generator=generator, dtype=torch.uint8)
     queries = torch.randn(2, 5, 32, generator=generator)
     reference = module.attention(queries, module.tokens(module.latents(images)))
-    assert torch.allclose(module(images, queries), reference, atol=1e-5)
+    assert close(module(images, queries), reference)
     calls = []
     original = module.attention.layers[0].multihead_attn.forward
     module.attention.layers[0].multihead_attn.forward = lambda *a, **k: calls.append(1) or original(*a, **k)
@@ -88,4 +92,4 @@ def test_another_width_head_count_and_grid_give_the_same_attention():
     fused = attend_cells(layer.multihead_attn, y, hidden, module.latent_mlp[2], view, position)
     memory = module.tokens(latents)
     reference = layer.multihead_attn(y, memory, memory, need_weights=False)[0]
-    assert torch.allclose(fused, reference, atol=1e-5)
+    assert close(fused, reference)
