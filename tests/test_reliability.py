@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import gc
 import json
 import os
 import pickle
@@ -33,6 +34,7 @@ import subprocess
 import sys
 from functools import partial
 from pathlib import Path
+from unittest import mock
 
 import lightning as L
 import numpy as np
@@ -45,7 +47,7 @@ import dynflowdrive.train.loop as loop
 from dynflowdrive.cli import main
 from dynflowdrive.config import WorldConfig, load_config
 from dynflowdrive.data.sampler import EpochSampler, sharded_batches
-from dynflowdrive.data.store import DatasetError, file_record
+from dynflowdrive.data.store import DatasetError, file_record, read_json
 from dynflowdrive.data.synthetic import generate_dataset
 from dynflowdrive.model.planner import build_planner
 from dynflowdrive.train.checkpoint import save_checkpoint
@@ -480,3 +482,24 @@ def test_ddp_on_two_processes_follows_one_process_and_distributed_evaluation_is_
                  "--out", str(tmp_path / "one.json"), "--batch-size", "3", "--quiet", "--no-pdm"]) == 0
     distributed, single = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("ddp", "one"))
     assert distributed == single and single["samples"] == 7
+
+
+def test_read_json_pauses_the_collector_and_restores_it_even_on_a_bad_file(tmp_path):
+    good, bad = tmp_path / "map.json", tmp_path / "broken.json"
+    good.write_text('{"drivable_area": [[[0.0, 1.5], [2.0, 3.0]]], "route": []}')
+    bad.write_text('{"drivable_area": [')
+    seen = []
+    original = json.loads
+    with mock.patch.object(json, "loads", lambda text: seen.append(gc.isenabled()) or original(text)):
+        assert read_json(good) == {"drivable_area": [[[0.0, 1.5], [2.0, 3.0]]], "route": []}
+        assert gc.isenabled()
+        with pytest.raises(json.JSONDecodeError):
+            read_json(bad)
+        assert gc.isenabled()
+        gc.disable()
+        try:
+            read_json(good)
+            assert not gc.isenabled()  # a caller's disabled collector stays disabled
+        finally:
+            gc.enable()
+    assert seen == [False, False, False]

@@ -20,7 +20,6 @@ y left, z up), metres; camera frame x right, y down, z forward; pixels (column, 
 
 from __future__ import annotations
 
-import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,7 +32,7 @@ from torch.utils.data import Dataset
 from dynflowdrive import plotting
 from dynflowdrive.config import Config
 from dynflowdrive.data.sample import COMMAND_NAMES, Batch, Sample, collate
-from dynflowdrive.data.store import atomic_write_text
+from dynflowdrive.data.store import atomic_write_text, read_json
 from dynflowdrive.data.world import geometry as geo
 from dynflowdrive.losses import trajectory_distance
 from dynflowdrive.model.planner import Planner, PlannerOutput
@@ -425,7 +424,7 @@ def scene_lanes(dataset: Dataset, index: int) -> list[np.ndarray]:
     scene_index, k = dataset.index[index]
     log = dataset.scene(scene_index).log
     pose = log["ego"][int(log["keyframe_steps"][k]), :3]
-    road_map = json.loads((dataset.root / dataset.scene_names[scene_index] / "map.json").read_text())
+    road_map = read_json(dataset.root / dataset.scene_names[scene_index] / "map.json")
     return [geo.to_frame(np.asarray(lane["centreline"], np.float64), pose) for lane in road_map["lanes"]]
 
 

@@ -10,7 +10,6 @@ end point (DESIGN.md section 2), an ego-centred drivable-area raster and the rou
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Literal
 
@@ -20,7 +19,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from dynflowdrive.config import DataConfig
 from dynflowdrive.data.sample import Sample, collate, command_from_trajectory
-from dynflowdrive.data.store import DatasetError, LazyScenes, check_files, read_manifest
+from dynflowdrive.data.store import DatasetError, LazyScenes, check_files, read_json, read_manifest
 from dynflowdrive.data.world import geometry as geo
 from dynflowdrive.data.world.raster import drivable_raster, sample_raster
 
@@ -63,7 +62,7 @@ class _Scene:
         with np.load(folder / "log.npz", allow_pickle=False) as log:
             self.log = {key: log[key] for key in log.files}
         check_scene(folder, self.images.shape, self.log, world)
-        road_map = json.loads((folder / "map.json").read_text())
+        road_map = read_json(folder / "map.json")
         self.drivable, self.origin = drivable_raster([np.asarray(p) for p in road_map["drivable_area"]],
                                                      DRIVABLE_RESOLUTION)
         self.route = self.log["route"]

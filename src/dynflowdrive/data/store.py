@@ -15,6 +15,7 @@ SHA-256; loading refuses a dataset whose files are missing, truncated or changed
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import json
 import os
@@ -44,6 +45,23 @@ def sha256(path: Path, chunk: int = 1 << 22) -> str:
         while block := handle.read(chunk):
             digest.update(block)
     return digest.hexdigest()
+
+
+def read_json(path: Path) -> Any:
+    """A JSON file's document, decoded with the cyclic garbage collector paused.
+
+    A decoded document holds no reference cycles, but a scene's map.json makes ~30,000 objects, and the
+    collections their allocation triggers traverse every live object of the process (torch's included):
+    decoding took 20 ms a scene that way, 3.4 ms without (bench/RESULTS.md).
+    """
+    text = Path(path).read_text()
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        return json.loads(text)
+    finally:
+        if enabled:
+            gc.enable()
 
 
 def save_npz(path: Path, **arrays: np.ndarray) -> None:

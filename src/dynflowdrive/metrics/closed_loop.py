@@ -18,13 +18,13 @@ Dimensions: B samples, T planned waypoints. Poses (x, y, yaw) in the ego frame a
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from dynflowdrive.data.store import read_json
 from dynflowdrive.metrics import pdm
 from dynflowdrive.metrics.pdm_sim import NUM_WAYPOINTS
 
@@ -97,7 +97,7 @@ class SyntheticLogs:
         folder = self.root / name
         with np.load(folder / "log.npz", allow_pickle=False) as log:
             self._log = {key: log[key] for key in log.files}
-        self._map = pdm.LogMap.from_dict(json.loads((folder / "map.json").read_text()))
+        self._map = pdm.LogMap.from_dict(read_json(folder / "map.json"))
         path = (folder / "log.npz").resolve()
         self._stamp = (str(path), path.stat().st_mtime_ns)
         self._name = name
