@@ -2,17 +2,19 @@
 
 The loader is the training loop's own (``make_loader`` over a stored world's train split, shuffled, the
 config's worker count unless ``--workers``, pinned memory on a GPU); it is timed alone over ``--batches``
-batches after ``--skip`` warm-up batches (the workers start and open their first scenes). By default the scenes'
-checksums are not verified (``--verify none``): training verifies each scene once per worker in its first epoch
-(``--verify size``, slower) and composes samples like this in every later one. Then the training
-step of each variant (vanilla and DynFlowDrive with cached latents, as bench/bench_train_step.py) is timed
-on the loader's first batch, the variants alternating. Training consumes batch / step samples/s; the
-loader should deliver at least 10x that. The smallest ratio (the fastest step) is printed last.
+batches after ``--skip`` warm-up batches. Each worker opens a scene (its log, map and drivable raster, and with
+``--verify size``, as training does, its checksums) the first time it draws one of its samples, so the first
+epoch is slower than the later ones, which only compose samples: ``--later-epoch`` lets a whole epoch pass
+before the timing. Then the training step of each variant (vanilla and DynFlowDrive with cached latents, as
+bench/bench_train_step.py) is timed on the loader's first batch, the variants alternating. Training consumes
+batch / step samples/s; the loader should deliver at least 10x that. The smallest ratio (the fastest step)
+is printed last.
 
 On a machine whose cores also run the training, the loader's workers and the step share them: the two
 figures are measured apart, so the ratio is what the loader could deliver, not what a run gets.
 
 Usage: PYTHONPATH=. python bench/bench_data_vs_step.py DATA [--workers N] [--batch 8] [--batches 60] [--steps 5]
+       [--verify none|size|full] [--later-epoch]
        [--variants vanilla dynflowdrive] [--set KEY=VALUE ...] [--device cuda --bf16]
 """
 
@@ -57,8 +59,10 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--batches", type=int, default=60)
     parser.add_argument("--skip", type=int, default=10)
-    parser.add_argument("--verify", choices=["none", "size", "full"], default="none",
-                        help="SyntheticDataset verify: none = a later epoch, size = the first one of training")
+    parser.add_argument("--verify", choices=["none", "size", "full"], default="size",
+                        help="SyntheticDataset verify: size (training's) checksums each scene once per worker")
+    parser.add_argument("--later-epoch", action="store_true",
+                        help="time after one whole epoch, once the workers have opened every scene")
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--variants", nargs="+", default=["vanilla", "dynflowdrive"])
@@ -71,7 +75,8 @@ def main() -> None:
     config = load_config(f"configs/{args.variants[0]}.yaml", args.set)
     workers = config.data.workers if args.workers is None else args.workers
     dataset = SyntheticDataset(args.data, "train", config.data, verify=args.verify)
-    rate, batch = loader_rate(dataset, args.batch, workers, args.batches, args.skip, device.type == "cuda")
+    skip = args.skip + (-(-len(dataset) // args.batch) if args.later_epoch else 0)
+    rate, batch = loader_rate(dataset, args.batch, workers, args.batches, skip, device.type == "cuda")
     batch = batch.to(device)
     runs = {}
     for name in args.variants:
@@ -82,7 +87,8 @@ def main() -> None:
                       args.steps, args.bf16, sync)
     print(machine(device))
     print(f"{args.data}: {len(dataset)} train samples; loader: {workers} workers, batch {args.batch}, verify "
-          f"{args.verify}, {args.batches} batches after {args.skip}: {rate:.0f} samples/s")
+          f"{args.verify}, {args.batches} batches after {skip}{' (a later epoch)' if args.later_epoch else ''}: "
+          f"{rate:.0f} samples/s")
     ratios = {}
     for name, (_, _, times) in runs.items():
         consumed = args.batch / statistics.median(times)
