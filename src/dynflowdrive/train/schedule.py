@@ -12,9 +12,10 @@ from torch import Tensor
 def adamw(parameters: Iterable[Tensor], lr: float, weight_decay: float) -> torch.optim.AdamW:
     """AdamW over the trainable ``parameters`` with torch's fused kernel.
 
-    One fused call updates every tensor: on the CPU default (108 tensors for the vanilla planner, 189 with the
-    world model) a step takes 2.0 and 6.0 ms instead of 8.0 and 14.5 ms with the per-tensor loop
-    (bench/RESULTS.md), and on a GPU it is the fastest AdamW torch has. The update is AdamW's.
+    One fused call updates every tensor, where torch's default on a CPU loops over them in Python: on the CPU
+    default (108 tensors for the vanilla planner, 189 with the world model) the optimiser step went from 7.6
+    and 17.2 ms to 3.9 and 5.7 ms (bench/RESULTS.md). On a GPU it is the fastest AdamW torch has. The update is
+    AdamW's, to rounding.
     """
     return torch.optim.AdamW([p for p in parameters if p.requires_grad], lr=lr, weight_decay=weight_decay,
                              fused=True)
