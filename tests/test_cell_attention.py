@@ -13,7 +13,7 @@ TINY_VAE = VaeConfig(block_out_channels=(8, 16), norm_num_groups=8, latent_chann
 
 
 def close(a: torch.Tensor, b: torch.Tensor, tolerance: float = 2e-5) -> bool:
-    """Equal to float32 rounding: every entry within ``tolerance`` of the larger's biggest magnitude."""
+    """Equal to float32 rounding: every entry within ``tolerance`` times the reference b's largest magnitude (>= 1)."""
     return a.shape == b.shape and bool((a - b).abs().max() <= tolerance * b.abs().max().clamp(min=1.0))
 
 
@@ -36,14 +36,7 @@ def test_forward_and_gradients_equal_the_decoder_over_the_memory_tokens(layers):
     queries = torch.randn(3, 6, 32, generator=generator, requires_grad=True)
     weights = torch.randn(3, 6, 32, generator=generator)
 
-    hidden, view, position = module.cells(latents)
-    x = queries
-    for layer in module.attention.layers:
-        h = layer.norm1(x)
-        x = x + layer.self_attn(h, h, h, need_weights=False)[0]
-        x = x + attend_cells(layer.multihead_attn, layer.norm2(x), hidden, module.latent_mlp[2], view, position)
-        x = x + layer.linear2(layer.activation(layer.linear1(layer.norm3(x))))
-    fused = module.attention.norm(x)
+    fused = module.attend(queries, latents)
     reference = module.attention(queries, module.tokens(latents))
     assert fused.shape == (3, 6, 32)
     assert close(fused, reference)

@@ -251,9 +251,28 @@ class VaeWorldFeatures(FrozenVaeLatents):
         memory = self.latent_mlp[2](hidden).unflatten(1, (view.shape[0], -1)) + view[:, None] + position
         return memory.flatten(1, 2)  # (B, V*h*w, D)
 
+    def attend(self, queries: Tensor, latents: Tensor) -> Tensor:
+        """The scene queries read the latent cells: ``self.attention(queries, self.tokens(latents))`` to rounding,
+        with each layer's cross-attention formed from the MLP's hidden activations (model/cell_attention.py).
+
+        Args:
+            queries: (B, Ns, D).
+            latents: (B, V, C, h, w).
+        Returns:
+            (B, Ns, D).
+        """
+        hidden, view, position = self.cells(latents)
+        hidden = hidden.to(queries.dtype)
+        x = queries
+        for layer in self.attention.layers:  # nn.TransformerDecoderLayer: norm first, no dropout
+            h = layer.norm1(x)
+            x = x + layer.self_attn(h, h, h, need_weights=False)[0]
+            x = x + attend_cells(layer.multihead_attn, layer.norm2(x), hidden, self.latent_mlp[2], view, position)
+            x = x + layer.linear2(layer.activation(layer.linear1(layer.norm3(x))))
+        return self.attention.norm(x)
+
     def forward(self, images: Tensor, queries: Tensor, keys: list[str] | None = None) -> Tensor:
-        """z_w = CrossAttn(Q_scene, {MLP(E_vae(I_v))}) (eq. 5): ``self.attention(queries, self.tokens(latents))``
-        to rounding, with each layer's cross-attention formed from the MLP's hidden activations.
+        """z_w = CrossAttn(Q_scene, {MLP(E_vae(I_v))}) (eq. 5).
 
         Args:
             images: (B, V, 3, H, W) uint8.
@@ -264,15 +283,7 @@ class VaeWorldFeatures(FrozenVaeLatents):
         """
         if queries.ndim != 3 or queries.shape[0] != images.shape[0]:
             raise ValueError(f"queries must be (B, Ns, D) with B={images.shape[0]}, got {tuple(queries.shape)}")
-        hidden, view, position = self.cells(self.latents(images, keys))
-        hidden = hidden.to(queries.dtype)
-        x = queries
-        for layer in self.attention.layers:  # nn.TransformerDecoderLayer: norm first, no dropout
-            h = layer.norm1(x)
-            x = x + layer.self_attn(h, h, h, need_weights=False)[0]
-            x = x + attend_cells(layer.multihead_attn, layer.norm2(x), hidden, self.latent_mlp[2], view, position)
-            x = x + layer.linear2(layer.activation(layer.linear1(layer.norm3(x))))
-        return self.attention.norm(x)
+        return self.attend(queries, self.latents(images, keys))
 
 
 def build_world_features(config: WorldModelConfig, vae_config: VaeConfig, width: int, max_views: int = 8,
