@@ -167,6 +167,22 @@ def test_fused_adamw_steps_as_the_reference_loop_and_leaves_frozen_tensors_out()
     assert torch.allclose(weights[0], copies[0], atol=1e-6)
 
 
+@pytest.mark.parametrize("precision, fused", [("32-true", True), ("bf16-mixed", False)])
+def test_training_clips_gradients_under_either_precision_with_the_matching_optimiser(tmp_path, precision, fused):
+    """bf16-mixed is what a GPU run gets: Lightning's mixed-precision clipping refuses a fused optimiser."""
+    optimisers = []
+
+    class Record(L.Callback):
+        def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx) -> None:
+            optimisers.append(trainer.optimizers[0])
+
+    config = fake_config("train.max_steps=2", "train.batch_size=4", f"train.precision={precision}",
+                         "train.grad_clip=1e-3")
+    train(config, tmp_path, CueDataset(8, seed=4, views=2), verbose=False, callbacks=[Record()])
+    assert len(optimisers) == 2
+    assert bool(optimisers[0].defaults["fused"]) is fused
+
+
 def test_precision_policy(monkeypatch):
     config = load_config()
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)

@@ -370,8 +370,9 @@ class AgentCore(nn.Module):
         return self.module._losses(batch_from_features(features, targets), output)[1]["loss"]
 
     def get_optimizers(self) -> torch.optim.Optimizer:
-        """Fused AdamW at train.lr and train.weight_decay (configs/navsim*.yaml: 1e-4 and 0, i.e. Adam 1e-4)."""
-        return adamw(self.parameters(), self.config.train.lr, self.config.train.weight_decay)  # not the frozen VAE
+        """AdamW at train.lr and train.weight_decay (configs/navsim*.yaml: 1e-4 and 0, i.e. Adam 1e-4); not fused,
+        since the devkit's trainer may clip gradients under mixed precision, which refuses a fused optimiser."""
+        return adamw(self.parameters(), self.config.train.lr, self.config.train.weight_decay, fused=False)
 
 
 if NAVSIM_IMPORT_ERROR is None:

@@ -212,7 +212,8 @@ class PlannerModule(L.LightningModule):
     def configure_optimizers(self) -> dict:
         """AdamW over the planner, the world features' trainable part and the world model (not the VAE)."""
         train = self.config.train
-        optimizer = adamw(self.parameters(), train.lr, train.weight_decay)  # the frozen VAE's are left out
+        # fused only at full precision: Lightning's mixed-precision clipping refuses a fused optimiser
+        optimizer = adamw(self.parameters(), train.lr, train.weight_decay, fused=self.trainer.precision == "32-true")
         total = int(self.trainer.estimated_stepping_batches)
         schedule = LambdaLR(optimizer, lambda step: warmup_cosine(step, train.warmup_steps, total,
                                                                   train.min_lr_ratio))

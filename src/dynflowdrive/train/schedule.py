@@ -9,16 +9,17 @@ import torch
 from torch import Tensor
 
 
-def adamw(parameters: Iterable[Tensor], lr: float, weight_decay: float) -> torch.optim.AdamW:
-    """AdamW over the trainable ``parameters`` with torch's fused kernel.
+def adamw(parameters: Iterable[Tensor], lr: float, weight_decay: float, fused: bool = True) -> torch.optim.AdamW:
+    """AdamW over the trainable ``parameters``, with torch's fused kernel unless ``fused`` is False.
 
     One fused call updates every tensor, where torch's default on a CPU loops over them in Python: on the CPU
     default (108 tensors for the vanilla planner, 189 with the world model) the optimiser step went from 7.6
-    and 17.2 ms to 3.9 and 5.7 ms (bench/RESULTS.md). On a GPU it is the fastest AdamW torch has. The update is
-    AdamW's, to rounding.
+    and 17.2 ms to 3.9 and 5.7 ms (bench/RESULTS.md). The update is AdamW's, to rounding. Under Lightning's
+    mixed precision, gradient clipping refuses a fused optimiser (it would unscale gradients itself), so
+    training passes ``fused=False`` there and gets torch's default (multi-tensor on a GPU).
     """
     return torch.optim.AdamW([p for p in parameters if p.requires_grad], lr=lr, weight_decay=weight_decay,
-                             fused=True)
+                             fused=fused or None)
 
 
 def warmup_cosine(step: int, warmup_steps: int, total_steps: int, min_ratio: float) -> float:
