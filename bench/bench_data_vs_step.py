@@ -81,7 +81,8 @@ def main() -> None:
     runs = {}
     for name in args.variants:
         module = build_module(name, [*CACHED, *args.set], device)
-        optimizer = adamw(module.parameters(), module.config.train.lr, module.config.train.weight_decay)
+        optimizer = adamw(module.parameters(), module.config.train.lr, module.config.train.weight_decay,
+                          fused=not args.bf16)  # as training: fused at full precision only
         runs[name] = (module, optimizer, [])
     interleaved_steps([(module, optimizer, batch, times) for module, optimizer, times in runs.values()], args.warmup,
                       args.steps, args.bf16, sync)

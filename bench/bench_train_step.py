@@ -187,7 +187,8 @@ def main() -> None:
         if args.channels_last:
             module.planner.encoder.backbone.to(memory_format=torch.channels_last)
         batch = make_batch(args.batch, args.data, args.views, args.height, args.width, module.config.data)
-        optimizer = adamw(module.parameters(), module.config.train.lr, module.config.train.weight_decay)
+        optimizer = adamw(module.parameters(), module.config.train.lr, module.config.train.weight_decay,
+                          fused=not args.bf16)  # as training: fused at full precision only
         runs[name] = (module, optimizer, batch.to(device), [])
     interleaved_steps(list(runs.values()), args.warmup, args.steps, args.bf16, sync)
     print(machine(device))
