@@ -383,9 +383,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("ablate", help="the paper's ablation suite on the synthetic benchmark (resumable)")
     config_args(p)
-    p.add_argument("--suite", default="paper", choices=("paper", "components", "features"),
+    p.add_argument("--suite", default="paper", choices=("paper", "components", "features", "cost"),
                    help="paper: every table; components: the component ablation and the retuned baseline; "
-                   "features: the paper's world-feature extractor against the latent grid")
+                   "features: the paper's world-feature extractor against the latent grid; cost: the lean "
+                   "world model against the default")
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--scale", default="default", choices=("small", "default"))
     p.add_argument("--data", type=Path, default=None, help="synthetic dataset (default: the config's data.path; "

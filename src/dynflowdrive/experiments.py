@@ -44,6 +44,10 @@ SCALES: dict[str, tuple[str, ...]] = {
 SCALES["main"] = (*SCALES["default"], "vae.block_out_channels=[16,32]", "vae.norm_num_groups=16",
                   "world_model.vae_path=runs/vae_main")
 RETUNE_LR = (1.5e-4, 1.5e-3)  # with the scale's own lr: the vanilla planner's grid, chosen on val
+# A world model sized for the CPU default's small planner: a training step of 1.4x the vanilla one instead of
+# 2.4x (bench/RESULTS.md); the "cost" suite measures what it does to accuracy
+LEAN_WORLD_MODEL = ("world_model.width=64", "world_model.feedforward=128", "world_model.layers=1",
+                    "world_model.latent_pool=4")
 
 
 @dataclass(frozen=True)
@@ -80,6 +84,7 @@ VARIANTS = {v.key: v for v in (
     Variant("dfd_grid", "dynflowdrive", ("world_model.features=grid",)),
     Variant("dfd_winner", "dynflowdrive", ("world_model.loss_modes=winner",)),
     Variant("dfd_grid_winner", "dynflowdrive", ("world_model.features=grid", "world_model.loss_modes=winner")),
+    Variant("dfd_lean", "dynflowdrive", LEAN_WORLD_MODEL),
     *(Variant(f"vanilla_lr{lr:g}", "vanilla", (f"train.lr={lr:g}",)) for lr in RETUNE_LR),
 )}
 RETUNED = "vanilla_retuned"  # not a run: the vanilla run (of the grid) with the best val L2
@@ -114,9 +119,14 @@ FEATURE_TABLE = Table("features", "World latent: the paper's extractor vs the fr
                        ("Dyn-WM + MS, latent grid", "dfd_grid"),
                        ("Dyn-WM + MS, world losses on n* only", "dfd_winner"),
                        ("Dyn-WM + MS, latent grid, world losses on n* only", "dfd_grid_winner")))
+# Not in the paper: a lighter world model, for CPU runs
+COST_TABLE = Table("cost", "World-model size on the CPU default (ours)",
+                   (("Vanilla", "vanilla"), ("DynFlowDrive, default world model", "dynflowdrive"),
+                    ("DynFlowDrive, lean world model (width 64, 1 layer, latent_pool 4)", "dfd_lean")))
 # "paper": every table; "components": the headline component ablation and the retuned baseline only;
-# "features": the world-latent diagnosis
-SUITES = {"paper": PAPER_TABLES, "components": (PAPER_TABLES[0], PAPER_TABLES[4]), "features": (FEATURE_TABLE,)}
+# "features": the world-latent diagnosis; "cost": the lean world model
+SUITES = {"paper": PAPER_TABLES, "components": (PAPER_TABLES[0], PAPER_TABLES[4]), "features": (FEATURE_TABLE,),
+          "cost": (COST_TABLE,)}
 
 
 def suite_variants(tables: tuple[Table, ...]) -> list[str]:
