@@ -32,6 +32,16 @@ def test_the_paper_suite_trains_each_variant_once():
     assert config.selection.criterion == "l2_rec_stability" and config.train.max_steps == 300
 
 
+def test_the_cost_suite_reuses_the_paper_runs_and_sizes_the_lean_world_model_down():
+    assert suite_variants(experiments.SUITES["cost"]) == ["vanilla", "dynflowdrive", "dfd_lean"]
+    lean = experiments.run_config(experiments.VARIANTS["dfd_lean"], "default", seed=1)
+    default = experiments.run_config(experiments.VARIANTS["dynflowdrive"], "default", seed=1)
+    world = lean.world_model
+    assert (world.width, world.feedforward, world.layers, world.latent_pool) == (64, 128, 1, 4)
+    assert (default.world_model.width, default.world_model.layers, default.world_model.latent_pool) == (128, 2, 2)
+    assert lean.selection == default.selection and lean.train == default.train and lean.model == default.model
+
+
 def test_mean_and_sample_std_over_seeds_and_the_retuned_row():
     results = {"vanilla": [record(1.0, 1.0), record(1.2, 2.0, seed=1), record(1.4, 3.0, seed=2)],
                "vanilla_lr0.00015": [record(2.0, 0.1)],
