@@ -48,6 +48,7 @@ from dynflowdrive.data.store import (
     DatasetError,
     atomic_write_text,
     check_files,
+    read_json,
     read_manifest,
     sha256,
     staging_dir,
@@ -549,7 +550,7 @@ def _load_scenes(root: Path, manifest: dict, version: str) -> list[_Scene]:
                         checksums=True)
             with np.load(root / rel / "log.npz", allow_pickle=False) as log:
                 data = {key: log[key] for key in log.files}
-            road = json.loads((root / rel / "map.json").read_text())
+            road = read_json(root / rel / "map.json")
             index = int(rel.rsplit("_", 1)[-1])
             scenes.append(_Scene(split, index, root / rel, data, road, name, LOCATIONS[i % len(LOCATIONS)],
                                  len(scenes), np.zeros(2)))

@@ -29,18 +29,18 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 
-def cell_offsets(weight: Tensor, view: Tensor, position: Tensor, bias: Tensor) -> Tensor:
-    """W (b_2 + e_view + p_cell) for every cell, projected from the V + h*w embeddings.
+def cell_offsets(weight: Tensor, view: Tensor, position: Tensor, bias: Tensor | None = None) -> Tensor:
+    """W (b_2 + e_view + p_cell) + bias for every cell, projected from the V + h*w embeddings.
 
     Args:
         weight: (D, D) a projection (W_k or W_v).
         view: (V, D) view embeddings, b_2 already added.
         position: (h*w, D) cell embeddings.
-        bias: (D,) added once per cell after the projection (b_v; zeros for the keys).
+        bias: (D,) added once per cell after the projection (b_v), or None (the keys).
     Returns:
         (N, D), view-major.
     """
-    return ((view @ weight.T + bias)[:, None] + (position @ weight.T)[None]).flatten(0, 1)
+    return (F.linear(view, weight, bias)[:, None] + (position @ weight.T)[None]).flatten(0, 1)
 
 
 def attend_cells(attention: nn.MultiheadAttention, query: Tensor, hidden: Tensor, output: nn.Linear,
@@ -67,7 +67,7 @@ def attend_cells(attention: nn.MultiheadAttention, query: Tensor, hidden: Tensor
     view = view + output.bias  # (V, D): b_2 belongs to every cell's memory
     key_map = w_k.view(heads, head_width, width) @ output.weight  # (H, d, Dh) = W_k^h W_2
     value_map = w_v.view(heads, head_width, width) @ output.weight  # (H, d, Dh) = W_v^h W_2
-    key_offset = cell_offsets(w_k, view, position, torch.zeros_like(b_v)).view(cells, heads, head_width)
+    key_offset = cell_offsets(w_k, view, position).view(cells, heads, head_width)
     value_offset = cell_offsets(w_v, view, position, b_v).view(cells, heads, head_width)  # (N, H, d)
 
     q = F.linear(query, w_q, b_q).view(batch, queries, heads, head_width).transpose(1, 2)  # (B, H, Nq, d)
