@@ -98,7 +98,7 @@ def test_a_world_without_test_split_is_refused(tmp_path, tiny_dataset):
 
 def test_ablate_command_errors_are_one_line(capsys, tmp_path):
     assert main(["ablate", "--seeds", "0", "--out", str(tmp_path)]) == 2
-    assert capsys.readouterr().err.strip().endswith("--seeds must be >= 1, got 0")
+    assert "argument --seeds: must be >= 1, got 0 (see `dynflowdrive ablate --help`)" in capsys.readouterr().err.strip()
 
 
 def test_main_job_writes_the_report_and_reuses_its_runs(tmp_path, monkeypatch):

@@ -166,17 +166,39 @@ def test_sigkill_mid_epoch_then_resume_ends_bit_equal_to_the_uninterrupted_run(w
 def test_resume_from_an_epoch_end_state_and_refusing_another_config(world, reference, tmp_path, monkeypatch, capsys):
     out = tmp_path / "run"
     monkeypatch.setattr(loop, "train", partial(loop.train, callbacks=[CrashAt(9)]))
-    assert train_cli(world, out, "train.resume_every=0") == 2  # states at epoch ends only
-    assert one_line_error(capsys) == "error: simulated crash"
+    with pytest.raises(RuntimeError, match="simulated crash"):  # a crash is a fault, not a user error
+        train_cli(world, out, "train.resume_every=0")  # states at epoch ends only
     monkeypatch.undo()
+    assert json.loads((out / "run.json").read_text())["status"] == "failed"
     state = read_resume_state(out / "checkpoints" / RESUME_FILE)
     assert state["global_step"] == 7 and state["callbacks"]["ResumeState"]["consumed"] == 0
     assert train_cli(world, out, "model.width=64", resume=True) == 2
     assert ("the run was started with model.width=32, the config now gives 64: a checkpoint from an incompatible "
             "config") in one_line_error(capsys)
+    assert json.loads((out / "run.json").read_text())["status"] == "failed"  # a refused resume changes no record
     assert train_cli(world, out, resume=True) == 0  # resume_every is one of the fields a resume may change
     assert_same_weights(weights(out), weights(reference))
     assert logged(out) == logged(reference) and history(out) == history(reference)
+
+
+@pytest.mark.parametrize("validation", ["every epoch", "none"])
+def test_resume_from_an_epoch_end_state_starts_the_next_epoch_at_its_first_batch(world, tmp_path, monkeypatch,
+                                                                                 validation):
+    # 14 samples in batches of 7: epochs end at steps 2, 4, 6. Lightning restarts a state saved at an epoch's end
+    # by running that end again (history 2, 2, 4, 6 with validation) or one more batch of the epoch (2, 3, 5, 6
+    # without); train/resume.as_epoch_boundary makes it start the next epoch as the uninterrupted run does.
+    overrides = ["train.batch_size=7", "train.max_steps=6", "train.resume_every=0",
+                 *(["train.val_every=1000"] if validation == "none" else [])]
+    reference, out = tmp_path / "reference", tmp_path / "run"
+    assert train_cli(world, reference, *overrides) == 0
+    monkeypatch.setattr(loop, "train", partial(loop.train, callbacks=[CrashAt(3)]))
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        train_cli(world, out, *overrides)
+    monkeypatch.undo()
+    assert read_resume_state(out / "checkpoints" / RESUME_FILE)["global_step"] == 2
+    assert train_cli(world, out, *overrides, resume=True) == 0
+    assert [row["step"] for row in history(out)] == [row["step"] for row in history(reference)] == [2, 4, 6]
+    assert_same_weights(weights(out), weights(reference))
 
 
 def test_same_config_and_seed_give_the_same_metrics(world, reference, tmp_path):

@@ -209,7 +209,7 @@ def test_cli_writes_every_picture_and_the_index(flow_run, tmp_path, capsys):
     stems = [f"{rank:03d}_{dataset[i].meta['token']}" for rank, i in enumerate(sample_indices(len(dataset), 2))]
     expected = {f"{stem}_{kind}.png" for stem in stems for kind in ("bev", "camera", "flow")}
     expected |= {"flow_stability_vs_l2.png", "index.md"}
-    assert {p.name for p in out.iterdir()} == expected
+    assert {p.name for p in out.iterdir()} == {*expected, ".dynflowdrive.json"}  # the marker: a folder of ours
     index = (out / "index.md").read_text()
     for name in expected - {"index.md"}:
         assert_not_blank(out / name)

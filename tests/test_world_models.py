@@ -8,6 +8,7 @@ trajectory cannot beat the zero-step prediction z0 by much: the modes' f differ.
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 
 import pytest
 import torch
@@ -103,7 +104,12 @@ def count_calls(module: torch.nn.Module) -> list[int]:
     return calls
 
 
-@pytest.mark.parametrize(("solver", "evaluations_per_step"), [("euler", 1), ("rk4", 4)])
+NO_TORCHDIFFEQ = importlib.util.find_spec("torchdiffeq") is None
+
+
+@pytest.mark.parametrize(("solver", "evaluations_per_step"), [
+    ("euler", 1),
+    pytest.param("rk4", 4, marks=pytest.mark.skipif(NO_TORCHDIFFEQ, reason="needs torchdiffeq (the ode extra)"))])
 def test_condition_projected_once_per_rollout(solver, evaluations_per_step):
     config = dataclasses.replace(SMALL, num_steps=5, solver=solver)
     model = FlowWorldModel(config, WIDTH, TOKENS, FUTURE)

@@ -10,8 +10,29 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 from dynflowdrive import __version__
+from dynflowdrive.errors import UserError
+
+
+def _count(low: int):
+    """An argparse type: an integer >= ``low``, else a message naming the bound."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
+        return value
+
+    parse.__name__ = f"integer >= {low}"
+    return parse
+
+
+POSITIVE, NONNEGATIVE = _count(1), _count(0)
 
 
 def _config(args: argparse.Namespace):
@@ -34,10 +55,10 @@ def cmd_generate(args: argparse.Namespace) -> int:
     world = dataclasses.replace(world, **changes)
     seed = config.seed if args.seed is None else args.seed
     out = Path(args.out) if args.out is not None else Path(config.data.path)
-    if not args.force and is_generated(out, world, seed):
+    if not (args.force or args.overwrite) and is_generated(out, world, seed):
         print(f"{out}: already holds this dataset (same config and seed); use --force to regenerate")
         return 0
-    manifest = generate_dataset(out, world, seed, progress=not args.quiet)
+    manifest = generate_dataset(out, world, seed, progress=not args.quiet, overwrite=args.overwrite)
     counts = ", ".join(f"{s}: {v['scenes']} scenes / {v['keyframes']} key frames" for s, v in
                        manifest["splits"].items())
     print(f"wrote {out.resolve()} ({counts}; {manifest['generate_seconds']:.0f} s, "
@@ -49,7 +70,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     """Print dataset statistics and write a contact sheet."""
     from dynflowdrive.data.inspect import inspect_dataset
 
-    text, _ = inspect_dataset(args.data, args.png, args.sample, _config(args).data)
+    text, _ = inspect_dataset(args.data, args.png, args.sample, _config(args).data, overwrite=args.overwrite)
     print(text)
     return 0
 
@@ -79,7 +100,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     data_train = _open_split(config, root, "train")
     data_val = _open_split(config, root, "val")
     weights = train(config, args.out, data_train, data_val if len(data_val) else None, verbose=not args.quiet,
-                    resume=args.resume)
+                    resume=args.resume, overwrite=args.overwrite)
     from lightning.pytorch.utilities import rank_zero_only
 
     if rank_zero_only.rank == 0:  # under DDP every process returns here
@@ -95,7 +116,7 @@ def _planner_fn(args: argparse.Namespace):
     if args.planner in ("expert", "constant_velocity"):
         return getattr(evaluate, args.planner), args.planner, _config(args)
     if args.checkpoint is None:
-        raise ValueError(f"--planner {args.planner} needs --checkpoint")
+        raise UserError(f"--planner {args.planner} needs --checkpoint")
     if args.planner == "ego_mlp":
         from dynflowdrive.model.ego_mlp import load_ego_mlp
 
@@ -114,11 +135,25 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from dynflowdrive.evaluate import evaluate_open_loop, pdm_logs, write_metrics
     from dynflowdrive.metrics import format_metrics_table
     from dynflowdrive.metrics.closed_loop import format_pdm_table
+    from dynflowdrive.outputs import check_file_output
 
+    for path, flag in ((args.out, "--out"), (args.save_predictions, "--save-predictions")):
+        if path is not None:
+            check_file_output(path, args.overwrite, flag)
     predict, name, source = _planner_fn(args)
     data_config = source.data
     root = _data_root(args, _config(args))
     dataset = _open_split(source, root, args.split)
+    if not len(dataset):
+        raise UserError(f"{root}: the {args.split} split holds no samples")
+    unfinished = None
+    if args.planner == "model":
+        from dynflowdrive.train.checkpoint import checkpoint_record, unfinished_note
+        from dynflowdrive.train.run_folder import check_inputs
+
+        record = checkpoint_record(args.checkpoint)
+        check_inputs(record.get("inputs"), dataset[0], args.checkpoint, f"{root} ({args.split})")
+        unfinished = unfinished_note(args.checkpoint, record)
     logs, pdm_note = (None, "PDM score skipped (--no-pdm)") if args.no_pdm else pdm_logs(dataset)
     options = {"progress": not args.quiet, "save_predictions": args.save_predictions, "closed_loop": logs}
     if launched_world_size() > 1:  # torchrun: each process plans its share of the batches, rank 0 scores all
@@ -128,11 +163,16 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     else:
         loader = make_loader(dataset, args.batch_size, shuffle=False, workers=data_config.workers)
         metrics = evaluate_open_loop(loader, predict, **options)
-    metrics.update({"planner": name, "data": {"path": str(root), "split": args.split}})
+    metrics.update({"format": "dynflowdrive-metrics-v1", "planner": name,
+                    "data": {"path": str(root), "split": args.split}})
+    if unfinished is not None:
+        metrics.update(checkpoint_complete=False, checkpoint_note=unfinished)
     if logs is None:
         metrics["closed_loop_note"] = pdm_note
     if args.out is not None:  # written before anything is printed, so a closed pipe cannot lose it
         write_metrics(args.out, metrics)
+    if unfinished is not None:
+        print(f"note: {unfinished}")
     print(f"{name} on {root} ({args.split}, {metrics['samples']} valid samples)")
     print(format_metrics_table(metrics["open_loop"]))
     print(format_metrics_table(metrics["per_command"]))
@@ -146,7 +186,9 @@ def cmd_anchors(args: argparse.Namespace) -> int:
     """k-means anchor trajectories of a dataset's train split."""
     from dynflowdrive.data.dataset import SyntheticDataset, make_loader
     from dynflowdrive.model.anchors import compute_anchors, save_anchors
+    from dynflowdrive.outputs import check_file_output
 
+    check_file_output(args.out, args.overwrite)
     config = _config(args)
     dataset = SyntheticDataset(args.data, "train", config.data)
     parts = {"gt": [], "command": []}
@@ -168,9 +210,11 @@ def cmd_anchors(args: argparse.Namespace) -> int:
 
 def cmd_pretrain_vae(args: argparse.Namespace) -> int:
     """Pretrain the small world VAE on a dataset's camera images."""
-    from dynflowdrive.train.pretrain_vae import pretrain_vae
+    from dynflowdrive.outputs import claim_folder
+    from dynflowdrive.train.pretrain_vae import METRICS_NAME, pretrain_vae
 
     config = _config(args)
+    claim_folder(args.out, "pretrain-vae", args.overwrite, "a VAE", legacy=(METRICS_NAME,))
     metrics = pretrain_vae(args.data, args.out, config.vae, seed=config.seed, progress=True)
     figures = ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if isinstance(v, float))
     print(f"VAE written to {args.out} ({figures})")
@@ -181,8 +225,10 @@ def cmd_train_ego_mlp(args: argparse.Namespace) -> int:
     """Fit the ego-status MLP reference row."""
     from dynflowdrive.data.dataset import SyntheticDataset, make_loader
     from dynflowdrive.model.ego_mlp import train_ego_mlp
+    from dynflowdrive.outputs import claim_folder
 
     config = _config(args)
+    claim_folder(args.out, "train-ego-mlp", args.overwrite, "the ego-status MLP", legacy=("ego_mlp.json",))
     dataset = SyntheticDataset(args.data, "train", config.data)
     loader = make_loader(dataset, 64, shuffle=False, workers=config.data.workers)
     print(f"ego MLP: {train_ego_mlp(loader, args.out, steps=args.steps, seed=config.seed)}")
@@ -195,7 +241,10 @@ def cmd_prepare_nuscenes(args: argparse.Namespace) -> int:
 
     config = _config(args)
     manifest = prepare_nuscenes(args.dataroot, args.version, args.out, options=config.nuscenes, data=config.data,
-                                workers=args.workers)
+                                workers=args.workers, splits=tuple(args.splits) if args.splits else None,
+                                overwrite=args.overwrite)
+    for note in manifest.get("skipped", []):
+        print(f"note: {note}")
     counts = ", ".join(f"{split}: {len(v['scene_names'])} scenes" for split, v in manifest["splits"].items())
     print(f"cached {args.dataroot} ({args.version}) into {args.out}: {counts}")
     return 0
@@ -205,15 +254,17 @@ def cmd_export_nuscenes(args: argparse.Namespace) -> int:
     """Write a synthetic dataset as nuScenes v1.0 tables + JPEGs that the devkit loads."""
     from dynflowdrive.data.nuscenes_export import export_nuscenes
 
-    export_nuscenes(args.data, args.out, version=args.version)
+    export_nuscenes(args.data, args.out, version=args.version, overwrite=args.overwrite)
     print(f"exported {args.data} as nuScenes {args.version} into {args.out}")
     return 0
 
 
 def cmd_visualize(args: argparse.Namespace) -> int:
     """BEV, front-camera and flow-diagnostic PNGs of a checkpoint on samples of a dataset split."""
+    from dynflowdrive.outputs import claim_folder
     from dynflowdrive.visualize import format_flow_health, visualize_checkpoint
 
+    claim_folder(args.out, "visualize", args.overwrite, "pictures", legacy=("index.md",))
     pictures = visualize_checkpoint(args.checkpoint, args.data, args.out, args.samples, args.split,
                                     progress=not args.quiet)
     for note in pictures.notes:
@@ -228,14 +279,16 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     """The paper's ablation suite on the synthetic benchmark (resumable)."""
     from dynflowdrive.experiments import ablate
 
-    if args.seeds < 1:
-        raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
     if args.threads is not None:
         import torch
 
         torch.set_num_threads(args.threads)
     data = args.data if args.data is not None else Path(_config(args).data.path)
-    _ensure_dataset(args, data)
+    if not args.tables_only:  # tabulating reads the finished runs only
+        _ensure_dataset(args, data)
+    from dynflowdrive.outputs import claim_folder
+
+    claim_folder(args.out, "ablate", args.overwrite, "the suite's tables and runs", legacy=("summary.json",))
     tables = ablate(args.suite, args.seeds, args.scale, data, args.out, pdm=not args.no_pdm,
                     progress=not args.quiet, extra=tuple(args.overrides), train=not args.tables_only)
     print(tables.read_text())
@@ -253,7 +306,7 @@ def cmd_main(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     config_path = args.config if args.config is not None else default_config_path()
     report = main_job(config_path, args.out, pdm=not args.no_pdm, progress=not args.quiet,
-                      extra=tuple(args.overrides), runs=args.runs)
+                      extra=tuple(args.overrides), runs=args.runs, overwrite=args.overwrite)
     text = report.read_text()
     table = [line for line in text.splitlines() if line.startswith("|")][:6]
     print("\n".join(table))
@@ -263,17 +316,17 @@ def cmd_main(args: argparse.Namespace) -> int:
 
 def _ensure_dataset(args: argparse.Namespace, root: Path) -> None:
     """Generate the config's synthetic world into ``root`` unless it is already there."""
-    from dynflowdrive.data.synthetic import generate_dataset, is_generated
+    from dynflowdrive.data.synthetic import ensure_dataset, is_generated
 
     config = _config(args)
     if not is_generated(root, config.world, config.seed):
         print(f"generating the synthetic world into {root} (once; later runs reuse it)")
-        generate_dataset(root, config.world, config.seed, progress=not args.quiet)
+    ensure_dataset(root, config.world, config.seed, progress=not args.quiet)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand."""
-    parser = argparse.ArgumentParser(prog="dynflowdrive", description=__doc__.splitlines()[0])
+    parser = Parser(prog="dynflowdrive", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"dynflowdrive {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks for errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -285,12 +338,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("generate", help="generate the synthetic driving world")
     p.add_argument("--out", type=Path, default=None, help="dataset folder (default: data.path of the config)")
     config_args(p)
-    p.add_argument("--seed", type=int, default=None, help="dataset seed (default: the config's seed)")
-    p.add_argument("--train-scenes", type=int, default=None)
-    p.add_argument("--val-scenes", type=int, default=None)
-    p.add_argument("--test-scenes", type=int, default=None)
-    p.add_argument("--workers", type=int, default=None, help="parallel processes")
+    p.add_argument("--seed", type=NONNEGATIVE, default=None, help="dataset seed (default: the config's seed)")
+    p.add_argument("--train-scenes", type=NONNEGATIVE, default=None)
+    p.add_argument("--val-scenes", type=NONNEGATIVE, default=None)
+    p.add_argument("--test-scenes", type=NONNEGATIVE, default=None)
+    p.add_argument("--workers", type=POSITIVE, default=None, help="parallel processes")
     p.add_argument("--force", action="store_true", help="regenerate even if the folder holds this dataset")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace --out even when it holds another dataset or files dynflowdrive did not make")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_generate)
 
@@ -298,7 +353,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("data", type=Path, help="dataset folder")
     config_args(p)
     p.add_argument("--png", type=Path, default=None, help="contact sheet path (default: DATA/inspect.png)")
-    p.add_argument("--sample", type=int, default=None, help="index of the train sample to show")
+    p.add_argument("--sample", type=NONNEGATIVE, default=None, help="index of the train sample to show")
+    p.add_argument("--overwrite", action="store_true", help="replace a --png file dynflowdrive did not write")
     p.set_defaults(func=cmd_inspect)
 
     p = sub.add_parser("train", help="train a planner (Lightning)")
@@ -309,6 +365,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out from checkpoints/resume.safetensors (weights, optimiser, "
                         "schedule, RNG states, data position)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start anew in an --out that holds a run (its checkpoints and logs are removed) or other "
+                        "files (kept)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
@@ -320,31 +379,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="val")
     p.add_argument("--out", type=Path, default=None, help="metrics JSON")
     p.add_argument("--save-predictions", type=Path, default=None, help=".npz of predictions and GT")
-    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--batch-size", type=POSITIVE, default=32)
     p.add_argument("--no-pdm", action="store_true", help="skip the closed-loop PDM score (about 60 ms a sample)")
+    p.add_argument("--overwrite", action="store_true", help="replace --out / --save-predictions files that "
+                   "dynflowdrive did not write")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("anchors", help="k-means anchor trajectories of a dataset")
     config_args(p)
     p.add_argument("--data", type=Path, required=True)
-    p.add_argument("--modes", type=int, required=True, help="anchors per command (or in all, with --global)")
+    p.add_argument("--modes", type=POSITIVE, required=True, help="anchors per command (or in all, with --global)")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--global", dest="global_anchors", action="store_true", help="one set for all commands")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=NONNEGATIVE, default=0)
+    p.add_argument("--overwrite", action="store_true", help="replace an --out file dynflowdrive did not write")
     p.set_defaults(func=cmd_anchors)
 
     p = sub.add_parser("pretrain-vae", help="pretrain the small world VAE on a dataset's images")
     config_args(p)
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--overwrite", action="store_true", help="write into an --out folder dynflowdrive did not make")
     p.set_defaults(func=cmd_pretrain_vae)
 
     p = sub.add_parser("train-ego-mlp", help="fit the ego-status MLP reference row")
     config_args(p)
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--steps", type=POSITIVE, default=2000)
+    p.add_argument("--overwrite", action="store_true", help="write into an --out folder dynflowdrive did not make")
     p.set_defaults(func=cmd_train_ego_mlp)
 
     p = sub.add_parser("prepare-nuscenes", help="cache nuScenes (needs the [nuscenes] extra)")
@@ -352,21 +416,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataroot", type=Path, required=True)
     p.add_argument("--version", default="v1.0-trainval")
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--workers", type=POSITIVE, default=1)
+    p.add_argument("--splits", nargs="+", default=None, metavar="SPLIT",
+                   help="official splits to cache (default: every split with scenes present)")
+    p.add_argument("--overwrite", action="store_true", help="write into an --out folder that is not a cache")
     p.set_defaults(func=cmd_prepare_nuscenes)
 
     p = sub.add_parser("export-nuscenes", help="write a synthetic dataset in the nuScenes v1.0 format")
     p.add_argument("--data", type=Path, required=True, help="synthetic dataset folder")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--version", default="v1.0-trainval")
+    p.add_argument("--overwrite", action="store_true", help="replace an --out folder that is not an export")
     p.set_defaults(func=cmd_export_nuscenes)
 
     p = sub.add_parser("visualize", help="BEV, camera and flow-diagnostic PNGs of a checkpoint's plans")
     p.add_argument("--checkpoint", type=Path, required=True)
     p.add_argument("--data", type=Path, required=True, help="synthetic dataset folder")
     p.add_argument("--out", type=Path, required=True, help="folder for the PNGs and index.md")
-    p.add_argument("--samples", type=int, default=8, help="samples spread evenly over the split")
+    p.add_argument("--samples", type=POSITIVE, default=8, help="samples spread evenly over the split")
     p.add_argument("--split", default="val")
+    p.add_argument("--overwrite", action="store_true", help="write into an --out folder dynflowdrive did not make "
+                   "(nothing there is deleted)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_visualize)
 
@@ -378,6 +448,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "results/runs reuses its seed runs of the same config")
     p.add_argument("--no-pdm", action="store_true", help="skip the PDM score")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--overwrite", action="store_true", help="write into an --out folder dynflowdrive did not make "
+                   "(nothing there is deleted)")
     p.add_argument("overrides", nargs="*", default=[], help="section.key=value (world, data, and every run)")
     p.set_defaults(func=cmd_main)
 
@@ -387,14 +459,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="paper: every table; components: the component ablation and the retuned baseline; "
                    "features: the paper's world-feature extractor against the latent grid; cost: the lean "
                    "world model against the default")
-    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--seeds", type=POSITIVE, default=3)
     p.add_argument("--scale", default="default", choices=("small", "default"))
     p.add_argument("--data", type=Path, default=None, help="synthetic dataset (default: the config's data.path; "
                    "generated if missing)")
     p.add_argument("--out", type=Path, default=Path("results"), help="tables, figures and the runs")
     p.add_argument("--no-pdm", action="store_true", help="skip the PDM score")
     p.add_argument("--tables-only", action="store_true", help="tabulate the finished runs; train nothing")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (e.g. 1 per process when several "
+    p.add_argument("--overwrite", action="store_true", help="write into an --out folder dynflowdrive did not make "
+                   "(nothing there is deleted)")
+    p.add_argument("--threads", type=POSITIVE, default=None, help="torch threads (e.g. 1 per process when several "
                    "ablate processes share a suite; they split its runs between them)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("overrides", nargs="*", default=[], help="section.key=value applied to every run")
@@ -402,23 +476,40 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse with its usage errors on one line (status 2), like every other error of the command."""
+
+    def error(self, message: str) -> NoReturn:
+        """Print ``error: <message> (see <prog> --help)`` and exit 2."""
+        self.exit(2, f"error: {message} (see `{self.prog} --help`)\n")
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the console script."""
+    """Entry point of the console script.
+
+    A :class:`~dynflowdrive.errors.UserError` (a config field, a data folder, a checkpoint, an output path)
+    and an operating-system error about a named path (permission denied, disk full) print one line and
+    return 2; Ctrl-C prints one line and returns 130; anything else is a fault of the package and keeps its
+    traceback.
+    """
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as done:  # --help, --version, or a usage error (already printed on one line)
+        return int(done.code or 0)
     if args.command is None:
         parser.print_help()
         return 0
     try:
         return args.func(args)
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+    except KeyboardInterrupt as interrupt:  # Interrupted says what to do next
+        print(str(interrupt) or "interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:  # output piped into `head` and the like
         sys.stderr.close()
         return 0
-    except (ValueError, FileNotFoundError, RuntimeError) as error:
-        if args.debug:
+    except (UserError, OSError) as error:
+        if args.debug or not (isinstance(error, UserError) or error.filename is not None):
             raise
         print(f"error: {one_line(error)}", file=sys.stderr)
         return 2

@@ -8,6 +8,7 @@ types and out-of-range values raise :class:`ConfigError` naming the file and the
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -16,8 +17,10 @@ from typing import Any, Literal
 
 import yaml
 
+from dynflowdrive.errors import UserError
 
-class ConfigError(ValueError):
+
+class ConfigError(UserError):
     """A config value is missing, unknown, of the wrong type or out of range."""
 
 
@@ -64,10 +67,11 @@ class WorldConfig:
         _at_least(self.train_scenes, 0, "train_scenes")
         _at_least(self.val_scenes, 0, "val_scenes")
         _at_least(self.test_scenes, 0, "test_scenes")
-        _at_least(self.scene_seconds, 1.0, "scene_seconds")
-        _at_least(self.future_seconds, 0.0, "future_seconds")
-        _check(self.sim_hz % self.keyframe_hz == 0, "sim_hz", f"must be a multiple of keyframe_hz, got {self.sim_hz}")
+        _between(self.scene_seconds, 1.0, 3600.0, "scene_seconds")
+        _between(self.future_seconds, 0.0, 60.0, "future_seconds")
         _at_least(self.keyframe_hz, 1, "keyframe_hz")
+        _at_least(self.sim_hz, 1, "sim_hz")
+        _check(self.sim_hz % self.keyframe_hz == 0, "sim_hz", f"must be a multiple of keyframe_hz, got {self.sim_hz}")
         _at_least(self.image_height, 16, "image_height")
         _at_least(self.image_width, 16, "image_width")
         _between(self.supersample, 1, 4, "supersample")
@@ -373,6 +377,7 @@ class Config:
     nuscenes: NuScenesConfig = field(default_factory=NuScenesConfig)
 
     def __post_init__(self) -> None:
+        _at_least(self.seed, 0, "seed")
         # The reconstruction and stability terms of the criterion need a world model that produces them.
         kind, criterion = self.world_model.kind, self.selection.criterion
         _check(kind != "none" or criterion in ("none", "l2"), "selection.criterion",
@@ -448,6 +453,8 @@ def _convert(value: Any, tp: Any, name: str) -> Any:
                 raise ConfigError(f"{name} must be a number, got {value!r}") from None
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{name} must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{name} must be a finite number, got {value!r}")
         return float(value)
     if tp is str:
         if not isinstance(value, str):

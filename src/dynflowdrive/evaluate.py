@@ -19,6 +19,7 @@ from tqdm import tqdm
 
 from dynflowdrive.data.sample import Batch
 from dynflowdrive.data.store import atomic_write_bytes, atomic_write_text
+from dynflowdrive.errors import UserError
 from dynflowdrive.metrics import OpenLoopAccumulator
 from dynflowdrive.metrics.closed_loop import ClosedLoopAccumulator, SyntheticLogs
 
@@ -85,14 +86,14 @@ def evaluate_open_loop(batches, predict: PlannerFn, progress: bool = True,
     total = len(batches) if hasattr(batches, "__len__") else None
     for batch in tqdm(batches, total=total, desc="evaluating", unit="batch", disable=not progress):
         if batch.gt_trajectory.shape[1] < OPEN_LOOP_STEPS:
-            raise ValueError(f"open-loop metrics need >= {OPEN_LOOP_STEPS} future steps, "
+            raise UserError(f"open-loop metrics need >= {OPEN_LOOP_STEPS} future steps, "
                              f"got {batch.gt_trajectory.shape[1]} (data.num_future)")
         with torch.no_grad():
             plan = predict(batch).float().cpu()  # (B, T, 3) or (B, T, 2)
         pred = plan[:, :OPEN_LOOP_STEPS, :2]
         if pdm_accumulator is not None:
             if plan.shape[-1] != 3:
-                raise ValueError(f"the PDM score needs poses (B, T, 3) with headings, got {tuple(plan.shape)}")
+                raise UserError(f"the PDM score needs poses (B, T, 3) with headings, got {tuple(plan.shape)}")
             pdm_accumulator.update(plan.double().numpy(), batch.meta)
         gt = batch.gt_trajectory[:, :OPEN_LOOP_STEPS, :2]
         valid = batch.gt_trajectory_mask[:, :OPEN_LOOP_STEPS].all(dim=1)
@@ -107,7 +108,7 @@ def evaluate_open_loop(batches, predict: PlannerFn, progress: bool = True,
 
         buffer = io.BytesIO()
         arrays = {k: np.concatenate(v) if k != "token" else np.array(v) for k, v in saved.items()}
-        np.savez(buffer, **arrays)
+        np.savez(buffer, **arrays, dynflowdrive_format=np.array("dynflowdrive-predictions-v1"))  # marks it ours
         atomic_write_bytes(Path(save_predictions), buffer.getvalue())
     result = {"open_loop": accumulator.compute(), "per_command": accumulator.compute_per_command(),
               "samples": accumulator.samples}

@@ -25,6 +25,7 @@ import numpy as np
 
 from dynflowdrive.config import Config, config_to_dict, load_config
 from dynflowdrive.data.store import atomic_write_text
+from dynflowdrive.errors import UserError
 
 SETTING = ("model.ego_status=true",)
 # Steps of every run and the learning rate of every variant (the CPU-budget stand-in for the paper's
@@ -143,7 +144,7 @@ def run_config(variant: Variant, scale: str, seed: int, extra: tuple[str, ...] =
     """The resolved config of one run: the variant file, the ◇ setting, the scale, the variant's overrides,
     the seed, then ``extra`` (e.g. where the VAE is)."""
     if scale not in SCALES:
-        raise ValueError(f"unknown scale {scale!r}; valid: {', '.join(SCALES)}")
+        raise UserError(f"unknown scale {scale!r}; valid: {', '.join(SCALES)}")
     path = Path("configs") / f"{variant.config}.yaml"
     return load_config(path, [*SETTING, *SCALES[scale], *variant.overrides, f"seed={seed}", *extra])
 
@@ -167,7 +168,7 @@ def ensure_vae(config: Config, data_root: Path, progress: bool = True) -> None:
             architecture = ("block_out_channels", "layers_per_block", "latent_channels", "norm_num_groups",
                             "mid_block_attention")
             if any(found.get(key) != wanted[key] for key in architecture):
-                raise ValueError(f"{record}: the VAE there was pretrained with block_out_channels "
+                raise UserError(f"{record}: the VAE there was pretrained with block_out_channels "
                                  f"{found.get('block_out_channels')}, the config asks for "
                                  f"{wanted['block_out_channels']}; point world_model.vae_path at another folder")
         return
@@ -202,13 +203,13 @@ def check_same_config(out: Path, record: dict, config: Config) -> None:
 
     sidecar = Path(record["checkpoint"]).with_suffix(".json")
     if not sidecar.is_file():
-        raise ValueError(f"{out}: finished run without its checkpoint record {sidecar}; remove the folder to redo it")
+        raise UserError(f"{out}: finished run without its checkpoint record {sidecar}; remove the folder to redo it")
     stored = config_to_dict(config_from_dict(json.loads(sidecar.read_text())["config"]))
     wanted = config_to_dict(config)
     if stored != wanted:
         keys = sorted(f"{section}.{key}" for section in wanted if isinstance(wanted[section], dict)
                       for key in wanted[section] if stored.get(section, {}).get(key) != wanted[section][key])
-        raise ValueError(f"{out}: holds a run of another config (differs in {', '.join(keys[:4]) or 'seed'}); "
+        raise UserError(f"{out}: holds a run of another config (differs in {', '.join(keys[:4]) or 'seed'}); "
                          "remove it or write elsewhere")
 
 
@@ -227,7 +228,8 @@ def evaluate_run(weights: Path, data_root: Path, split: str, pdm: bool) -> dict:
 
 def run_one(variant: Variant, seed: int, scale: str, data_root: Path, out: Path, pdm: bool = True,
             extra: tuple[str, ...] = (), progress: bool = False) -> dict:
-    """Train and score one run in ``out`` (resumes: an existing ``metrics.json`` is returned as is)."""
+    """Train and score one run in ``out``. It resumes: an existing ``metrics.json`` is returned as is, and an
+    interrupted training continues from its resume state (its train_seconds then count the last part only)."""
     from dynflowdrive.data.dataset import SyntheticDataset
     from dynflowdrive.train.loop import train
 
@@ -240,12 +242,17 @@ def run_one(variant: Variant, seed: int, scale: str, data_root: Path, out: Path,
     from dynflowdrive.data.store import read_manifest
 
     if "test" not in read_manifest(data_root)["splits"]:
-        raise ValueError(f"{data_root}: no test split; generate the world with world.test_scenes > 0 "
+        raise UserError(f"{data_root}: no test split; generate the world with world.test_scenes > 0 "
                          "(configs/synthetic.yaml has 20)")
     ensure_vae(config, data_root, progress)
+    from dynflowdrive.train.resume import RESUME_FILE
+
+    # an interrupted run goes on from its resume state; a run killed before its first one starts anew
+    resume = (out / "checkpoints" / RESUME_FILE).is_file()
     start = time.perf_counter()
     with quiet_lightning(not progress):
-        weights = train(config, out, SyntheticDataset(data_root, "train", config.data), verbose=progress)
+        weights = train(config, out, SyntheticDataset(data_root, "train", config.data), verbose=progress,
+                        resume=resume, overwrite=not resume)
     trained = time.perf_counter() - start
     record = {"variant": variant.key, "seed": seed, "scale": scale, "train_seconds": round(trained, 1),
               "checkpoint": str(weights)}
@@ -429,7 +436,7 @@ def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str |
     from tqdm import tqdm
 
     if suite not in SUITES:
-        raise ValueError(f"unknown suite {suite!r}; valid: {', '.join(SUITES)}")
+        raise UserError(f"unknown suite {suite!r}; valid: {', '.join(SUITES)}")
     tables, out, data_root = SUITES[suite], Path(out), Path(data_root)
     # seed 0 of everything first, then the other seeds of the first (headline) table, then the rest: an
     # interrupted suite has every row, and seed noise where it matters most

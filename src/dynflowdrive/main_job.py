@@ -106,23 +106,26 @@ def write_report(out: Path, records: dict[str, dict], references: dict[str, dict
 
 def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, progress: bool = True,
              pictures: int = 3, extra: tuple[str, ...] = (), runs: str | Path | None = None,
-             scale: str = MAIN_SCALE) -> Path:
+             scale: str = MAIN_SCALE, overwrite: bool = False) -> Path:
     """Run the main job into ``out``; returns the report's path.
 
     ``runs`` is where the two runs live, as ``RUNS/VARIANT/seedN`` like the ablation suite's: pointing it at
     a suite's ``results/runs`` reuses that suite's seed runs of the same config instead of training again.
+    ``out`` must be new, empty or the main job's own (``overwrite``: write into another folder, deleting
+    nothing there); a data folder that holds another dataset than the config's is refused, never replaced.
     """
-    from dynflowdrive.data.synthetic import generate_dataset, is_generated
+    from dynflowdrive.data.synthetic import ensure_dataset, is_generated
+    from dynflowdrive.outputs import claim_folder
     from dynflowdrive.visualize import format_flow_health, visualize_checkpoint
 
-    out = Path(out)
+    out = claim_folder(out, "main", overwrite, "the main job's report and runs", legacy=("main.json",))
     config = load_config(config_path, list(extra)) if config_path else load_config(None, list(extra))
     data_root = Path(config.data.path)
     seconds: dict[str, float] = {}
     start = time.perf_counter()
     if not is_generated(data_root, config.world, config.seed):
         print(f"[1/5] generating the synthetic world into {data_root} (once)")
-        generate_dataset(data_root, config.world, config.seed, progress=progress)
+        ensure_dataset(data_root, config.world, config.seed, progress=progress)
     else:
         print(f"[1/5] synthetic world: {data_root} (already generated)")
     seconds["generate the world"] = time.perf_counter() - start

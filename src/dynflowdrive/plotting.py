@@ -93,7 +93,9 @@ def set_bev_axes(ax: Axes, half: float) -> None:
 
 def save_png(fig: Figure, path: str | Path, dpi: int = 110) -> Path:
     """Write ``fig`` as a PNG atomically (temporary file, then rename); returns the path."""
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=dpi)
+    from dynflowdrive import __version__
+
+    buffer = io.BytesIO()  # the Software chunk marks the file as ours (dynflowdrive.outputs.is_own_file)
+    fig.savefig(buffer, format="png", dpi=dpi, metadata={"Software": f"dynflowdrive {__version__}"})
     atomic_write_bytes(Path(path), buffer.getvalue())
     return Path(path)

@@ -34,6 +34,7 @@ from dynflowdrive.config import Config
 from dynflowdrive.data.sample import COMMAND_NAMES, Batch, Sample, collate
 from dynflowdrive.data.store import atomic_write_text, read_json
 from dynflowdrive.data.world import geometry as geo
+from dynflowdrive.errors import UserError
 from dynflowdrive.losses import trajectory_distance
 from dynflowdrive.model.planner import Planner, PlannerOutput
 from dynflowdrive.render.cameras import NEAR_PLANE, CameraRig, project_points
@@ -516,10 +517,14 @@ def visualize_checkpoint(checkpoint: str | Path, data: str | Path, out: str | Pa
                          split: str = "val", progress: bool = True) -> Pictures:
     """:func:`visualize` of a checkpoint on a split of a synthetic dataset (the library side of the command)."""
     from dynflowdrive.data.dataset import SyntheticDataset
-    from dynflowdrive.train.checkpoint import load_planner
+    from dynflowdrive.train.checkpoint import checkpoint_record, load_planner
+    from dynflowdrive.train.run_folder import check_inputs
 
+    if samples < 1:
+        raise UserError(f"--samples must be >= 1, got {samples}")
     planner, config = load_planner(checkpoint)
     dataset = SyntheticDataset(data, split, config.data)
     if len(dataset) == 0:
-        raise ValueError(f"{data}: split {split!r} has no samples")
+        raise UserError(f"{data}: split {split!r} has no samples")
+    check_inputs(checkpoint_record(checkpoint).get("inputs"), dataset[0], Path(checkpoint), f"{data} ({split})")
     return visualize(planner, config, dataset, out, samples, checkpoint=checkpoint, progress=progress)

@@ -28,17 +28,21 @@ DRIVABLE_RESOLUTION = 0.5  # metres per cell of the per-scene world mask
 FINITE_LOG_ARRAYS = ("ego", "boxes", "route", "intrinsics", "extrinsics")  # ego status and GT come from "ego"
 
 
-def check_scene(folder: Path, image_shape: tuple[int, ...], log: dict[str, np.ndarray], world: dict) -> None:
-    """Refuse a stored scene whose camera images do not have the manifest's size or whose log holds NaN or inf.
+def check_scene(folder: Path, images: np.ndarray, log: dict[str, np.ndarray], world: dict) -> None:
+    """Refuse a stored scene whose camera images are not uint8 of the manifest's size or whose log holds NaN or inf.
 
     Args:
         folder: the scene's folder (named in the message).
-        image_shape: shape of its images.npy, (K, V, 3, H, W).
+        images: its images.npy (memory-mapped), (K, V, 3, H, W) uint8.
         log: the arrays of its log.npz.
         world: the manifest's world config.
     Raises:
         DatasetError: one line naming the file and what was expected.
     """
+    if images.dtype != np.uint8:
+        raise DatasetError(f"{folder / 'images.npy'}: camera images are {images.dtype}, the dataset format stores "
+                           "uint8")
+    image_shape = images.shape
     keyframes = int(round(world["scene_seconds"] * world["keyframe_hz"]))
     expected = (keyframes, len(log["intrinsics"]), 3, world["image_height"], world["image_width"])
     if tuple(image_shape) != expected:
@@ -61,7 +65,7 @@ class _Scene:
         self.lidar = np.load(folder / "lidar.npy", mmap_mode="r") if with_lidar else None
         with np.load(folder / "log.npz", allow_pickle=False) as log:
             self.log = {key: log[key] for key in log.files}
-        check_scene(folder, self.images.shape, self.log, world)
+        check_scene(folder, self.images, self.log, world)
         road_map = read_json(folder / "map.json")
         self.drivable, self.origin = drivable_raster([np.asarray(p) for p in road_map["drivable_area"]],
                                                      DRIVABLE_RESOLUTION)

@@ -9,7 +9,9 @@ import numpy as np
 from dynflowdrive.config import DataConfig
 from dynflowdrive.data.dataset import SyntheticDataset
 from dynflowdrive.data.sample import COMMAND_NAMES, Sample
-from dynflowdrive.data.store import read_manifest
+from dynflowdrive.data.store import DatasetError, read_manifest
+from dynflowdrive.errors import UserError
+from dynflowdrive.outputs import check_file_output
 
 SPEED_BINS = (0.0, 0.5, 3.0, 6.0, 9.0, 12.0, 20.0)
 
@@ -88,8 +90,13 @@ def contact_sheet(sample: Sample, camera_names: tuple[str, ...], path: Path, cel
 
 
 def inspect_dataset(root: str | Path, png: str | Path | None = None, sample_index: int | None = None,
-                    data: DataConfig | None = None) -> tuple[str, dict]:
-    """Statistics of every split as text and data; writes the contact sheet PNG (default DIR/inspect.png)."""
+                    data: DataConfig | None = None, overwrite: bool = False) -> tuple[str, dict]:
+    """Statistics of every split as text and data; writes the contact sheet PNG (default DIR/inspect.png).
+
+    Raises:
+        UserError: ``sample_index`` is out of range, or ``png`` is a file dynflowdrive did not write (unless
+            ``overwrite``).
+    """
     root = Path(root)
     manifest = read_manifest(root)
     data = data or DataConfig()
@@ -100,9 +107,16 @@ def inspect_dataset(root: str | Path, png: str | Path | None = None, sample_inde
             continue
         stats[split] = split_statistics(dataset)
         texts.append(format_statistics(split, stats[split]))
-    train = SyntheticDataset(root, "train" if stats.get("train") else next(iter(stats)), data)
+    if not stats:
+        raise DatasetError(f"{root}: no split holds any samples")
+    split = "train" if stats.get("train") else next(iter(stats))
+    train = SyntheticDataset(root, split, data)
     index = sample_index if sample_index is not None else min(len(train) - 1, 12)
+    if not 0 <= index < len(train):
+        raise UserError(f"--sample must be in [0, {len(train) - 1}] (the {split} split of {root} holds "
+                        f"{len(train)} samples), got {index}")
     png = Path(png) if png is not None else root / "inspect.png"
+    check_file_output(png, overwrite, "--png")
     names = tuple(str(n) for n in train.scene(train.index[index][0]).log["camera_names"])
     contact_sheet(train[index], names, png, data.drivable_resolution)
     size = sum(r["bytes"] for r in manifest["files"].values())

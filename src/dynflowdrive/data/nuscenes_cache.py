@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 from dynflowdrive import __version__
 from dynflowdrive.config import DataConfig, NuScenesConfig
-from dynflowdrive.data.nuscenes import SPLITS, TABLES, NuScenesDataset, load_nuscenes, vad_command
+from dynflowdrive.data.nuscenes import SPLITS, TABLES, NuScenesDataset, load_nuscenes, split_scene_names, vad_command
 from dynflowdrive.data.sample import Sample
 from dynflowdrive.data.store import (
     MANIFEST,
@@ -141,31 +141,77 @@ def _finished(folder: Path, settings: dict, tables: str) -> dict | None:
 
 def prepare_nuscenes(dataroot: str | Path, version: str = "v1.0-trainval", out: str | Path = "data/nuscenes_cache",
                      splits: tuple[str, ...] | None = None, options: NuScenesConfig | None = None,
-                     data: DataConfig | None = None, workers: int = 1, progress: bool = True) -> dict:
+                     data: DataConfig | None = None, workers: int = 1, progress: bool = True,
+                     overwrite: bool = False) -> dict:
     """Cache the official splits of a nuScenes version into ``out``; resumable, returns the manifest.
 
     Args:
         dataroot: the nuScenes folder.
         version: "v1.0-trainval", "v1.0-mini" or "v1.0-test".
         out: the cache folder; finished scenes already there are kept (they must match the settings).
-        splits: which splits (default: every official split of the version, e.g. train and val).
+        splits: which official splits (default: every split of the version with scenes present; a download
+            that holds only some of the blobs prepares those, and the manifest's ``skipped`` says which not).
         options: image size, JPEG quality, frame, classes, filters, CAN bus (``NuScenesConfig``).
         data: the composition: horizon T, agents A, route points, drivable raster (``DataConfig``).
         workers: threads that prepare scenes in parallel (image decoding and encoding run outside the GIL).
         progress: show a progress bar.
+        overwrite: write into an ``out`` folder that is not a cache of this package (nothing there is deleted).
     Returns:
         The manifest written to ``out/manifest.json``.
+    Raises:
+        DatasetError: a split named in ``splits`` has no scene present, or no split of the version has any.
+        OutputError: ``out`` is a folder dynflowdrive did not make, or another process prepares it.
     """
+    from dynflowdrive.outputs import check_folder_output, output_lock
+
     options, data = options or NuScenesConfig(), data or DataConfig()
     dataroot, out = Path(dataroot), Path(out)
     if version not in SPLITS:
         raise DatasetError(f"unknown nuScenes version {version!r} (valid: {', '.join(SPLITS)})")
+    with output_lock(out):
+        check_folder_output(out, is_cache_folder, overwrite, "a nuScenes cache")
+        return _prepare(dataroot, version, out, splits, options, data, workers, progress)
+
+
+def is_cache_folder(path: Path) -> bool:
+    """Whether ``path`` is a cache this package wrote: its manifest, or (before the first manifest) scene records."""
+    try:
+        return json.loads((Path(path) / MANIFEST).read_text()).get("format") == FORMAT
+    except (OSError, ValueError, AttributeError):
+        return any(Path(path).glob("*/*/scene.json"))
+
+
+def present_splits(nusc, dataroot: Path, version: str,
+                   splits: tuple[str, ...] | None) -> tuple[list[str], list[str]]:
+    """(the splits to prepare, a note per split left out) for the scenes of ``nusc``.
+
+    Raises:
+        DatasetError: a requested split has no scene present, or (``splits`` None) no split has any.
+    """
+    present = {scene["name"] for scene in nusc.scene}
+    counts = {s: (sum(n in present for n in names), len(names))
+              for s in (splits or tuple(SPLITS[version])) for names in [split_scene_names(version, s)]}
+    missing = [s for s, (found, _) in counts.items() if not found]
+    if splits and missing:
+        raise DatasetError(f"{dataroot / version}: none of the {counts[missing[0]][1]} scenes of the official "
+                           f"{missing[0]} split is present (--splits {' '.join(splits)})")
+    chosen = [s for s in counts if s not in missing]
+    if not chosen:
+        raise DatasetError(f"{dataroot / version}: none of the scenes of the official splits "
+                           f"({', '.join(counts)}) is present")
+    return chosen, [f"split {s} skipped: none of its {counts[s][1]} official scenes is in {dataroot / version}"
+                    for s in missing]
+
+
+def _prepare(dataroot: Path, version: str, out: Path, splits: tuple[str, ...] | None, options: NuScenesConfig,
+             data: DataConfig, workers: int, progress: bool) -> dict:
     nusc = load_nuscenes(dataroot, version)
     table_sums = {name: sha256(dataroot / version / f"{name}.json") for name in TABLES}
     tables = hashlib.sha256(json.dumps(table_sums, sort_keys=True).encode()).hexdigest()
     settings = cache_settings(options, data)
     records, jobs = {}, []
-    for split in splits or tuple(SPLITS[version]):
+    chosen, skipped = present_splits(nusc, dataroot, version, splits)
+    for split in chosen:
         # every key frame is cached; data.history only changes how samples are composed from the cache
         dataset = NuScenesDataset(dataroot, version, split, dataclasses.replace(data, history=False), options,
                                   nusc=nusc)
@@ -191,7 +237,7 @@ def prepare_nuscenes(dataroot: str | Path, version: str = "v1.0-trainval", out: 
                 future.cancel()
             raise
     bar.close()
-    manifest = _manifest(out, dataroot, version, settings, table_sums, records)
+    manifest = {**_manifest(out, dataroot, version, settings, table_sums, records), "skipped": skipped}
     atomic_write_text(out / MANIFEST, json.dumps(manifest, indent=1))
     return manifest
 

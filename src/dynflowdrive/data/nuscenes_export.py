@@ -55,6 +55,7 @@ from dynflowdrive.data.store import (
 )
 from dynflowdrive.data.world import geometry as geo
 from dynflowdrive.data.world.roads import map_from_dict
+from dynflowdrive.errors import UserError
 from dynflowdrive.render.lidar import LidarSensor, lidar_points
 
 LOCATIONS = ("boston-seaport", "singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown")
@@ -130,11 +131,11 @@ def official_scene_names(version: str, split: str, count: int) -> list[str]:
     from nuscenes.utils import splits
 
     if version not in VERSION_SPLITS:
-        raise ValueError(f"version must be one of {', '.join(VERSION_SPLITS)}, got {version!r}")
+        raise UserError(f"version must be one of {', '.join(VERSION_SPLITS)}, got {version!r}")
     official = VERSION_SPLITS[version][("train", "val").index(split)]
     names = [n for n in getattr(splits, official) if int(n[-4:]) not in CAN_BUS_MISSING]
     if count > len(names):
-        raise ValueError(f"{version} has {len(names)} {split} scene names, the synthetic dataset {count} scenes "
+        raise UserError(f"{version} has {len(names)} {split} scene names, the synthetic dataset {count} scenes "
                          f"(export to v1.0-trainval)")
     return names[:count]
 
@@ -559,7 +560,8 @@ def _load_scenes(root: Path, manifest: dict, version: str) -> list[_Scene]:
 
 def export_nuscenes(synthetic_dir: str | Path, out_dir: str | Path, version: str = "v1.0-trainval",
                     category_order: Literal["v1.0", "lidarseg"] = "v1.0", jpeg_quality: int = 95, sweeps: bool = True,
-                    can_bus: bool = True, map_expansion: bool = True, progress: bool = True) -> dict:
+                    can_bus: bool = True, map_expansion: bool = True, progress: bool = True,
+                    overwrite: bool = False) -> dict:
     """Write a synthetic dataset as nuScenes v1.0 tables, JPEGs, point clouds, map masks and expansion, CAN bus.
 
     Train scenes get the first names of the official train split of ``version``, val scenes those of val,
@@ -576,10 +578,32 @@ def export_nuscenes(synthetic_dir: str | Path, out_dir: str | Path, version: str
         can_bus: also write the CAN bus pose and route messages.
         map_expansion: also write maps/expansion/<location>.json for the 4 locations.
         progress: show a progress bar.
+        overwrite: replace ``out_dir`` even when it is not an export of this package.
     Returns:
         The export record also written to ``OUT/dynflowdrive_export.json``.
+    Raises:
+        OutputError: ``out_dir`` holds something that is not an export (without ``overwrite``), or another
+            process writes it; checked before anything is exported.
     """
+    from dynflowdrive.outputs import check_folder_output, clean_stale_staging, output_lock
+
     root, out = Path(synthetic_dir), Path(out_dir)
+    with output_lock(out):
+        clean_stale_staging(out)
+        check_folder_output(out, is_export, overwrite, "a nuScenes export")
+        return _export(root, out, version, category_order, jpeg_quality, sweeps, can_bus, map_expansion, progress)
+
+
+def is_export(path: Path) -> bool:
+    """Whether ``path`` holds an export this package wrote (its export record says so)."""
+    try:
+        return json.loads((Path(path) / EXPORT_RECORD).read_text()).get("format") == "dynflowdrive-nuscenes-export"
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _export(root: Path, out: Path, version: str, category_order: Literal["v1.0", "lidarseg"], jpeg_quality: int,
+            sweeps: bool, can_bus: bool, map_expansion: bool, progress: bool) -> dict:
     manifest = read_manifest(root)
     scenes = _load_scenes(root, manifest, version)
     if not scenes:

@@ -29,12 +29,14 @@ from typing import Any
 
 import numpy as np
 
+from dynflowdrive.errors import UserError
+
 FORMAT = "dynflowdrive-synthetic"
 FORMAT_VERSION = 2  # 2: log.npz records ego_red_light
 MANIFEST = "manifest.json"
 
 
-class DatasetError(ValueError):
+class DatasetError(UserError):
     """A dataset folder is missing, of another format, incomplete or corrupted."""
 
 
@@ -101,7 +103,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 @contextmanager
 def staging_dir(final: Path) -> Iterator[Path]:
     """A temporary folder beside ``final`` that replaces it on success and is removed on failure."""
-    final = Path(final)
+    final = Path(os.path.abspath(final))  # "." and ".." have no name to stage beside
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent))
     tmp.chmod(0o755)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +37,7 @@ from dynflowdrive.data.world.raster import ground_raster
 from dynflowdrive.data.world.roads import RoadMap, generate_map, map_to_dict
 from dynflowdrive.data.world.simulate import EGO_START_S, WARMUP_SECONDS, SceneLog, Simulator
 from dynflowdrive.data.world.traffic import EGO_CENTRE_AHEAD, EGO_LENGTH, EGO_WIDTH
+from dynflowdrive.errors import Interrupted, OutputError
 from dynflowdrive.render.cameras import make_rig
 from dynflowdrive.render.lidar import lidar_bev
 from dynflowdrive.render.renderer import Renderer
@@ -168,7 +170,76 @@ def is_generated(out: Path, world: WorldConfig, seed: int) -> bool:
     return manifest["world"] == config_to_dict(world) and manifest["seed"] == seed
 
 
-def generate_dataset(out: str | Path, world: WorldConfig, seed: int = 0, progress: bool = True) -> dict:
+def is_dataset_folder(path: Path) -> bool:
+    """Whether ``path`` is a synthetic dataset this package wrote (its manifest says so), complete or not."""
+    try:
+        return json.loads((Path(path) / MANIFEST).read_text()).get("format") == FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def describe_world(world: dict, seed: object) -> str:
+    """'100 / 20 / 20 train / val / test scenes, 6 nuscenes cameras, seed 0' for a message."""
+    counts = " / ".join(str(world.get(f"{s}_scenes", "?")) for s in SPLITS)
+    return f"{counts} train / val / test scenes, {world.get('cameras', '?')} cameras, seed {seed}"
+
+
+def check_dataset_output(out: Path, world: WorldConfig, seed: int, overwrite: bool,
+                         remedy: str = "pass --overwrite to replace it or choose another --out") -> None:
+    """Refuse to write a dataset where something else is: a folder dynflowdrive did not make, or a dataset of
+    another config or seed (unless ``overwrite``). A dataset of this config and seed may be regenerated.
+
+    Raises:
+        OutputError: one line naming ``out`` and what it holds; nothing there has been touched.
+    """
+    from dynflowdrive.outputs import check_folder_output
+
+    state = check_folder_output(out, is_dataset_folder, overwrite, "a dataset")
+    if state != "own" or overwrite or is_generated(out, world, seed):
+        return
+    try:
+        manifest = json.loads((out / MANIFEST).read_text())
+        found = describe_world(manifest.get("world") or {}, manifest.get("seed"))
+    except (OSError, ValueError, AttributeError):
+        found = "an unreadable manifest"
+    raise OutputError(f"{out}: holds another dataset ({found}) than the one asked for "
+                      f"({describe_world(config_to_dict(world), seed)}); {remedy}")
+
+
+def ensure_dataset(root: Path, world: WorldConfig, seed: int, progress: bool = True) -> bool:
+    """Generate the world into ``root`` unless it already holds it (the main job, ``ablate``); returns whether
+    it generated. Another dataset or someone else's folder at ``root`` is refused, never replaced.
+    """
+    if is_generated(root, world, seed):
+        return False
+    check_dataset_output(root, world, seed, overwrite=False, remedy="set data.path to another folder, or replace "
+                         f"it with `dynflowdrive generate --out {root} --overwrite`")
+    generate_dataset(root, world, seed, progress=progress)
+    return True
+
+
+def _ignore_interrupts() -> None:
+    """Pool workers leave Ctrl-C to the parent, which stops them (one message, not one traceback each)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _run_jobs(args: list[tuple], workers: int, bar: tqdm) -> list[tuple]:
+    results = []
+    if workers > 1 and len(args) > 1:
+        context = multiprocessing.get_context("spawn")
+        with context.Pool(min(workers, len(args)), initializer=_ignore_interrupts) as pool:
+            for result in pool.imap_unordered(_job, args):  # the context terminates the workers on Ctrl-C
+                results.append(result)
+                bar.update()
+    else:
+        for a in args:
+            results.append(_job(a))
+            bar.update()
+    return results
+
+
+def generate_dataset(out: str | Path, world: WorldConfig, seed: int = 0, progress: bool = True,
+                     overwrite: bool = False) -> dict:
     """Generate the train and val splits into ``out`` atomically and return the manifest.
 
     Args:
@@ -176,27 +247,36 @@ def generate_dataset(out: str | Path, world: WorldConfig, seed: int = 0, progres
         world: the world config (scene counts, cameras, traffic, ...).
         seed: the dataset seed; the same seed and config give identical files.
         progress: show a progress bar.
+        overwrite: replace ``out`` even when it holds another dataset or files dynflowdrive did not make.
     Returns:
         The manifest that was written to ``out/manifest.json``.
+    Raises:
+        OutputError: ``out`` holds something else (see :func:`check_dataset_output`), or another process is
+            writing it; checked before any scene is generated.
+        Interrupted: Ctrl-C; ``out`` is as it was.
     """
+    from dynflowdrive.outputs import clean_stale_staging, output_lock
+
     out = Path(out)
+    with output_lock(out):
+        clean_stale_staging(out)  # a killed run's staging folder
+        check_dataset_output(out, world, seed, overwrite)
+        try:
+            return _generate(out, world, seed, progress)
+        except KeyboardInterrupt:
+            raise Interrupted(f"generate interrupted; {out} is as it was before") from None
+
+
+def _generate(out: Path, world: WorldConfig, seed: int, progress: bool) -> dict:
     start = time.perf_counter()
     jobs = [(split, i) for split in SPLITS for i in range(getattr(world, f"{split}_scenes"))]
     with staging_dir(out) as tmp:
         args = [(world, seed, split, i, str(tmp)) for split, i in jobs]
-        results = []
         bar = tqdm(total=len(args), desc="generating scenes", unit="scene", disable=not progress)
-        if world.workers > 1 and len(args) > 1:
-            context = multiprocessing.get_context("spawn")
-            with context.Pool(min(world.workers, len(args))) as pool:
-                for result in pool.imap_unordered(_job, args):
-                    results.append(result)
-                    bar.update()
-        else:
-            for a in args:
-                results.append(_job(a))
-                bar.update()
-        bar.close()
+        try:
+            results = _run_jobs(args, world.workers, bar)
+        finally:
+            bar.close()
         results.sort(key=lambda r: (SPLITS.index(r[0]), r[1]))
         splits = {s: {"scenes": 0, "keyframes": 0} for s in SPLITS if s != "test" or world.test_scenes}
         files: dict[str, dict] = {}

@@ -17,6 +17,8 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from dynflowdrive.errors import MissingDependencyError
+
 VelocityFn = Callable[[Tensor, Tensor], Tensor]
 Solver = Literal["euler", "midpoint", "rk4", "dopri5"]
 SOLVERS: tuple[str, ...] = ("euler", "midpoint", "rk4", "dopri5")
@@ -76,7 +78,8 @@ def odeint_rollout(velocity: VelocityFn, z0: Tensor, num_steps: int, method: str
     try:
         from torchdiffeq import odeint
     except ImportError as error:  # an optional dependency (the `ode` extra)
-        raise ImportError(f"solver {method!r} needs torchdiffeq (pip install 'dynflowdrive[ode]')") from error
+        raise MissingDependencyError(f"world_model.solver {method!r} needs torchdiffeq, which is not installed "
+                                     "(pip install 'dynflowdrive[ode]')") from error
     grid = torch.linspace(0.0, 1.0, num_steps + 1, dtype=z0.dtype, device=z0.device)  # (K+1,)
     options = {"rtol": ADAPTIVE_RTOL, "atol": ADAPTIVE_ATOL} if method == "dopri5" else {}
     states = odeint(lambda s, z: _checked_velocity(velocity, z, s), z0, grid, method=method, **options)

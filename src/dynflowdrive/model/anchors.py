@@ -25,6 +25,7 @@ from sklearn.cluster import KMeans
 
 from dynflowdrive.data.sample import COMMAND_NAMES, Sample
 from dynflowdrive.data.store import atomic_write_bytes, atomic_write_text
+from dynflowdrive.errors import MissingInputError, UserError
 
 FORMAT = "dynflowdrive-anchors-v1"
 FRAME = "ego frame at t: x forward, y left, metres; yaw radians; 0.5 s steps"
@@ -33,7 +34,7 @@ FRAME = "ego frame at t: x forward, y left, metres; yaw radians; 0.5 s steps"
 def _cluster(trajectories: np.ndarray, modes: int, seed: int, what: str) -> np.ndarray:
     """N centres (N, T, 3) of trajectories (S, T, 3), ordered by final (y, x)."""
     if len(trajectories) < modes:
-        raise ValueError(f"{what} has {len(trajectories)} complete trajectories, need at least modes={modes}")
+        raise UserError(f"{what} has {len(trajectories)} complete trajectories, need at least modes={modes}")
     features = trajectories[:, :, :2].reshape(len(trajectories), -1)  # (S, T*2)
     kmeans = KMeans(n_clusters=modes, n_init=4, random_state=seed).fit(features)
     centres = np.zeros((modes, *trajectories.shape[1:]), dtype=np.float64)  # (N, T, 3)
@@ -89,7 +90,7 @@ def collect_trajectories(samples: Iterable[Sample]) -> tuple[np.ndarray, np.ndar
         masks.append(sample.gt_trajectory_mask)
         commands.append(sample.command)
     if not trajectories:
-        raise ValueError("no samples to compute anchors from")
+        raise UserError("no samples to compute anchors from")
     return np.stack(trajectories), np.stack(masks), np.asarray(commands, dtype=np.int64)
 
 
@@ -123,7 +124,7 @@ def save_anchors(path: str | Path, anchors: np.ndarray, metadata: dict) -> Path:
         atomic_write_bytes(path, buffer.getvalue())
         atomic_write_text(path.with_suffix(".json"), json.dumps(metadata, indent=2) + "\n")
     else:
-        raise ValueError(f"anchor file must end in .safetensors or .npy, got {path.name}")
+        raise UserError(f"anchor file must end in .safetensors or .npy, got {path.name}")
     return path
 
 
@@ -135,7 +136,7 @@ def load_anchors(path: str | Path) -> tuple[np.ndarray, dict]:
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"anchor file {path} does not exist (make it with `dynflowdrive anchors`)")
+        raise MissingInputError(f"anchor file {path} does not exist (make it with `dynflowdrive anchors`)")
     if path.suffix == ".safetensors":
         with safe_open(str(path), framework="numpy") as handle:
             anchors = handle.get_tensor("anchors")
@@ -145,7 +146,7 @@ def load_anchors(path: str | Path) -> tuple[np.ndarray, dict]:
         sidecar = path.with_suffix(".json")
         metadata = json.loads(sidecar.read_text()) if sidecar.exists() else {}
     else:
-        raise ValueError(f"anchor file must end in .safetensors or .npy, got {path.name}")
+        raise UserError(f"anchor file must end in .safetensors or .npy, got {path.name}")
     return anchors.astype(np.float32), metadata
 
 
@@ -154,6 +155,6 @@ def anchor_tensor(path: str | Path, modes: int, num_future: int) -> torch.Tensor
     anchors, _ = load_anchors(path)
     expected = (len(COMMAND_NAMES), modes, num_future, 3)
     if anchors.shape != expected:
-        raise ValueError(f"{path}: anchors must be (Nm, N, T, 3) = {expected} for model.num_modes={modes} and "
+        raise UserError(f"{path}: anchors must be (Nm, N, T, 3) = {expected} for model.num_modes={modes} and "
                          f"data.num_future={num_future}, got {anchors.shape}")
     return torch.from_numpy(anchors)

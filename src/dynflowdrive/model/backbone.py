@@ -14,6 +14,8 @@ import torch
 import torchvision
 from torch import Tensor, nn
 
+from dynflowdrive.errors import MissingInputError, UserError
+
 BACKBONES = ("small_cnn", "resnet18", "resnet34", "resnet50", "swin_t")
 
 # ImageNet statistics: torchvision's pretrained weights expect inputs normalised with them.
@@ -80,7 +82,7 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"weight file {path} does not exist (weights are never downloaded)")
+        raise MissingInputError(f"weight file {path} does not exist (weights are never downloaded)")
     if path.suffix == ".safetensors":
         from dynflowdrive.train.checkpoint import read_safetensors  # refuses pickles, truncated and corrupted files
 
@@ -89,14 +91,14 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as error:  # weights_only refuses anything but tensors and plain containers
         reason = str(error).strip().splitlines()[0]
-        raise ValueError(f"{path}: refused, the pickle holds more than tensors and plain data ({reason})") from None
+        raise UserError(f"{path}: refused, the pickle holds more than tensors and plain data ({reason})") from None
     except (RuntimeError, EOFError) as error:
-        raise ValueError(f"{path}: not a readable weight file ({error}); it is truncated or corrupted") from None
+        raise UserError(f"{path}: not a readable weight file ({error}); it is truncated or corrupted") from None
     for key in ("state_dict", "model"):
         if isinstance(data, dict) and isinstance(data.get(key), dict):
             data = data[key]
     if not isinstance(data, dict):
-        raise ValueError(f"{path} holds a {type(data).__name__}, expected a state dict")
+        raise UserError(f"{path} holds a {type(data).__name__}, expected a state dict")
     return data
 
 
@@ -106,7 +108,7 @@ def _load_weights(model: nn.Module, path: str | Path, classifier_prefixes: tuple
     result = model.load_state_dict(state, strict=False)
     missing = [k for k in result.missing_keys if not k.startswith(classifier_prefixes)]
     if missing or result.unexpected_keys:
-        raise ValueError(f"{path} does not match the backbone: missing {missing[:5]}, "
+        raise UserError(f"{path} does not match the backbone: missing {missing[:5]}, "
                          f"unexpected {result.unexpected_keys[:5]}")
 
 

@@ -21,6 +21,7 @@ from torch.utils.data import Dataset
 from dynflowdrive.config import ModelConfig
 from dynflowdrive.data.dataset import make_loader
 from dynflowdrive.data.sample import Batch
+from dynflowdrive.errors import UserError
 from dynflowdrive.model.anchors import anchor_tensor
 from dynflowdrive.model.scene_encoder import SceneEncoder
 from dynflowdrive.model.trajectory_decoder import NUM_COMMANDS, TrajectoryDecoder, select_command
@@ -122,7 +123,7 @@ def _input(batch: Batch, name: str, used: bool, switch: str, remedy: str) -> Ten
         return None
     value = getattr(batch, name)
     if value is None:
-        raise ValueError(f"this planner reads {name} ({switch}) but the batch has none: {remedy}")
+        raise UserError(f"this planner reads {name} ({switch}) but the batch has none: {remedy}")
     return value
 
 

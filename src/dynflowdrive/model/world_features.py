@@ -37,6 +37,7 @@ from torch.nn import functional as F
 
 from dynflowdrive.config import VaeConfig, WorldModelConfig
 from dynflowdrive.data.sample import Batch
+from dynflowdrive.errors import MissingInputError
 from dynflowdrive.model.cell_attention import attend_cells
 from dynflowdrive.model.positional import sine_embedding_2d
 
@@ -72,7 +73,7 @@ def load_vae(path: str | Path) -> AutoencoderKL:
 
     folder = Path(path)
     if not (folder / "config.json").is_file():
-        raise FileNotFoundError(f"world_model.vae_path {folder}: not a save_pretrained folder (no config.json); "
+        raise MissingInputError(f"world_model.vae_path {folder}: not a save_pretrained folder (no config.json); "
                                 f"write one with `dynflowdrive pretrain-vae --data DIR --out {folder}`")
     # low_cpu_mem_usage=False: the default would want `accelerate` and warn without it; the VAE is small
     return AutoencoderKL.from_pretrained(folder, local_files_only=True, low_cpu_mem_usage=False)

@@ -30,6 +30,7 @@ from safetensors.torch import load, save
 import dynflowdrive
 from dynflowdrive.config import Config, config_from_dict, config_to_dict
 from dynflowdrive.data.store import atomic_write_bytes, atomic_write_text
+from dynflowdrive.errors import MissingInputError, UserError
 from dynflowdrive.model.planner import Planner, empty_anchors
 from dynflowdrive.train.faults import check_finite_state
 
@@ -37,7 +38,7 @@ FORMAT = "dynflowdrive-checkpoint-v1"
 PICKLE_SIGNATURES = (b"PK\x03\x04", b"\x80")  # torch.save's zip archive, a raw pickle (protocol >= 2)
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError):
     """A checkpoint file is truncated, corrupted, pickled, or does not fit its config."""
 
 
@@ -74,7 +75,7 @@ def read_safetensors(path: str | Path, sha256: str | None = None,
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"checkpoint file {path} does not exist")
+        raise MissingInputError(f"checkpoint file {path} does not exist")
     data = path.read_bytes()
     if data.startswith(PICKLE_SIGNATURES) and data[8:9] != b"{":  # a safetensors header is JSON from byte 8
         raise CheckpointError(f"{path}: holds a pickle (torch.save or a Lightning .ckpt), which is never loaded "
@@ -139,6 +140,41 @@ def save_checkpoint(path: str | Path, planner: Planner, config: Config, metrics:
     return weights
 
 
+def mark_complete(sidecar: str | Path) -> None:
+    """Set ``complete`` in a checkpoint sidecar: the run that wrote it has finished."""
+    record = json.loads(Path(sidecar).read_text())
+    atomic_write_text(Path(sidecar), json.dumps({**record, "complete": True}, indent=2) + "\n")
+
+
+def checkpoint_record(path: str | Path) -> dict:
+    """The sidecar record of a checkpoint (config, inputs, completeness, ...), without reading the weights.
+
+    Raises:
+        MissingInputError: the sidecar does not exist.
+        CheckpointError: it is not valid JSON or of another format.
+    """
+    _, sidecar = checkpoint_paths(path)
+    if not sidecar.is_file():
+        raise MissingInputError(f"checkpoint file {sidecar} does not exist")
+    try:
+        record = json.loads(sidecar.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise CheckpointError(f"{sidecar}: not valid JSON ({error}); the sidecar is truncated or corrupted") from None
+    if not isinstance(record, dict) or record.get("format") != FORMAT:
+        found = record.get("format") if isinstance(record, dict) else type(record).__name__
+        raise CheckpointError(f"{sidecar} is not a {FORMAT} sidecar (format {found!r})")
+    return record
+
+
+def unfinished_note(path: str | Path, record: dict) -> str | None:
+    """A line saying that the checkpoint comes from a run that has not finished, or None (finished, or written
+    before sidecars recorded it)."""
+    if record.get("complete", True):
+        return None
+    return (f"{path} comes from a run that did not finish (step {record.get('step')}): its numbers are not the "
+            "finished run's; continue the run with `dynflowdrive train --resume`")
+
+
 def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     """The state dict and the sidecar record of a checkpoint, after checking the weights' SHA-256.
 
@@ -148,16 +184,9 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str
             corrupted or pickled.
     """
     weights, sidecar = checkpoint_paths(path)
-    for file in (weights, sidecar):
-        if not file.is_file():
-            raise FileNotFoundError(f"checkpoint file {file} does not exist")
-    try:
-        record = json.loads(sidecar.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise CheckpointError(f"{sidecar}: not valid JSON ({error}); the sidecar is truncated or corrupted") from None
-    if not isinstance(record, dict) or record.get("format") != FORMAT:
-        found = record.get("format") if isinstance(record, dict) else type(record).__name__
-        raise CheckpointError(f"{sidecar} is not a {FORMAT} sidecar (format {found!r})")
+    if not weights.is_file():
+        raise MissingInputError(f"checkpoint file {weights} does not exist")
+    record = checkpoint_record(path)
     state, _ = read_safetensors(weights, record.get("sha256"), origin=str(sidecar))  # older sidecars hold no sha256
     return state, record
 

@@ -15,12 +15,14 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from dynflowdrive.errors import UserError
+
 # The terms of PlannerModule._losses that are checked: the loss, its parts and the stability S_n that feeds
 # the selection of n*.
 CHECKED_TERMS = ("loss", "trajectory", "score", "rec", "flow", "stability")
 
 
-class NonFiniteLossError(RuntimeError):
+class NonFiniteLossError(UserError, RuntimeError):
     """A training loss term is NaN or inf."""
 
 

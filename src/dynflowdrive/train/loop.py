@@ -20,6 +20,7 @@ More processes are a config change: ``train.devices`` x ``train.num_nodes`` proc
 from __future__ import annotations
 
 import math
+import signal
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -28,12 +29,14 @@ import lightning as L
 import torch
 from lightning.pytorch.callbacks import TQDMProgressBar
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+from lightning.pytorch.trainer.states import TrainerStatus
 from torch.utils.data import Dataset
 
 from dynflowdrive.config import Config, TrainConfig
 from dynflowdrive.data.dataset import make_loader
 from dynflowdrive.data.sampler import EpochSampler
-from dynflowdrive.train.checkpoint import save_checkpoint, save_world_weights
+from dynflowdrive.errors import Interrupted, UserError
+from dynflowdrive.train.checkpoint import mark_complete, save_checkpoint, save_world_weights
 from dynflowdrive.train.module import PlannerModule
 from dynflowdrive.train.resume import (
     RESUME_FILE,
@@ -42,6 +45,7 @@ from dynflowdrive.train.resume import (
     load_for_resume,
     read_csv_rows,
 )
+from dynflowdrive.train.run_folder import claimed_run, input_spec
 
 BEST_METRIC = "val/l2"
 
@@ -62,9 +66,10 @@ class SafetensorsCheckpoint(L.Callback):
     """Writes ``last`` after every epoch and at the end of training, and ``best`` by val/l2 (rank 0 only);
     its history and best value travel in the resume state."""
 
-    def __init__(self, directory: Path, config: Config) -> None:
+    def __init__(self, directory: Path, config: Config, inputs: dict | None = None) -> None:
         self.directory = directory
         self.config = config
+        self.inputs = inputs
         self.history: list[dict] = []
         self.best = math.inf
         self.saved_step = -1
@@ -77,13 +82,14 @@ class SafetensorsCheckpoint(L.Callback):
         """Continue the history and the best value of the interrupted run."""
         self.history, self.best, self.saved_step = state_dict["history"], state_dict["best"], state_dict["saved_step"]
 
-    def _save(self, trainer: L.Trainer, module: PlannerModule, name: str) -> Path:
+    def _save(self, trainer: L.Trainer, module: PlannerModule, name: str, complete: bool = False) -> Path:
         if not trainer.is_global_zero:
             return self.directory / f"{name}.safetensors"
         metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
         save_world_weights(self.directory / name, module.state_dict())  # for `visualize`; none without a world model
         return save_checkpoint(self.directory / name, module.planner, self.config, metrics,
-                               epoch=trainer.current_epoch, step=trainer.global_step, history=self.history)
+                               epoch=trainer.current_epoch, step=trainer.global_step, history=self.history,
+                               inputs=self.inputs, complete=complete)
 
     def on_train_epoch_end(self, trainer: L.Trainer, module: PlannerModule) -> None:
         """Record the epoch's metrics (validation has already run) and write ``last`` / ``best``."""
@@ -96,10 +102,12 @@ class SafetensorsCheckpoint(L.Callback):
             self._save(trainer, module, "best")
 
     def on_train_end(self, trainer: L.Trainer, module: PlannerModule) -> None:
-        """Write ``last`` once more when max_steps stopped training in the middle of an epoch."""
-        if trainer.global_step != self.saved_step:
-            self._save(trainer, module, "last")
-            self.saved_step = trainer.global_step
+        """Write ``last`` once more, now marked complete (training only ends here when it finished), and mark
+        ``best``'s sidecar complete too."""
+        self._save(trainer, module, "last", complete=True)
+        self.saved_step = trainer.global_step
+        if trainer.is_global_zero and (self.directory / "best.json").is_file():
+            mark_complete(self.directory / "best.json")
 
 
 def prepare_world_latents(module: PlannerModule, config: Config, data_train: Dataset, verbose: bool) -> None:
@@ -116,7 +124,8 @@ def prepare_world_latents(module: PlannerModule, config: Config, data_train: Dat
 
 
 def train(config: Config, out_dir: str | Path, data_train: Dataset, data_val: Dataset | None = None, *,
-          verbose: bool = True, callbacks: Sequence[L.Callback] = (), resume: bool = False) -> Path:
+          verbose: bool = True, callbacks: Sequence[L.Callback] = (), resume: bool = False,
+          overwrite: bool = False) -> Path:
     """Train the planner and return the path of the final checkpoint's weights.
 
     Args:
@@ -128,19 +137,34 @@ def train(config: Config, out_dir: str | Path, data_train: Dataset, data_val: Da
         callbacks: extra Lightning callbacks (tests use them to look at the trained module).
         resume: continue the run in ``out_dir`` from ``checkpoints/resume.safetensors``: weights, optimiser,
             schedule, RNG states and data position, so that it ends as the uninterrupted run would.
+        overwrite: start anew in a folder that holds a run (its checkpoints, logs and record are removed) or
+            someone else's files (kept); without it such a folder is refused (train/run_folder.py).
     Returns:
         ``out_dir/checkpoints/last.safetensors``.
     Raises:
+        OutputError: ``out_dir`` holds a run or other files (see ``overwrite``), or another process trains it.
         CheckpointError: ``resume`` with a corrupted state, or with a config that differs from the run's.
+        Interrupted: Ctrl-C; the run's record says so and ``resume`` continues it.
         NonFiniteLossError: a loss term became NaN or inf; the checkpoints on disk are the last good ones.
     """
     out_dir = Path(out_dir)
+    if len(data_train) == 0:
+        raise UserError(f"{getattr(data_train, 'root', 'the training data')}: the train split holds no samples; "
+                        "generate or prepare a dataset with train scenes")
+    with claimed_run(out_dir, resume, overwrite) as start:
+        resume_path = out_dir / "checkpoints" / RESUME_FILE
+        restored = load_for_resume(resume_path, config) if resume else None
+        start()
+        return _fit(config, out_dir, data_train, data_val, verbose, callbacks, restored)
+
+
+def _fit(config: Config, out_dir: Path, data_train: Dataset, data_val: Dataset | None, verbose: bool,
+         callbacks: Sequence[L.Callback], restored: dict | None) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     train_config, workers = config.train, config.data.workers
     resume_path = out_dir / "checkpoints" / RESUME_FILE
-    restored = load_for_resume(resume_path, config) if resume else None
     if data_val is not None and len(data_val) < train_config.world_size:
-        raise ValueError(f"the validation set has {len(data_val)} samples, fewer than the "
+        raise UserError(f"the validation set has {len(data_val)} samples, fewer than the "
                          f"{train_config.world_size} processes of train.devices x train.num_nodes")
     L.seed_everything(config.seed, workers=True, verbose=False)
     module = PlannerModule(config)
@@ -151,7 +175,7 @@ def train(config: Config, out_dir: str | Path, data_train: Dataset, data_val: Da
                                pin_memory=uses_gpu(train_config), sampler=sampler)
     val_loader = None if data_val is None else make_loader(
         data_val, local_batch, shuffle=False, workers=workers, sampler=EpochSampler(len(data_val), False, pad=False))
-    checkpoints = SafetensorsCheckpoint(out_dir / "checkpoints", config)
+    checkpoints = SafetensorsCheckpoint(out_dir / "checkpoints", config, input_spec(data_train[0]))
     csv_rows = None if restored is None else read_csv_rows(out_dir / "csv" / "metrics.csv", restored["global_step"])
     state = ResumeState(resume_path, train_config.resume_every, sampler, train_config.batch_size, csv_rows)
     extra = [TQDMProgressBar(refresh_rate=config.train.log_every)] if verbose else []
@@ -183,5 +207,20 @@ def train(config: Config, out_dir: str | Path, data_train: Dataset, data_val: Da
         # resuming: EpochSampler restores the data position and ResumeState the CSV rows, unlike these warn
         warnings.filterwarnings("ignore", message=".*your dataloader is not resumable")
         warnings.filterwarnings("ignore", message=r"Experiment logs directory .* exists and is not empty")
-        trainer.fit(module, train_loader, val_loader, ckpt_path=resume_path if restored is not None else None)
-    return checkpoints.directory / "last.safetensors"
+        try:
+            trainer.fit(module, train_loader, val_loader, ckpt_path=resume_path if restored is not None else None)
+        except SystemExit:  # Lightning turns Ctrl-C into exit(1) after its own teardown
+            if trainer.state.status != TrainerStatus.INTERRUPTED:
+                raise
+            signal.signal(signal.SIGINT, signal.default_int_handler)  # Lightning ignores it from then on
+            if not resume_path.is_file():
+                raise Interrupted(f"interrupted at step {trainer.global_step}, before any resume state was written; "
+                                  f"start again with `dynflowdrive train --overwrite --out {out_dir}`") from None
+            raise Interrupted(f"interrupted at step {trainer.global_step}; continue with `dynflowdrive train --resume "
+                              f"--out {out_dir}` (from its last resume state)") from None
+    weights = checkpoints.directory / "last.safetensors"
+    if not weights.is_file() and trainer.is_global_zero:
+        raise UserError(f"training in {out_dir} ended without a checkpoint (train.max_steps / train.max_epochs "
+                        "allow no step?)")
+    return weights
+

@@ -33,6 +33,7 @@ from tqdm import tqdm
 
 from dynflowdrive.config import VaeConfig, config_to_dict
 from dynflowdrive.data.dataset import SyntheticDataset
+from dynflowdrive.errors import UserError
 from dynflowdrive.model.world_features import build_small_vae, vae_input
 
 PNG_NAME = "reconstructions.png"
@@ -47,7 +48,7 @@ class CameraImages:
         shapes = [self.dataset.scene(i).images.shape for i in range(len(self.dataset.scene_names))]
         self.index = [(s, k, v) for s, shape in enumerate(shapes) for k in range(shape[0]) for v in range(shape[1])]
         if not self.index:
-            raise ValueError(f"{data_root}: split {split} holds no camera images")
+            raise UserError(f"{data_root}: split {split} holds no camera images")
 
     def __len__(self) -> int:
         return len(self.index)

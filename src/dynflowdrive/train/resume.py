@@ -39,6 +39,7 @@ from lightning.pytorch.loggers import CSVLogger
 from dynflowdrive.config import Config, config_from_dict, config_to_dict
 from dynflowdrive.data.sampler import EpochSampler
 from dynflowdrive.data.store import atomic_write_text
+from dynflowdrive.errors import MissingInputError
 from dynflowdrive.train.checkpoint import CheckpointError, read_safetensors, write_safetensors
 from dynflowdrive.train.faults import check_finite_state
 
@@ -209,6 +210,37 @@ def read_csv_rows(path: Path, before_step: int) -> list[dict[str, str]] | None:
         return [row for row in csv.DictReader(handle) if row.get("step") and int(float(row["step"])) < before_step]
 
 
+def as_epoch_boundary(fit_loop: dict[str, Any]) -> None:
+    """Rewrite Lightning's fit-loop progress saved in ``on_train_epoch_end`` as the state between two epochs.
+
+    Lightning restarts a state saved at an epoch's end by running that epoch's end again, and, without a
+    validation loop, one more batch of it (measured: epoch ends at steps 2, 2, 4 or 2, 3, 5 instead of 2, 4, 6
+    after resuming from step 2). Here the epoch counts as completed and the batch, scheduler, optimiser and
+    validation counters of the current epoch as not begun, so the resumed run starts the next epoch at its
+    first batch, as the uninterrupted run does. Totals are kept (the global step comes from them).
+    """
+    for which in ("total", "current"):
+        progress = fit_loop["epoch_progress"][which]
+        progress["completed"] = progress["processed"]
+    for key, value in fit_loop.items():
+        if key.startswith("epoch_loop.") and key.endswith("_progress") and isinstance(value, dict):
+            _zero_current(value)
+    if "epoch_loop.batch_progress" in fit_loop:
+        fit_loop["epoch_loop.batch_progress"]["is_last_batch"] = False
+    if "epoch_loop.val_loop.batch_progress" in fit_loop:
+        fit_loop["epoch_loop.val_loop.batch_progress"]["is_last_batch"] = False
+
+
+def _zero_current(progress: dict[str, Any]) -> None:
+    """Set every ``current`` counter under a saved progress record to 0."""
+    for key, value in progress.items():
+        if key == "current" and isinstance(value, dict):
+            for counter in value:
+                value[counter] = 0
+        elif isinstance(value, dict):
+            _zero_current(value)
+
+
 class ResumeState(L.Callback):
     """Writes the resume state and, when a run resumes, restores the data position, the RNG and the CSV log.
 
@@ -260,6 +292,11 @@ class ResumeState(L.Callback):
         self._save_csv(trainer)
         trainer.save_checkpoint(self.path, weights_only=False)
         self._flush = True
+
+    def on_save_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict[str, Any]) -> None:
+        """Make an epoch-end state read as "epoch done, the next not begun" (:func:`as_epoch_boundary`)."""
+        if self._position[1] == 0 and "loops" in checkpoint:
+            as_epoch_boundary(checkpoint["loops"]["fit_loop"])
 
     def state_dict(self) -> dict[str, Any]:
         """The data position and the RNG states at the write in progress."""
@@ -336,7 +373,7 @@ def load_for_resume(path: Path, config: Config) -> dict[str, Any]:
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path.parent.parent}: nothing to resume, {path} does not exist "
+        raise MissingInputError(f"{path.parent.parent}: nothing to resume, {path} does not exist "
                                 "(train without --resume to start the run)")
     checkpoint = read_resume_state(path)
     check_resume_config(checkpoint.get("hyper_parameters", {}), config, path)

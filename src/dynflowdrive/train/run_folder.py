@@ -1,0 +1,180 @@
+"""A training run's folder: who may write it, whether it finished, and what data its planner needs.
+
+``OUT/run.json`` records the run's status: ``running`` while a process trains it, then ``complete``,
+``interrupted`` (Ctrl-C) or ``failed``; a run killed outright stays ``running`` with its lock released. A
+new ``train --out OUT`` refuses a folder that holds a run (finished or not) unless it is ``--resume``d or
+``--overwrite`` starts it anew, and refuses a non-empty folder that holds no run unless ``--overwrite``;
+``--overwrite`` removes only the run's own parts (:data:`RUN_PARTS`). One process trains a folder at a time
+(:func:`dynflowdrive.outputs.output_lock`); under DDP only the global rank 0 takes the lock and writes the
+record, the other ranks train beside it.
+
+:func:`input_spec` is what a checkpoint's planner reads (cameras, image size, previous frame, LiDAR,
+horizon): training records it in the sidecar and evaluation refuses data that does not match it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from dynflowdrive.data.store import atomic_write_text
+from dynflowdrive.errors import MissingInputError, OutputError, UserError
+from dynflowdrive.outputs import check_folder_output, clean_stale_staging, output_lock
+
+RUN_FILE = "run.json"
+RUN_FORMAT = "dynflowdrive-run-v1"
+RUN_PARTS = ("checkpoints", "csv", "tensorboard", RUN_FILE)  # what --overwrite removes
+RANK_VARIABLES = ("RANK", "LOCAL_RANK", "NODE_RANK", "GROUP_RANK", "SLURM_PROCID", "JSM_NAMESPACE_RANK")
+
+
+def is_global_rank_zero() -> bool:
+    """Whether this process is the first of its launch (torchrun, SLURM, Lightning's own launcher) or alone."""
+    return all(os.environ.get(name, "0") in ("", "0") for name in RANK_VARIABLES)
+
+
+def read_run(out: Path) -> dict | None:
+    """The run record of ``out``, or None when there is none (or it is not this package's)."""
+    try:
+        record = json.loads((Path(out) / RUN_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+    return record if isinstance(record, dict) and record.get("format") == RUN_FORMAT else None
+
+
+def is_run_folder(out: Path) -> bool:
+    """Whether ``out`` holds a run of this package: its record, a checkpoint sidecar or a resume state."""
+    from dynflowdrive.train.checkpoint import FORMAT
+    from dynflowdrive.train.resume import RESUME_FILE
+
+    out = Path(out)
+    if read_run(out) is not None or (out / "checkpoints" / RESUME_FILE).is_file():
+        return True
+    try:
+        return json.loads((out / "checkpoints" / "last.json").read_text()).get("format") == FORMAT
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _describe(out: Path) -> tuple[bool, str]:
+    """(finished, a phrase) for the run in ``out``."""
+    record = read_run(out) or {}
+    status = record.get("status")
+    try:
+        step = json.loads((out / "checkpoints" / "last.json").read_text()).get("step")
+    except (OSError, ValueError, AttributeError):
+        step = None
+    at = f" (last checkpoint at step {step})" if step is not None else ""
+    if status == "complete" or (status is None and step is not None):
+        return True, f"a finished run{at}"
+    return False, f"an unfinished run{at}, {status or 'interrupted'}"
+
+
+def check_run_output(out: Path, resume: bool, overwrite: bool) -> None:
+    """Refuse to start a run in ``out`` where another run or someone else's files are (see the module docstring).
+
+    Raises:
+        OutputError: one line naming ``out``, what it holds and the options that would proceed.
+    """
+    from dynflowdrive.train.resume import RESUME_FILE
+
+    out = Path(out)
+    if resume and overwrite:
+        raise UserError("--resume continues the run in --out and --overwrite starts it anew: give one of them")
+    state = check_folder_output(out, is_run_folder, overwrite or resume, "a training run")
+    if resume and not (out / "checkpoints" / RESUME_FILE).is_file():
+        raise MissingInputError(f"{out}: nothing to resume, {out / 'checkpoints' / RESUME_FILE} does not exist "
+                                "(train without --resume to start the run)")
+    if state == "own" and not (resume or overwrite):
+        finished, what = _describe(out)
+        advice = "continue it with --resume (after raising train.max_steps or train.max_epochs)" if finished else \
+            "continue it with --resume"
+        raise OutputError(f"{out}: holds {what}; {advice}, start it anew with --overwrite, or choose another --out")
+
+
+def write_run(out: Path, status: str, **fields: Any) -> None:
+    """Write ``out/run.json`` with ``status`` (and the fields of the record so far)."""
+    record = {**(read_run(out) or {}), "format": RUN_FORMAT, "status": status, **fields,
+              "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    atomic_write_text(Path(out) / RUN_FILE, json.dumps(record, indent=1) + "\n")
+
+
+@contextmanager
+def claimed_run(out: str | Path, resume: bool, overwrite: bool) -> Iterator[Callable[[], None]]:
+    """Hold ``out`` for one training process and keep its run record; a no-op on ranks other than 0.
+
+    Yields a function to call once the run really starts (after a resume state was read and checked): the
+    record says ``running`` from then on, and ``complete``, ``interrupted`` or ``failed`` at the end. A
+    mistake found before that (a resume with another config) leaves the record as it was.
+
+    Raises:
+        OutputError: ``out`` holds something that may not be replaced, or another process trains it.
+    """
+    out = Path(out)
+    if not is_global_rank_zero():
+        yield lambda: None
+        return
+    started = []
+
+    def start() -> None:
+        if overwrite and not resume:
+            for part in RUN_PARTS:
+                target = out / part
+                if target.is_dir():
+                    shutil.rmtree(target)
+                elif target.exists():
+                    target.unlink()
+        out.mkdir(parents=True, exist_ok=True)
+        write_run(out, "running", pid=os.getpid(), resumed=resume)
+        started.append(True)
+
+    with output_lock(out):
+        clean_stale_staging(out)
+        check_run_output(out, resume, overwrite)
+        try:
+            yield start
+        except KeyboardInterrupt:
+            if started:
+                write_run(out, "interrupted")
+            raise
+        except BaseException as error:
+            if started:
+                write_run(out, "failed", error=" ".join(str(error).split())[:500])
+            raise
+        if started:
+            write_run(out, "complete")
+
+
+def input_spec(sample: Any) -> dict:
+    """What a planner trained on ``sample``'s source reads: cameras, image size, previous frame, LiDAR, horizon."""
+    views, _, height, width = sample.images.shape
+    lidar = None if sample.lidar_bev is None else list(sample.lidar_bev.shape)
+    return {"cameras": int(views), "image_size": [int(height), int(width)], "history": sample.prev_images is not None,
+            "lidar_bev": lidar, "horizon": int(sample.gt_trajectory.shape[0])}
+
+
+def check_inputs(recorded: dict | None, sample: Any, checkpoint: Path, data: str) -> None:
+    """Refuse data whose samples are not what the checkpoint's planner was trained on.
+
+    Args:
+        recorded: the sidecar's ``inputs`` (None for checkpoints written before they were recorded: not checked).
+        sample: a sample of the data to be read.
+        checkpoint: the checkpoint, for the message.
+        data: the data and split, for the message.
+    Raises:
+        UserError: one line naming both and every input that differs.
+    """
+    if not recorded:
+        return
+    found = input_spec(sample)
+    names = {"cameras": "cameras", "image_size": "image size (H, W)", "history": "previous frame",
+             "lidar_bev": "LiDAR BEV", "horizon": "waypoints"}
+    diffs = [f"{names[k]} {recorded[k]} vs {found[k]}" for k in names if k in recorded and recorded[k] != found[k]]
+    if diffs:
+        raise UserError(f"{checkpoint}: was trained on other inputs than {data} gives ({'; '.join(diffs)}, "
+                        "checkpoint vs data): evaluate it on data of its training setting")
