@@ -528,3 +528,26 @@ def test_train_and_evaluate_read_nuscenes_when_the_config_says_so(exported, tmp_
     assert metrics["samples"] == sum(bool(val[i].gt_trajectory_mask.all()) for i in range(len(val)))
     assert "closed_loop" not in metrics and "PDM score skipped" in metrics["closed_loop_note"]
     capsys.readouterr()
+
+
+def test_a_download_with_only_some_splits_is_prepared_and_the_rest_named(tmp_path, capsys):
+    import types
+
+    from dynflowdrive.cli import main
+    from dynflowdrive.data.nuscenes_cache import present_splits
+
+    generate_dataset(tmp_path / "d", WorldConfig(train_scenes=1, val_scenes=0, scene_seconds=3.0, workers=1), seed=0,
+                     progress=False)
+    export_nuscenes(tmp_path / "d", tmp_path / "ns", VERSION, sweeps=False, progress=False)
+    prepare = ["prepare-nuscenes", "--dataroot", str(tmp_path / "ns"), "--version", VERSION]
+    assert main([*prepare, "--out", str(tmp_path / "cache")]) == 0
+    printed = capsys.readouterr().out
+    assert f"note: split val skipped: none of its 150 official scenes is in {tmp_path / 'ns' / VERSION}" in printed
+    manifest = json.loads((tmp_path / "cache" / "manifest.json").read_text())
+    assert list(manifest["splits"]) == ["train"] and manifest["splits"]["train"]["samples"] == 6
+    assert main([*prepare, "--out", str(tmp_path / "val"), "--splits", "val"]) == 2  # asked for by name: refused
+    err = capsys.readouterr().err.strip()
+    assert err == f"error: {tmp_path / 'ns' / VERSION}: none of the 150 scenes of the official val split is " \
+                  "present (--splits val)" and not (tmp_path / "val").exists()
+    with pytest.raises(DatasetError, match="none of the scenes of the official splits .train, val. is present"):
+        present_splits(types.SimpleNamespace(scene=[{"name": "scene-9999"}]), tmp_path, VERSION, None)

@@ -364,7 +364,7 @@ def test_expert_scores_at_least_90_pdms_on_the_synthetic_val_set(default_subset)
 def test_expert_scores_at_least_90_pdms_on_the_full_default_val_set():
     # The 20 val scenes of the default world (seed 0: data/synthetic's val split), simulated without
     # rendering, 800 key frames: PDMS 90.83 (NC 99.5, DAC 99.9, TTC 95.25, EP 83.7, C 98.5) on an Intel CPU
-    # with AVX-512, 90.66 (EP 83.5) on an AMD EPYC without it. NumPy's float64 sin, cos, exp, ... take other
+    # with AVX-512, 90.66 (TTC 94.9, EP 83.7) on an AMD EPYC without it. NumPy's float64 sin, cos, exp, ... take other
     # code paths (SVML) on AVX-512, their last bits differ, and the traffic simulation carries such bits into
     # other decisions: the same seed gives the same world on the same kind of CPU only.
     from dynflowdrive.config import WorldConfig
@@ -382,4 +382,4 @@ def test_expert_scores_at_least_90_pdms_on_the_full_default_val_set():
     result = pdm.aggregate_pdm(rows)
     assert result["scenes"] == 800
     assert result["pdms"] >= 90.0
-    assert result["pdms"] == pytest.approx(90.75, abs=0.15) and result["ep"] == pytest.approx(83.6, abs=0.3)
+    assert result["pdms"] == pytest.approx(90.75, abs=0.15) and result["ep"] == pytest.approx(83.7, abs=0.1)
