@@ -119,6 +119,13 @@ def _other_cameras(tmp: Path) -> Path:
     return root
 
 
+def _six_cameras(tmp: Path) -> Path:
+    root = tmp / "six"
+    generate_dataset(root, dataclasses.replace(WORLD, train_scenes=0, val_scenes=1, cameras="nuscenes"), seed=0,
+                     progress=False)
+    return root
+
+
 def _float_images(world: Path, tmp: Path) -> Path:
     root = _copy(world, tmp / "data")
     rel = "train/scene_00000/images.npy"
@@ -151,6 +158,19 @@ CASES: dict[str, Callable[[Path, Path, Path], Case]] = {
         "asked for (1 / 1 / 0", [t / "data"]),
     "generate with --force over another dataset": lambda w, r, t: Case(
         ["generate", "--out", str(_copy(w, t / "data")), "--train-scenes", "1", "--force", *GEN, *_config(t)], 2,
+        "data: holds another dataset", [t / "data"]),
+    "a bare generate in a project root that holds the default world": lambda w, r, t: Case(
+        ["generate", "--train-scenes", "1", *GEN, *_config(t)], 2,
+        "data/synthetic: holds another dataset", [_copy(w, t / "data" / "synthetic")]),
+    "the main job on a data.path that holds another dataset": lambda w, r, t: Case(
+        ["main", "--out", str(t / "m"), "--quiet", *_config(t, WORLD_YAML.replace("train_scenes: 2", "train_scenes: 1")
+                                                            + f"data:\n  path: {_copy(w, t / 'data')}\n")], 2,
+        "data: holds another dataset (2 / 1 / 0 train / val / test scenes, front cameras, seed 0) than the one "
+        "asked for (1 / 1 / 0 train / val / test scenes, front cameras, seed 0); set data.path to another folder, "
+        "or replace it with `dynflowdrive generate --out", [t / "data"]),
+    "ablate on a data folder of another dataset": lambda w, r, t: Case(
+        ["ablate", "--data", str(_copy(w, t / "data")), "--out", str(t / "results"), "--quiet", "--scale", "small",
+         *_config(t, WORLD_YAML.replace("train_scenes: 2", "train_scenes: 1"))], 2,
         "data: holds another dataset", [t / "data"]),
     "generate into the working directory": lambda w, r, t: Case(
         ["generate", "--out", ".", *GEN, *_config(t)], 2, "is the working directory or one of its parents", [t]),
@@ -198,6 +218,9 @@ CASES: dict[str, Callable[[Path, Path, Path], Case]] = {
         "empty_train: the train split holds no samples", [t / "out"]),
     "evaluate a checkpoint on data of another image size": lambda w, r, t: Case(
         ["evaluate", "--checkpoint", _ckpt(r), "--data", str(_other_cameras(t)), "--no-pdm", "--quiet"], 2,
+        "was trained on other inputs than", []),
+    "evaluate a checkpoint on data of another camera count": lambda w, r, t: Case(
+        ["evaluate", "--checkpoint", _ckpt(r), "--data", str(_six_cameras(t)), "--no-pdm", "--quiet"], 2,
         "was trained on other inputs than", []),
     "visualize a checkpoint on data of another image size": lambda w, r, t: Case(
         ["visualize", "--checkpoint", _ckpt(r), "--data", str(_other_cameras(t)), "--out", str(t / "pics")], 2,
