@@ -31,19 +31,16 @@ import pytest
 
 import dynflowdrive.train.loop as loop
 from dynflowdrive.cli import main
-from dynflowdrive.config import WorldConfig
 from dynflowdrive.data.store import file_record
 from dynflowdrive.data.synthetic import generate_dataset
 from dynflowdrive.outputs import output_lock
+from tests.test_reliability import TINY, WORLD
 
 pytestmark = [pytest.mark.filterwarnings("ignore:.*does not have many workers:UserWarning"),
               pytest.mark.usefixtures("one_thread")]
 
-WORLD = dataclasses.replace(WorldConfig(), train_scenes=2, val_scenes=1, scene_seconds=3.5, workers=1,
-                            cameras="front", image_height=32, image_width=48)
-RUN = ["data.workers=0", "train.accelerator=cpu", "train.max_steps=3", "train.max_epochs=5", "train.warmup_steps=1",
-       "train.batch_size=4", "train.log_every=1", "model.width=32", "model.heads=2", "model.feedforward=32",
-       "model.scene_queries=4", "model.encoder_layers=1", "model.decoder_layers=1", "model.num_modes=2"]
+# the tiny world and planner of tests/test_reliability.py; 4 steps an epoch, 3 steps a finished run
+RUN = [*TINY, "train.max_steps=3", "train.max_epochs=5", "train.warmup_steps=1", "train.batch_size=4"]
 WORLD_YAML = ("world:\n  train_scenes: 2\n  val_scenes: 1\n  scene_seconds: 3.5\n  cameras: front\n  image_height: 32\n"
               "  image_width: 48\n  workers: 1\n")
 

@@ -201,7 +201,8 @@ def cmd_anchors(args: argparse.Namespace) -> int:
     trajectories, commands = np.concatenate(parts["gt"]), np.concatenate(parts["command"])
     anchors = compute_anchors(trajectories, commands, args.modes, per_command=not args.global_anchors,
                               seed=args.seed)
-    path = save_anchors(args.out, anchors, {"data": str(args.data), "modes": args.modes, "seed": args.seed,
+    path = save_anchors(args.out, anchors, {"format": "dynflowdrive-anchors-v1", "data": str(args.data),
+                                            "modes": args.modes, "seed": args.seed,
                                             "per_command": not args.global_anchors,
                                             "samples": int(len(trajectories))})
     print(f"anchors {tuple(anchors.shape)} from {len(trajectories)} trajectories: {path}")
@@ -261,12 +262,10 @@ def cmd_export_nuscenes(args: argparse.Namespace) -> int:
 
 def cmd_visualize(args: argparse.Namespace) -> int:
     """BEV, front-camera and flow-diagnostic PNGs of a checkpoint on samples of a dataset split."""
-    from dynflowdrive.outputs import claim_folder
     from dynflowdrive.visualize import format_flow_health, visualize_checkpoint
 
-    claim_folder(args.out, "visualize", args.overwrite, "pictures", legacy=("index.md",))
     pictures = visualize_checkpoint(args.checkpoint, args.data, args.out, args.samples, args.split,
-                                    progress=not args.quiet)
+                                    progress=not args.quiet, overwrite=args.overwrite)
     for note in pictures.notes:
         print(f"note: {note}")
     if pictures.health is not None:

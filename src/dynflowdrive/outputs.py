@@ -27,6 +27,7 @@ import shutil
 import zipfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from functools import partial
 from pathlib import Path
 
 from dynflowdrive.errors import OutputError
@@ -150,6 +151,11 @@ def has_marker(path: Path) -> bool:
     return (_json_format(Path(path) / MARKER) or "").startswith(FORMAT_PREFIX)
 
 
+def is_own_output(folder: Path, legacy: tuple[str, ...] = ()) -> bool:
+    """Whether ``folder`` carries :data:`MARKER`, or one of the ``legacy`` files that marked it before markers."""
+    return has_marker(folder) or any((Path(folder) / name).is_file() for name in legacy)
+
+
 def claim_folder(path: str | Path, command: str, overwrite: bool, what: str, flag: str = "--out",
                  legacy: tuple[str, ...] = ()) -> Path:
     """Check the output folder of ``command`` (its own folders carry :data:`MARKER`), create it and mark it.
@@ -167,11 +173,7 @@ def claim_folder(path: str | Path, command: str, overwrite: bool, what: str, fla
     from dynflowdrive.data.store import atomic_write_text
 
     path = Path(path)
-
-    def own(folder: Path) -> bool:
-        return has_marker(folder) or any((folder / name).is_file() for name in legacy)
-
-    check_folder_output(path, own, overwrite, what, flag)
+    check_folder_output(path, partial(is_own_output, legacy=legacy), overwrite, what, flag)
     path.mkdir(parents=True, exist_ok=True)
     if not has_marker(path):
         atomic_write_text(path / MARKER, json.dumps({"format": "dynflowdrive-output-v1", "command": command}) + "\n")

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +43,7 @@ from dynflowdrive.render.cameras import NEAR_PLANE, CameraRig, project_points
 GT_COLOUR = "#ff7f0e"  # tab:orange
 CHOSEN_COLOUR = "#e6007e"  # magenta: apart from the viridis modes and the road-user colours
 SHOWN_PATHS = 4  # modes whose latent rollout the flow figure draws
+PICTURES_LEGACY = ("index.md",)  # marks a pictures folder written before output markers
 
 
 # --- geometry -------------------------------------------------------------------------------------------
@@ -514,17 +516,24 @@ def _write_index(out: Path, rows: list, result: Pictures, checkpoint: str | Path
 
 
 def visualize_checkpoint(checkpoint: str | Path, data: str | Path, out: str | Path, samples: int = 8,
-                         split: str = "val", progress: bool = True) -> Pictures:
-    """:func:`visualize` of a checkpoint on a split of a synthetic dataset (the library side of the command)."""
+                         split: str = "val", progress: bool = True, overwrite: bool = False) -> Pictures:
+    """:func:`visualize` of a checkpoint on a split of a synthetic dataset (the library side of the command).
+
+    ``out`` must be new, empty or a folder of pictures this package wrote (``overwrite``: any folder; nothing
+    there is deleted); it is claimed only once the checkpoint and the data have been checked.
+    """
     from dynflowdrive.data.dataset import SyntheticDataset
+    from dynflowdrive.outputs import check_folder_output, claim_folder, is_own_output
     from dynflowdrive.train.checkpoint import checkpoint_record, load_planner
     from dynflowdrive.train.run_folder import check_inputs
 
     if samples < 1:
         raise UserError(f"--samples must be >= 1, got {samples}")
+    check_folder_output(out, partial(is_own_output, legacy=PICTURES_LEGACY), overwrite, "pictures")  # before any work
     planner, config = load_planner(checkpoint)
     dataset = SyntheticDataset(data, split, config.data)
     if len(dataset) == 0:
         raise UserError(f"{data}: split {split!r} has no samples")
     check_inputs(checkpoint_record(checkpoint).get("inputs"), dataset[0], Path(checkpoint), f"{data} ({split})")
+    claim_folder(out, "visualize", overwrite, "pictures", legacy=PICTURES_LEGACY)
     return visualize(planner, config, dataset, out, samples, checkpoint=checkpoint, progress=progress)

@@ -25,6 +25,7 @@ import dataclasses
 import hashlib
 import io
 import json
+import shutil
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from importlib import metadata
 from pathlib import Path
@@ -170,6 +171,8 @@ def prepare_nuscenes(dataroot: str | Path, version: str = "v1.0-trainval", out: 
         raise DatasetError(f"unknown nuScenes version {version!r} (valid: {', '.join(SPLITS)})")
     with output_lock(out):
         check_folder_output(out, is_cache_folder, overwrite, "a nuScenes cache")
+        for stale in out.glob("*/.*.partial"):  # scene staging folders of a killed run
+            shutil.rmtree(stale, ignore_errors=True)
         return _prepare(dataroot, version, out, splits, options, data, workers, progress)
 
 
