@@ -69,3 +69,19 @@ def test_reference_rows_and_ego_mlp_through_the_cli(tiny_dataset, tmp_path, caps
     assert main(["evaluate", "--planner", "ego_mlp", "--checkpoint", str(weights), "--data", str(root),
                  "--out", str(tmp_path / "ego.json"), "--quiet"]) == 0
     assert json.loads((tmp_path / "ego.json").read_text())["planner"] == "ego_mlp"
+
+
+def test_evaluate_scores_with_the_configs_velocity_regulariser_and_records_it(tiny_dataset, tmp_path):
+    import json
+
+    root, _ = tiny_dataset
+    recorded = {}
+    for kind in ("jerk", "navsim"):
+        config, out = tmp_path / f"{kind}.yaml", tmp_path / f"{kind}.json"
+        config.write_text(f"pdm:\n  velocity_regulariser: {kind}\n")
+        assert main(["evaluate", "--planner", "constant_velocity", "--data", str(root), "--config", str(config),
+                     "--out", str(out), "--quiet"]) == 0
+        recorded[kind] = json.loads(out.read_text())["closed_loop"]
+    assert {kind: value["velocity_regulariser"] for kind, value in recorded.items()} == {"jerk": "jerk",
+                                                                                        "navsim": "navsim"}
+    assert recorded["jerk"]["scenes"] == recorded["navsim"]["scenes"] > 0

@@ -224,14 +224,49 @@ def test_interpolation_keeps_the_waypoints_and_unwraps_heading():
     np.testing.assert_allclose(np.diff(poses[0, :, 2]), 0.01, atol=1e-12)  # no jump of 2 pi
 
 
-def test_profile_fits_equal_the_regularised_least_squares():
+def test_the_navsim_regulariser_is_minus_identity_with_one_last_plus_one():
+    # NavSim's _make_banded_difference_matrix(n): zeros (n, n + 1), the +1 band at [:, 1:], then the -1 band at
+    # [:, :-1] written over it; n = 4 rows for 5 accelerations
+    banded = np.zeros((4, 5))
+    banded[:, 1:] = np.eye(4)
+    banded[:, :-1] = -np.eye(4)
+    by_hand = np.array([[-1.0, 0, 0, 0, 0],
+                        [0, -1.0, 0, 0, 0],
+                        [0, 0, -1.0, 0, 0],
+                        [0, 0, 0, -1.0, 1.0]])
+    np.testing.assert_array_equal(banded, by_hand)
+    np.testing.assert_array_equal(sim.acceleration_regulariser(5, "navsim"), by_hand)
+    a = np.array([1.0, 2.0, 3.0, 5.0, 8.0])
+    assert np.sum((by_hand @ a) ** 2) == 1 + 4 + 9 + (8 - 5) ** 2  # the accelerations, then one difference
+    np.testing.assert_array_equal(sim.acceleration_regulariser(5, "jerk") @ a, [1.0, 1.0, 2.0, 3.0])
+
+
+def test_the_two_regularisers_simulate_a_plan_that_accelerates_and_brakes_differently():
+    t = np.arange(41) * sim.DT
+    # constant acceleration: the jerk penalty is 0 there and its fit exact; NavSim's shrinks the accelerations
+    accelerating = np.stack([5.0 * t + 0.5 * t**2, np.zeros(41), np.zeros(41)], axis=1)[None]
+    np.testing.assert_allclose(sim.fit_velocity_profile(accelerating, "jerk")[0], 5.0 + t[:-1] + 0.05, atol=1e-9)
+    assert np.abs(sim.fit_velocity_profile(accelerating, "navsim")[0] - (5.0 + t[:-1] + 0.05)).max() > 1e-3
+    # 6 m/s up to 12 in 2 s, then braking to 4: tracked states part by centimetres
+    speed = np.interp(np.arange(41) * sim.DT, [0.0, 2.0, 4.0], [6.0, 12.0, 4.0])
+    x = np.r_[0.0, np.cumsum(speed[:-1] * sim.DT)]
+    plan = np.stack([x, np.zeros(41), np.zeros(41)], axis=1)
+    start = np.array([0, 0, 0, 6.0, 3.0, 0, 0])
+    states = {kind: sim.simulate(sim.interpolate_waypoints(plan[5::5][None], plan[0]), start, kind)[0]
+              for kind in sim.VELOCITY_REGULARISERS}
+    gap = np.abs(states["navsim"][:, sim.X] - states["jerk"][:, sim.X]).max()
+    assert 0.01 < gap < 0.5, gap
+
+
+@pytest.mark.parametrize("regulariser", sim.VELOCITY_REGULARISERS)
+def test_profile_fits_equal_the_regularised_least_squares(regulariser):
     rng = np.random.default_rng(0)
     yaw = np.cumsum(np.r_[0.0, rng.uniform(-0.02, 0.04, 40)])
     speed = 6.0 + np.cumsum(np.r_[0.0, rng.uniform(-0.1, 0.1, 39)])
     xy = np.concatenate([[[0.0, 0.0]], np.cumsum(np.stack([np.cos(yaw[:-1]), np.sin(yaw[:-1])], 1)
                                                  * (speed * sim.DT)[:, None], axis=0)])
     poses = np.column_stack([xy, yaw])[None]
-    velocity = sim.fit_velocity_profile(poses)
+    velocity = sim.fit_velocity_profile(poses, regulariser)
     curvature = sim.fit_curvature_profile(poses, velocity)
     # the same problems written directly in (initial value, rates) and solved by pseudo-inverse
     basis = np.zeros((40, 40))
@@ -240,9 +275,13 @@ def test_profile_fits_equal_the_regularised_least_squares():
     design = np.zeros((80, 40))
     design[0::2] = sim.DT * np.cos(yaw[:-1])[:, None] * basis
     design[1::2] = sim.DT * np.sin(yaw[:-1])[:, None] * basis
-    jerk = np.diff(np.eye(39), axis=0)
+    if regulariser == "jerk":
+        band = np.diff(np.eye(39), axis=0)
+    else:  # NavSim's banded matrix: -I, and +1 in the last row's last column
+        band = -np.eye(38, 39)
+        band[-1, -1] = 1.0
     penalty = np.zeros((40, 40))
-    penalty[1:, 1:] = sim.JERK_PENALTY * jerk.T @ jerk
+    penalty[1:, 1:] = sim.JERK_PENALTY * band.T @ band
     z = np.linalg.pinv(design.T @ design + penalty) @ design.T @ np.diff(xy, axis=0).reshape(-1)
     np.testing.assert_allclose(velocity[0], basis @ z, atol=1e-9)
     design = (velocity[0] * sim.DT)[:, None] * basis
@@ -361,25 +400,35 @@ def test_expert_scores_at_least_90_pdms_on_the_synthetic_val_set(default_subset)
     assert result["pdms"] == pytest.approx(94.24, abs=0.01)
 
 
-def test_expert_scores_at_least_90_pdms_on_the_full_default_val_set():
-    # The 20 val scenes of the default world (seed 0: data/synthetic's val split), simulated without
-    # rendering, 800 key frames: PDMS 90.83 (NC 99.5, DAC 99.9, TTC 95.25, EP 83.7, C 98.5) on an Intel CPU
-    # with AVX-512, 90.66 (TTC 94.9, EP 83.7) on an AMD EPYC without it. NumPy's float64 sin, cos, exp, ... take other
-    # code paths (SVML) on AVX-512, their last bits differ, and the traffic simulation carries such bits into
-    # other decisions: the same seed gives the same world on the same kind of CPU only.
+def _expert_rows_of_val_scene(index: int) -> list[dict]:
+    """The expert's PDM sub-scores at every key frame of val scene ``index`` of the default world (seed 0)."""
     from dynflowdrive.config import WorldConfig
     from dynflowdrive.data.synthetic import log_arrays, simulate_scene
     from dynflowdrive.data.world.roads import map_to_dict
 
-    world, rows = WorldConfig(), []
+    world = WorldConfig()
     keyframes = np.arange(world.num_keyframes) * world.keyframe_every
-    for index in range(world.val_scenes):
-        road_map, log, _ = simulate_scene(world, 0, "val", index)
-        arrays, road = log_arrays(log, keyframes), pdm.LogMap.from_dict(map_to_dict(road_map))
-        for step in keyframes:
-            scene = pdm.build_scene_from_log(arrays, road, int(step))
-            rows.append(pdm.score_trajectories(scene, pdm.expert_trajectory(arrays, int(step))[None]).row(0))
+    road_map, log, _ = simulate_scene(world, 0, "val", index)
+    arrays, road = log_arrays(log, keyframes), pdm.LogMap.from_dict(map_to_dict(road_map))
+    return [pdm.score_trajectories(pdm.build_scene_from_log(arrays, road, int(step)),
+                                   pdm.expert_trajectory(arrays, int(step))[None]).row(0) for step in keyframes]
+
+
+def test_expert_scores_at_least_90_pdms_on_the_full_default_val_set():
+    # The 20 val scenes of the default world (seed 0: data/synthetic's val split), simulated without
+    # rendering, 800 key frames, scored in two processes (the scenes are independent), with the jerk velocity
+    # fit (the default): PDMS 90.66 (NC 99.5, DAC 99.9, TTC 94.9, EP 83.7, C 98.5) on an AMD EPYC, 90.83 (TTC
+    # 95.25) on an Intel CPU with AVX-512. NumPy's float64 sin, cos, exp, ... take other code paths (SVML) on
+    # AVX-512, their last bits differ, and the traffic simulation carries such bits into other decisions, so the
+    # same seed gives the same world on the same kind of CPU only. NavSim's velocity fit gives 90.54 (EP 83.6, DAC
+    # 99.75) on the AMD EPYC.
+    import multiprocessing
+
+    from dynflowdrive.config import WorldConfig
+
+    with multiprocessing.get_context("spawn").Pool(2) as pool:
+        rows = [row for scene in pool.map(_expert_rows_of_val_scene, range(WorldConfig().val_scenes)) for row in scene]
     result = pdm.aggregate_pdm(rows)
     assert result["scenes"] == 800
     assert result["pdms"] >= 90.0
-    assert result["pdms"] == pytest.approx(90.75, abs=0.15) and result["ep"] == pytest.approx(83.7, abs=0.1)
+    assert result["pdms"] == pytest.approx(90.75, abs=0.15) and result["ep"] == pytest.approx(83.69, abs=0.05)

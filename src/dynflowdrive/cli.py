@@ -154,7 +154,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         record = checkpoint_record(args.checkpoint)
         check_inputs(record.get("inputs"), dataset[0], args.checkpoint, f"{root} ({args.split})")
         unfinished = unfinished_note(args.checkpoint, record)
-    logs, pdm_note = (None, "PDM score skipped (--no-pdm)") if args.no_pdm else pdm_logs(dataset)
+    regulariser = _config(args).pdm.velocity_regulariser  # how to score is --config's, not the checkpoint's
+    logs, pdm_note = (None, "PDM score skipped (--no-pdm)") if args.no_pdm else pdm_logs(dataset, regulariser)
     options = {"progress": not args.quiet, "save_predictions": args.save_predictions, "closed_loop": logs}
     if launched_world_size() > 1:  # torchrun: each process plans its share of the batches, rank 0 scores all
         metrics = evaluate_distributed(dataset, predict, args.batch_size, data_config.workers, **options)

@@ -361,6 +361,16 @@ class NuScenesConfig:
 
 
 @dataclass(frozen=True)
+class PdmConfig:
+    """How the PDM score simulates a plan (docs/metrics.md, "The velocity fit")."""
+
+    # The LQR tracker's velocity fit penalises, in NavSim's code, the accelerations themselves plus one last
+    # difference (navsim: the published scores' behaviour), in its description their differences (jerk). jerk
+    # stays the default until the EP reference matches PDM-Closed too, so that every committed PDMS moves once.
+    velocity_regulariser: Literal["navsim", "jerk"] = "jerk"
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole resolved configuration of a run."""
 
@@ -375,6 +385,7 @@ class Config:
     vae: VaeConfig = field(default_factory=VaeConfig)
     data_source: Literal["synthetic", "nuscenes"] = "synthetic"  # what train and evaluate read
     nuscenes: NuScenesConfig = field(default_factory=NuScenesConfig)
+    pdm: PdmConfig = field(default_factory=PdmConfig)
 
     def __post_init__(self) -> None:
         _at_least(self.seed, 0, "seed")

@@ -221,7 +221,7 @@ def evaluate_run(weights: Path, data_root: Path, split: str, pdm: bool) -> dict:
 
     planner, config = load_planner(weights)
     dataset = SyntheticDataset(data_root, split, config.data)
-    logs = pdm_logs(dataset)[0] if pdm else None
+    logs = pdm_logs(dataset, config.pdm.velocity_regulariser)[0] if pdm else None
     loader = make_loader(dataset, 32, shuffle=False, workers=min(2, config.data.workers))
     return evaluate_open_loop(loader, planner.plan, progress=False, closed_loop=logs)
 

@@ -35,7 +35,7 @@ def reference_rows(data_root: Path, config: Config, pdm: bool) -> dict[str, dict
         row = {}
         for split in ("val", "test"):
             dataset = SyntheticDataset(data_root, split, config.data)
-            logs = evaluate.pdm_logs(dataset)[0] if pdm and split == "test" else None
+            logs = evaluate.pdm_logs(dataset, config.pdm.velocity_regulariser)[0] if pdm and split == "test" else None
             metrics = evaluate.evaluate_open_loop(make_loader(dataset, 32, shuffle=False, workers=0),
                                                   getattr(evaluate, name), progress=False, closed_loop=logs)
             vad = metrics["open_loop"]["vad"]

@@ -26,6 +26,7 @@ import numpy as np
 
 from dynflowdrive.data.store import read_json
 from dynflowdrive.metrics import pdm
+from dynflowdrive.metrics import pdm_sim as sim
 from dynflowdrive.metrics.pdm_sim import NUM_WAYPOINTS
 
 SCORE_NAMES = {"pdms": "PDMS", "nc": "NC", "dac": "DAC", "ddc": "DDC", "ttc": "TTC", "ep": "EP", "c": "C"}
@@ -80,12 +81,14 @@ class SyntheticLogs:
 
     Args:
         root: the dataset folder (``dynflowdrive generate``).
+        regulariser: the LQR velocity fit's penalty (``pdm.velocity_regulariser``): the jerk or NavSim's.
     """
 
-    _references: dict[tuple[str, int, int], np.ndarray] = {}
+    _references: dict[tuple[str, int, int, str], np.ndarray] = {}
 
-    def __init__(self, root: str | Path) -> None:
+    def __init__(self, root: str | Path, regulariser: sim.VelocityRegulariser = "jerk") -> None:
         self.root = Path(root)
+        self.regulariser = regulariser
         self._name: str | None = None
         self._log: dict[str, np.ndarray] = {}
         self._map: pdm.LogMap | None = None
@@ -112,9 +115,9 @@ class SyntheticLogs:
         from dynflowdrive.metrics.pdm_reference import reference_trajectory
 
         scene = self.scene(meta)
-        key = (*self._stamp, int(meta["keyframe"]))
+        key = (*self._stamp, int(meta["keyframe"]), self.regulariser)
         if key not in self._references:
-            self._references[key] = reference_trajectory(scene)
+            self._references[key] = reference_trajectory(scene, self.regulariser)
         return scene, self._references[key]
 
 
@@ -148,7 +151,7 @@ class ClosedLoopAccumulator:
         start = time.perf_counter()
         for plan, sample in zip(extend_to_pdm_horizon(trajectories), meta, strict=True):
             scene, reference = self.logs.scene_and_reference(sample)
-            self.rows.append(pdm.score_trajectories(scene, plan[None], reference).row(0))
+            self.rows.append(pdm.score_trajectories(scene, plan[None], reference, self.logs.regulariser).row(0))
             self.tokens.append(str(sample.get("token", "")))
         self.seconds += time.perf_counter() - start
 
@@ -156,6 +159,7 @@ class ClosedLoopAccumulator:
         """The dataset PDMS and sub-scores (0-100), version, scene count, horizon rule and scoring time."""
         result = pdm.aggregate_pdm(self.rows)
         result["horizon"] = horizon_rule(self.num_future)
+        result["velocity_regulariser"] = self.logs.regulariser
         result["seconds"] = self.seconds
         result["scenes_per_second"] = len(self.rows) / self.seconds if self.seconds > 0 else float("nan")
         return result

@@ -419,7 +419,8 @@ def pdm_score(nc: np.ndarray, dac: np.ndarray, ep: np.ndarray, ttc: np.ndarray, 
     return np.asarray(nc, dtype=np.float64) * dac * weighted / sum(WEIGHTS.values())
 
 
-def score_trajectories(scene: PDMScene, trajectories: np.ndarray, reference: np.ndarray | None = None) -> PDMScores:
+def score_trajectories(scene: PDMScene, trajectories: np.ndarray, reference: np.ndarray | None = None,
+                       regulariser: sim.VelocityRegulariser = "jerk") -> PDMScores:
     """The PDM score of N planned trajectories of one scene, each against the scene's reference.
 
     Args:
@@ -427,6 +428,8 @@ def score_trajectories(scene: PDMScene, trajectories: np.ndarray, reference: np.
         trajectories: (N, 8, 3) ego-frame rear-axle poses (x, y, yaw) at 0.5, 1.0, ..., 4.0 s.
         reference: (41, 3) world poses of the EP reference at 10 Hz; ``pdm_reference.reference_trajectory``
             when None (pass it to score several batches of one scene without planning it again).
+        regulariser: the LQR velocity fit's penalty, the jerk it is described with (default) or NavSim's
+            (``pdm.velocity_regulariser``; pdm_sim.acceleration_regulariser).
     Returns:
         The sub-scores and PDMS of each trajectory.
     """
@@ -438,14 +441,14 @@ def score_trajectories(scene: PDMScene, trajectories: np.ndarray, reference: np.
     if reference is None:
         from dynflowdrive.metrics.pdm_reference import reference_trajectory  # it imports this module
 
-        reference = reference_trajectory(scene)
+        reference = reference_trajectory(scene, regulariser)
     reference = np.asarray(reference, dtype=np.float64)
     if reference.shape != (NUM_STATES, 3):
         raise ValueError(f"reference must be ({NUM_STATES}, 3), got {reference.shape}")
     world = sim.local_to_world(trajectories, scene.ego_pose)
     poses = np.concatenate([reference[None], sim.interpolate_waypoints(world, scene.ego_pose)])  # (1 + N, 41, 3)
     start = sim.initial_state(scene.ego_pose, scene.ego_velocity, scene.ego_acceleration)
-    raw = score_states(scene, sim.simulate(poses, start))  # index 0: the reference, as NavSim stacks them
+    raw = score_states(scene, sim.simulate(poses, start, regulariser))  # index 0: the reference, as NavSim stacks
     multiplier = raw["nc"] * raw["dac"]
     masked_reference = raw["progress"][0] * multiplier[0]
     best = np.maximum(raw["progress"][1:] * multiplier[1:], masked_reference)

@@ -201,18 +201,19 @@ def idm_proposals(scene: PDMScene, forecast: PDMScene) -> np.ndarray:
     return poses
 
 
-def reference_trajectory(scene: PDMScene) -> np.ndarray:
+def reference_trajectory(scene: PDMScene, regulariser: sim.VelocityRegulariser = "jerk") -> np.ndarray:
     """The PDM-Closed-style reference: the best of the 15 proposals scored against the forecast.
 
     Args:
         scene: the scene.
+        regulariser: the velocity fit's penalty of the simulation the proposals are scored through.
     Returns:
         (41, 3) world poses at 10 Hz over 0..4 s.
     """
     forecast = forecast_scene(scene)
     proposals = idm_proposals(scene, forecast)
     start = sim.initial_state(scene.ego_pose, scene.ego_velocity, scene.ego_acceleration)
-    raw = score_states(forecast, sim.simulate(proposals, start))
+    raw = score_states(forecast, sim.simulate(proposals, start, regulariser))
     multiplier = raw["nc"] * raw["dac"]
     best = np.full(len(proposals), (raw["progress"] * multiplier).max())  # EP across the proposals
     ep = normalised_progress(raw["progress"], multiplier, best)

@@ -13,9 +13,14 @@ y left). A state row is (x, y, yaw, v, a_x, a_y, steering angle), indexed by the
 from __future__ import annotations
 
 import functools
+import typing
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
+
+VelocityRegulariser = Literal["navsim", "jerk"]
+VELOCITY_REGULARISERS: tuple[VelocityRegulariser, ...] = typing.get_args(VelocityRegulariser)
 
 DT = 0.1  # seconds between simulated states
 NUM_STATES = 41  # 0..4 s at 10 Hz
@@ -123,37 +128,57 @@ def rows_times(x: np.ndarray, matrix: np.ndarray) -> np.ndarray:
     return np.matmul(np.ascontiguousarray(x)[:, None, :], np.ascontiguousarray(matrix.T))[:, 0]
 
 
+def acceleration_regulariser(accelerations: int, kind: VelocityRegulariser = "jerk") -> np.ndarray:
+    """(A - 1, A) the matrix R whose squared norm ||R a||^2 the velocity fit penalises, for A accelerations.
+
+    ``jerk``: the successive differences a_{j+1} - a_j, the penalty the fit is described with.
+    ``navsim``: what NavSim's ``_make_banded_difference_matrix`` builds (every version to date): it writes
+    the +1 band and then the -1 band over it, so R is -I with one +1 in its last corner, and the fit
+    penalises the accelerations themselves, a_0^2 + ... + a_{A-3}^2, plus the last difference
+    (a_{A-1} - a_{A-2})^2. Published PDM scores were computed with this one.
+    """
+    if kind == "jerk":
+        return np.diff(np.eye(accelerations), axis=0)
+    if kind == "navsim":
+        banded = np.zeros((accelerations - 1, accelerations))
+        banded[:, :-1] = -np.eye(accelerations - 1)
+        banded[-1, -1] = 1.0
+        return banded
+    raise ValueError(f"velocity regulariser must be one of {', '.join(VELOCITY_REGULARISERS)}, got {kind!r}")
+
+
 @functools.cache
-def _velocity_fit(steps: int) -> np.ndarray:
+def _velocity_fit(steps: int, kind: VelocityRegulariser = "jerk") -> np.ndarray:
     """(steps, steps) the matrix taking the along-heading displacements to the fitted speeds.
 
     The unknowns are the initial speed and steps - 1 accelerations, v_k = v_0 + DT * sum_{j<k} a_j; the
-    model is displacement_k = v_k * DT * (cos yaw_k, sin yaw_k) and the penalty JERK_PENALTY * sum of
-    squared acceleration differences. Every row of the design has a unit direction, so the normal
+    model is displacement_k = v_k * DT * (cos yaw_k, sin yaw_k) and the penalty JERK_PENALTY * ||R a||^2
+    (:func:`acceleration_regulariser`). Every row of the design has a unit direction, so the normal
     equations do not depend on the poses and one matrix serves every trajectory.
     """
     basis = np.zeros((steps, steps))  # v = basis @ (v_0, a_0, ..., a_{steps-2})
     basis[:, 0] = 1.0
     basis[:, 1:] = DT * np.tril(np.ones((steps, steps - 1)), k=-1)
-    difference = np.diff(np.eye(steps - 1), axis=0)
+    regulariser = acceleration_regulariser(steps - 1, kind)
     penalty = np.zeros((steps, steps))
-    penalty[1:, 1:] = JERK_PENALTY * difference.T @ difference
+    penalty[1:, 1:] = JERK_PENALTY * regulariser.T @ regulariser
     gram = DT**2 * basis.T @ basis + penalty
     return DT * basis @ np.linalg.solve(gram, basis.T)
 
 
-def fit_velocity_profile(poses: np.ndarray) -> np.ndarray:
+def fit_velocity_profile(poses: np.ndarray, regulariser: VelocityRegulariser = "jerk") -> np.ndarray:
     """Regularised least-squares speed profile of the reference poses (LQR reference, section 1.3).
 
     Args:
         poses: (N, 41, 3) reference poses.
+        regulariser: the acceleration penalty: the jerk it is described with (default) or NavSim's.
     Returns:
         (N, 40) speeds v_0..v_39.
     """
     displacement = np.diff(poses[..., :2], axis=1)  # (N, 40, 2)
     yaw = poses[:, :-1, 2]
     along = np.cos(yaw) * displacement[..., 0] + np.sin(yaw) * displacement[..., 1]  # (N, 40)
-    return rows_times(along, _velocity_fit(along.shape[1]))
+    return rows_times(along, _velocity_fit(along.shape[1], regulariser))
 
 
 def fit_curvature_profile(poses: np.ndarray, velocity: np.ndarray) -> np.ndarray:
@@ -289,18 +314,19 @@ def initial_state(pose: np.ndarray, velocity: np.ndarray, acceleration: np.ndarr
     return np.array([pose[0], pose[1], pose[2], velocity[0], acceleration[0], acceleration[1], 0.0])
 
 
-def simulate(poses: np.ndarray, start: np.ndarray) -> np.ndarray:
+def simulate(poses: np.ndarray, start: np.ndarray, regulariser: VelocityRegulariser = "jerk") -> np.ndarray:
     """Track 10 Hz reference poses with the LQR and the bicycle model from one initial state.
 
     Args:
         poses: (N, 41, 3) world reference poses (only x, y, yaw are used, as in NavSim).
         start: (7,) initial state (``initial_state``).
+        regulariser: the velocity fit's acceleration penalty (:func:`acceleration_regulariser`).
     Returns:
         (N, 41, 7) simulated states; row 0 is ``start``.
     """
     if poses.ndim != 3 or poses.shape[1:] != (NUM_STATES, 3):
         raise ValueError(f"reference poses must be (N, {NUM_STATES}, 3), got {poses.shape}")
-    velocity = fit_velocity_profile(poses)
+    velocity = fit_velocity_profile(poses, regulariser)
     curvature = fit_curvature_profile(poses, velocity)
     states = np.empty(poses.shape[:2] + (STATE_SIZE,))
     states[:, 0] = start

@@ -49,7 +49,7 @@ RESUME_FILE = "resume.safetensors"
 # gradient clip (the usual remedy after a NaN), and where and on how many processes it runs.
 RESUMABLE_CHANGES = ("train.max_epochs", "train.max_steps", "train.log_every", "train.val_every",
                      "train.resume_every", "train.grad_clip", "train.devices", "train.num_nodes", "train.strategy",
-                     "train.accelerator", "data.workers", "data.path")
+                     "train.accelerator", "data.workers", "data.path", "pdm.velocity_regulariser")
 _TENSOR, _TUPLE, _DICT, _FLOAT = "__tensor__", "__tuple__", "__dict__", "__float__"
 
 
