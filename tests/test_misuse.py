@@ -326,6 +326,12 @@ def test_overwrite_replaces_a_dataset_and_keeps_a_users_files_in_a_run_folder(wo
     assert json.loads((run / "checkpoints" / "last.json").read_text())["step"] == 2
     assert (run / "csv" / "metrics.csv").read_text() != old_log
     assert json.loads((run / "run.json").read_text())["status"] == "complete"
+    mine = _precious(tmp_path / "mine")
+    (mine / "checkpoints").mkdir()
+    (mine / "checkpoints" / "notes.txt").write_text("my own checkpoints folder\n")
+    assert main(["train", "--data", str(world), "--out", str(mine), "--quiet", "--overwrite", *RUN]) == 0
+    assert (mine / "checkpoints" / "notes.txt").is_file() and (mine / "precious.txt").is_file()  # nothing deleted
+    assert (mine / "checkpoints" / "last.safetensors").is_file()
 
 
 def test_stale_staging_of_a_killed_generate_is_cleaned_by_the_next_run(tmp_path):

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import multiprocessing.pool
 import signal
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -223,11 +225,24 @@ def _ignore_interrupts() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+def _start_pool(processes: int) -> multiprocessing.pool.Pool:
+    """A spawn pool whose workers ignore Ctrl-C from their first instruction: an ignored signal stays ignored
+    across exec, so the parent ignores it while it starts them (a worker still importing would otherwise print
+    a traceback of its own)."""
+    context = multiprocessing.get_context("spawn")
+    if threading.current_thread() is not threading.main_thread():  # only the main thread may set handlers
+        return context.Pool(processes, initializer=_ignore_interrupts)
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        return context.Pool(processes, initializer=_ignore_interrupts)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def _run_jobs(args: list[tuple], workers: int, bar: tqdm) -> list[tuple]:
     results = []
     if workers > 1 and len(args) > 1:
-        context = multiprocessing.get_context("spawn")
-        with context.Pool(min(workers, len(args)), initializer=_ignore_interrupts) as pool:
+        with _start_pool(min(workers, len(args))) as pool:
             for result in pool.imap_unordered(_job, args):  # the context terminates the workers on Ctrl-C
                 results.append(result)
                 bar.update()

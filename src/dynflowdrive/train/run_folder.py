@@ -4,7 +4,8 @@
 ``interrupted`` (Ctrl-C) or ``failed``; a run killed outright stays ``running`` with its lock released. A
 new ``train --out OUT`` refuses a folder that holds a run (finished or not) unless it is ``--resume``d or
 ``--overwrite`` starts it anew, and refuses a non-empty folder that holds no run unless ``--overwrite``;
-``--overwrite`` removes only the run's own parts (:data:`RUN_PARTS`). One process trains a folder at a time
+``--overwrite`` removes only the run's own parts (:data:`RUN_PARTS`), and only from a folder that holds a run;
+in someone else's folder it deletes nothing. One process trains a folder at a time
 (:func:`dynflowdrive.outputs.output_lock`); under DDP only the global rank 0 takes the lock and writes the
 record, the other ranks train beside it.
 
@@ -120,9 +121,10 @@ def claimed_run(out: str | Path, resume: bool, overwrite: bool) -> Iterator[Call
         yield lambda: None
         return
     started = []
+    ours = is_run_folder(out)  # --overwrite removes a run's own parts, never those of a folder of someone else's
 
     def start() -> None:
-        if overwrite and not resume:
+        if overwrite and not resume and ours:
             for part in RUN_PARTS:
                 target = out / part
                 if target.is_dir():
