@@ -4,7 +4,7 @@ Every command that writes checks its output path first and refuses, in one line 
 the path holds something this package did not make (:class:`~dynflowdrive.errors.OutputError`, exit 2);
 ``--overwrite`` lifts that refusal. What counts as "made here":
 
-- a dataset folder: its ``manifest.json`` (synthetic world, nuScenes cache) or ``export.json`` (nuScenes
+- a dataset folder: its ``manifest.json`` (synthetic world, nuScenes cache) or ``dynflowdrive_export.json`` (nuScenes
   export) of a dynflowdrive format;
 - a run folder: ``run.json``, or a checkpoint sidecar of the checkpoint format;
 - any other output folder (pictures, reports, tables): the :data:`MARKER` file this module writes into it;
