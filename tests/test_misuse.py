@@ -444,3 +444,15 @@ def test_an_interrupted_ablate_run_resumes_from_its_resume_state(tmp_path, monke
 
 INTERRUPT_CASES = ("Ctrl-C during generate", "SIGKILL during generate", "Ctrl-C during train",
                    "an interrupted ablate run")
+
+
+def test_only_the_package_s_own_staging_folders_count_as_stale(tmp_path):
+    from dynflowdrive.outputs import clean_stale_staging
+
+    for name in (".data.abcd1234.partial", ".data.old-4242", ".data.mine.partial", ".data.old-copy"):
+        (tmp_path / name).mkdir()
+    (tmp_path / ".data.efgh5678.partial").write_text("a file, not a staging folder\n")
+    removed = clean_stale_staging(tmp_path / "data")
+    assert sorted(p.name for p in removed) == [".data.abcd1234.partial", ".data.old-4242"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".data.efgh5678.partial", ".data.mine.partial",
+                                                           ".data.old-copy"]

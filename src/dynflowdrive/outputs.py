@@ -21,6 +21,7 @@ staging folders that a killed writer left.
 from __future__ import annotations
 
 import fcntl
+import glob
 import json
 import os
 import shutil
@@ -51,7 +52,8 @@ def is_empty_folder(path: Path) -> bool:
     return path.is_dir() and all(p.name in QUIET_NAMES for p in path.iterdir())
 
 
-def _json_format(path: Path) -> str | None:
+def json_format(path: Path) -> str | None:
+    """The ``format`` field of the JSON document at ``path``, or None (missing, unreadable, no such field)."""
     try:
         document = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
@@ -67,7 +69,7 @@ def is_own_file(path: Path) -> bool:
         return False
     suffix = path.suffix.lower()
     if suffix == ".json":
-        return (_json_format(path) or "").startswith(FORMAT_PREFIX)
+        return (json_format(path) or "").startswith(FORMAT_PREFIX)
     if suffix == ".png":
         from PIL import Image
 
@@ -84,7 +86,7 @@ def is_own_file(path: Path) -> bool:
             return False
     if suffix in (".safetensors", ".npy"):
         sidecar = path.with_suffix(".json")
-        if sidecar.is_file() and (_json_format(sidecar) or "").startswith(FORMAT_PREFIX):
+        if sidecar.is_file() and (json_format(sidecar) or "").startswith(FORMAT_PREFIX):
             return True
         return suffix == ".safetensors" and FORMAT_PREFIX in _safetensors_metadata(path)
     return False
@@ -148,7 +150,7 @@ def check_folder_output(path: str | Path, own: Callable[[Path], bool], overwrite
 
 def has_marker(path: Path) -> bool:
     """Whether the folder carries this package's :data:`MARKER`."""
-    return (_json_format(Path(path) / MARKER) or "").startswith(FORMAT_PREFIX)
+    return (json_format(Path(path) / MARKER) or "").startswith(FORMAT_PREFIX)
 
 
 def is_own_output(folder: Path, legacy: tuple[str, ...] = ()) -> bool:
@@ -220,11 +222,18 @@ def output_lock(path: str | Path, flag: str = "--out") -> Iterator[None]:
         os.close(fd)
 
 
+def staging_folders(parent: Path, name: str = "*") -> list[Path]:
+    """The staging folders ``data.store.staging_dir`` makes for ``parent/NAME`` (``.NAME.<8 random>.partial``,
+    and ``.NAME.old-<pid>`` for the folder it replaces); ``name`` may be a glob pattern."""
+    patterns = (f".{name}.????????.partial", f".{name}.old-[0-9]*")
+    return [p for pattern in patterns for p in Path(parent).glob(pattern) if p.is_dir()]
+
+
 def clean_stale_staging(path: str | Path) -> list[Path]:
-    """Remove the staging folders (``.NAME.*.partial``, ``.NAME.old-*``) a killed writer of ``path`` left;
-    call it while holding :func:`output_lock`. Returns what was removed."""
+    """Remove the staging folders (:func:`staging_folders`) a killed writer of ``path`` left; call it while
+    holding :func:`output_lock`. Returns what was removed."""
     path = Path(os.path.abspath(path))
-    stale = [p for pattern in (f".{path.name}.*.partial", f".{path.name}.old-*") for p in path.parent.glob(pattern)]
+    stale = staging_folders(path.parent, glob.escape(path.name))
     for folder in stale:
         shutil.rmtree(folder, ignore_errors=True)
     return stale

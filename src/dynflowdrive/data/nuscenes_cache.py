@@ -52,6 +52,7 @@ from dynflowdrive.data.store import (
     sha256,
     staging_dir,
 )
+from dynflowdrive.outputs import json_format
 
 FORMAT = "dynflowdrive-nuscenes-cache"
 FORMAT_VERSION = 1
@@ -163,25 +164,23 @@ def prepare_nuscenes(dataroot: str | Path, version: str = "v1.0-trainval", out: 
         DatasetError: a split named in ``splits`` has no scene present, or no split of the version has any.
         OutputError: ``out`` is a folder dynflowdrive did not make, or another process prepares it.
     """
-    from dynflowdrive.outputs import check_folder_output, output_lock
+    from dynflowdrive.outputs import check_folder_output, output_lock, staging_folders
 
     options, data = options or NuScenesConfig(), data or DataConfig()
     dataroot, out = Path(dataroot), Path(out)
     if version not in SPLITS:
         raise DatasetError(f"unknown nuScenes version {version!r} (valid: {', '.join(SPLITS)})")
     with output_lock(out):
-        check_folder_output(out, is_cache_folder, overwrite, "a nuScenes cache")
-        for stale in out.glob("*/.*.partial"):  # scene staging folders of a killed run
-            shutil.rmtree(stale, ignore_errors=True)
+        if check_folder_output(out, is_cache_folder, overwrite, "a nuScenes cache") == "own":
+            for split in (p for p in out.iterdir() if p.is_dir()):  # scene staging folders of a killed run
+                for stale in staging_folders(split):
+                    shutil.rmtree(stale, ignore_errors=True)
         return _prepare(dataroot, version, out, splits, options, data, workers, progress)
 
 
 def is_cache_folder(path: Path) -> bool:
     """Whether ``path`` is a cache this package wrote: its manifest, or (before the first manifest) scene records."""
-    try:
-        return json.loads((Path(path) / MANIFEST).read_text()).get("format") == FORMAT
-    except (OSError, ValueError, AttributeError):
-        return any(Path(path).glob("*/*/scene.json"))
+    return json_format(Path(path) / MANIFEST) == FORMAT or any(Path(path).glob("*/*/scene.json"))
 
 
 def present_splits(nusc, dataroot: Path, version: str,

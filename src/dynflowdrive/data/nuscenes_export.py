@@ -86,6 +86,7 @@ MAP_MARGIN = 60.0  # metres around each scene's content in its location's canvas
 BASE_UTIME = 1_533_000_000_000_000  # microseconds
 SCENE_GAP_US = 1_000_000_000  # scenes start 1000 s apart
 EXPORT_RECORD = "dynflowdrive_export.json"
+EXPORT_FORMAT = "dynflowdrive-nuscenes-export"
 
 
 def token(*parts: object) -> str:
@@ -596,10 +597,9 @@ def export_nuscenes(synthetic_dir: str | Path, out_dir: str | Path, version: str
 
 def is_export(path: Path) -> bool:
     """Whether ``path`` holds an export this package wrote (its export record says so)."""
-    try:
-        return json.loads((Path(path) / EXPORT_RECORD).read_text()).get("format") == "dynflowdrive-nuscenes-export"
-    except (OSError, ValueError, AttributeError):
-        return False
+    from dynflowdrive.outputs import json_format
+
+    return json_format(Path(path) / EXPORT_RECORD) == EXPORT_FORMAT
 
 
 def _export(root: Path, out: Path, version: str, category_order: Literal["v1.0", "lidarseg"], jpeg_quality: int,
@@ -622,7 +622,7 @@ def _export(root: Path, out: Path, version: str, category_order: Literal["v1.0",
         _write_maps(tmp, tables, scenes, canvases, map_expansion)
         tables.write(tmp / version)
         record = {
-            "format": "dynflowdrive-nuscenes-export", "generator": f"dynflowdrive {__version__}", "version": version,
+            "format": EXPORT_FORMAT, "generator": f"dynflowdrive {__version__}", "version": version,
             "category_order": category_order, "jpeg_quality": jpeg_quality, "sweeps": sweeps, "can_bus": can_bus,
             "map_expansion": map_expansion,
             "source": {"path": str(root.resolve()), "manifest_sha256": sha256(root / MANIFEST)},

@@ -174,10 +174,9 @@ def is_generated(out: Path, world: WorldConfig, seed: int) -> bool:
 
 def is_dataset_folder(path: Path) -> bool:
     """Whether ``path`` is a synthetic dataset this package wrote (its manifest says so), complete or not."""
-    try:
-        return json.loads((Path(path) / MANIFEST).read_text()).get("format") == FORMAT
-    except (OSError, ValueError, AttributeError):
-        return False
+    from dynflowdrive.outputs import json_format
+
+    return json_format(Path(path) / MANIFEST) == FORMAT
 
 
 def describe_world(world: dict, seed: object) -> str:

@@ -26,7 +26,7 @@ from typing import Any
 
 from dynflowdrive.data.store import atomic_write_text
 from dynflowdrive.errors import MissingInputError, OutputError, UserError
-from dynflowdrive.outputs import check_folder_output, clean_stale_staging, output_lock
+from dynflowdrive.outputs import check_folder_output, clean_stale_staging, json_format, output_lock
 
 RUN_FILE = "run.json"
 RUN_FORMAT = "dynflowdrive-run-v1"
@@ -41,11 +41,8 @@ def is_global_rank_zero() -> bool:
 
 def read_run(out: Path) -> dict | None:
     """The run record of ``out``, or None when there is none (or it is not this package's)."""
-    try:
-        record = json.loads((Path(out) / RUN_FILE).read_text())
-    except (OSError, ValueError):
-        return None
-    return record if isinstance(record, dict) and record.get("format") == RUN_FORMAT else None
+    path = Path(out) / RUN_FILE
+    return json.loads(path.read_text()) if json_format(path) == RUN_FORMAT else None
 
 
 def is_run_folder(out: Path) -> bool:
@@ -56,10 +53,7 @@ def is_run_folder(out: Path) -> bool:
     out = Path(out)
     if read_run(out) is not None or (out / "checkpoints" / RESUME_FILE).is_file():
         return True
-    try:
-        return json.loads((out / "checkpoints" / "last.json").read_text()).get("format") == FORMAT
-    except (OSError, ValueError, AttributeError):
-        return False
+    return json_format(out / "checkpoints" / "last.json") == FORMAT
 
 
 def _describe(out: Path) -> tuple[bool, str]:
