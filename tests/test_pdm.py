@@ -56,11 +56,11 @@ def test_free_road_at_constant_speed_scores_one():
     scores = pdm.score_trajectories(scene, constant_speed(10.0))
     for key in ("nc", "dac", "ddc", "ttc", "c"):
         assert getattr(scores, key)[0] == 1.0, key
-    # the reference (IDM at the 10 m/s limit) drives the same 40 m: EP = 40 / 40
+    # the reference (IDM at the 10 m/s limit, braking for 0.1 s at its first step) drives a little under 40 m,
+    # so the plan's own 40 m are the batch's best: EP = 40 / 40
     assert scores.progress[0] == pytest.approx(40.0, abs=1e-6)
-    assert scores.reference_progress == pytest.approx(40.0, abs=1e-6)
-    assert scores.ep[0] == pytest.approx(1.0, abs=1e-9)
-    assert scores.pdms[0] == pytest.approx(1.0, abs=1e-9)
+    assert 39.5 < scores.reference_progress < 40.0
+    assert scores.ep[0] == 1.0 and scores.pdms[0] == 1.0
 
 
 def test_driving_into_a_static_object_gives_half():
@@ -123,9 +123,8 @@ def test_ego_progress_is_relative_to_the_reference():
     reference = pdm_reference.reference_trajectory(scene)
     slow = braking(10.0, 1.25)  # 40 - 0.5 * 1.25 * 16 = 30 m of rear-axle travel
     scores = pdm.score_trajectories(scene, np.concatenate([constant_speed(10.0), slow]), reference)
-    assert scores.reference_progress == pytest.approx(40.0, abs=1e-6)
-    np.testing.assert_allclose(scores.ep, scores.progress / 40.0)
-    assert scores.ep[1] == pytest.approx(scores.progress[1] / 40.0) and 0.7 < scores.ep[1] < 0.8
+    np.testing.assert_allclose(scores.ep, np.minimum(scores.progress / scores.reference_progress, 1.0))
+    assert scores.ep[0] == 1.0 and 0.7 < scores.ep[1] < 0.8
     # going faster than the reference is not rewarded beyond 1
     fast = pdm.score_trajectories(straight_scene(speed=12.0, speed_limit=10.0), constant_speed(12.0))
     assert fast.ep[0] == 1.0 and fast.progress[0] > fast.reference_progress
@@ -141,22 +140,113 @@ def test_ttc_fires_for_a_projection_into_a_stopped_car():
     assert pdm.score_trajectories(straight_scene(agents=[far]), constant_speed(10.0)).ttc[0] == 1.0
 
 
-def test_the_reference_stops_at_a_red_light():
+# ------------------------------------------------------------------ the EP reference: NavSim's PDM-Closed
+def test_idm_step_on_hand_values():
+    # v = 10 at the 10 m/s target, a leader 30 m ahead at 5 m/s: s* = 1 + 1.5 * 10 + 10 * 5 / (2 sqrt(1.5 * 3))
+    # = 27.7851 m, a = 1.5 (1 - 1 - (27.7851 / 30)^2) = -1.28669 m/s^2
+    leader = np.array([[30.0, 5.0, 0.0], [1e9, 0.0, 0.0], [0.5, -10.0, 0.0]])
+    progress, v = pdm_reference.idm_step(np.zeros(3), np.array([10.0, 8.0, 0.2]), leader, np.full(3, 10.0))
+    np.testing.assert_allclose(progress, [1.0, 0.8, 0.02])  # advanced at the old speed
+    # free road: a = 1.5 (1 - 0.8^10) = 1.33894, exponent 10 (4 would give 0.886); an oncoming leader 0.5 m
+    # ahead: the gap floors at 1 m, s* = 1 + 0.3 + 0.2 * 10.2 / 4.2426 = 1.7808, a = 1.5 (1 - 1.7808^2) = -3.26
+    # clips at -3, and the speed goes below 0
+    np.testing.assert_allclose(v, [10.0 - 0.128669, 8.0 + 0.133894, 0.2 - 0.3], atol=1e-6)
+
+
+def test_the_reference_brakes_at_its_first_step_and_then_sees_the_path_end():
+    poses = pdm_reference.idm_proposals(straight_scene(speed=10.0), pdm_reference.forecast_scene(straight_scene()))
+    full = poses[4]  # the centreline at the full limit
+    # step 1 sees no leader yet (a 1 m gap): -3 m/s^2 for 0.1 s. From step 2 the path's end (x = 400, 410 m
+    # along a path that starts 10 m behind the ego) stands ahead: gap 410 - 11 - 5.176 / 2 = 396.412 m,
+    # s* = 1 + 1.5 * 9.7 + 9.7^2 / 4.2426 = 37.727 m, a = 1.5 (1 - 0.97^10 - (37.727 / 396.412)^2) = 0.38028
+    np.testing.assert_allclose(full[:4, 0], [0.0, 1.0, 1.97, 1.97 + 0.1 * (9.7 + 0.1 * 0.380277)], atol=1e-6)
+    np.testing.assert_allclose(full[:, 1:], 0.0, atol=1e-9)
+    standing = pdm_reference.idm_proposals(straight_scene(speed=0.0), pdm_reference.forecast_scene(straight_scene()))
+    # standing: s* = 1 m against the 1 m gap, a = 0 at step 1; free after: 1.5 m/s^2
+    np.testing.assert_allclose(standing[4, :4, 0], [0.0, 0.0, 0.0, 0.015], atol=1e-6)
+
+
+def test_the_first_pose_is_the_rear_axle_projected_on_each_path():
+    scene = dataclasses.replace(straight_scene(), ego_pose=np.array([0.0, 0.5, 0.1]))
+    poses = pdm_reference.idm_proposals(scene, pdm_reference.forecast_scene(scene))
+    np.testing.assert_allclose(poses[::5, 0], [[0.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 1.0, 0.0]], atol=1e-9)
+
+
+def _idm_oracle(v: float, gap_at, lead_speed: float, target: float = 10.0, steps: int = 4) -> np.ndarray:
+    """Rear-axle x of the centreline proposal on the straight road, restated from NavSim's IDM by hand.
+
+    ``gap_at(x, step)`` is the box-to-box distance from an ego whose rear axle is at x to the leader at
+    forecast frame ``step``; the leader is refreshed at even steps from the pose of the step before.
+    """
+    x, out, lead = 0.0, [0.0], (0.0, 0.0)  # step 1: the all-zero leader
+    for step in range(1, steps):
+        if step % 2 == 0:
+            lead = (x + gap_at(x, step), lead_speed)
+        s_star = 1.0 + 1.5 * v + v * (v - lead[1]) / (2 * np.sqrt(4.5))
+        a = np.clip(1.5 * (1 - (v / target) ** 10 - (s_star / max(lead[0] - x, 1.0)) ** 2), -3.0, 1.5)
+        x, v = x + 0.1 * v, v + 0.1 * a
+        out.append(x)
+    return np.array(out)
+
+
+def test_the_leader_gap_is_box_to_box_and_its_speed_follows_its_heading():
+    front = sim.EGO_FRONT
+    stopped = straight_scene(speed=10.0, agents=[(30.0, 0.0, 0.0, 4.5, 1.9, 0.0, 0.0, False)])  # rear at 27.75
+    poses = pdm_reference.idm_proposals(stopped, pdm_reference.forecast_scene(stopped))
+    np.testing.assert_allclose(poses[4, :4, 0], _idm_oracle(10.0, lambda x, step: 27.75 - x - front, 0.0), atol=1e-6)
+    # oncoming at 5 m/s (heading pi): its speed along the ego's heading is -5, and it closes 1 m per 0.2 s map
+    oncoming = straight_scene(speed=10.0, agents=[(30.0, 0.0, np.pi, 4.5, 1.9, -5.0, 0.0, False)])
+    poses = pdm_reference.idm_proposals(oncoming, pdm_reference.forecast_scene(oncoming))
+    expected = _idm_oracle(10.0, lambda x, step: 27.75 - 5.0 * 0.1 * step - x - front, -5.0)
+    np.testing.assert_allclose(poses[4, :4, 0], expected, atol=1e-6)
+    assert expected[3] - expected[2] < _idm_oracle(10.0, lambda x, step: 27.75 - x - front, 0.0)[3] - 1.97 + 1e-9
+
+
+def test_leaders_are_looked_for_within_5_s_at_the_limit_only():
+    free = straight_scene(speed=10.0)
+    reference = pdm_reference.idm_proposals(free, pdm_reference.forecast_scene(free))
+    # the corridor runs 10 m/s * 5 s = 50 m ahead of the rear axle, plus its square cap of half the ego's width
+    far = straight_scene(speed=10.0, agents=[(53.5, 0.0, 0.0, 4.5, 1.9, 0.0, 0.0, False)])  # rear at 51.25 m
+    near = straight_scene(speed=10.0, agents=[(52.5, 0.0, 0.0, 4.5, 1.9, 0.0, 0.0, False)])  # rear at 50.25 m
+    np.testing.assert_array_equal(pdm_reference.idm_proposals(far, pdm_reference.forecast_scene(far)), reference)
+    braked = pdm_reference.idm_proposals(near, pdm_reference.forecast_scene(near))
+    assert (braked[4::5, -1, 0] < reference[4::5, -1, 0] - 5.0).all()  # the full-limit proposals yield to it
+
+
+def test_the_forecast_follows_headings_in_0_2_s_steps_and_keeps_what_navsim_keeps():
+    agents = [(20.0, 0.0, 0.0, 4.5, 1.9, 5.0, 1.0, False),  # its velocity points off its heading
+              (20.0, 5.0, 0.0, 4.5, 1.9, -2.0, 0.0, False),  # reversing
+              (1.0, 0.0, 0.0, 4.5, 1.9, 10.0, 0.0, False),  # overlaps the ego at t = 0
+              (150.0, 0.0, 0.0, 4.5, 1.9, 0.0, 0.0, False)]  # beyond 100 m of the ego's centre
+    forecast = pdm_reference.forecast_scene(straight_scene(agents=agents))
+    assert forecast.agent_boxes.shape[1] == 2
+    boxes = forecast.agent_boxes
+    np.testing.assert_allclose(boxes[1, :, :2], boxes[0, :, :2])  # frame 1 holds frame 0's map
+    np.testing.assert_allclose(boxes[2, :, :2] - boxes[0, :, :2], [[0.2 * np.hypot(5.0, 1.0), 0.0], [-0.4, 0.0]])
+    np.testing.assert_allclose(boxes[3], boxes[2])
+    crowd = straight_scene(agents=[(10.0 + i, 6.0, 0.0, 0.5, 0.5, 0.0, 0.0, False) for i in range(30)])
+    crowd = dataclasses.replace(crowd, agent_class=np.ones(30, int))  # pedestrians: the nearest 25 only
+    np.testing.assert_allclose(pdm_reference.forecast_scene(crowd).agent_boxes[0, :, 0], 10.0 + np.arange(25))
+
+
+def test_a_red_connector_stops_the_reference_unless_the_ego_stands_inside_it():
     free = straight_scene(speed=10.0, speed_limit=10.0)
-    red = dataclasses.replace(free, red_lights=np.array([[30.0, 0.0]]))  # a stop line 30 m ahead of the rear axle
+    red = dataclasses.replace(free, red_lights=(shapely.box(30.0, -1.75, 50.0, 1.75),))  # its entry 30 m ahead
     go, stop = pdm_reference.reference_trajectory(free), pdm_reference.reference_trajectory(red)
-    assert go[-1, 0] == pytest.approx(40.0, abs=1e-6)
+    assert go[-1, 0] > 39.5
     front = stop[:, 0] + sim.EGO_FRONT
-    assert front.max() <= 30.0 + 0.05 and stop[-1, 0] < 27.0  # its front bumper halts at the line
+    assert front.max() <= 30.0 and stop[-1, 0] < 27.0  # it halts in front of the connector
     assert np.diff(stop[:, 0]).min() >= -1e-9  # no reversing
     # the ego that stops there too now earns full progress; the one that runs the light still does
-    halt = braking(10.0, 2.0)  # stops after 25 m of rear-axle travel, its front bumper 1 m short of the line
+    halt = braking(10.0, 2.0)  # stops after 25 m of rear-axle travel, its front bumper 1 m short of the entry
     scores = pdm.score_trajectories(red, np.concatenate([halt, constant_speed(10.0)]))
-    assert scores.reference_progress < 27.0  # simulated (LQR + bicycle), it overshoots the plan by < 2 m
+    assert scores.reference_progress < 27.0
     assert scores.ep[0] > 0.95 and scores.ep[1] == 1.0
     assert pdm.score_trajectories(free, halt).ep[0] < 0.7
-    behind = dataclasses.replace(free, red_lights=np.array([[2.0, 0.0]]))  # already under the front bumper
-    assert pdm_reference.reference_trajectory(behind)[-1, 0] == pytest.approx(40.0, abs=1e-6)
+    inside = dataclasses.replace(free, red_lights=(shapely.box(-5.0, -2.0, 30.0, 2.0),))  # holds the whole ego box
+    np.testing.assert_array_equal(pdm_reference.reference_trajectory(inside), go)
+    touching = dataclasses.replace(free, red_lights=(shapely.box(3.0, -2.0, 30.0, 2.0),))  # under the front bumper
+    assert pdm_reference.reference_trajectory(touching)[-1, 0] < 20.0  # distance 0: the IDM brakes hard
 
 
 def test_the_scene_ego_box_decides_a_close_pass():
@@ -319,6 +409,11 @@ def test_shapes_are_checked():
         pdm.score_trajectories(scene, np.zeros((8, 3)))
     with pytest.raises(ValueError, match="agent_present must be"):
         dataclasses.replace(scene, agent_present=np.ones((40, 0), bool))
+    with pytest.raises(ValueError, match="red_lights must be polygons"):
+        dataclasses.replace(scene, red_lights=(shapely.Point(30.0, 0.0),))
+    one = straight_scene(agents=[(20.0, 0.0, 0.0, 4.5, 1.9, 0.0, 0.0, False)])
+    with pytest.raises(ValueError, match=r"agent_class must be \(1,\) indices"):
+        dataclasses.replace(one, agent_class=np.array([3]))
 
 
 @pytest.fixture(scope="module")
@@ -377,15 +472,29 @@ def test_the_synthetic_log_keeps_the_ego_box_and_its_red_lights(default_subset):
         ahead = ((red[waiting] - ego[waiting, :2]) * heading).sum(axis=1) - 3.8  # stop line to front bumper
         assert (ahead > -0.5).all(), folder.name  # the ego never runs a red light
         assert (np.isnan(red) == np.isnan(red[:, :1])).all()
+        if len(waiting):  # NavSim's red light: the route connector behind the stop line
+            with np.load(folder / "log.npz") as log:
+                arrays = {key: log[key] for key in log.files}
+            road = pdm.LogMap.from_dict(json.loads((folder / "map.json").read_text()))
+            scene = pdm.build_scene_from_log(arrays, road, int(waiting[0]))
+            (light,) = scene.red_lights
+            index = road.lane_polygons.index(light)
+            assert road.lanes[index]["junction"] >= 0 and road.lanes[index]["id"] in road.route
+            assert shapely.distance(light, shapely.Point(red[waiting[0]])) < 5.5  # 1 m, or 5 m before a crosswalk
+            np.testing.assert_array_equal(scene.agent_class, np.where(arrays["types"] == 1, 1, 0))
     assert seen > 0  # some junction made the ego wait
+
+
+def test_the_log_pedestrian_type_is_the_data_contract_s():
+    from dynflowdrive.data.sample import AGENT_TYPES
+
+    assert AGENT_TYPES[pdm.LOG_PEDESTRIAN] == pdm.AGENT_CLASSES[1] == "pedestrian"
 
 
 def test_expert_scores_at_least_90_pdms_on_the_synthetic_val_set(default_subset):
     # Seeded reference (tests/conftest.py DEFAULT_SUBSET, seed 0: 2 val scenes, 80 key frames, the logged
-    # 8 poses): PDMS 94.24, NC 100, DAC 100, TTC 96.25, EP 91.42, C 96.25. On the full default val set
-    # (20 scenes, `dynflowdrive evaluate --config configs/navsim.yaml --planner expert`) the expert gets
-    # 90.8 (NC 99.5, DAC 99.9, TTC 95.3, EP 83.7, C 98.5), scored with its own 4.8 x 1.9 m box and with the
-    # EP reference stopping at its red lights; NavSim's box and no red lights gave 87.3 (EP 78.5).
+    # 8 poses, NavSim's velocity fit and PDM-Closed): PDMS 93.98, NC 100, DAC 100, TTC 96.25, EP 90.80, C 96.25
+    # (94.24, EP 91.42 with the jerk fit and the EP reference before it followed PDM-Closed's code).
     rows = []
     for folder in sorted((default_subset / "val").iterdir()):
         with np.load(folder / "log.npz") as log:
@@ -397,7 +506,7 @@ def test_expert_scores_at_least_90_pdms_on_the_synthetic_val_set(default_subset)
     result = pdm.aggregate_pdm(rows)
     assert result["scenes"] == 80
     assert result["pdms"] >= 90.0 and result["nc"] == 100.0 and result["dac"] == 100.0
-    assert result["pdms"] == pytest.approx(94.24, abs=0.01)
+    assert result["pdms"] == pytest.approx(93.98, abs=0.01)
 
 
 def _expert_rows_of_val_scene(index: int) -> list[dict]:
@@ -414,14 +523,14 @@ def _expert_rows_of_val_scene(index: int) -> list[dict]:
                                    pdm.expert_trajectory(arrays, int(step))[None]).row(0) for step in keyframes]
 
 
-def test_expert_scores_at_least_90_pdms_on_the_full_default_val_set():
+def test_expert_pdms_on_the_full_default_val_set():
     # The 20 val scenes of the default world (seed 0: data/synthetic's val split), simulated without
-    # rendering, 800 key frames, scored in two processes (the scenes are independent), with the jerk velocity
-    # fit (the default): PDMS 90.66 (NC 99.5, DAC 99.9, TTC 94.9, EP 83.7, C 98.5) on an AMD EPYC, 90.83 (TTC
-    # 95.25) on an Intel CPU with AVX-512. NumPy's float64 sin, cos, exp, ... take other code paths (SVML) on
-    # AVX-512, their last bits differ, and the traffic simulation carries such bits into other decisions, so the
-    # same seed gives the same world on the same kind of CPU only. NavSim's velocity fit gives 90.54 (EP 83.6, DAC
-    # 99.75) on the AMD EPYC.
+    # rendering, 800 key frames, scored in two processes (the scenes are independent), with NavSim's velocity
+    # fit and PDM-Closed (the defaults): PDMS 89.28 (NC 99.5, DAC 99.75, TTC 94.9, EP 80.55, C 98.5) on an AMD
+    # EPYC. NumPy's float64 sin, cos, exp, ... take other code paths (SVML) on AVX-512, their last bits differ,
+    # and the traffic simulation carries such bits into other decisions, so the same seed gives the same world
+    # on the same kind of CPU only (the jerk fit and the old reference gave 90.66 here, 90.83 on an Intel CPU
+    # with AVX-512).
     import multiprocessing
 
     from dynflowdrive.config import WorldConfig
@@ -430,5 +539,4 @@ def test_expert_scores_at_least_90_pdms_on_the_full_default_val_set():
         rows = [row for scene in pool.map(_expert_rows_of_val_scene, range(WorldConfig().val_scenes)) for row in scene]
     result = pdm.aggregate_pdm(rows)
     assert result["scenes"] == 800
-    assert result["pdms"] >= 90.0
-    assert result["pdms"] == pytest.approx(90.75, abs=0.15) and result["ep"] == pytest.approx(83.69, abs=0.05)
+    assert result["pdms"] == pytest.approx(89.28, abs=0.3) and result["ep"] == pytest.approx(80.55, abs=0.3)

@@ -365,9 +365,9 @@ class PdmConfig:
     """How the PDM score simulates a plan (docs/metrics.md, "The velocity fit")."""
 
     # The LQR tracker's velocity fit penalises, in NavSim's code, the accelerations themselves plus one last
-    # difference (navsim: the published scores' behaviour), in its description their differences (jerk). jerk
-    # stays the default until the EP reference matches PDM-Closed too, so that every committed PDMS moves once.
-    velocity_regulariser: Literal["navsim", "jerk"] = "jerk"
+    # difference (navsim, the default: the published scores' behaviour), in its description their differences
+    # (jerk: the fit as described).
+    velocity_regulariser: Literal["navsim", "jerk"] = "navsim"
 
 
 @dataclass(frozen=True)

@@ -52,12 +52,12 @@ def scored_agents(batch: Batch) -> Tensor:
     return batch.agent_future_mask[:, :OPEN_LOOP_STEPS] & window[:, None, :]
 
 
-def pdm_logs(dataset, regulariser: VelocityRegulariser = "jerk") -> tuple[SyntheticLogs | None, str]:
+def pdm_logs(dataset, regulariser: VelocityRegulariser = "navsim") -> tuple[SyntheticLogs | None, str]:
     """The PDM scenes of a dataset when it carries what the score needs, and a note saying so or why not.
 
     Args:
         dataset: a SyntheticDataset (scene logs and maps on disk) or any other source of Samples.
-        regulariser: ``pdm.velocity_regulariser``, the LQR velocity fit's penalty (the jerk by default).
+        regulariser: ``pdm.velocity_regulariser``, the LQR velocity fit's penalty (NavSim's by default).
     """
     from dynflowdrive.data.dataset import SyntheticDataset
 

@@ -86,7 +86,7 @@ class SyntheticLogs:
 
     _references: dict[tuple[str, int, int, str], np.ndarray] = {}
 
-    def __init__(self, root: str | Path, regulariser: sim.VelocityRegulariser = "jerk") -> None:
+    def __init__(self, root: str | Path, regulariser: sim.VelocityRegulariser = "navsim") -> None:
         self.root = Path(root)
         self.regulariser = regulariser
         self._name: str | None = None

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import shapely
@@ -49,6 +49,8 @@ DDC_THRESHOLDS = (2.0, 6.0)  # metres of oncoming progress: below the first 1, b
 PROGRESS_THRESHOLD = 5.0  # metres: below it every compliant trajectory gets EP = 1
 WEIGHTS = {"ep": 5.0, "ttc": 5.0, "c": 2.0, "ddc": 0.0}
 SCORE_KEYS = ("pdms", "nc", "dac", "ddc", "ttc", "ep", "c")
+AGENT_CLASSES = ("vehicle", "pedestrian", "bicycle")  # NavSim's dynamic object types (parked cars are vehicles)
+LOG_PEDESTRIAN = 1  # the synthetic logs' type of a pedestrian (data.sample.AGENT_TYPES; kept torch-free here)
 # Comfort (section 1.13): strict bounds on Savitzky-Golay filtered signals
 LON_ACCEL_BOUNDS = (-4.05, 2.40)
 LAT_ACCEL_MAX, JERK_MAX, LON_JERK_MAX = 4.89, 8.37, 4.13
@@ -75,9 +77,11 @@ class PDMScene:
         intersections: junction polygons.
         centreline: (P, 2) the route centreline in the travel direction.
         speed_limit: m/s of the route lane the ego starts on (the reference planner's IDM target).
-        red_lights: (R, 2) stop lines on the route the ego may not pass (a junction entry refused at t = 0);
-            only the EP reference stops at them, as PDM-Closed stops at red lights.
+        red_lights: polygons of the on-route lane connectors whose light is red at t = 0 (NavSim's
+            "red_light" objects); only the EP reference stops at them, as PDM-Closed does.
         ego_shape: the ego's box (NavSim's vehicle unless the scene's log says otherwise).
+        agent_class: (M,) index into AGENT_CLASSES of every road user (vehicles when not given); the EP
+            reference forecasts at most MAX_FORECAST of each class.
     """
 
     ego_pose: np.ndarray
@@ -93,12 +97,12 @@ class PDMScene:
     intersections: tuple[shapely.Geometry, ...]
     centreline: np.ndarray
     speed_limit: float
-    red_lights: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    red_lights: tuple[shapely.Geometry, ...] = ()
     ego_shape: EgoShape = NAVSIM_EGO
+    agent_class: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        for name in ("ego_pose", "ego_velocity", "ego_acceleration", "agent_boxes", "agent_velocity", "centreline",
-                     "red_lights"):
+        for name in ("ego_pose", "ego_velocity", "ego_acceleration", "agent_boxes", "agent_velocity", "centreline"):
             object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=np.float64))  # float64 throughout
         for name in ("agent_present", "agent_static", "route_lanes"):
             object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=bool))
@@ -106,17 +110,22 @@ class PDMScene:
         if len(present) != 2 or present[0] < NUM_STATES + TTC_OFFSETS[-1]:
             raise ValueError(f"PDMScene.agent_present must be (F >= {NUM_STATES + TTC_OFFSETS[-1]}, M), got {present}")
         frames, agents = present
+        classes = np.zeros(agents, np.int64) if self.agent_class is None else np.asarray(self.agent_class, np.int64)
+        object.__setattr__(self, "agent_class", classes)
+        if classes.shape != (agents,) or not np.isin(classes, range(len(AGENT_CLASSES))).all():
+            raise ValueError(f"PDMScene.agent_class must be ({agents},) indices into {AGENT_CLASSES}")
         expected = {"ego_pose": (3,), "ego_velocity": (2,), "ego_acceleration": (2,),
                     "agent_boxes": (frames, agents, 5), "agent_velocity": (frames, agents, 2),
                     "agent_static": (agents,), "route_lanes": (len(self.lanes),)}
         for name, shape in expected.items():
             if np.shape(getattr(self, name)) != shape:
                 raise ValueError(f"PDMScene.{name} must be {shape}, got {np.shape(getattr(self, name))}")
-        if np.ndim(self.red_lights) != 2 or np.shape(self.red_lights)[1] != 2:
-            raise ValueError(f"PDMScene.red_lights must be (R, 2), got {np.shape(self.red_lights)}")
+        object.__setattr__(self, "red_lights", tuple(self.red_lights))
+        if not all(isinstance(light, shapely.Polygon | shapely.MultiPolygon) for light in self.red_lights):
+            raise ValueError("PDMScene.red_lights must be polygons (the red lane connectors)")
         if np.ndim(self.centreline) != 2 or np.shape(self.centreline)[1] != 2 or len(self.centreline) < 2:
             raise ValueError(f"PDMScene.centreline must be (P >= 2, 2), got {np.shape(self.centreline)}")
-        for group in (self.drivable_area, self.lanes, self.intersections):
+        for group in (self.drivable_area, self.lanes, self.intersections, self.red_lights):
             if group:
                 shapely.prepare(np.asarray(group, dtype=object))  # cached inside the geometries
 
@@ -420,7 +429,7 @@ def pdm_score(nc: np.ndarray, dac: np.ndarray, ep: np.ndarray, ttc: np.ndarray, 
 
 
 def score_trajectories(scene: PDMScene, trajectories: np.ndarray, reference: np.ndarray | None = None,
-                       regulariser: sim.VelocityRegulariser = "jerk") -> PDMScores:
+                       regulariser: sim.VelocityRegulariser = "navsim") -> PDMScores:
     """The PDM score of N planned trajectories of one scene, each against the scene's reference.
 
     Args:
@@ -428,7 +437,7 @@ def score_trajectories(scene: PDMScene, trajectories: np.ndarray, reference: np.
         trajectories: (N, 8, 3) ego-frame rear-axle poses (x, y, yaw) at 0.5, 1.0, ..., 4.0 s.
         reference: (41, 3) world poses of the EP reference at 10 Hz; ``pdm_reference.reference_trajectory``
             when None (pass it to score several batches of one scene without planning it again).
-        regulariser: the LQR velocity fit's penalty, the jerk it is described with (default) or NavSim's
+        regulariser: the LQR velocity fit's penalty, NavSim's (default) or the jerk it is described with
             (``pdm.velocity_regulariser``; pdm_sim.acceleration_regulariser).
     Returns:
         The sub-scores and PDMS of each trajectory.
@@ -524,6 +533,19 @@ def _start_speed_limit(road: LogMap, pose: np.ndarray) -> float:
     return float(road.lanes[index[min(keys)[2]]]["speed_limit"])
 
 
+def red_connector(road: LogMap, stop_line: np.ndarray) -> shapely.Geometry:
+    """The polygon of the route's junction connector that a red light's stop line (2,) guards.
+
+    The world logs where the ego must stop; NavSim's red light is the lane connector behind it, so the
+    connector whose centreline starts nearest to the stop line is taken.
+    """
+    connectors = [i for i, lane in enumerate(road.lanes) if lane["junction"] >= 0 and lane["id"] in road.route]
+    if not connectors:
+        raise ValueError("the log has a red light but its route crosses no junction")
+    starts = np.array([road.lanes[i]["centreline"][0] for i in connectors], dtype=np.float64)
+    return road.lane_polygons[connectors[int(np.argmin(((starts - stop_line) ** 2).sum(axis=1)))]]
+
+
 @dataclass(frozen=True, eq=False)
 class LogMap:
     """A scene's ``map.json`` parsed once into the polygons every step of its log shares.
@@ -590,6 +612,7 @@ def build_scene_from_log(log_arrays: Mapping[str, np.ndarray], map_data: Mapping
 
     v, a, yaw_rate = ego[step, 3:6]
     red = np.asarray(log_arrays.get("ego_red_light", np.full((len(ego), 2), np.nan)), dtype=np.float64)[step]
+    types = np.asarray(log_arrays.get("types", np.zeros(logged.shape[1], np.int64)))
     shape = EgoShape(*map(float, log_arrays["ego_shape"])) if "ego_shape" in log_arrays else NAVSIM_EGO
     return PDMScene(
         ego_pose=pose, ego_velocity=np.array([v, 0.0]), ego_acceleration=np.array([a, v * yaw_rate]),
@@ -599,8 +622,8 @@ def build_scene_from_log(log_arrays: Mapping[str, np.ndarray], map_data: Mapping
         lanes=tuple(road.lane_polygons[i] for i in keep), route_lanes=road.route_lanes[keep],
         intersections=near(road.intersections), centreline=road.centreline,
         speed_limit=_start_speed_limit(road, pose),
-        red_lights=red[None] if np.isfinite(red).all() else np.zeros((0, 2)),
-        ego_shape=shape)
+        red_lights=(red_connector(road, red),) if np.isfinite(red).all() else (),
+        ego_shape=shape, agent_class=np.where(types == LOG_PEDESTRIAN, AGENT_CLASSES.index("pedestrian"), 0))
 
 
 def expert_trajectory(log_arrays: Mapping[str, np.ndarray], step: int) -> np.ndarray:

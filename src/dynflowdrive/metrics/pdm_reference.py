@@ -1,19 +1,32 @@
-"""The EP reference of the PDM score: a PDM-Closed-style planner (reference/navsim_pdms.md section 1.12).
+"""The EP reference of the PDM score: NavSim v1.1's PDM-Closed as its metric cache runs it (docs/metrics.md).
 
 Fifteen proposals follow the route centreline and its +-1 m offsets, each with an IDM speed profile
 whose target is a fraction (0.2 to 1.0) of the starting lane's speed limit. Every proposal is simulated
 (LQR + bicycle) and scored by the PDM scorer against constant-velocity forecasts of the road users seen
-at t = 0, EP normalised across the proposals; the best-scoring proposal's 10 Hz poses are the
-reference, which ``pdm.score_trajectories`` then scores against the logged road users.
+at t = 0, EP normalised across the proposals; the best-scoring proposal's 10 Hz path poses are the
+reference, which ``pdm.score_trajectories`` then simulates and scores against the logged road users.
 
-Choices where the notes leave room: the leading road user is the nearest one whose box overlaps the
-ego-width corridor along the proposal's path ahead of the front bumper, its speed projected on the path;
-the IDM integrates with forward Euler at 0.1 s (speed clipped at 0); the proposal's first pose is the
-current ego pose and the next 40 lie on its path; the path runs 150 m ahead and its end is no obstacle
-(our routes outlast every scene); PDM-Closed's emergency brake is left out. A red light (the scene's
-``red_lights``: the stop line of a junction entry refused to the ego at t = 0, kept for the whole
-horizon as PDM-Closed keeps the light states of t = 0) is a standing leader at its arc length on every
-path, from its stop line on; once the front bumper is past a stop line, it no longer applies.
+Everything follows NavSim's code (``PDMGenerator``, ``BatchIDMPolicy``, ``PDMObservation``,
+``PDMObjectManager``), its quirks included:
+- the IDM's free-road exponent is 10; its gap is the leader's progress minus the ego's minus the leader's
+  rear length, at least 1 m; its speed is integrated with forward Euler at 0.1 s and never clipped;
+- leaders are looked for every second step (2, 4, ..., 40) and held in between; step 1 still sees the
+  all-zero leader, a 1 m gap, so a moving ego brakes at the full 3 m/s^2 for 0.1 s;
+- a leader is a forecast road user or red light whose polygon meets the driving corridor (the path from
+  the ego's start to 5 s at the full speed limit, widened by half the ego's width, square ends) and whose
+  centroid projects ahead of the ego's rear axle of the step before; the nearest by the distance between
+  the ego's box (of the step before) and its polygon wins, its speed being its t = 0 speed along the ego's
+  heading (negative when oncoming, 0 for static objects and red lights); with nothing ahead the path's end
+  stands as the leader. The leader record is carried across the five proposals of one path, so a field the
+  chosen branch does not write keeps the previous proposal's value, as in NavSim;
+- road users are forecast along their heading (reversed when they drive backwards) at their speed, in
+  0.2 s steps held for two frames; only the nearest 50 vehicles, 25 pedestrians, 10 bicycles and 50 static
+  objects within 100 m of the ego's centre, and none that overlaps the ego at t = 0;
+- a red light is the polygon of a red lane connector on the route, a standing object for the leader search
+  (ignored when the ego stands wholly inside it at t = 0) but not for the scoring;
+- every proposal's pose 0 is the rear axle projected on its path, with the path's heading.
+Where our data differ: the path runs from 10 m behind the ego to the end of the scene's route (NavSim's to
+the end of up to 30 roadblocks ahead), resampled every 0.5 m; our logs know only the ego's own red light.
 
 Dimensions: R = 15 proposals (paths outer: offsets 0, -1, +1 m; speed fractions inner, so ties go to
 the centreline and the slower profile), P path points, M road users. World frame, metres, seconds.
@@ -25,34 +38,83 @@ import dataclasses
 
 import numpy as np
 import shapely
+import shapely.ops
 
 from dynflowdrive.metrics import pdm_sim as sim
-from dynflowdrive.metrics.pdm import PDMScene, normalised_progress, pdm_score, score_states
+from dynflowdrive.metrics.pdm import AGENT_CLASSES, PDMScene, normalised_progress, pdm_score, score_states
 
 SPEED_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
 LATERAL_OFFSETS = (0.0, -1.0, 1.0)  # metres, positive to the left
 FALLBACK_SPEED = 15.0  # m/s when the lane has no limit
 IDM_MIN_GAP, IDM_HEADWAY = 1.0, 1.5  # metres, seconds
-IDM_ACCEL, IDM_DECEL, IDM_EXPONENT = 1.5, 3.0, 4.0
+IDM_ACCEL, IDM_DECEL, IDM_EXPONENT = 1.5, 3.0, 10.0
 LEAD_UPDATE_EVERY = 2  # steps between leading-agent updates
+FORECAST_EVERY = 2  # steps each forecast map holds (0.2 s)
+CORRIDOR_SECONDS = 5.0  # the corridor reaches 5 s at the full speed limit (the trajectory's 50 steps)
+OBSERVATION_RADIUS = 100.0  # metres from the ego's centre
+MAX_FORECAST = {"vehicle": 50, "pedestrian": 25, "bicycle": 10}
+MAX_STATIC = 50
 PATH_SPACING = 0.5  # metres between path points
-PATH_BEHIND, PATH_AHEAD = 10.0, 150.0  # metres of centreline kept around the ego
+PATH_BEHIND = 10.0  # metres of centreline kept behind the ego
+X_LEAD, V_LEAD, REAR_LEAD = range(3)  # the leader record of the IDM
+
+
+def _ego_centre(scene: PDMScene) -> np.ndarray:
+    yaw = scene.ego_pose[2]
+    return scene.ego_pose[:2] + scene.ego_shape.rear_axle_to_centre * np.array([np.cos(yaw), np.sin(yaw)])
+
+
+def forecast_agents(scene: PDMScene) -> np.ndarray:
+    """Indices of the road users PDM-Closed forecasts, static objects first, then by class, each nearest first.
+
+    Present at t = 0, centre within 100 m of the ego's centre, at most MAX_STATIC static objects and
+    MAX_FORECAST of each class, and not overlapping the ego's box at t = 0 (NavSim's collided tracks).
+    """
+    now = np.nonzero(scene.agent_present[0])[0]
+    distance = np.hypot(*(scene.agent_boxes[0, now, :2] - _ego_centre(scene)).T)
+    near, distance = now[distance <= OBSERVATION_RADIUS], distance[distance <= OBSERVATION_RADIUS]
+    static = scene.agent_static[near]
+    groups = [(static, MAX_STATIC)] + [(~static & (scene.agent_class[near] == AGENT_CLASSES.index(name)), cap)
+                                       for name, cap in MAX_FORECAST.items()]
+    keep = np.concatenate([near[member][np.argsort(distance[member], kind="stable")][:cap] for member, cap in groups])
+    boxes, shape = scene.agent_boxes[0, keep], scene.ego_shape
+    overlapping = sim.boxes_intersect(np.repeat(_ego_centre(scene)[None], len(keep), axis=0),
+                                      np.full(len(keep), scene.ego_pose[2]), np.array([shape.length, shape.width]) / 2,
+                                      boxes[:, :2], boxes[:, 2], boxes[:, 3:5] / 2)
+    return keep[~overlapping]
 
 
 def forecast_scene(scene: PDMScene) -> PDMScene:
-    """The scene with every road user present at t = 0 moved on at its t = 0 velocity (static ones stay)."""
-    now = np.nonzero(scene.agent_present[0])[0]
+    """The forecast road users (``forecast_agents``) moved along their heading at their t = 0 speed.
+
+    Frame f holds the forecast of time 0.1 * FORECAST_EVERY * (f // FORECAST_EVERY) s, as PDM-Closed's
+    occupancy maps at 0.2 s do; static objects stay put.
+    """
+    keep = forecast_agents(scene)
     frames = len(scene.agent_present)
-    velocity = np.where(scene.agent_static[now, None], 0.0, scene.agent_velocity[0, now])  # (M0, 2)
-    t = np.arange(frames)[:, None, None] * sim.DT
-    boxes = np.repeat(scene.agent_boxes[:1, now], frames, axis=0)
+    boxes0, velocity0 = scene.agent_boxes[0, keep], scene.agent_velocity[0, keep]
+    yaw = boxes0[:, 2]
+    backwards = np.abs(sim.wrap(yaw - np.arctan2(velocity0[:, 1], velocity0[:, 0]))) >= np.pi / 2
+    heading = np.where(backwards, yaw + np.pi, yaw)
+    speed = np.where(scene.agent_static[keep], 0.0, np.hypot(velocity0[:, 0], velocity0[:, 1]))
+    velocity = speed[:, None] * np.stack([np.cos(heading), np.sin(heading)], axis=1)  # (M', 2)
+    t = (np.arange(frames) // FORECAST_EVERY * FORECAST_EVERY * sim.DT)[:, None, None]
+    boxes = np.repeat(boxes0[None], frames, axis=0)
     boxes[..., :2] += t * velocity[None]
     return dataclasses.replace(scene, agent_boxes=boxes, agent_velocity=np.repeat(velocity[None], frames, axis=0),
-                               agent_present=np.ones((frames, len(now)), bool), agent_static=scene.agent_static[now])
+                               agent_present=np.ones((frames, len(keep)), bool), agent_static=scene.agent_static[keep],
+                               agent_class=scene.agent_class[keep])
+
+
+def active_red_lights(scene: PDMScene) -> tuple[shapely.Geometry, ...]:
+    """The scene's red lights but those the ego's box lies wholly within at t = 0 (NavSim's collided ones)."""
+    centre, shape = _ego_centre(scene), scene.ego_shape
+    ego = shapely.Polygon(sim.box_corners(centre, np.asarray(scene.ego_pose[2]), shape.length, shape.width))
+    return tuple(light for light in scene.red_lights if not shapely.within(ego, light))
 
 
 def centreline_paths(scene: PDMScene) -> tuple[np.ndarray, np.ndarray]:
-    """The centreline around the ego, resampled, and its lateral offsets.
+    """The route centreline from just behind the ego to the route's end, resampled, and its lateral offsets.
 
     Returns:
         paths: (3, P, 3) x, y, unwrapped yaw of each offset path.
@@ -63,7 +125,8 @@ def centreline_paths(scene: PDMScene) -> tuple[np.ndarray, np.ndarray]:
     keep = np.concatenate([[True], np.diff(s) > 1e-6])
     line, s = line[keep], s[keep]
     here = shapely.line_locate_point(shapely.linestrings(line), shapely.Point(scene.ego_pose[:2]))
-    target = np.arange(max(here - PATH_BEHIND, 0.0), min(here + PATH_AHEAD, s[-1]), PATH_SPACING)
+    target = np.arange(max(here - PATH_BEHIND, 0.0), s[-1], PATH_SPACING)
+    target = np.append(target, s[-1]) if s[-1] - target[-1] > 1e-6 else target
     points = np.stack([np.interp(target, s, line[:, 0]), np.interp(target, s, line[:, 1])], axis=1)
     tangent = np.gradient(points, axis=0)
     yaw = np.unwrap(np.arctan2(tangent[:, 1], tangent[:, 0]))
@@ -73,135 +136,132 @@ def centreline_paths(scene: PDMScene) -> tuple[np.ndarray, np.ndarray]:
     return paths, np.concatenate([np.zeros((len(paths), 1)), np.cumsum(steps, axis=1)], axis=1)
 
 
-def project(points: np.ndarray, path: np.ndarray, arc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Arc length and signed lateral offset (left positive) of points (K, 2) on a smooth polyline (P, 2).
-
-    The foot lies on one of the two segments beside the nearest vertex (the path is smooth and finely
-    sampled), so only those two are tested.
-    """
-    dx, dy = points[:, None, 0] - path[None, :, 0], points[:, None, 1] - path[None, :, 1]
-    nearest = np.argmin(dx * dx + dy * dy, axis=1)  # (K,)
-    best_s, best_d, best_e = np.zeros(len(points)), np.zeros(len(points)), np.full(len(points), np.inf)
-    for first in (np.maximum(nearest - 1, 0), np.minimum(nearest, len(path) - 2)):
-        segment = path[first + 1] - path[first]
-        length = np.maximum(np.linalg.norm(segment, axis=1), 1e-9)
-        rel = points - path[first]
-        u = np.clip((rel * segment).sum(axis=1) / length**2, 0.0, 1.0)
-        error = np.linalg.norm(rel - u[:, None] * segment, axis=1)
-        better = error < best_e
-        best_e = np.where(better, error, best_e)
-        best_s = np.where(better, arc[first] + u * length, best_s)
-        best_d = np.where(better, (segment[:, 0] * rel[:, 1] - segment[:, 1] * rel[:, 0]) / length, best_d)
-    return best_s, best_d
+def path_poses(path: np.ndarray, arc: np.ndarray, progress: np.ndarray) -> np.ndarray:
+    """(K, 3) poses at arc lengths (K,) of a path (P, 3), clipped to [1e-5, length], headings wrapped."""
+    at = np.clip(progress, 1e-5, arc[-1])
+    poses = np.stack([np.interp(at, arc, path[:, column]) for column in range(3)], axis=-1)
+    poses[:, 2] = sim.wrap(poses[:, 2])
+    return poses
 
 
-def corridor_agents(forecast: PDMScene, paths: np.ndarray) -> np.ndarray:
-    """Indices of the forecast road users that can enter any path's corridor within 4 s."""
-    boxes, speed = forecast.agent_boxes[0], np.hypot(*forecast.agent_velocity[0].T)
-    points = paths[..., :2].reshape(-1, 2)
-    dx, dy = boxes[:, None, 0] - points[None, :, 0], boxes[:, None, 1] - points[None, :, 1]
-    distance = np.sqrt((dx * dx + dy * dy).min(axis=1))
-    reach = (forecast.ego_shape.width / 2 + PATH_SPACING + np.hypot(boxes[:, 3], boxes[:, 4]) / 2
-             + speed * sim.DT * sim.NUM_STATES)
-    return np.nonzero(distance <= reach)[0]
+def driving_corridor(path: np.ndarray, arc: np.ndarray, start: float, reach: float, width: float) -> shapely.Geometry:
+    """The path's vertices from ``start`` to ``start + reach`` widened by ``width / 2``, square ends."""
+    inside = (arc >= start) & (arc <= start + reach)
+    if inside.sum() > 1:
+        line = shapely.linestrings(path[inside, :2])
+    else:  # shorter than one spacing: cut the line itself
+        line = shapely.ops.substring(shapely.linestrings(path[:, :2]), start, min(start + reach, arc[-1]))
+    return shapely.buffer(line, width / 2, cap_style="square")
 
 
-def _leaders(forecast: PDMScene, agents: np.ndarray, paths: np.ndarray, arc: np.ndarray, frame: int,
-             front: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Gap (metres, front bumper to the leader's nearest point) and leader speed along each proposal's path.
+def idm_step(progress: np.ndarray, v: np.ndarray, leader: np.ndarray, target: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """One forward-Euler IDM step of 0.1 s (``BatchIDMPolicy.propagate``).
 
     Args:
-        forecast: the forecast scene.
-        agents: the road users to consider (``corridor_agents``).
-        paths: (3, P, 3) the offset paths.
-        arc: (3, P) their arc lengths.
-        frame: the forecast frame.
-        front: (R,) arc length of each proposal's front bumper on its path.
+        progress: (R,) the rear axle's arc length.
+        v: (R,) its speed.
+        leader: (R, 3) the leader's progress, speed and rear length (X_LEAD, V_LEAD, REAR_LEAD).
+        target: (R,) the target speed.
     Returns:
-        gap (R,) (inf when the path ahead is free) and lead speed (R,).
+        The next progress (advanced at the old speed) and speed (not clipped at 0), (R,) each.
     """
-    per_path, half_width = len(SPEED_FRACTIONS), forecast.ego_shape.width / 2
-    gap, lead = np.full(len(front), np.inf), np.zeros(len(front))
-    boxes, velocity = forecast.agent_boxes[frame, agents], forecast.agent_velocity[frame, agents]
-    corners = sim.box_corners(boxes[:, :2], boxes[:, 2], boxes[:, 3], boxes[:, 4])  # (M', 4, 2)
-    for p in range(len(paths)):
-        ends = slice(p * per_path, (p + 1) * per_path)
-        _, centre_offset = project(boxes[:, :2], paths[p, :, :2], arc[p])
-        near = np.nonzero(np.abs(centre_offset) <= half_width + np.hypot(boxes[:, 3], boxes[:, 4]) / 2)[0]
-        if not len(near):
-            continue
-        s, d = project(corners[near].reshape(-1, 2), paths[p, :, :2], arc[p])
-        s, d = s.reshape(-1, 4), d.reshape(-1, 4)
-        in_corridor = (d.min(axis=1) <= half_width) & (d.max(axis=1) >= -half_width)
-        idx = np.minimum(np.searchsorted(arc[p], s.min(axis=1)), arc.shape[1] - 1)
-        along = velocity[near, 0] * np.cos(paths[p, idx, 2]) + velocity[near, 1] * np.sin(paths[p, idx, 2])
-        ahead = in_corridor[None] & (s.max(axis=1)[None] > front[ends, None])  # (per_path, M)
-        gaps = np.where(ahead, np.maximum(s.min(axis=1)[None] - front[ends, None], 0.0), np.inf)
-        first = np.argmin(gaps, axis=1)
-        closer = gaps[np.arange(per_path), first] < gap[ends]
-        gap[ends] = np.where(closer, gaps[np.arange(per_path), first], gap[ends])
-        lead[ends] = np.where(closer, np.maximum(along[first], 0.0), 0.0)
-    return gap, lead
+    desired_gap = IDM_MIN_GAP + v * IDM_HEADWAY + v * (v - leader[:, V_LEAD]) / (2.0 * np.sqrt(IDM_ACCEL * IDM_DECEL))
+    gap = np.maximum(leader[:, X_LEAD] - progress - leader[:, REAR_LEAD], IDM_MIN_GAP)
+    accel = IDM_ACCEL * (1.0 - (v / target) ** IDM_EXPONENT - (desired_gap / gap) ** 2)
+    return progress + sim.DT * v, v + sim.DT * np.clip(accel, -IDM_DECEL, IDM_ACCEL)
 
 
-def red_light_arcs(scene: PDMScene, paths: np.ndarray, arc: np.ndarray) -> np.ndarray:
-    """(3, lights) arc length of each red light's stop line on each offset path."""
-    if not len(scene.red_lights):
-        return np.zeros((len(paths), 0))
-    return np.stack([project(scene.red_lights, paths[p, :, :2], arc[p])[0] for p in range(len(paths))])
+@dataclasses.dataclass(frozen=True)
+class _Obstacles:
+    """What one path's leader search sees at one update step: polygons, their progress and speeds."""
+
+    polygons: np.ndarray  # (K,) shapely polygons meeting the corridor
+    progress: np.ndarray  # (K,) their centroids' arc length on the path
+    speed: np.ndarray  # (K,) t = 0 speed (0 for static objects and red lights)
+    yaw: np.ndarray  # (K,) t = 0 heading
+    red: np.ndarray  # (K,) whether it is a red light
 
 
-def idm_acceleration(v: np.ndarray, target: np.ndarray, gap: np.ndarray, lead: np.ndarray) -> np.ndarray:
-    """Intelligent Driver Model acceleration, clipped to [-IDM_DECEL, IDM_ACCEL] (all (R,))."""
-    desired_gap = IDM_MIN_GAP + v * IDM_HEADWAY + v * (v - lead) / (2.0 * np.sqrt(IDM_ACCEL * IDM_DECEL))
-    interaction = np.where(np.isfinite(gap), (desired_gap / np.maximum(gap, 1e-3)) ** 2, 0.0)
-    accel = IDM_ACCEL * (1.0 - (v / target) ** IDM_EXPONENT - interaction)
-    return np.clip(accel, -IDM_DECEL, IDM_ACCEL)
+def _obstacles(forecast: PDMScene, red_lights: tuple[shapely.Geometry, ...], line: shapely.Geometry,
+               corridor: shapely.Geometry, frame: int) -> _Obstacles:
+    boxes = forecast.agent_boxes[frame]
+    polygons = shapely.polygons(sim.box_corners(boxes[:, :2], boxes[:, 2], boxes[:, 3], boxes[:, 4]))
+    polygons = np.concatenate([polygons, np.asarray(red_lights, dtype=object)]).astype(object)
+    meets = np.asarray(shapely.intersects(polygons, corridor), bool)
+    agents, lights = len(boxes), len(red_lights)
+    speed = np.concatenate([np.where(forecast.agent_static, 0.0, np.hypot(*forecast.agent_velocity[0].T)),
+                            np.zeros(lights)])
+    yaw = np.concatenate([forecast.agent_boxes[0, :, 2], np.zeros(lights)])
+    red = np.arange(agents + lights) >= agents
+    chosen = polygons[meets]
+    return _Obstacles(chosen, shapely.line_locate_point(line, shapely.centroid(chosen)), speed[meets], yaw[meets],
+                      red[meets])
 
 
-def idm_proposals(scene: PDMScene, forecast: PDMScene) -> np.ndarray:
-    """The 15 proposals' poses.
+def _leaders(obstacles: _Obstacles, shape: sim.EgoShape, progress: np.ndarray, poses: np.ndarray,
+             path_length: float) -> np.ndarray:
+    """(R', 3) the leader of each proposal of one path (``PDMGenerator._update_leading_agents``).
+
+    One record is carried across the proposals and only the fields of the branch taken are written.
+
+    Args:
+        obstacles: what the path's corridor holds at this step.
+        shape: the ego's box.
+        progress: (R',) each proposal's rear-axle progress one step before.
+        poses: (R', 3) its pose one step before.
+        path_length: the path's length (the free-road leader).
+    """
+    record, leaders = np.zeros(3), np.zeros((len(progress), 3))
+    for i, (ego_progress, pose) in enumerate(zip(progress, poses, strict=True)):
+        ahead = np.nonzero(obstacles.progress > ego_progress)[0]
+        if len(ahead):
+            centre = pose[:2] + shape.rear_axle_to_centre * np.array([np.cos(pose[2]), np.sin(pose[2])])
+            ego = shapely.Polygon(sim.box_corners(centre, np.asarray(pose[2]), shape.length, shape.width))
+            nearest = ahead[int(np.argmin(shapely.distance(ego, obstacles.polygons[ahead])))]
+            record[X_LEAD] = ego_progress + shapely.distance(ego, obstacles.polygons[nearest])
+            if not obstacles.red[nearest]:
+                record[V_LEAD] = obstacles.speed[nearest] * np.cos(obstacles.yaw[nearest] - pose[2])
+        else:  # free road: the path's end stands ahead
+            record[X_LEAD], record[REAR_LEAD] = path_length, shape.length / 2
+        leaders[i] = record
+    return leaders
+
+
+def idm_proposals(scene: PDMScene, forecast: PDMScene,
+                  red_lights: tuple[shapely.Geometry, ...] = ()) -> np.ndarray:
+    """The 15 proposals' poses (``PDMGenerator.generate_proposals``).
 
     Args:
         scene: the scene (ego state, centreline, speed limit).
         forecast: ``forecast_scene(scene)``, the road users the IDM yields to.
+        red_lights: ``active_red_lights(scene)``, standing obstacles for the IDM.
     Returns:
-        (R, 41, 3) world poses at 10 Hz; pose 0 is the ego pose.
+        (R, 41, 3) world poses at 10 Hz; pose 0 is the rear axle projected on each path.
     """
     paths, arc = centreline_paths(scene)
-    agents = corridor_agents(forecast, paths)
-    count = len(SPEED_FRACTIONS)
-    path_of = np.repeat(np.arange(len(paths)), count)
-    start = np.array([project(scene.ego_pose[None, :2], paths[p, :, :2], arc[p])[0][0] for p in range(len(paths))])
-    progress = start[path_of].astype(np.float64)
     limit = scene.speed_limit if scene.speed_limit > 0 else FALLBACK_SPEED
-    target = np.tile(np.asarray(SPEED_FRACTIONS) * limit, len(paths))
-    v = np.full(len(progress), float(scene.ego_velocity[0]))
-    red = red_light_arcs(scene, paths, arc)[path_of]  # (R, lights)
-    front = scene.ego_shape.front
-    history = np.empty((sim.NUM_STATES, len(progress)))
-    history[0] = progress
-    for step in range(sim.NUM_STATES - 1):
-        if step % LEAD_UPDATE_EVERY == 0:
-            gap, lead = _leaders(forecast, agents, paths, arc, step, progress + front)
-            ahead = red - (progress + front)[:, None]  # (R, lights) front bumper to each stop line
-            red_gap = np.where(ahead >= 0.0, ahead, np.inf).min(axis=1, initial=np.inf)
-            gap, lead = np.minimum(gap, red_gap), np.where(red_gap < gap, 0.0, lead)
-        else:
-            gap = gap - v * sim.DT + lead * sim.DT  # the leader and the ego moved since the update
-        accel = idm_acceleration(v, target, gap, lead)
-        progress = progress + v * sim.DT
-        v = np.maximum(v + accel * sim.DT, 0.0)
-        history[step + 1] = progress
-    poses = np.empty((len(progress), sim.NUM_STATES, 3))
-    for r, p in enumerate(path_of):
-        for column in range(3):
-            poses[r, :, column] = np.interp(history[:, r], arc[p], paths[p, :, column])
-    poses[:, 0] = scene.ego_pose
+    target = np.asarray(SPEED_FRACTIONS) * limit
+    count, steps = len(SPEED_FRACTIONS), sim.NUM_STATES
+    poses = np.empty((len(paths) * count, steps, 3))
+    for p, (path, length) in enumerate(zip(paths, arc, strict=True)):
+        line = shapely.linestrings(path[:, :2])
+        start = float(shapely.line_locate_point(line, shapely.Point(scene.ego_pose[:2])))
+        corridor = driving_corridor(path, length, start, limit * CORRIDOR_SECONDS, scene.ego_shape.width)
+        progress, v = np.full(count, start), np.full(count, float(scene.ego_velocity[0]))
+        rows = slice(p * count, (p + 1) * count)
+        poses[rows, 0] = path_poses(path, length, progress)
+        leaders = np.zeros((count, 3))  # step 1 sees the record before any update
+        for step in range(1, steps):
+            if step % LEAD_UPDATE_EVERY == 0:
+                obstacles = _obstacles(forecast, red_lights, line, corridor, step)
+                leaders = _leaders(obstacles, scene.ego_shape, progress, poses[rows, step - 1], float(length[-1]))
+            progress, v = idm_step(progress, v, leaders, target)
+            poses[rows, step] = path_poses(path, length, progress)
     return poses
 
 
-def reference_trajectory(scene: PDMScene, regulariser: sim.VelocityRegulariser = "jerk") -> np.ndarray:
+def reference_trajectory(scene: PDMScene, regulariser: sim.VelocityRegulariser = "navsim") -> np.ndarray:
     """The PDM-Closed-style reference: the best of the 15 proposals scored against the forecast.
 
     Args:
@@ -211,7 +271,7 @@ def reference_trajectory(scene: PDMScene, regulariser: sim.VelocityRegulariser =
         (41, 3) world poses at 10 Hz over 0..4 s.
     """
     forecast = forecast_scene(scene)
-    proposals = idm_proposals(scene, forecast)
+    proposals = idm_proposals(scene, forecast, active_red_lights(scene))
     start = sim.initial_state(scene.ego_pose, scene.ego_velocity, scene.ego_acceleration)
     raw = score_states(forecast, sim.simulate(proposals, start, regulariser))
     multiplier = raw["nc"] * raw["dac"]

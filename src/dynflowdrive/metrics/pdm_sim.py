@@ -128,7 +128,7 @@ def rows_times(x: np.ndarray, matrix: np.ndarray) -> np.ndarray:
     return np.matmul(np.ascontiguousarray(x)[:, None, :], np.ascontiguousarray(matrix.T))[:, 0]
 
 
-def acceleration_regulariser(accelerations: int, kind: VelocityRegulariser = "jerk") -> np.ndarray:
+def acceleration_regulariser(accelerations: int, kind: VelocityRegulariser = "navsim") -> np.ndarray:
     """(A - 1, A) the matrix R whose squared norm ||R a||^2 the velocity fit penalises, for A accelerations.
 
     ``jerk``: the successive differences a_{j+1} - a_j, the penalty the fit is described with.
@@ -148,7 +148,7 @@ def acceleration_regulariser(accelerations: int, kind: VelocityRegulariser = "je
 
 
 @functools.cache
-def _velocity_fit(steps: int, kind: VelocityRegulariser = "jerk") -> np.ndarray:
+def _velocity_fit(steps: int, kind: VelocityRegulariser = "navsim") -> np.ndarray:
     """(steps, steps) the matrix taking the along-heading displacements to the fitted speeds.
 
     The unknowns are the initial speed and steps - 1 accelerations, v_k = v_0 + DT * sum_{j<k} a_j; the
@@ -166,12 +166,12 @@ def _velocity_fit(steps: int, kind: VelocityRegulariser = "jerk") -> np.ndarray:
     return DT * basis @ np.linalg.solve(gram, basis.T)
 
 
-def fit_velocity_profile(poses: np.ndarray, regulariser: VelocityRegulariser = "jerk") -> np.ndarray:
+def fit_velocity_profile(poses: np.ndarray, regulariser: VelocityRegulariser = "navsim") -> np.ndarray:
     """Regularised least-squares speed profile of the reference poses (LQR reference, section 1.3).
 
     Args:
         poses: (N, 41, 3) reference poses.
-        regulariser: the acceleration penalty: the jerk it is described with (default) or NavSim's.
+        regulariser: the acceleration penalty: NavSim's (default) or the jerk it is described with.
     Returns:
         (N, 40) speeds v_0..v_39.
     """
@@ -314,7 +314,7 @@ def initial_state(pose: np.ndarray, velocity: np.ndarray, acceleration: np.ndarr
     return np.array([pose[0], pose[1], pose[2], velocity[0], acceleration[0], acceleration[1], 0.0])
 
 
-def simulate(poses: np.ndarray, start: np.ndarray, regulariser: VelocityRegulariser = "jerk") -> np.ndarray:
+def simulate(poses: np.ndarray, start: np.ndarray, regulariser: VelocityRegulariser = "navsim") -> np.ndarray:
     """Track 10 Hz reference poses with the LQR and the bicycle model from one initial state.
 
     Args:
