@@ -26,12 +26,10 @@ from dynflowdrive.flow.euler import euler_rollout
 from dynflowdrive.losses import trajectory_distance
 from dynflowdrive.train.checkpoint import load_planner, world_weights_path
 from dynflowdrive.train.loop import train
+from dynflowdrive.train.world_terms import world_terms
 from dynflowdrive.visualize import (
     CHOSEN_COLOUR,
     GT_COLOUR,
-    FlowModes,
-    flow_health,
-    format_flow_health,
     front_view,
     ground_polyline,
     load_flow_world,
@@ -174,7 +172,10 @@ def test_rebuilt_world_model_matches_the_training_module(flow_run):
     batch = collate([dataset[i] for i in range(2)])
     module = flow_run.module.eval()
     with torch.no_grad():
-        terms = module._world_terms(batch, module.planner.forward_batch(batch))
+        output = module.planner.forward_batch(batch)
+        terms = world_terms(module.world_model, module.world_features, module.config, batch, output,
+                            module.planner.encoder)
+        _, losses = module._losses(batch, output)  # training's n*
     for b in range(2):
         one = collate([dataset[b]])
         with torch.inference_mode():
@@ -185,7 +186,7 @@ def test_rebuilt_world_model_matches_the_training_module(flow_run):
         np.testing.assert_allclose(modes.l2, expected_l2.numpy(), atol=1e-6)
         steps = config.world_model.num_steps
         assert modes.path.shape == (config.model.num_modes, steps + 1, config.model.scene_queries * config.model.width)
-        assert 0 <= modes.winner < config.model.num_modes
+        assert modes.winner == int(losses["selected"][b])  # one function gives both the same n*
 
 
 def test_missing_world_file_skips_the_flow_figures_with_a_note(flow_run, tmp_path):
@@ -219,22 +220,26 @@ def test_cli_writes_every_picture_and_the_index(flow_run, tmp_path, capsys):
         assert colour_pixels(out / f"{stem}_bev.png", GT_COLOUR) > 20
 
 
-def test_flow_health_on_hand_made_modes():
-    def modes(l2, stability, reconstruction, winner, change=0.2):
-        return FlowModes(stability=np.array(stability), l2=np.array(l2), winner=winner, path=np.zeros((len(l2), 2, 1)),
-                         target=np.zeros(1), reconstruction=np.array(reconstruction), change=change)
+def test_world_health_command_writes_its_figures_and_keeps_foreign_files(flow_run, tmp_path, capsys):
+    import json
 
-    blind = [modes([0.5, 1.0, 2.0], [0.3, 0.3, 0.3], [0.01, 0.01, 0.01], 0, 0.001),
-             modes([1.0, 0.2, 0.4], [0.3, 0.3, 0.3], [0.01, 0.01, 0.01], 1, 0.003)]
-    health = flow_health(blind + [modes([1.0, 2.0], [0.1, 0.1], [0.0, 0.0], 0, None)])  # no next frame: left out
-    assert health["samples"] == 2 and health["latent_change"] == pytest.approx(0.002)
-    assert health["stability_spread"] == 0.0 and health["reconstruction_spread"] == 0.0
-    assert health["l2_gap"] == pytest.approx(0.35) and health["changed"] == 0.0
-    steering = modes([0.5, 0.6], [0.9, 0.1], [0.4, 0.0], 1)
-    health = flow_health([steering])
-    assert health["changed"] == 1.0 and health["stability_spread"] == pytest.approx(0.4)
-    assert "n* differs from the L2-closest mode in 100%" in format_flow_health(health)
-    assert flow_health([])["samples"] == 0
+    out = tmp_path / "health.json"
+    assert main(["world-health", "--checkpoint", str(flow_run.path), "--data", str(flow_run.root), "--limit", "6",
+                 "--batch-size", "3", "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "world-model health over" in printed and "counterfactual ranking" in printed
+    health = json.loads(out.read_text())
+    assert health["format"].startswith("dynflowdrive world-health") and 0 < health["samples"] <= 6
+    assert health["latent_change"] > 0 and health["rollout_skill"] < 1.0
+    assert 0.0 <= health["counterfactual_ranking"] <= 1.0 and set(health["counterfactual_by_kind"]) == {
+        "left", "right", "slower", "faster", "other"}
+    assert health["mode_spread_s"] >= 0 and health["noise_spread_s"] == 0.0  # rollouts start from the clean z_w(t)
+    assert 0.0 <= health["nstar_changed"] <= 1.0
+    foreign = tmp_path / "mine.json"
+    foreign.write_text("{}")
+    assert main(["world-health", "--checkpoint", str(flow_run.path), "--data", str(flow_run.root),
+                 "--out", str(foreign), "--quiet"]) == 2
+    assert foreign.read_text() == "{}" and "--overwrite" in capsys.readouterr().err
 
 
 def test_cli_missing_checkpoint_is_one_line(tmp_path, capsys):

@@ -263,15 +263,31 @@ def cmd_export_nuscenes(args: argparse.Namespace) -> int:
 
 def cmd_visualize(args: argparse.Namespace) -> int:
     """BEV, front-camera and flow-diagnostic PNGs of a checkpoint on samples of a dataset split."""
-    from dynflowdrive.visualize import format_flow_health, visualize_checkpoint
+    from dynflowdrive.visualize import visualize_checkpoint
+    from dynflowdrive.world_health import format_world_health
 
     pictures = visualize_checkpoint(args.checkpoint, args.data, args.out, args.samples, args.split,
                                     progress=not args.quiet, overwrite=args.overwrite)
     for note in pictures.notes:
         print(f"note: {note}")
     if pictures.health is not None:
-        print(format_flow_health(pictures.health))
+        print(format_world_health(pictures.health))
     print(f"wrote {len(pictures.images)} images to {args.out}; index: {pictures.index}")
+    return 0
+
+
+def cmd_world_health(args: argparse.Namespace) -> int:
+    """Whether a run's flow world model can steer the selection, measured on a split."""
+    from dynflowdrive.outputs import check_file_output
+    from dynflowdrive.world_health import format_world_health, world_health_of_checkpoint, write_world_health
+
+    if args.out is not None:
+        check_file_output(args.out, args.overwrite, "world-health JSON")  # before any work
+    health = world_health_of_checkpoint(args.checkpoint, args.data, args.split, args.batch_size, args.limit,
+                                        progress=not args.quiet)
+    print(format_world_health(health))
+    if args.out is not None:
+        print(f"wrote {write_world_health(health, args.out)}")
     return 0
 
 
@@ -439,6 +455,19 @@ def build_parser() -> argparse.ArgumentParser:
                    "(nothing there is deleted)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_visualize)
+
+    p = sub.add_parser("world-health", help="whether a run's flow world model can steer the selection: latent "
+                       "change, rollout skill, counterfactual ranking, mode spreads, safety AUROC, n* changes")
+    p.add_argument("--checkpoint", type=Path, required=True,
+                   help="a flow run's checkpoint (beside its NAME.world.safetensors)")
+    p.add_argument("--data", type=Path, required=True, help="synthetic dataset folder")
+    p.add_argument("--split", default="val")
+    p.add_argument("--out", type=Path, default=None, help="JSON of the figures")
+    p.add_argument("--batch-size", type=POSITIVE, default=16)
+    p.add_argument("--limit", type=POSITIVE, default=None, help="only the split's first N samples")
+    p.add_argument("--overwrite", action="store_true", help="replace an --out file dynflowdrive did not write")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_world_health)
 
     p = sub.add_parser("main", help="the main job: generate, pretrain the VAE, train and score vanilla and "
                        "DynFlowDrive, write a report (about 15 CPU minutes)")

@@ -92,7 +92,8 @@ def write_report(out: Path, records: dict[str, dict], references: dict[str, dict
                   "repeating their last step (metrics/closed_loop.py).", ""]
     lines += ["## DynFlowDrive's plans", ""] + [f"![{p}]({p})" for p in pictures] + [""]
     if health:
-        lines += [f"DynFlowDrive's {health} (test samples above; results/README.md explains what these say).", ""]
+        lines += ["## DynFlowDrive's world model (`dynflowdrive world-health`, on the test samples above)", "",
+                  health, "", "results/README.md explains what these say.", ""]
     lines += ["## Wall time", "", "| step | seconds |", "|---|---|"]
     lines += [f"| {step} | {value:.0f} |" for step, value in seconds.items()]
     lines += ["", "Each run's own training and scoring time, from its record (a run read, not redone, costs only its "
@@ -116,7 +117,8 @@ def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, 
     """
     from dynflowdrive.data.synthetic import ensure_dataset, is_generated
     from dynflowdrive.outputs import claim_folder
-    from dynflowdrive.visualize import format_flow_health, visualize_checkpoint
+    from dynflowdrive.visualize import visualize_checkpoint
+    from dynflowdrive.world_health import format_world_health
 
     out = claim_folder(out, "main", overwrite, "the main job's report and runs", legacy=("main.json",))
     config = load_config(config_path, list(extra)) if config_path else load_config(None, list(extra))
@@ -152,7 +154,7 @@ def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, 
     names = [str(Path(p).relative_to(out)) for p in shown.images]
     seconds["report and pictures"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - start
-    health = format_flow_health(shown.health) if shown.health is not None else None
+    health = format_world_health(shown.health) if shown.health is not None else None
     report = write_report(out, records, references, names, seconds, "dynflowdrive main", health)
     atomic_write_text(out / "main.json", json.dumps({"runs": records, "references": references,
                                                      "seconds": seconds}, indent=1))

@@ -182,60 +182,21 @@ class FlowWorld:
     @torch.inference_mode()
     def modes(self, batch: Batch, output: PlannerOutput, planner: Planner) -> FlowModes:
         """Rollout, stability and criterion winner of every mode of a one-sample batch."""
-        from dynflowdrive.model.world_features import latent_change, world_latents
-        from dynflowdrive.selection import reconstruction_error, selection_criterion, trajectory_error, winner_mode
+        from dynflowdrive.train.world_terms import selected_modes, world_terms
 
-        selection = self.config.selection
-        z_t, z_next = world_latents(self.features, batch, output.scene, planner.encoder)  # (1, Ns, D) each
         generator = torch.Generator().manual_seed(self.config.seed)  # anchor noise with rollout_start: anchor
-        rollout = self.world_model.rollout(z_t, output.trajectories, generator=generator)
+        terms = world_terms(self.world_model, self.features, self.config, batch, output, planner.encoder,
+                            with_flow_loss=False, generator=generator)
+        winner, _ = selected_modes(self.config, batch, output, terms)
         gt, mask = batch.gt_trajectory, batch.gt_trajectory_mask
-        errors = trajectory_error(output.trajectories, gt, mask, selection.trajectory_metric)  # (1, M)
-        criterion = selection_criterion(selection.criterion, errors, reconstruction_error(rollout.final, z_next),
-                                        rollout.stability, batch.next_valid, traj_weight=selection.traj_weight,
-                                        rec_weight=selection.rec_weight, stability_weight=selection.stability_weight)
-        path = rollout_path(rollout.final, rollout.velocities)[:, 0]  # (K+1, M, Ns, D)
+        path = rollout_path(terms.rollout.final, terms.rollout.velocities)[:, 0]  # (K+1, M, Ns, D)
         valid = bool(batch.next_valid[0])
-        change = float(latent_change(z_t, z_next, batch.next_valid)) if valid else None
-        return FlowModes(stability=rollout.stability[0].numpy(),
+        return FlowModes(stability=terms.stability[0].numpy(),
                          l2=trajectory_distance(output.trajectories, gt, mask)[0].numpy(),
-                         winner=int(winner_mode(criterion)[0]), path=path.transpose(0, 1).flatten(2).numpy(),
-                         target=z_next[0].flatten().numpy() if valid else None,
-                         reconstruction=reconstruction_error(rollout.final, z_next)[0].numpy(), change=change)
-
-
-def flow_health(modes: list[FlowModes]) -> dict[str, float]:
-    """Whether the world model can steer the selection, over samples with a frame at t + delta.
-
-    Returns:
-        latent_change: mean of ``FlowModes.change`` (near 0: z_w ignores the frame);
-        stability_spread, reconstruction_spread: mean over samples of the std of S_n and of L_rec,n across
-            modes (near 0: the world model ignores the trajectory);
-        l2_gap: median gap between the two smallest L2 of a sample's modes, metres (what the world terms of
-            the criterion must outweigh to change the winner);
-        changed: share of samples whose n* is not the L2-closest mode;
-        samples: how many samples.
-    """
-    kept = [m for m in modes if m.change is not None and m.reconstruction is not None]
-    if not kept:
-        return {"samples": 0}
-    gaps = [float(np.diff(np.sort(m.l2)[:2])[0]) if len(m.l2) > 1 else 0.0 for m in kept]
-    return {"latent_change": float(np.mean([m.change for m in kept])),
-            "stability_spread": float(np.mean([m.stability.std() for m in kept])),
-            "reconstruction_spread": float(np.mean([m.reconstruction.std() for m in kept])),
-            "l2_gap": float(np.median(gaps)),
-            "changed": float(np.mean([m.winner != int(np.argmin(m.l2)) for m in kept])), "samples": len(kept)}
-
-
-def format_flow_health(health: dict[str, float]) -> str:
-    """One line of :func:`flow_health` for a person."""
-    if not health.get("samples"):
-        return "world-model health: no sample with a frame at t + delta"
-    return (f"world-model health over {health['samples']} samples: latent change {health['latent_change']:.3g} "
-            f"(z_w(t) -> z_w(t+delta), relative to the spread of z_w(t)), spread across modes of S "
-            f"{health['stability_spread']:.3g} rad and of L_rec {health['reconstruction_spread']:.3g}, median L2 gap "
-            f"of the two best modes {health['l2_gap']:.3f} m, n* differs from the L2-closest mode in "
-            f"{100 * health['changed']:.0f}%")
+                         winner=int(winner[0]), path=path.transpose(0, 1).flatten(2).numpy(),
+                         target=terms.z_next[0].flatten().numpy() if valid else None,
+                         reconstruction=terms.reconstruction[0].numpy(),
+                         change=float(terms.change) if valid else None)
 
 
 def load_flow_world(checkpoint: str | Path, config: Config) -> tuple[FlowWorld | None, str | None]:
@@ -438,7 +399,7 @@ class Pictures:
     images: list[Path] = field(default_factory=list)
     index: Path | None = None
     notes: list[str] = field(default_factory=list)
-    health: dict[str, float] | None = None  # flow_health of the samples, with a flow world model
+    health: dict | None = None  # world_health of the pictured samples, with a flow world model
 
 
 def _name(rank: int, sample: Sample, index: int) -> str:
@@ -468,7 +429,11 @@ def visualize(planner: Planner, config: Config, dataset: Dataset, out: str | Pat
                                                                                          "no checkpoint given")
     if note is not None:
         result.notes.append(note)
-    rows, summary, all_modes = [], {"stability": [], "l2": [], "chosen": []}, []
+    from dynflowdrive.world_health import HealthAccumulator, measure_batch
+
+    rows, summary = [], {"stability": [], "l2": [], "chosen": []}
+    health = HealthAccumulator(config.data.drivable_resolution)
+    times = torch.arange(1, config.data.num_future + 1, dtype=torch.float32) / config.world.keyframe_hz
     for rank, index in enumerate(tqdm(sample_indices(len(dataset), samples), desc="visualize", unit="sample",
                                       disable=not progress)):
         sample = dataset[index]
@@ -484,15 +449,15 @@ def visualize(planner: Planner, config: Config, dataset: Dataset, out: str | Pat
                   camera_figure(sample, trajectories[chosen], label, out / f"{name}_camera.png")]
         if flow is not None:
             modes = flow.modes(batch, output, planner)
-            all_modes.append(modes)
+            measure_batch(flow, planner, batch, health, times)
             title = f"{label}: per mode (n* = {modes.winner}, chosen = {chosen})"
             images.append(flow_figure(modes, probabilities, chosen, title, out / f"{name}_flow.png"))
             for key, value in (("stability", modes.stability), ("l2", modes.l2), ("chosen", chosen)):
                 summary[key].append(value)
         result.images += images
         rows.append((name, COMMAND_NAMES[sample.command], images))
-    if all_modes:
-        result.health = flow_health(all_modes)
+    if flow is not None:
+        result.health = health.compute()
     if summary["chosen"]:
         result.images.append(flow_summary_figure(np.stack(summary["stability"]), np.stack(summary["l2"]),
                                                  np.array(summary["chosen"]), out / "flow_stability_vs_l2.png"))
@@ -501,6 +466,8 @@ def visualize(planner: Planner, config: Config, dataset: Dataset, out: str | Pat
 
 
 def _write_index(out: Path, rows: list, result: Pictures, checkpoint: str | Path | None) -> Path:
+    from dynflowdrive.world_health import format_world_health
+
     lines = ["# dynflowdrive visualize", "", f"checkpoint: `{checkpoint}`", ""]
     lines += [f"> {note}" for note in result.notes] + ([""] if result.notes else [])
     for name, command, images in rows:
@@ -508,7 +475,7 @@ def _write_index(out: Path, rows: list, result: Pictures, checkpoint: str | Path
     if (out / "flow_stability_vs_l2.png") in result.images:
         lines += ["## all samples", "", "![flow_stability_vs_l2](flow_stability_vs_l2.png)", ""]
     if result.health is not None:
-        lines += [format_flow_health(result.health), ""]
+        lines += [format_world_health(result.health), ""]
     lines += ["## files", ""] + [f"- [{p.name}]({p.name})" for p in result.images]
     path = out / "index.md"
     atomic_write_text(path, "\n".join(lines) + "\n")

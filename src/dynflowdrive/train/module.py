@@ -25,24 +25,21 @@ Dimensions: B batch, M (= N) modes, T waypoints, Ns latent tokens, D width.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import lightning as L
-import torch
 from torch import Tensor
 from torch.optim.lr_scheduler import LambdaLR
 
 from dynflowdrive.config import Config, WorldModelConfig, config_to_dict
 from dynflowdrive.data.sample import Batch
-from dynflowdrive.losses import closest_mode, score_loss, total_loss, trajectory_distance, winner_l1, world_model_term
+from dynflowdrive.losses import score_loss, total_loss, trajectory_distance, winner_l1, world_model_term
 from dynflowdrive.model.flow_world_model import FlowWorldModel
 from dynflowdrive.model.planner import PlannerOutput, build_planner
 from dynflowdrive.model.static_world_model import StaticWorldModel
-from dynflowdrive.model.world_features import build_world_features, latent_change, world_latent_tokens, world_latents
+from dynflowdrive.model.world_features import build_world_features, world_latent_tokens
 from dynflowdrive.render.cameras import camera_count
-from dynflowdrive.selection import reconstruction_error, selection_criterion, trajectory_error, winner_mode
 from dynflowdrive.train.faults import CHECKED_TERMS, NonFiniteLossError, non_finite_flags, non_finite_loss_message
 from dynflowdrive.train.schedule import adamw, warmup_cosine
+from dynflowdrive.train.world_terms import selected_modes, world_terms
 
 WORLD_MODEL_KINDS = ("none", "static", "flow")
 
@@ -74,25 +71,6 @@ def world_model_of(config: Config) -> FlowWorldModel | StaticWorldModel | None:
     return build_world_model(config.world_model, config.model.width, tokens, config.data.num_future)
 
 
-@dataclass
-class WorldTerms:
-    """The world model's per-mode quantities of a batch.
-
-    Attributes:
-        reconstruction: (B, M) L_rec,n, differentiable.
-        flow: (B, M) L_flow per mode (flow only), differentiable.
-        stability: (B, M) S_n in radians (flow only), no gradient.
-        change: () how much the world latent moves from t to t + delta: the mean ||z_next - z_t||^2 of the
-            samples with a next frame over the spread of z_t across samples and tokens (no gradient); near 0,
-            the world features ignore the frame.
-    """
-
-    reconstruction: Tensor
-    flow: Tensor | None = None
-    stability: Tensor | None = None
-    change: Tensor | None = None
-
-
 class PlannerModule(L.LightningModule):
     """Trains :class:`~dynflowdrive.model.planner.Planner`, with the world model of ``config.world_model``."""
 
@@ -107,27 +85,6 @@ class PlannerModule(L.LightningModule):
             self.world_features = build_world_features(world, config.vae, model.width, model.max_views, config.seed)
         self.world_model = world_model_of(config)
 
-    def _world_terms(self, batch: Batch, output: PlannerOutput) -> WorldTerms | None:
-        """Steps 2-3 of the module docstring; None without a world model."""
-        world = self.config.world_model
-        if self.world_model is None:
-            return None
-        scene, trajectories = output.scene, output.trajectories  # (B, Ns, D), (B, M, T, 3)
-        if not world.planner_gradient:  # "MS only": the world model must not shape the planner
-            scene, trajectories = scene.detach(), trajectories.detach()
-        z_t, z_next = world_latents(self.world_features, batch, scene, self.planner.encoder,
-                                    world.stop_gradient_target)  # (B, Ns, D) each
-        change = latent_change(z_t, z_next, batch.next_valid)
-        if world.kind == "static":
-            predicted = self.world_model(z_t, trajectories)  # (B, M, Ns, D)
-            return WorldTerms(reconstruction_error(predicted, z_next), change=change)
-        condition = self.world_model.condition(z_t, trajectories)  # projected once, shared by loss and rollout
-        flow = self.world_model.flow_loss(z_t, z_next, trajectories, condition)  # (B, M)
-        rollout = self.world_model.rollout(z_t, trajectories, condition)
-        with torch.no_grad():
-            stability = rollout.stability  # (B, M), eq. 13
-        return WorldTerms(reconstruction_error(rollout.final, z_next), flow, stability, change)
-
     def _losses(self, batch: Batch, output: PlannerOutput | None = None) -> tuple[PlannerOutput, dict[str, Tensor]]:
         """The total loss and its parts; ``selected`` is n*, ``closest`` the L2-closest mode (both (B,)).
 
@@ -135,18 +92,9 @@ class PlannerModule(L.LightningModule):
         """
         config, selection = self.config, self.config.selection
         output = self.planner.forward_batch(batch) if output is None else output
-        terms = self._world_terms(batch, output)
+        terms = world_terms(self.world_model, self.world_features, config, batch, output, self.planner.encoder)
         gt, mask, valid = batch.gt_trajectory, batch.gt_trajectory_mask, batch.next_valid
-        closest = closest_mode(output.trajectories, gt, mask)  # (B,)
-        if selection.criterion == "none":  # the vanilla rule
-            selected = closest
-        else:
-            errors = trajectory_error(output.trajectories.detach(), gt, mask, selection.trajectory_metric)  # (B, M)
-            criterion = selection_criterion(
-                selection.criterion, errors, None if terms is None else terms.reconstruction.detach(),
-                None if terms is None else terms.stability, valid, traj_weight=selection.traj_weight,
-                rec_weight=selection.rec_weight, stability_weight=selection.stability_weight)  # eq. 14
-            selected = winner_mode(criterion)
+        selected, closest = selected_modes(config, batch, output, terms)  # eq. 14
         trajectory_winner = closest if selection.trajectory_winner == "closest" else selected
         trajectory = winner_l1(output.trajectories, gt, mask, trajectory_winner)
         score = score_loss(output.scores, selected, valid=mask.any(dim=1))

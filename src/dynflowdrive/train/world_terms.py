@@ -1,0 +1,99 @@
+"""The world model's terms of a batch and the mode n* they select: one implementation for training and diagnostics.
+
+Training (``train/module.py``), the pictures (``visualize.py``) and the health metrics (``world_health.py``)
+all call :func:`world_terms` and :func:`selected_modes`, so the n* a diagnostic reports is the n* that
+supervised the score head.
+
+Dimensions: B batch, M modes, T waypoints, Ns latent tokens, D width.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from dynflowdrive.config import Config
+from dynflowdrive.data.sample import Batch
+from dynflowdrive.losses import closest_mode
+from dynflowdrive.model.flow_world_model import FlowRollout
+from dynflowdrive.model.planner import PlannerOutput
+from dynflowdrive.model.world_features import SceneEncoderFn, latent_change, world_latents
+from dynflowdrive.selection import reconstruction_error, selection_criterion, trajectory_error, winner_mode
+
+
+@dataclass
+class WorldTerms:
+    """The world model's per-mode quantities of a batch.
+
+    Attributes:
+        reconstruction: (B, M) L_rec,n, differentiable.
+        z_t: (B, Ns, D) the world latent at t.
+        z_next: (B, Ns, D) its target at t + delta (mask it with ``batch.next_valid``).
+        flow: (B, M) L_flow per mode (flow only, and only when asked for), differentiable.
+        stability: (B, M) S_n in radians (flow only), no gradient.
+        rollout: the K-step rollout per mode (flow only).
+        change: () how far the world latent moves from t to t + delta (``world_features.latent_change``).
+    """
+
+    reconstruction: Tensor
+    z_t: Tensor
+    z_next: Tensor
+    flow: Tensor | None = None
+    stability: Tensor | None = None
+    rollout: FlowRollout | None = None
+    change: Tensor | None = None
+
+
+def world_terms(world_model: nn.Module | None, features: nn.Module | None, config: Config, batch: Batch,
+                output: PlannerOutput, encode_scene: SceneEncoderFn, with_flow_loss: bool = True,
+                generator: torch.Generator | None = None) -> WorldTerms | None:
+    """z_w(t), z_w(t + delta) and the world model's terms of every mode; None without a world model.
+
+    Args:
+        world_model: the run's ``static`` or ``flow`` world model, or None (vanilla).
+        features: the world features (None: the planner's scene queries).
+        config: the run's config (the world_model section).
+        batch: the batch (images, next_images, next_valid).
+        output: the planner's output of ``batch``.
+        encode_scene: the planner's scene encoder (the target of ``features: scene``).
+        with_flow_loss: also compute L_flow (training); diagnostics skip it.
+        generator: for the rollout's anchor noise (``rollout_start: anchor``); None uses the global RNG.
+    """
+    world = config.world_model
+    if world_model is None:
+        return None
+    scene, trajectories = output.scene, output.trajectories  # (B, Ns, D), (B, M, T, 3)
+    if not world.planner_gradient:  # "MS only": the world model must not shape the planner
+        scene, trajectories = scene.detach(), trajectories.detach()
+    z_t, z_next = world_latents(features, batch, scene, encode_scene, world.stop_gradient_target)  # (B, Ns, D) each
+    change = latent_change(z_t, z_next, batch.next_valid)
+    if world.kind == "static":
+        predicted = world_model(z_t, trajectories)  # (B, M, Ns, D)
+        return WorldTerms(reconstruction_error(predicted, z_next), z_t, z_next, change=change)
+    condition = world_model.condition(z_t, trajectories)  # projected once, shared by loss and rollout
+    flow = world_model.flow_loss(z_t, z_next, trajectories, condition) if with_flow_loss else None  # (B, M)
+    rollout = world_model.rollout(z_t, trajectories, condition, generator=generator)
+    with torch.no_grad():
+        stability = rollout.stability  # (B, M), eq. 13
+    return WorldTerms(reconstruction_error(rollout.final, z_next), z_t, z_next, flow, stability, rollout, change)
+
+
+def selected_modes(config: Config, batch: Batch, output: PlannerOutput,
+                   terms: WorldTerms | None) -> tuple[Tensor, Tensor]:
+    """n* (the score head's target, eq. 14) and the L2-closest mode, (B,) each, without gradient.
+
+    With ``selection.criterion: none`` n* is the L2-closest mode (the vanilla rule).
+    """
+    selection = config.selection
+    gt, mask = batch.gt_trajectory, batch.gt_trajectory_mask
+    closest = closest_mode(output.trajectories, gt, mask)  # (B,)
+    if selection.criterion == "none":
+        return closest, closest
+    errors = trajectory_error(output.trajectories.detach(), gt, mask, selection.trajectory_metric)  # (B, M)
+    criterion = selection_criterion(
+        selection.criterion, errors, None if terms is None else terms.reconstruction.detach(),
+        None if terms is None else terms.stability, batch.next_valid, traj_weight=selection.traj_weight,
+        rec_weight=selection.rec_weight, stability_weight=selection.stability_weight)
+    return winner_mode(criterion), closest

@@ -1,0 +1,99 @@
+"""World-model health (world_health.py): its pieces on hand values, and the mechanism on a toy world.
+
+Toy world: z(t + delta) = z(t) + W vec(T) exactly, Ns = 2 tokens of width D = 8, T = 6 waypoints; W fixed at
+random. A flow trained on the GT condition must rank the GT above other trajectories; one trained on the
+mean over random modes (every mode regressed to the same future) cannot, whatever its capacity.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from dynflowdrive.config import WorldModelConfig
+from dynflowdrive.model.flow_world_model import FlowWorldModel
+from dynflowdrive.world_health import (
+    PERTURBATIONS,
+    auroc,
+    bootstrap_interval,
+    counterfactual_errors,
+    perturbed_trajectories,
+    similar_pairs,
+)
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+TOKENS, WIDTH, FUTURE = 2, 8, 6
+TIMES = 0.5 * torch.arange(1, FUTURE + 1)
+SMALL = WorldModelConfig(kind="flow", width=32, layers=1, heads=2, feedforward=64, trajectory_scale=10.0)
+
+
+def test_perturbations_on_hand_values():
+    gt = torch.stack([torch.stack([5.0 * TIMES, torch.zeros(FUTURE), torch.zeros(FUTURE)], dim=1)])  # 5 m/s ahead
+    other = gt.clone()
+    other[..., 1] = 1.0
+    out = perturbed_trajectories(gt, TIMES, other)
+    assert out.shape == (1, len(PERTURBATIONS), FUTURE, 3)
+    np.testing.assert_allclose(out[0, 0, :, 1], 2.0 * TIMES / 3.0)  # left: 2 m at 3 s, linear in time
+    np.testing.assert_allclose(out[0, 1, :, 1], -2.0 * TIMES / 3.0)
+    np.testing.assert_allclose(out[0, 2, :, 0], 2.5 * TIMES)  # x 0.5
+    np.testing.assert_allclose(out[0, 3, :, 0], 7.5 * TIMES)  # x 1.5
+    torch.testing.assert_close(out[0, 4], other[0])
+
+
+def test_auroc_pairs_and_interval_on_hand_values():
+    assert auroc(np.array([0.3, 0.2, 0.5]), np.array([0.1, 0.2, 0.9])) == pytest.approx((1 + 0.5 + 0) / 3)
+    assert np.isnan(auroc(np.zeros(0), np.zeros(0)))
+    low, high = bootstrap_interval(np.full(50, 1.0), np.zeros(50))
+    assert low == high == 1.0
+    low, high = bootstrap_interval(np.r_[np.ones(50), np.zeros(50)], np.r_[np.zeros(50), np.ones(50)])
+    assert low < 0.5 < high
+    # modes 0 and 2 are within 0.3 m of ADE and differ in safety; 1 is far; 3 is as unsafe as 0
+    unsafe, safe = similar_pairs(np.array([1.0, 2.0, 1.2, 1.1]), np.array([True, False, False, True]))
+    assert sorted(zip(unsafe.tolist(), safe.tolist(), strict=True)) == [(0, 2), (3, 2)]
+
+
+def _toy(count: int, generator: torch.Generator, mixing: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """z0 (B, Ns, D), GT trajectories (B, T, 3), z1 = z0 + W vec(T) (B, Ns, D)."""
+    z0 = torch.randn(count, TOKENS, WIDTH, generator=generator)
+    speed = 2.0 + 8.0 * torch.rand(count, 1, generator=generator)
+    bend = 0.6 * (torch.rand(count, 1, generator=generator) - 0.5)
+    x = speed * TIMES
+    trajectories = torch.stack([x, bend * x**2 / 10.0, bend * x / 5.0], dim=-1)  # (B, T, 3)
+    scaled = trajectories / torch.tensor([10.0, 10.0, 1.0])
+    return z0, trajectories, z0 + (scaled.flatten(1) @ mixing).reshape(count, TOKENS, WIDTH)
+
+
+def _train(condition: str, seed: int = 0, steps: int = 300) -> tuple[FlowWorldModel, torch.Tensor]:
+    torch.manual_seed(seed)
+    generator = torch.Generator().manual_seed(seed)
+    mixing = torch.randn(FUTURE * 3, TOKENS * WIDTH, generator=generator)
+    model = FlowWorldModel(dataclasses.replace(SMALL, alpha=0.0), WIDTH, TOKENS, FUTURE)
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    for _ in range(steps):
+        z0, gt, z1 = _toy(32, generator, mixing)
+        if condition == "gt":
+            modes = gt[:, None]
+        else:  # six random trajectories of other samples, every one regressed to this sample's future
+            modes = torch.stack([_toy(32, generator, mixing)[1] for _ in range(6)], dim=1)
+        loss = model.flow_loss(z0, z1, modes, generator=generator).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    return model, mixing
+
+
+@pytest.mark.parametrize(("condition", "low", "high"), [("gt", 0.9, 1.0), ("mean", 0.3, 0.7)])
+def test_the_counterfactual_ranking_needs_the_gt_condition(condition, low, high):
+    # seeded reference (torch 2.14.1 CPU, one thread, 300 Adam steps): 0.995 for gt, 0.455 for mean
+    model, mixing = _train(condition)
+    generator = torch.Generator().manual_seed(99)
+    z0, gt, z1 = _toy(256, generator, mixing)
+    alternatives = torch.stack([_toy(256, generator, mixing)[1] for _ in range(4)], dim=1)  # other trajectories
+    with torch.no_grad():
+        errors, _ = counterfactual_errors(model, z0, z1, gt, alternatives)
+    ranking = float((errors[:, :1] < errors[:, 1:]).float().mean())
+    assert low <= ranking <= high, ranking
