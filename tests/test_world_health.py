@@ -97,3 +97,77 @@ def test_the_counterfactual_ranking_needs_the_gt_condition(condition, low, high)
         errors, _ = counterfactual_errors(model, z0, z1, gt, alternatives)
     ranking = float((errors[:, :1] < errors[:, 1:]).float().mean())
     assert low <= ranking <= high, ranking
+
+
+# --------------------------------------------------------------------------- the design switches
+def test_spread_normalisation_counts_in_mode_gaps():
+    from dynflowdrive.selection import selection_criterion, spread_normalised
+
+    trajectory = torch.tensor([[0.5, 0.6, 0.7]])  # std 0.08165
+    reconstruction = torch.tensor([[10.0, 20.0, 30.0]])  # std 8.165: centred and rescaled to -0.1, 0, 0.1
+    torch.testing.assert_close(spread_normalised(reconstruction, trajectory), torch.tensor([[-0.1, 0.0, 0.1]]))
+    values = selection_criterion("l2_rec", trajectory, reconstruction, normalise="spread")
+    torch.testing.assert_close(values, torch.tensor([[0.4, 0.6, 0.8]]))
+    raw = selection_criterion("l2_rec", trajectory, reconstruction)
+    torch.testing.assert_close(raw, torch.tensor([[10.5, 20.6, 30.7]]))
+
+
+def _module_and_batch(tiny_dataset, *overrides):
+    from dynflowdrive.config import load_config
+    from dynflowdrive.data.dataset import SyntheticDataset
+    from dynflowdrive.data.sample import collate
+    from dynflowdrive.train.module import PlannerModule
+    from tests.test_visualize import TINY
+
+    root, _ = tiny_dataset
+    config = load_config("configs/dynflowdrive.yaml", [*TINY, *overrides])
+    dataset = SyntheticDataset(root, "train", config.data)
+    return PlannerModule(config).eval(), collate([dataset[i] for i in (0, 3)])
+
+
+def test_teacher_forced_losses_do_not_read_the_planner_modes(tiny_dataset):
+    from dynflowdrive.train.world_terms import loss_terms, selected_modes, world_terms
+
+    module, batch = _module_and_batch(tiny_dataset, "world_model.loss_modes=gt")
+    with torch.no_grad():
+        output = module.planner.forward_batch(batch)
+        moved = dataclasses.replace(output, trajectories=output.trajectories + 3.0)
+        values = []
+        for out in (output, moved):
+            torch.manual_seed(0)  # the flow loss's noise
+            terms = world_terms(module.world_model, module.world_features, module.config, batch, out,
+                                module.planner.encoder)
+            values.append(loss_terms(module.config, batch, terms, *selected_modes(module.config, batch, out, terms)))
+            assert terms.gt_reconstruction.shape == (2, 1) and terms.flow is None
+    assert float(values[0][0]) == float(values[1][0]) > 0 and float(values[0][1]) == float(values[1][1]) > 0
+    assert not torch.equal(terms.reconstruction, world_terms(module.world_model, module.world_features,
+                                                             module.config, batch, output,
+                                                             module.planner.encoder).reconstruction)
+
+
+def test_the_next_frame_s_queries_read_the_target(tiny_dataset):
+    from dynflowdrive.model.world_features import sample_keys
+    from dynflowdrive.train.world_terms import world_terms
+
+    module, batch = _module_and_batch(tiny_dataset, "world_model.target_queries=next")
+    with torch.no_grad():
+        output = module.planner.forward_batch(batch)
+        terms = world_terms(module.world_model, module.world_features, module.config, batch, output,
+                            module.planner.encoder, with_flow_loss=False)
+        queries = module.planner.encoder(batch.next_images, batch.intrinsics, batch.extrinsics)
+        expected = module.world_features.target(batch.next_images, queries, sample_keys(batch))
+        current = module.world_features.target(batch.next_images, output.scene, sample_keys(batch))
+    torch.testing.assert_close(terms.z_next, expected)
+    assert not torch.allclose(terms.z_next, current)
+
+
+def test_without_the_query_residual_z_w_holds_only_what_the_layers_added(tiny_dataset):
+    module, batch = _module_and_batch(tiny_dataset)
+    features = module.world_features
+    features.attention.norm = torch.nn.Identity()  # so the difference is exactly the residual
+    with torch.no_grad():
+        queries = module.planner.forward_batch(batch).scene
+        kept = features(batch.images, queries)
+        features.config = dataclasses.replace(features.config, query_residual=False)
+        dropped = features(batch.images, queries)
+    torch.testing.assert_close(kept - dropped, queries)

@@ -275,7 +275,14 @@ class WorldModelConfig:
     trajectory_scale: float = 10.0  # metres per unit of x, y in the trajectory embedding
     rec_weight: float = 0.2  # lambda_rec of the loss (paper, nuScenes)
     flow_weight: float = 0.1  # lambda_flow of the loss (paper, nuScenes)
-    loss_modes: Literal["mean", "winner"] = "mean"  # L_rec, L_flow averaged over modes or on the winner only
+    # which trajectory conditions the L_rec and L_flow losses: every mode, averaged (mean, the paper's reading),
+    # n* only (winner), the L2-closest mode only (closest), or the logged GT itself (gt: teacher-forced, the
+    # logged future being the consequence of the executed trajectory); the selection always scores every mode
+    loss_modes: Literal["mean", "winner", "closest", "gt"] = "mean"
+    # the scene queries z_w(t+delta) is read with: those of t (current, the paper's reading) or the planner's
+    # scene encoder on the next frame, without gradient (next: "the same procedure" on the frame at t+delta)
+    target_queries: Literal["current", "next"] = "current"
+    query_residual: bool = True  # vae features: z_w keeps the scene queries' residual stream (the paper's eq. 5)
     stop_gradient_target: bool = True  # z_w(t+delta) without gradient; otherwise the latent can collapse
     # true (Dyn-WM): L_rec and L_flow also train the planner through its scene queries and trajectories;
     # false (the paper's "MS only"): the world model reads them detached and only serves the selection of n*
@@ -324,6 +331,10 @@ class SelectionConfig:
     stability_weight: float = 0.1  # lambda_theta, radians
     trajectory_metric: Literal["l2", "l1"] = "l2"  # L_traj,n: mean L2 of (x, y), or mean L1 of (x, y, yaw)
     trajectory_winner: Literal["closest", "selected"] = "closest"  # the mode L_traj trains: closest or n*
+    # none: the terms as they are (the paper); spread: per sample, L_rec and S are centred across the modes and
+    # divided by their std there, then multiplied by L_traj's std, so rec_weight and stability_weight count in
+    # units of the sample's typical mode gap
+    normalise: Literal["none", "spread"] = "none"
 
     def __post_init__(self) -> None:
         _at_least(self.traj_weight, 0.0, "traj_weight")
@@ -403,6 +414,10 @@ class Config:
         _check(not (self.model.lidar and kind != "none" and self.world_model.features == "scene"),
                "world_model.features", "'scene' encodes next_images with the planner's encoder, which with "
                "model.lidar would need the LiDAR at t + delta too: use 'vae' or model.lidar false")
+        next_queries = kind != "none" and self.world_model.target_queries == "next"
+        _check(not (next_queries and (self.model.lidar or self.model.history)), "world_model.target_queries",
+               "'next' encodes next_images with the planner's encoder, which needs only cameras: use 'current' "
+               "or model.lidar and model.history false")
         _check(not (self.model.lidar and self.data_source == "synthetic" and not self.world.lidar), "model.lidar",
                "needs world.lidar: true (the synthetic world writes lidar_bev only then), got world.lidar false")
 

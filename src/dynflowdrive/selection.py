@@ -79,9 +79,18 @@ def _check_term(name: str, value: Tensor | None, like: Tensor, criterion: str) -
     return value
 
 
+def spread_normalised(term: Tensor, trajectory: Tensor, eps: float = 1e-12) -> Tensor:
+    """A world term (B, M) in units of the sample's trajectory-error spread: centred across its modes, divided
+    by its std there and multiplied by the std of ``trajectory`` (B, M) across the same modes."""
+    centred = term - term.mean(dim=1, keepdim=True)
+    return centred / term.std(dim=1, keepdim=True, correction=0).clamp(min=eps) * trajectory.std(
+        dim=1, keepdim=True, correction=0)
+
+
 def selection_criterion(criterion: Criterion, trajectory: Tensor, reconstruction: Tensor | None = None,
                         stability: Tensor | None = None, world_valid: Tensor | None = None, *,
-                        traj_weight: float = 1.0, rec_weight: float = 1.0, stability_weight: float = 1.0) -> Tensor:
+                        traj_weight: float = 1.0, rec_weight: float = 1.0, stability_weight: float = 1.0,
+                        normalise: Literal["none", "spread"] = "none") -> Tensor:
     """C_n per sample and mode (eq. 14).
 
     Args:
@@ -93,6 +102,8 @@ def selection_criterion(criterion: Criterion, trajectory: Tensor, reconstruction
         traj_weight: lambda_traj (``none`` ignores it).
         rec_weight: lambda_rec.
         stability_weight: lambda_theta.
+        normalise: ``spread`` puts L_rec and S in units of the sample's L_traj spread first
+            (:func:`spread_normalised`), so the weights count in typical mode gaps; ``none`` takes them as they are.
     Returns:
         (B, M) criterion values, lower is better.
     """
@@ -104,10 +115,16 @@ def selection_criterion(criterion: Criterion, trajectory: Tensor, reconstruction
         return trajectory
     values = traj_weight * trajectory
     world = torch.zeros_like(trajectory)
+    if normalise not in ("none", "spread"):
+        raise ValueError(f"normalise must be 'none' or 'spread', got {normalise!r}")
+
+    def scaled(term: Tensor) -> Tensor:
+        return spread_normalised(term, trajectory) if normalise == "spread" else term
+
     if criterion in ("l2_rec", "l2_rec_stability"):
-        world = world + rec_weight * _check_term("reconstruction", reconstruction, trajectory, criterion)
+        world = world + rec_weight * scaled(_check_term("reconstruction", reconstruction, trajectory, criterion))
     if criterion == "l2_rec_stability":
-        world = world + stability_weight * _check_term("stability", stability, trajectory, criterion)
+        world = world + stability_weight * scaled(_check_term("stability", stability, trajectory, criterion))
     if world_valid is not None:
         if world_valid.shape != trajectory.shape[:1]:
             raise ValueError(f"world_valid must be (B,) with B={trajectory.shape[0]}, got {tuple(world_valid.shape)}")

@@ -255,6 +255,8 @@ class VaeWorldFeatures(FrozenVaeLatents):
     def attend(self, queries: Tensor, latents: Tensor) -> Tensor:
         """The scene queries read the latent cells: ``self.attention(queries, self.tokens(latents))`` to rounding,
         with each layer's cross-attention formed from the MLP's hidden activations (model/cell_attention.py).
+        With ``query_residual: false`` the queries themselves are taken out of the residual stream before the
+        final norm, so z_w holds only what the layers added: what was read from the frame.
 
         Args:
             queries: (B, Ns, D).
@@ -270,7 +272,7 @@ class VaeWorldFeatures(FrozenVaeLatents):
             x = x + layer.self_attn(h, h, h, need_weights=False)[0]
             x = x + attend_cells(layer.multihead_attn, layer.norm2(x), hidden, self.latent_mlp[2], view, position)
             x = x + layer.linear2(layer.activation(layer.linear1(layer.norm3(x))))
-        return self.attention.norm(x)
+        return self.attention.norm(x if self.config.query_residual else x - queries)
 
     def forward(self, images: Tensor, queries: Tensor, keys: list[str] | None = None) -> Tensor:
         """z_w = CrossAttn(Q_scene, {MLP(E_vae(I_v))}) (eq. 5).
@@ -336,7 +338,7 @@ def sample_keys(batch: Batch) -> list[str] | None:
 
 
 def world_latents(features: FrozenVaeLatents | None, batch: Batch, scene: Tensor, encode_scene: SceneEncoderFn,
-                  stop_gradient_target: bool = True) -> tuple[Tensor, Tensor]:
+                  stop_gradient_target: bool = True, next_scene: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """The current world latent and its target for a training batch.
 
     Args:
@@ -345,12 +347,15 @@ def world_latents(features: FrozenVaeLatents | None, batch: Batch, scene: Tensor
         scene: (B, Ns, D) the planner's scene queries at t.
         encode_scene: the planner's scene encoder, used on next_images when ``features`` is None.
         stop_gradient_target: compute the target without gradient (``world_model.stop_gradient_target``).
+        next_scene: (B, Ns, D) the scene queries the target is read with (``target_queries: next``: the
+            planner's encoder on next_images); None reads it with those of t.
     Returns:
         z_t: (B, Ns, D) and z_next: (B, Ns, D). Mask the samples where ``batch.next_valid`` is False.
     """
     if features is not None:
         keys = sample_keys(batch)
-        z_next = features.target(batch.next_images, scene, keys, stop_gradient_target)
+        z_next = features.target(batch.next_images, scene if next_scene is None else next_scene, keys,
+                                 stop_gradient_target)
         return features(batch.images, scene, keys), z_next
     if not stop_gradient_target:
         return scene, encode_scene(batch.next_images, batch.intrinsics, batch.extrinsics)

@@ -39,7 +39,7 @@ from dynflowdrive.model.world_features import build_world_features, world_latent
 from dynflowdrive.render.cameras import camera_count
 from dynflowdrive.train.faults import CHECKED_TERMS, NonFiniteLossError, non_finite_flags, non_finite_loss_message
 from dynflowdrive.train.schedule import adamw, warmup_cosine
-from dynflowdrive.train.world_terms import selected_modes, world_terms
+from dynflowdrive.train.world_terms import loss_terms, selected_modes, world_terms
 
 WORLD_MODEL_KINDS = ("none", "static", "flow")
 
@@ -102,10 +102,9 @@ class PlannerModule(L.LightningModule):
         reconstruction = flow = stability = change = zero
         if terms is not None:
             change = terms.change
-            only = selected if config.world_model.loss_modes == "winner" else None
-            reconstruction = world_model_term(terms.reconstruction, valid, only)
-            if terms.flow is not None:
-                flow = world_model_term(terms.flow, valid, only)
+            reconstruction, flow_term = loss_terms(config, batch, terms, selected, closest)
+            if terms.stability is not None:
+                flow = zero if flow_term is None else flow_term
                 stability = world_model_term(terms.stability, valid)
         loss = total_loss(trajectory, score, reconstruction, flow, config.loss.score_weight,
                           config.world_model.rec_weight, config.world_model.flow_weight)

@@ -16,7 +16,7 @@ from torch import Tensor, nn
 
 from dynflowdrive.config import Config
 from dynflowdrive.data.sample import Batch
-from dynflowdrive.losses import closest_mode
+from dynflowdrive.losses import closest_mode, world_model_term
 from dynflowdrive.model.flow_world_model import FlowRollout
 from dynflowdrive.model.planner import PlannerOutput
 from dynflowdrive.model.world_features import SceneEncoderFn, latent_change, world_latents
@@ -35,6 +35,8 @@ class WorldTerms:
         stability: (B, M) S_n in radians (flow only), no gradient.
         rollout: the K-step rollout per mode (flow only).
         change: () how far the world latent moves from t to t + delta (``world_features.latent_change``).
+        gt_reconstruction: (B, 1) L_rec of the rollout conditioned on the GT trajectory (``loss_modes: gt``).
+        gt_flow: (B, 1) L_flow conditioned on the GT trajectory (``loss_modes: gt``, when asked for).
     """
 
     reconstruction: Tensor
@@ -44,6 +46,8 @@ class WorldTerms:
     stability: Tensor | None = None
     rollout: FlowRollout | None = None
     change: Tensor | None = None
+    gt_reconstruction: Tensor | None = None
+    gt_flow: Tensor | None = None
 
 
 def world_terms(world_model: nn.Module | None, features: nn.Module | None, config: Config, batch: Batch,
@@ -67,17 +71,48 @@ def world_terms(world_model: nn.Module | None, features: nn.Module | None, confi
     scene, trajectories = output.scene, output.trajectories  # (B, Ns, D), (B, M, T, 3)
     if not world.planner_gradient:  # "MS only": the world model must not shape the planner
         scene, trajectories = scene.detach(), trajectories.detach()
-    z_t, z_next = world_latents(features, batch, scene, encode_scene, world.stop_gradient_target)  # (B, Ns, D) each
+    next_scene = None
+    if world.target_queries == "next" and features is not None:
+        with torch.no_grad():  # "the same procedure" on the frame at t + delta
+            next_scene = encode_scene(batch.next_images, batch.intrinsics, batch.extrinsics)
+    z_t, z_next = world_latents(features, batch, scene, encode_scene, world.stop_gradient_target,
+                                next_scene)  # (B, Ns, D) each
     change = latent_change(z_t, z_next, batch.next_valid)
+    gt = batch.gt_trajectory[:, None].to(trajectories.dtype)  # (B, 1, T, 3): the trajectory the log followed
+    teacher = world.loss_modes == "gt"
     if world.kind == "static":
         predicted = world_model(z_t, trajectories)  # (B, M, Ns, D)
-        return WorldTerms(reconstruction_error(predicted, z_next), z_t, z_next, change=change)
+        gt_reconstruction = reconstruction_error(world_model(z_t, gt), z_next) if teacher else None
+        return WorldTerms(reconstruction_error(predicted, z_next), z_t, z_next, change=change,
+                          gt_reconstruction=gt_reconstruction)
     condition = world_model.condition(z_t, trajectories)  # projected once, shared by loss and rollout
-    flow = world_model.flow_loss(z_t, z_next, trajectories, condition) if with_flow_loss else None  # (B, M)
+    flow = world_model.flow_loss(z_t, z_next, trajectories, condition) if with_flow_loss and not teacher else None
     rollout = world_model.rollout(z_t, trajectories, condition, generator=generator)
     with torch.no_grad():
         stability = rollout.stability  # (B, M), eq. 13
-    return WorldTerms(reconstruction_error(rollout.final, z_next), z_t, z_next, flow, stability, rollout, change)
+    terms = WorldTerms(reconstruction_error(rollout.final, z_next), z_t, z_next, flow, stability, rollout, change)
+    if teacher:
+        gt_condition = world_model.condition(z_t, gt)
+        if with_flow_loss:
+            terms.gt_flow = world_model.flow_loss(z_t, z_next, gt, gt_condition)  # (B, 1)
+        terms.gt_reconstruction = reconstruction_error(world_model.rollout(z_t, gt, gt_condition).final, z_next)
+    return terms
+
+
+def loss_terms(config: Config, batch: Batch, terms: WorldTerms, selected: Tensor,
+               closest: Tensor) -> tuple[Tensor, Tensor | None]:
+    """L_rec and L_flow of the loss (scalars; L_flow None for the static model), per ``loss_modes``.
+
+    Masked by ``batch.next_valid``; with ``gt`` also by a complete GT trajectory.
+    """
+    modes, valid = config.world_model.loss_modes, batch.next_valid
+    if modes == "gt":
+        valid = valid & batch.gt_trajectory_mask.all(dim=1)
+        flow = None if terms.gt_flow is None else world_model_term(terms.gt_flow, valid)
+        return world_model_term(terms.gt_reconstruction, valid), flow
+    only = {"winner": selected, "closest": closest}.get(modes)
+    flow = None if terms.flow is None else world_model_term(terms.flow, valid, only)
+    return world_model_term(terms.reconstruction, valid, only), flow
 
 
 def selected_modes(config: Config, batch: Batch, output: PlannerOutput,
@@ -95,5 +130,5 @@ def selected_modes(config: Config, batch: Batch, output: PlannerOutput,
     criterion = selection_criterion(
         selection.criterion, errors, None if terms is None else terms.reconstruction.detach(),
         None if terms is None else terms.stability, batch.next_valid, traj_weight=selection.traj_weight,
-        rec_weight=selection.rec_weight, stability_weight=selection.stability_weight)
+        rec_weight=selection.rec_weight, stability_weight=selection.stability_weight, normalise=selection.normalise)
     return winner_mode(criterion), closest
