@@ -186,3 +186,22 @@ def test_a_suite_other_than_paper_keeps_its_own_tables(tmp_path):
     path = experiments.write_results(tmp_path, (table,), results, "# header\n", "features")
     assert path.name == "tables_features.md" and (tmp_path / "summary_features.json").is_file()
     assert not (tmp_path / "tables.md").exists() and "Ordering" not in path.read_text()
+
+
+def test_the_health_suite_sets_each_switch_and_tabulates_the_health_figures(tmp_path):
+    keys = suite_variants(experiments.SUITES["health"])
+    assert keys[:2] == ["vanilla", "dynflowdrive"] and len(keys) == len(set(keys)) == 9
+    combined = experiments.run_config(experiments.VARIANTS["dfd_grid_gt_spread"], "main", seed=0)
+    assert (combined.world_model.features, combined.world_model.loss_modes, combined.selection.normalise) == (
+        "grid", "gt", "spread")
+    assert combined.world_model.vae_path == "runs/vae_main"
+    health = {key: 0.5 for key in experiments.HEALTH_KEYS}
+    results = {"vanilla": [record(1.0, 1.0) | {"world_health": None}],
+               "dfd_gt": [record(1.0, 0.8) | {"world_health": health | {"counterfactual_ranking": 0.7}},
+                          record(1.0, 0.6, seed=1) | {"world_health": health | {"counterfactual_ranking": 0.9}}]}
+    text = experiments.write_health_table(tmp_path, results, experiments.HEALTH_TABLE).read_text()
+    assert "| Vanilla | 1.000 | — | — |" in text
+    row = next(line for line in text.splitlines() if line.startswith("| + teacher-forced"))
+    cells = [cell.strip() for cell in row.strip("|").split("|")]
+    assert cells[1] == "0.700" and cells[2 + experiments.HEALTH_KEYS.index("counterfactual_ranking")] == "0.8"
+    assert cells[-1] == "2"

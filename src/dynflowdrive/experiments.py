@@ -86,6 +86,13 @@ VARIANTS = {v.key: v for v in (
     Variant("dfd_winner", "dynflowdrive", ("world_model.loss_modes=winner",)),
     Variant("dfd_grid_winner", "dynflowdrive", ("world_model.features=grid", "world_model.loss_modes=winner")),
     Variant("dfd_lean", "dynflowdrive", LEAN_WORLD_MODEL),
+    Variant("dfd_gt", "dynflowdrive", ("world_model.loss_modes=gt",)),
+    Variant("dfd_next", "dynflowdrive", ("world_model.target_queries=next",)),
+    Variant("dfd_no_residual", "dynflowdrive", ("world_model.query_residual=false",)),
+    Variant("dfd_spread", "dynflowdrive", ("selection.normalise=spread",)),
+    Variant("dfd_grid_gt", "dynflowdrive", ("world_model.features=grid", "world_model.loss_modes=gt")),
+    Variant("dfd_grid_gt_spread", "dynflowdrive", ("world_model.features=grid", "world_model.loss_modes=gt",
+                                                   "selection.normalise=spread")),
     *(Variant(f"vanilla_lr{lr:g}", "vanilla", (f"train.lr={lr:g}",)) for lr in RETUNE_LR),
 )}
 RETUNED = "vanilla_retuned"  # not a run: the vanilla run (of the grid) with the best val L2
@@ -124,10 +131,19 @@ FEATURE_TABLE = Table("features", "World latent: the paper's extractor vs the fr
 COST_TABLE = Table("cost", "World-model size on the CPU default (ours)",
                    (("Vanilla", "vanilla"), ("DynFlowDrive, default world model", "dynflowdrive"),
                     ("DynFlowDrive, lean world model (width 64, 1 layer, latent_pool 4)", "dfd_lean")))
+# Not in the paper: the world-model switches of world_health.py, each alone and combined
+HEALTH_TABLE = Table("health", "World-model switches (ours): the paper's reading, each switch alone, combined",
+                     (("Vanilla", "vanilla"), ("DynFlowDrive, the paper's reading", "dynflowdrive"),
+                      ("+ teacher-forced world losses (loss_modes gt)", "dfd_gt"),
+                      ("+ target read with the next frame's queries", "dfd_next"),
+                      ("+ z_w without the query residual", "dfd_no_residual"),
+                      ("+ latent grid", "dfd_grid"), ("+ criterion in units of the mode gap", "dfd_spread"),
+                      ("latent grid + teacher-forced", "dfd_grid_gt"),
+                      ("latent grid + teacher-forced + mode-gap units", "dfd_grid_gt_spread")))
 # "paper": every table; "components": the headline component ablation and the retuned baseline only;
 # "features": the world-latent diagnosis; "cost": the lean world model
 SUITES = {"paper": PAPER_TABLES, "components": (PAPER_TABLES[0], PAPER_TABLES[4]), "features": (FEATURE_TABLE,),
-          "cost": (COST_TABLE,)}
+          "cost": (COST_TABLE,), "health": (HEALTH_TABLE,)}
 
 
 def suite_variants(tables: tuple[Table, ...]) -> list[str]:
@@ -458,6 +474,8 @@ def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str |
                 busy.append(f"{key}/seed{seed}")
                 continue
             record = run_one(VARIANTS[key], seed, scale, data_root, folder, pdm, extra)
+            if suite == "health":
+                record = {**record, "world_health": run_health(record, data_root, folder)}
         results.setdefault(key, []).append(record)
     if busy:
         print(f"left to other ablate processes (rerun the command to read them): {', '.join(busy)}")
@@ -471,4 +489,52 @@ def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str |
               f"(this invocation {wall / 60:.1f} min; finished runs are read, not redone).\n"
               f"Command: `dynflowdrive ablate --suite {suite} --seeds {seeds} --scale {scale} --data {data_root} "
               f"--out {out}{'' if pdm else ' --no-pdm'}`\n")
+    if suite == "health":
+        write_health_table(out, results, HEALTH_TABLE)
     return write_results(out, tables, results, header, suite)
+
+
+HEALTH_SAMPLES = 240  # val samples of every run's world-health figures (the first ones, about 6 scenes)
+HEALTH_KEYS = ("latent_change", "rollout_skill", "counterfactual_ranking", "mode_spread_s", "mode_spread_rec",
+               "safety_auroc_s", "safety_auroc_rec", "nstar_changed", "nstar_unsafe", "closest_unsafe")
+
+
+def run_health(record: dict, data_root: Path, folder: Path) -> dict | None:
+    """A flow run's world-health figures on the first HEALTH_SAMPLES val samples, kept in its folder."""
+    from dynflowdrive.train.checkpoint import world_weights_path
+    from dynflowdrive.world_health import world_health_of_checkpoint, write_world_health
+
+    path = folder / "world_health.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    checkpoint = Path(record["checkpoint"])
+    if not world_weights_path(checkpoint).is_file():
+        return None  # no flow world model (vanilla)
+    health = world_health_of_checkpoint(checkpoint, data_root, "val", limit=HEALTH_SAMPLES, progress=False)
+    write_world_health(health, path)
+    return json.loads(path.read_text())
+
+
+def write_health_table(out: Path, results: dict[str, list[dict]], table: Table) -> Path:
+    """``out/world_health.md``: every row's world-health figures (seed mean) beside its test L2."""
+    from dynflowdrive.data.store import atomic_write_text
+
+    head = "| variant | test L2 avg (m) | " + " | ".join(HEALTH_KEYS) + " | seeds |"
+    lines = [f"# {table.title}", "", f"World-health figures on the first {HEALTH_SAMPLES} val samples "
+             "(`dynflowdrive world-health`; targets: latent_change >= 0.1, rollout_skill >= 0.2, "
+             "counterfactual_ranking >= 0.8, mode_spread_s >= 0.01 rad, safety_auroc_s >= 0.6).", "", head,
+             "|" + "---|" * (len(HEALTH_KEYS) + 3)]
+    for label, key in table.rows:
+        runs = results.get(key, [])
+        if not runs:
+            continue
+        l2 = np.mean([run["test"]["l2_avg"] for run in runs])
+        cells = []
+        for name in HEALTH_KEYS:
+            values = [run["world_health"][name] for run in runs if run.get("world_health")
+                      and run["world_health"].get(name) is not None]
+            cells.append(f"{np.mean(values):.3g}" if values else "—")
+        lines.append(f"| {label} | {l2:.3f} | " + " | ".join(cells) + f" | {len(runs)} |")
+    path = out / "world_health.md"
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return path
