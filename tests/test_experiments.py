@@ -113,7 +113,8 @@ def test_main_job_writes_the_report_and_reuses_its_runs(tmp_path, monkeypatch):
     for row in ("| expert | 0.000 | 0.00 |", "| constant velocity |", "| Vanilla |", "| DynFlowDrive (Dyn-WM + MS) |"):
         assert row in text
     assert "## Closed loop on the test split" in text and "![comparison](comparison.png)" in text
-    assert "DynFlowDrive's world-model health over" in text
+    assert "## DynFlowDrive's world model" in text and "world-model health over" in text
+    assert "counterfactual ranking" in text
     assert (tmp_path / "main" / "comparison.png").stat().st_size > 5000
     pictures = [line for line in text.splitlines() if line.startswith("![") and "pictures/" in line]
     assert pictures and all((tmp_path / "main" / line.split("(")[1].rstrip(")")).is_file() for line in pictures)
