@@ -88,6 +88,15 @@ def test_a_run_is_scored_on_val_and_test_and_never_redone(world, tmp_path, monke
     assert list((tmp_path / "latents").glob("latents-train-*.safetensors"))  # the VAE ran once, into the file
     monkeypatch.setattr("dynflowdrive.train.loop.train", lambda *a, **k: pytest.fail("trained again"))
     assert experiments.run_one(experiments.VARIANTS["dynflowdrive"], 0, "small", world, out, extra=extra) == first
+    # another scoring setting is not another run: the same run, its PDMS scored again (not trained) and kept
+    jerk = experiments.run_one(experiments.VARIANTS["dynflowdrive"], 0, "small", world, out,
+                               extra=(*extra, "pdm.velocity_regulariser=jerk"))
+    assert jerk["test"]["pdm_scorer"].startswith("NavSim v1.1 PDM score, jerk velocity fit")
+    assert jerk["test"]["l2_avg"] == first["test"]["l2_avg"] and jerk["train_seconds"] == first["train_seconds"]
+    assert json.loads((out / "metrics.json").read_text()) == jerk
+    monkeypatch.setattr(experiments, "evaluate_run", lambda *a, **k: pytest.fail("scored again"))
+    assert experiments.run_one(experiments.VARIANTS["dynflowdrive"], 0, "small", world, out,
+                               extra=(*extra, "pdm.velocity_regulariser=jerk")) == jerk  # current: read as it is
 
 
 def test_a_world_without_test_split_is_refused(tmp_path, tiny_dataset):

@@ -23,9 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from dynflowdrive.config import Config, config_to_dict, load_config
+from dynflowdrive.config import Config, PdmConfig, config_to_dict, load_config
 from dynflowdrive.data.store import atomic_write_text
 from dynflowdrive.errors import UserError
+from dynflowdrive.metrics.pdm_sim import VelocityRegulariser
 
 SETTING = ("model.ego_status=true",)
 # Steps of every run and the learning rate of every variant (the CPU-budget stand-in for the paper's
@@ -44,6 +45,7 @@ SCALES: dict[str, tuple[str, ...]] = {
 # in a folder of its own so the suite's VAE is never replaced by it.
 SCALES["main"] = (*SCALES["default"], "vae.block_out_channels=[16,32]", "vae.norm_num_groups=16",
                   "world_model.vae_path=runs/vae_main")
+DEFAULT_REGULARISER = PdmConfig().velocity_regulariser
 RETUNE_LR = (1.5e-4, 1.5e-3)  # with the scale's own lr: the vanilla planner's grid, chosen on val
 # A world model sized for the CPU default's small planner: a training step of 1.4x the vanilla one instead of
 # 2.4x (bench/RESULTS.md); the "cost" suite measures what it does to accuracy
@@ -213,7 +215,7 @@ def check_same_config(out: Path, record: dict, config: Config) -> None:
     """Refuse to reuse a finished run whose resolved config (its checkpoint's sidecar) is another one.
 
     The stored config is read with today's defaults filled in, so a switch added since the run was made
-    counts as its default, which is what the run used.
+    counts as its default, which is what the run used. The ``pdm`` section (how to score) is left out.
     """
     from dynflowdrive.config import config_from_dict
 
@@ -222,6 +224,8 @@ def check_same_config(out: Path, record: dict, config: Config) -> None:
         raise UserError(f"{out}: finished run without its checkpoint record {sidecar}; remove the folder to redo it")
     stored = config_to_dict(config_from_dict(json.loads(sidecar.read_text())["config"]))
     wanted = config_to_dict(config)
+    stored.pop("pdm", None)  # how a run is scored is not part of it: a stale score is scored again (rescored)
+    wanted.pop("pdm", None)
     if stored != wanted:
         keys = sorted(f"{section}.{key}" for section in wanted if isinstance(wanted[section], dict)
                       for key in wanted[section] if stored.get(section, {}).get(key) != wanted[section][key])
@@ -229,15 +233,20 @@ def check_same_config(out: Path, record: dict, config: Config) -> None:
                          "remove it or write elsewhere")
 
 
-def evaluate_run(weights: Path, data_root: Path, split: str, pdm: bool) -> dict:
-    """Open-loop (and, with ``pdm``, closed-loop) metrics of a checkpoint on one split."""
+def evaluate_run(weights: Path, data_root: Path, split: str, pdm: bool,
+                 regulariser: VelocityRegulariser = DEFAULT_REGULARISER) -> dict:
+    """Open-loop (and, with ``pdm``, closed-loop) metrics of a checkpoint on one split.
+
+    ``regulariser`` is the scoring's velocity fit: the suite's or the main job's config decides how to score,
+    not the checkpoint (a run trained before a scoring change is scored as today).
+    """
     from dynflowdrive.data.dataset import SyntheticDataset, make_loader
     from dynflowdrive.evaluate import evaluate_open_loop, pdm_logs
     from dynflowdrive.train.checkpoint import load_planner
 
     planner, config = load_planner(weights)
     dataset = SyntheticDataset(data_root, split, config.data)
-    logs = pdm_logs(dataset, config.pdm.velocity_regulariser)[0] if pdm else None
+    logs = pdm_logs(dataset, regulariser)[0] if pdm else None
     loader = make_loader(dataset, 32, shuffle=False, workers=min(2, config.data.workers))
     return evaluate_open_loop(loader, planner.plan, progress=False, closed_loop=logs)
 
@@ -254,7 +263,7 @@ def run_one(variant: Variant, seed: int, scale: str, data_root: Path, out: Path,
     if done.is_file():
         record = json.loads(done.read_text())
         check_same_config(out, record, config)
-        return record
+        return rescored(record, data_root, config, done) if pdm else record
     from dynflowdrive.data.store import read_manifest
 
     if "test" not in read_manifest(data_root)["splits"]:
@@ -273,12 +282,34 @@ def run_one(variant: Variant, seed: int, scale: str, data_root: Path, out: Path,
     record = {"variant": variant.key, "seed": seed, "scale": scale, "train_seconds": round(trained, 1),
               "checkpoint": str(weights)}
     for split in ("val", "test"):
-        metrics = evaluate_run(weights, data_root, split, pdm)
+        metrics = evaluate_run(weights, data_root, split, pdm, config.pdm.velocity_regulariser)
         record[split] = {"l2_avg": metrics["open_loop"]["vad"]["l2_avg"],
                          "collision_avg": metrics["open_loop"]["vad"]["collision_avg"],
-                         "samples": metrics["samples"],
-                         **({"pdms": metrics["closed_loop"]["pdms"]} if "closed_loop" in metrics else {})}
+                         "samples": metrics["samples"], **pdm_fields(metrics)}
     record["seconds"] = round(time.perf_counter() - start, 1)
+    atomic_write_text(done, json.dumps(record, indent=1))
+    return record
+
+
+def pdm_fields(metrics: dict) -> dict:
+    """The PDMS of a split's metrics and what it was computed with ({} when it was not scored)."""
+    if "closed_loop" not in metrics:
+        return {}
+    return {"pdms": metrics["closed_loop"]["pdms"], "pdm_scorer": metrics["closed_loop"]["scorer"]}
+
+
+def rescored(record: dict, data_root: Path, config: Config, done: Path) -> dict:
+    """A finished run's record whose PDMS was computed by another scorer (or not at all), scored again
+    without training and written back; the record as it is when its PDMS is current."""
+    from dynflowdrive.metrics.closed_loop import scorer_id
+
+    current = scorer_id(config.pdm.velocity_regulariser)
+    if all(record[split].get("pdm_scorer") == current for split in ("val", "test")):
+        return record
+    record = dict(record)
+    for split in ("val", "test"):
+        metrics = evaluate_run(Path(record["checkpoint"]), data_root, split, True, config.pdm.velocity_regulariser)
+        record[split] = {**record[split], **pdm_fields(metrics)}
     atomic_write_text(done, json.dumps(record, indent=1))
     return record
 

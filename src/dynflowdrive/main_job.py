@@ -54,15 +54,16 @@ def _line(label: str, record: dict) -> str:
     return f"| {label} | " + " | ".join(cells) + " |"
 
 
-def with_test_pdms(record: dict, data_root: Path) -> dict:
-    """The run's record with the test split's PDMS (and sub-scores) added when the run was scored without."""
+def with_test_pdms(record: dict, data_root: Path, regulariser: str) -> dict:
+    """The run's record with the test split's PDMS and sub-scores as today's scorer computes them."""
     from dynflowdrive.experiments import evaluate_run
+    from dynflowdrive.metrics.closed_loop import scorer_id
 
-    if "pdms" in record["test"]:
+    if "closed_loop" in record["test"] and record["test"].get("pdm_scorer") == scorer_id(regulariser):
         return record
-    metrics = evaluate_run(Path(record["checkpoint"]), data_root, "test", pdm=True)
+    metrics = evaluate_run(Path(record["checkpoint"]), data_root, "test", True, regulariser)
     return {**record, "test": {**record["test"], "pdms": metrics["closed_loop"]["pdms"],
-                               "closed_loop": metrics["closed_loop"]}}
+                               "pdm_scorer": metrics["closed_loop"]["scorer"], "closed_loop": metrics["closed_loop"]}}
 
 
 def write_report(out: Path, records: dict[str, dict], references: dict[str, dict], pictures: list[str],
@@ -138,7 +139,7 @@ def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, 
         t = time.perf_counter()
         record = run_one(VARIANTS[key], config.seed, scale, data_root, runs / key / f"seed{config.seed}",
                          pdm=False, extra=extra, progress=progress)
-        records[key] = with_test_pdms(record, data_root) if pdm else record
+        records[key] = with_test_pdms(record, data_root, config.pdm.velocity_regulariser) if pdm else record
         seconds[f"{label}: train + evaluate"] = time.perf_counter() - t
     print("[4/5] reference rows: expert, constant velocity")
     t = time.perf_counter()

@@ -62,6 +62,14 @@ def extend_to_pdm_horizon(trajectories: np.ndarray) -> np.ndarray:
     return np.concatenate(extended, axis=1)
 
 
+REFERENCE_REVISION = 2  # 2: the EP reference follows PDM-Closed's code (docs/metrics.md); 1: the PDM-Closed-style one
+
+
+def scorer_id(regulariser: sim.VelocityRegulariser) -> str:
+    """What a PDMS was computed with: a stored figure whose id differs is scored again, never reused."""
+    return f"NavSim {pdm.VERSION} PDM score, {regulariser} velocity fit, EP reference revision {REFERENCE_REVISION}"
+
+
 def horizon_rule(num_future: int) -> str:
     """How ``extend_to_pdm_horizon`` treats a planner with ``num_future`` waypoints, for the metrics JSON."""
     if num_future == NUM_WAYPOINTS:
@@ -160,6 +168,7 @@ class ClosedLoopAccumulator:
         result = pdm.aggregate_pdm(self.rows)
         result["horizon"] = horizon_rule(self.num_future)
         result["velocity_regulariser"] = self.logs.regulariser
+        result["scorer"] = scorer_id(self.logs.regulariser)
         result["seconds"] = self.seconds
         result["scenes_per_second"] = len(self.rows) / self.seconds if self.seconds > 0 else float("nan")
         return result
