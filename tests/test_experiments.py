@@ -184,6 +184,10 @@ def test_a_run_from_before_a_new_switch_still_matches(tmp_path):
     weights = tmp_path / "last.safetensors"
     weights.with_suffix(".json").write_text(json.dumps({"config": stored}))
     experiments.check_same_config(tmp_path, {"checkpoint": str(weights)}, config)
+    stored["data"]["path"], stored["data"]["workers"] = "elsewhere/synthetic", 0  # moved data, read otherwise
+    stored["pdm"]["velocity_regulariser"] = "jerk"  # scored otherwise
+    weights.with_suffix(".json").write_text(json.dumps({"config": stored}))
+    experiments.check_same_config(tmp_path, {"checkpoint": str(weights)}, config)  # still the same run
     stored["world_model"]["alpha"] = 0.5
     weights.with_suffix(".json").write_text(json.dumps({"config": stored}))
     with pytest.raises(ValueError, match=r"differs in world_model.alpha"):

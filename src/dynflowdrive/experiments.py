@@ -215,7 +215,8 @@ def check_same_config(out: Path, record: dict, config: Config) -> None:
     """Refuse to reuse a finished run whose resolved config (its checkpoint's sidecar) is another one.
 
     The stored config is read with today's defaults filled in, so a switch added since the run was made
-    counts as its default, which is what the run used. The ``pdm`` section (how to score) is left out.
+    counts as its default, which is what the run used. The ``pdm`` section (how to score), ``data.path`` and
+    ``data.workers`` (where the data lie, how they are read) are left out.
     """
     from dynflowdrive.config import config_from_dict
 
@@ -224,8 +225,10 @@ def check_same_config(out: Path, record: dict, config: Config) -> None:
         raise UserError(f"{out}: finished run without its checkpoint record {sidecar}; remove the folder to redo it")
     stored = config_to_dict(config_from_dict(json.loads(sidecar.read_text())["config"]))
     wanted = config_to_dict(config)
-    stored.pop("pdm", None)  # how a run is scored is not part of it: a stale score is scored again (rescored)
-    wanted.pop("pdm", None)
+    for config_dict in (stored, wanted):  # how a run is scored and where its data lie are not part of it
+        config_dict.pop("pdm", None)  # a stale score is scored again (rescored)
+        for key in ("path", "workers"):
+            config_dict.get("data", {}).pop(key, None)
     if stored != wanted:
         keys = sorted(f"{section}.{key}" for section in wanted if isinstance(wanted[section], dict)
                       for key in wanted[section] if stored.get(section, {}).get(key) != wanted[section][key])

@@ -6,7 +6,8 @@ uses, so the n* reported here is the n* that trained the score head. Over the sa
 t + delta:
 
 - ``latent_change``: mean ||z_w(t+delta) - z_w(t)|| over the spread of z_w(t) (the root mean squared
-  distance of a sample's z_w(t) from the split's mean); near 0 the world latent ignores the frame.
+  distance of a sample's z_w(t) from the mean latent token of the split, ``world_features.latent_spread``);
+  near 0 the world latent ignores the frame.
 - ``rollout_skill``: 1 - MSE(rollout conditioned on the GT trajectory, z_w(t+delta)) / MSE(z_w(t),
   z_w(t+delta)): skill against copying the present (1 perfect, 0 no better than copying, < 0 worse).
 - ``counterfactual_ranking``: P[L_rec(GT) < L_rec(T')] over perturbations T' of the GT (``PERTURBATIONS``:
@@ -40,6 +41,7 @@ from dynflowdrive.data.sample import Batch
 from dynflowdrive.errors import UserError
 from dynflowdrive.losses import trajectory_distance
 from dynflowdrive.metrics.open_loop import vad_collisions
+from dynflowdrive.model.world_features import latent_spread
 from dynflowdrive.selection import reconstruction_error
 
 FORMAT = "dynflowdrive world-health v1"
@@ -191,7 +193,7 @@ class HealthAccumulator:
         keep = torch.from_numpy(valid)
         z_t, z_next = z_t[keep].double(), z_next[keep].double()
         self.moved += (z_next - z_t).flatten(1).norm(dim=1).tolist()
-        self.latents.append(z_t.flatten(1).numpy())
+        self.latents.append(z_t.numpy())
         self.rollout_error += float((gt_final[keep].double() - z_next).pow(2).mean(dim=(1, 2)).sum())
         self.copy_error += float((z_t - z_next).pow(2).mean(dim=(1, 2)).sum())
         errors = counterfactual[keep].double().numpy()  # (B', 1 + P)
@@ -224,8 +226,7 @@ class HealthAccumulator:
         samples = len(self.moved)
         if not samples:
             return {"format": FORMAT, "samples": 0}
-        latents = np.concatenate(self.latents)
-        spread = float(np.sqrt(((latents - latents.mean(axis=0)) ** 2).sum(axis=1).mean()))
+        spread = float(latent_spread(torch.from_numpy(np.concatenate(self.latents))))
         by_kind = {kind: _mean(values) for kind, values in self.ranking.items()}
         pooled = [v for values in self.ranking.values() for v in values]
         result = {"format": FORMAT, "samples": samples,

@@ -311,9 +311,16 @@ def world_latent_tokens(config: WorldModelConfig, scene_queries: int, views: int
     return views * config.grid[0] * config.grid[1] if config.features == "grid" else scene_queries
 
 
+def latent_spread(z_t: Tensor) -> Tensor:
+    """() the root mean squared distance of a sample's latent (B, Ns, D) from the mean latent token (the mean
+    over samples and tokens of each channel): the scale of z_w that ``latent_change`` is relative to."""
+    centred = z_t - z_t.mean(dim=(0, 1), keepdim=True)
+    return centred.pow(2).sum(dim=(1, 2)).mean().sqrt()
+
+
 def latent_change(z_t: Tensor, z_next: Tensor, valid: Tensor) -> Tensor:
-    """How far the world latent moves from t to t + delta, no gradient: the mean ||z_next - z_t||^2 of the
-    samples with a next frame over the spread of z_t across samples and tokens; near 0, z_w ignores the frame.
+    """How far the world latent moves from t to t + delta, no gradient: the mean ||z_next - z_t|| of the
+    samples with a next frame over :func:`latent_spread` of z_t; near 0, z_w ignores the frame.
 
     Args:
         z_t: (B, Ns, D) the current world latent.
@@ -324,9 +331,8 @@ def latent_change(z_t: Tensor, z_next: Tensor, valid: Tensor) -> Tensor:
     """
     with torch.no_grad():
         valid = valid.to(z_t.device)
-        moved = (z_next - z_t).pow(2).mean(dim=(1, 2))  # (B,)
-        spread = z_t.flatten(0, 1).var(dim=0).mean().clamp(min=1e-12)
-        return (moved * valid).sum() / valid.sum().clamp(min=1) / spread
+        moved = (z_next - z_t).flatten(1).norm(dim=1)  # (B,)
+        return (moved * valid).sum() / valid.sum().clamp(min=1) / latent_spread(z_t).clamp(min=1e-12)
 
 
 def sample_keys(batch: Batch) -> list[str] | None:
