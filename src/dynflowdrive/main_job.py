@@ -93,7 +93,7 @@ def write_report(out: Path, records: dict[str, dict], references: dict[str, dict
                   "repeating their last step (metrics/closed_loop.py).", ""]
     lines += ["## DynFlowDrive's plans", ""] + [f"![{p}]({p})" for p in pictures] + [""]
     if health:
-        lines += ["## DynFlowDrive's world model (`dynflowdrive world-health`, on the test samples above)", "",
+        lines += ["## DynFlowDrive's world model (`dynflowdrive world-health`, the first val samples)", "",
                   health, "", "results/README.md explains what these say.", ""]
     lines += ["## Wall time", "", "| step | seconds |", "|---|---|"]
     lines += [f"| {step} | {value:.0f} |" for step, value in seconds.items()]
@@ -153,9 +153,16 @@ def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, 
     shown = visualize_checkpoint(records["dynflowdrive"]["checkpoint"], data_root, out / "pictures", pictures,
                                  "test", progress=False)
     names = [str(Path(p).relative_to(out)) for p in shown.images]
-    seconds["report and pictures"] = time.perf_counter() - t
+    health = None
+    if shown.health is not None:  # the flow world model is there: its figures on the first val samples
+        from dynflowdrive.experiments import HEALTH_SAMPLES
+        from dynflowdrive.world_health import world_health_of_checkpoint
+
+        figures = world_health_of_checkpoint(records["dynflowdrive"]["checkpoint"], data_root, "val",
+                                             limit=HEALTH_SAMPLES, progress=False)
+        health = format_world_health(figures)
+    seconds["report, pictures and world-model health"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - start
-    health = format_world_health(shown.health) if shown.health is not None else None
     report = write_report(out, records, references, names, seconds, "dynflowdrive main", health)
     atomic_write_text(out / "main.json", json.dumps({"runs": records, "references": references,
                                                      "seconds": seconds}, indent=1))

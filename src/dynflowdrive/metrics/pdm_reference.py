@@ -174,54 +174,62 @@ def idm_step(progress: np.ndarray, v: np.ndarray, leader: np.ndarray, target: np
 
 @dataclasses.dataclass(frozen=True)
 class _Obstacles:
-    """What one path's leader search sees at one update step: polygons, their progress and speeds."""
+    """What the leader search of every update step can see: the forecast road users, then the red lights.
 
-    polygons: np.ndarray  # (K,) shapely polygons meeting the corridor
-    progress: np.ndarray  # (K,) their centroids' arc length on the path
-    speed: np.ndarray  # (K,) t = 0 speed (0 for static objects and red lights)
-    yaw: np.ndarray  # (K,) t = 0 heading
-    red: np.ndarray  # (K,) whether it is a red light
+    Attributes:
+        polygons: (U, K) shapely polygons at each update step (steps 2, 4, ..., 40).
+        centroids: (U, K) their centroids.
+        speed: (K,) t = 0 speed (0 for static objects and red lights).
+        yaw: (K,) t = 0 heading.
+        red: (K,) whether it is a red light.
+    """
+
+    polygons: np.ndarray
+    centroids: np.ndarray
+    speed: np.ndarray
+    yaw: np.ndarray
+    red: np.ndarray
+
+    @classmethod
+    def of(cls, forecast: PDMScene, red_lights: tuple[shapely.Geometry, ...], steps: np.ndarray) -> _Obstacles:
+        boxes = forecast.agent_boxes[steps]  # (U, M, 5)
+        agents = shapely.polygons(sim.box_corners(boxes[..., :2], boxes[..., 2], boxes[..., 3], boxes[..., 4]))
+        lights = np.broadcast_to(np.asarray(red_lights, dtype=object).reshape(1, -1), (len(steps), len(red_lights)))
+        polygons = np.concatenate([agents.reshape(len(steps), -1), lights], axis=1).astype(object)
+        speed = np.where(forecast.agent_static, 0.0, np.hypot(*forecast.agent_velocity[0].T))
+        count = boxes.shape[1]
+        return cls(polygons, shapely.centroid(polygons), np.concatenate([speed, np.zeros(len(red_lights))]),
+                   np.concatenate([forecast.agent_boxes[0, :, 2], np.zeros(len(red_lights))]),
+                   np.arange(count + len(red_lights)) >= count)
 
 
-def _obstacles(forecast: PDMScene, red_lights: tuple[shapely.Geometry, ...], line: shapely.Geometry,
-               corridor: shapely.Geometry, frame: int) -> _Obstacles:
-    boxes = forecast.agent_boxes[frame]
-    polygons = shapely.polygons(sim.box_corners(boxes[:, :2], boxes[:, 2], boxes[:, 3], boxes[:, 4]))
-    polygons = np.concatenate([polygons, np.asarray(red_lights, dtype=object)]).astype(object)
-    meets = np.asarray(shapely.intersects(polygons, corridor), bool)
-    agents, lights = len(boxes), len(red_lights)
-    speed = np.concatenate([np.where(forecast.agent_static, 0.0, np.hypot(*forecast.agent_velocity[0].T)),
-                            np.zeros(lights)])
-    yaw = np.concatenate([forecast.agent_boxes[0, :, 2], np.zeros(lights)])
-    red = np.arange(agents + lights) >= agents
-    chosen = polygons[meets]
-    return _Obstacles(chosen, shapely.line_locate_point(line, shapely.centroid(chosen)), speed[meets], yaw[meets],
-                      red[meets])
-
-
-def _leaders(obstacles: _Obstacles, shape: sim.EgoShape, progress: np.ndarray, poses: np.ndarray,
-             path_length: float) -> np.ndarray:
+def _leaders(obstacles: _Obstacles, chosen: np.ndarray, along: np.ndarray, update: int, shape: sim.EgoShape,
+             progress: np.ndarray, poses: np.ndarray, path_length: float) -> np.ndarray:
     """(R', 3) the leader of each proposal of one path (``PDMGenerator._update_leading_agents``).
 
     One record is carried across the proposals and only the fields of the branch taken are written.
 
     Args:
-        obstacles: what the path's corridor holds at this step.
+        obstacles: what every update step can see.
+        chosen: (K',) the obstacles whose polygon meets the path's corridor at this update.
+        along: (K',) their centroids' arc length on the path.
+        update: the update's row of ``obstacles.polygons``.
         shape: the ego's box.
         progress: (R',) each proposal's rear-axle progress one step before.
         poses: (R', 3) its pose one step before.
         path_length: the path's length (the free-road leader).
     """
     record, leaders = np.zeros(3), np.zeros((len(progress), 3))
-    for i, (ego_progress, pose) in enumerate(zip(progress, poses, strict=True)):
-        ahead = np.nonzero(obstacles.progress > ego_progress)[0]
+    centres = poses[:, :2] + shape.rear_axle_to_centre * np.stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])], axis=1)
+    egos = shapely.polygons(sim.box_corners(centres, poses[:, 2], shape.length, shape.width))  # (R',)
+    for i, ego_progress in enumerate(progress):
+        ahead = chosen[along > ego_progress]
         if len(ahead):
-            centre = pose[:2] + shape.rear_axle_to_centre * np.array([np.cos(pose[2]), np.sin(pose[2])])
-            ego = shapely.Polygon(sim.box_corners(centre, np.asarray(pose[2]), shape.length, shape.width))
-            nearest = ahead[int(np.argmin(shapely.distance(ego, obstacles.polygons[ahead])))]
-            record[X_LEAD] = ego_progress + shapely.distance(ego, obstacles.polygons[nearest])
-            if not obstacles.red[nearest]:
-                record[V_LEAD] = obstacles.speed[nearest] * np.cos(obstacles.yaw[nearest] - pose[2])
+            distance = shapely.distance(egos[i], obstacles.polygons[update, ahead])
+            k = int(np.argmin(distance))
+            record[X_LEAD] = ego_progress + distance[k]
+            if not obstacles.red[ahead[k]]:
+                record[V_LEAD] = obstacles.speed[ahead[k]] * np.cos(obstacles.yaw[ahead[k]] - poses[i, 2])
         else:  # free road: the path's end stands ahead
             record[X_LEAD], record[REAR_LEAD] = path_length, shape.length / 2
         leaders[i] = record
@@ -243,19 +251,26 @@ def idm_proposals(scene: PDMScene, forecast: PDMScene,
     limit = scene.speed_limit if scene.speed_limit > 0 else FALLBACK_SPEED
     target = np.asarray(SPEED_FRACTIONS) * limit
     count, steps = len(SPEED_FRACTIONS), sim.NUM_STATES
+    updates = np.arange(LEAD_UPDATE_EVERY, steps, LEAD_UPDATE_EVERY)  # (U,) the steps that look for leaders
+    obstacles = _Obstacles.of(forecast, red_lights, updates)
     poses = np.empty((len(paths) * count, steps, 3))
     for p, (path, length) in enumerate(zip(paths, arc, strict=True)):
         line = shapely.linestrings(path[:, :2])
         start = float(shapely.line_locate_point(line, shapely.Point(scene.ego_pose[:2])))
         corridor = driving_corridor(path, length, start, limit * CORRIDOR_SECONDS, scene.ego_shape.width)
+        meets = np.asarray(shapely.intersects(obstacles.polygons, corridor), bool)  # (U, K)
+        along = np.full(meets.shape, -np.inf)
+        along[meets] = shapely.line_locate_point(line, obstacles.centroids[meets])
         progress, v = np.full(count, start), np.full(count, float(scene.ego_velocity[0]))
         rows = slice(p * count, (p + 1) * count)
         poses[rows, 0] = path_poses(path, length, progress)
         leaders = np.zeros((count, 3))  # step 1 sees the record before any update
         for step in range(1, steps):
             if step % LEAD_UPDATE_EVERY == 0:
-                obstacles = _obstacles(forecast, red_lights, line, corridor, step)
-                leaders = _leaders(obstacles, scene.ego_shape, progress, poses[rows, step - 1], float(length[-1]))
+                u = step // LEAD_UPDATE_EVERY - 1
+                chosen = np.nonzero(meets[u])[0]
+                leaders = _leaders(obstacles, chosen, along[u, chosen], u, scene.ego_shape, progress,
+                                   poses[rows, step - 1], float(length[-1]))
             progress, v = idm_step(progress, v, leaders, target)
             poses[rows, step] = path_poses(path, length, progress)
     return poses
