@@ -92,6 +92,7 @@ VARIANTS = {v.key: v for v in (
     Variant("dfd_next", "dynflowdrive", ("world_model.target_queries=next",)),
     Variant("dfd_no_residual", "dynflowdrive", ("world_model.query_residual=false",)),
     Variant("dfd_spread", "dynflowdrive", ("selection.normalise=spread",)),
+    Variant("dfd_anchor", "dynflowdrive", ("world_model.rollout_start=anchor",)),
     Variant("dfd_grid_gt", "dynflowdrive", ("world_model.features=grid", "world_model.loss_modes=gt")),
     Variant("dfd_grid_gt_spread", "dynflowdrive", ("world_model.features=grid", "world_model.loss_modes=gt",
                                                    "selection.normalise=spread")),
@@ -140,6 +141,7 @@ HEALTH_TABLE = Table("health", "World-model switches (ours): the paper's reading
                       ("+ target read with the next frame's queries", "dfd_next"),
                       ("+ z_w without the query residual", "dfd_no_residual"),
                       ("+ latent grid", "dfd_grid"), ("+ criterion in units of the mode gap", "dfd_spread"),
+                      ("+ rollout from the noised anchor, as trained", "dfd_anchor"),
                       ("latent grid + teacher-forced", "dfd_grid_gt"),
                       ("latent grid + teacher-forced + mode-gap units", "dfd_grid_gt_spread")))
 # "paper": every table; "components": the headline component ablation and the retuned baseline only;
