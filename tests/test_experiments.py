@@ -219,3 +219,5 @@ def test_the_health_suite_sets_each_switch_and_tabulates_the_health_figures(tmp_
     cells = [cell.strip() for cell in row.strip("|").split("|")]
     assert cells[1] == "0.700" and cells[2 + experiments.HEALTH_KEYS.index("counterfactual_ranking")] == "0.8"
     assert cells[-1] == "2"
+    figures = json.loads((tmp_path / "world_health.json").read_text())["runs"]
+    assert [run["world_health"]["counterfactual_ranking"] for run in figures["dfd_gt"]] == [0.7, 0.9]

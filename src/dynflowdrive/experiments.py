@@ -552,7 +552,8 @@ def run_health(record: dict, data_root: Path, folder: Path) -> dict | None:
 
 
 def write_health_table(out: Path, results: dict[str, list[dict]], table: Table) -> Path:
-    """``out/world_health.md``: every row's world-health figures (seed mean) beside its test L2."""
+    """``out/world_health.md``: every row's world-health figures (seed mean) beside its test L2; every run's
+    figures in ``out/world_health.json``."""
     from dynflowdrive.data.store import atomic_write_text
 
     head = "| variant | test L2 avg (m) | " + " | ".join(HEALTH_KEYS) + " | seeds |"
@@ -573,4 +574,10 @@ def write_health_table(out: Path, results: dict[str, list[dict]], table: Table) 
         lines.append(f"| {label} | {l2:.3f} | " + " | ".join(cells) + f" | {len(runs)} |")
     path = out / "world_health.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
+    def entry(run: dict) -> dict:
+        return {"seed": run["seed"], "test_l2_avg": run["test"]["l2_avg"], "world_health": run.get("world_health")}
+
+    figures = {key: [entry(run) for run in runs] for key, runs in results.items() if runs}
+    atomic_write_text(out / "world_health.json", json.dumps({"format": "dynflowdrive world-health table v1",
+                                                             "runs": figures}, indent=1) + "\n")
     return path
