@@ -449,7 +449,7 @@ def visualize(planner: Planner, config: Config, dataset: Dataset, out: str | Pat
                   camera_figure(sample, trajectories[chosen], label, out / f"{name}_camera.png")]
         if flow is not None:
             modes = flow.modes(batch, output, planner)
-            measure_batch(flow, planner, batch, health, times)
+            measure_batch(flow, planner, batch, health, times, output)
             title = f"{label}: per mode (n* = {modes.winner}, chosen = {chosen})"
             images.append(flow_figure(modes, probabilities, chosen, title, out / f"{name}_flow.png"))
             for key, value in (("stability", modes.stability), ("l2", modes.l2), ("chosen", chosen)):

@@ -197,9 +197,9 @@ class HealthAccumulator:
         self.rollout_error += float((gt_final[keep].double() - z_next).pow(2).mean(dim=(1, 2)).sum())
         self.copy_error += float((z_t - z_next).pow(2).mean(dim=(1, 2)).sum())
         errors = counterfactual[keep].double().numpy()  # (B', 1 + P)
-        others = batch.command.numpy()[valid]
+        has_other = _has_other(batch.command.numpy())[valid]  # other_gt picks among the whole batch
         for p, kind in enumerate(PERTURBATIONS):
-            rows = np.arange(len(errors)) if kind != "other" else np.nonzero(_has_other(others))[0]
+            rows = np.arange(len(errors)) if kind != "other" else np.nonzero(has_other)[0]
             self.ranking[kind] += (errors[rows, 0] < errors[rows, p + 1]).tolist()
         s, rec = stability[keep].double().numpy(), reconstruction[keep].double().numpy()  # (B', M)
         self.spread_s += s.std(axis=1).tolist()
@@ -291,13 +291,17 @@ def format_world_health(health: dict) -> str:
 
 
 @torch.inference_mode()
-def measure_batch(flow, planner, batch: Batch, accumulator: HealthAccumulator, times: Tensor) -> None:
-    """Run the world model of ``flow`` (``visualize.FlowWorld``) on one batch and add it to ``accumulator``."""
+def measure_batch(flow, planner, batch: Batch, accumulator: HealthAccumulator, times: Tensor,
+                  output=None) -> None:
+    """Run the world model of ``flow`` (``visualize.FlowWorld``) on one batch and add it to ``accumulator``.
+
+    ``output`` is the planner's output of ``batch`` when the caller already has it.
+    """
     from dynflowdrive.train.world_terms import selected_modes, world_terms
 
     config = flow.config
     generator = torch.Generator().manual_seed(config.seed)
-    output = planner.forward_batch(batch)
+    output = planner.forward_batch(batch) if output is None else output
     terms = world_terms(flow.world_model, flow.features, config, batch, output, planner.encoder,
                         with_flow_loss=False, generator=generator)
     selected, closest = selected_modes(config, batch, output, terms)

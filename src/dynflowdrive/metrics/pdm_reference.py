@@ -59,11 +59,6 @@ PATH_BEHIND = 10.0  # metres of centreline kept behind the ego
 X_LEAD, V_LEAD, REAR_LEAD = range(3)  # the leader record of the IDM
 
 
-def _ego_centre(scene: PDMScene) -> np.ndarray:
-    yaw = scene.ego_pose[2]
-    return scene.ego_pose[:2] + scene.ego_shape.rear_axle_to_centre * np.array([np.cos(yaw), np.sin(yaw)])
-
-
 def forecast_agents(scene: PDMScene) -> np.ndarray:
     """Indices of the road users PDM-Closed forecasts, static objects first, then by class, each nearest first.
 
@@ -71,14 +66,15 @@ def forecast_agents(scene: PDMScene) -> np.ndarray:
     MAX_FORECAST of each class, and not overlapping the ego's box at t = 0 (NavSim's collided tracks).
     """
     now = np.nonzero(scene.agent_present[0])[0]
-    distance = np.hypot(*(scene.agent_boxes[0, now, :2] - _ego_centre(scene)).T)
+    centre = sim.ego_footprint(scene.ego_pose, scene.ego_shape)[0]
+    distance = np.hypot(*(scene.agent_boxes[0, now, :2] - centre).T)
     near, distance = now[distance <= OBSERVATION_RADIUS], distance[distance <= OBSERVATION_RADIUS]
     static = scene.agent_static[near]
     groups = [(static, MAX_STATIC)] + [(~static & (scene.agent_class[near] == AGENT_CLASSES.index(name)), cap)
                                        for name, cap in MAX_FORECAST.items()]
     keep = np.concatenate([near[member][np.argsort(distance[member], kind="stable")][:cap] for member, cap in groups])
     boxes, shape = scene.agent_boxes[0, keep], scene.ego_shape
-    overlapping = sim.boxes_intersect(np.repeat(_ego_centre(scene)[None], len(keep), axis=0),
+    overlapping = sim.boxes_intersect(np.repeat(centre[None], len(keep), axis=0),
                                       np.full(len(keep), scene.ego_pose[2]), np.array([shape.length, shape.width]) / 2,
                                       boxes[:, :2], boxes[:, 2], boxes[:, 3:5] / 2)
     return keep[~overlapping]
@@ -108,8 +104,7 @@ def forecast_scene(scene: PDMScene) -> PDMScene:
 
 def active_red_lights(scene: PDMScene) -> tuple[shapely.Geometry, ...]:
     """The scene's red lights but those the ego's box lies wholly within at t = 0 (NavSim's collided ones)."""
-    centre, shape = _ego_centre(scene), scene.ego_shape
-    ego = shapely.Polygon(sim.box_corners(centre, np.asarray(scene.ego_pose[2]), shape.length, shape.width))
+    ego = shapely.Polygon(sim.ego_footprint(scene.ego_pose, scene.ego_shape)[1])
     return tuple(light for light in scene.red_lights if not shapely.within(ego, light))
 
 
@@ -220,8 +215,7 @@ def _leaders(obstacles: _Obstacles, chosen: np.ndarray, along: np.ndarray, updat
         path_length: the path's length (the free-road leader).
     """
     record, leaders = np.zeros(3), np.zeros((len(progress), 3))
-    centres = poses[:, :2] + shape.rear_axle_to_centre * np.stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])], axis=1)
-    egos = shapely.polygons(sim.box_corners(centres, poses[:, 2], shape.length, shape.width))  # (R',)
+    egos = shapely.polygons(sim.ego_footprint(poses, shape)[1])  # (R',)
     for i, ego_progress in enumerate(progress):
         ahead = chosen[along > ego_progress]
         if len(ahead):

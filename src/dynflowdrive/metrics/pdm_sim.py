@@ -358,7 +358,8 @@ def box_corners(centre: np.ndarray, yaw: np.ndarray, length: np.ndarray | float,
 
 
 def ego_footprint(states: np.ndarray, shape: EgoShape = NAVSIM_EGO) -> tuple[np.ndarray, np.ndarray]:
-    """Box centres (..., 2) and corners (..., 4, 2) of rear-axle states (..., 7); the front edge is FL-FR."""
+    """Box centres (..., 2) and corners (..., 4, 2) of rear-axle states or poses (..., >= 3: x, y, yaw first);
+    the front edge is FL-FR."""
     yaw = states[..., YAW]
     centre = states[..., :2] + shape.rear_axle_to_centre * np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
     return centre, box_corners(centre, yaw, shape.length, shape.width)
