@@ -282,6 +282,10 @@ class WorldModelConfig:
     # the scene queries z_w(t+delta) is read with: those of t (current, the paper's reading) or the planner's
     # scene encoder on the next frame, without gradient (next: "the same procedure" on the frame at t+delta)
     target_queries: Literal["current", "next"] = "current"
+    # counterfactual futures (synthetic world only): this many alternatives per key frame of a fixed kinematic
+    # family, rendered at t+delta from the pose each reaches and cached as latents; each alternative's rollout is
+    # trained toward its own future next to the GT's (data/counterfactual.py); 0: logged futures only (the paper)
+    counterfactuals: int = 0
     query_residual: bool = True  # vae features: z_w keeps the scene queries' residual stream (the paper's eq. 5)
     stop_gradient_target: bool = True  # z_w(t+delta) without gradient; otherwise the latent can collapse
     # true (Dyn-WM): L_rec and L_flow also train the planner through its scene queries and trajectories;
@@ -315,6 +319,11 @@ class WorldModelConfig:
         _at_least(self.flow_weight, 0.0, "flow_weight")
         _at_least(self.latent_pool, 1, "latent_pool")
         _at_least(self.feature_layers, 1, "feature_layers")
+        _between(self.counterfactuals, 0, 9, "counterfactuals")
+        _check(self.counterfactuals == 0 or self.loss_modes == "gt", "counterfactuals",
+               f"needs loss_modes: gt (each trajectory toward its own future), got loss_modes {self.loss_modes!r}")
+        _check(self.counterfactuals == 0 or (self.features != "scene" and self.cache_latents), "counterfactuals",
+               "needs features vae or grid with cache_latents: true (the futures are cached VAE latents)")
         _check(len(self.grid) == 2 and min(self.grid) >= 1, "grid",
                f"must be [rows, columns] >= 1, got {list(self.grid)}")
 

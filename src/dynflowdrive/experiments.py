@@ -47,6 +47,7 @@ SCALES["main"] = (*SCALES["default"], "vae.block_out_channels=[16,32]", "vae.nor
                   "world_model.vae_path=runs/vae_main")
 DEFAULT_REGULARISER = PdmConfig().velocity_regulariser
 RETUNE_LR = (1.5e-4, 1.5e-3)  # with the scale's own lr: the vanilla planner's grid, chosen on val
+COUNTERFACTUALS = 4  # counterfactual futures per key frame in the health suite (data/counterfactual.py)
 # A world model sized for the CPU default's small planner: a training step of 1.4x the vanilla one instead of
 # 2.4x (bench/RESULTS.md); the "cost" suite measures what it does to accuracy
 LEAN_WORLD_MODEL = ("world_model.width=64", "world_model.feedforward=128", "world_model.layers=1",
@@ -96,6 +97,12 @@ VARIANTS = {v.key: v for v in (
     Variant("dfd_grid_gt", "dynflowdrive", ("world_model.features=grid", "world_model.loss_modes=gt")),
     Variant("dfd_grid_gt_spread", "dynflowdrive", ("world_model.features=grid", "world_model.loss_modes=gt",
                                                    "selection.normalise=spread")),
+    Variant("dfd_grid_cf", "dynflowdrive", ("world_model.features=grid", "world_model.loss_modes=gt",
+                                            f"world_model.counterfactuals={COUNTERFACTUALS}")),
+    Variant("dfd_grid_cf_spread", "dynflowdrive", ("world_model.features=grid", "world_model.loss_modes=gt",
+                                                   f"world_model.counterfactuals={COUNTERFACTUALS}",
+                                                   "selection.normalise=spread")),
+    Variant("dfd_cf", "dynflowdrive", ("world_model.loss_modes=gt", f"world_model.counterfactuals={COUNTERFACTUALS}")),
     *(Variant(f"vanilla_lr{lr:g}", "vanilla", (f"train.lr={lr:g}",)) for lr in RETUNE_LR),
 )}
 RETUNED = "vanilla_retuned"  # not a run: the vanilla run (of the grid) with the best val L2
@@ -143,7 +150,10 @@ HEALTH_TABLE = Table("health", "World-model switches (ours): the paper's reading
                       ("+ latent grid", "dfd_grid"), ("+ criterion in units of the mode gap", "dfd_spread"),
                       ("+ rollout from the noised anchor, as trained", "dfd_anchor"),
                       ("latent grid + teacher-forced", "dfd_grid_gt"),
-                      ("latent grid + teacher-forced + mode-gap units", "dfd_grid_gt_spread")))
+                      ("latent grid + teacher-forced + mode-gap units", "dfd_grid_gt_spread"),
+                      ("latent grid + teacher-forced + counterfactual futures", "dfd_grid_cf"),
+                      ("latent grid + teacher-forced + counterfactual futures + mode-gap units", "dfd_grid_cf_spread"),
+                      ("teacher-forced + counterfactual futures (the paper's features)", "dfd_cf")))
 # "paper": every table; "components": the headline component ablation and the retuned baseline only;
 # "features": the world-latent diagnosis; "cost": the lean world model
 SUITES = {"paper": PAPER_TABLES, "components": (PAPER_TABLES[0], PAPER_TABLES[4]), "features": (FEATURE_TABLE,),

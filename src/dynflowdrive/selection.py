@@ -61,13 +61,15 @@ def reconstruction_error(predicted: Tensor, target: Tensor) -> Tensor:
 
     Args:
         predicted: (B, M, N, D) a world model's z_hat(t+1) per mode.
-        target: (B, N, D) z_w(t+1).
+        target: (B, N, D) z_w(t+1), or (B, M, N, D) one per mode (counterfactual futures).
     Returns:
         (B, M) mean over tokens and channels.
     """
+    if target.ndim == 4 and predicted.shape == target.shape:
+        return (predicted - target).pow(2).mean(dim=(2, 3))
     if predicted.ndim != 4 or target.ndim != 3 or predicted.shape[:1] + predicted.shape[2:] != target.shape:
-        raise ValueError(f"predicted must be (B, M, N, D) and target (B, N, D) alike, got {tuple(predicted.shape)} "
-                         f"and {tuple(target.shape)}")
+        raise ValueError(f"predicted must be (B, M, N, D) and target (B, N, D) or (B, M, N, D) alike, got "
+                         f"{tuple(predicted.shape)} and {tuple(target.shape)}")
     return (predicted - target[:, None]).pow(2).mean(dim=(2, 3))
 
 

@@ -260,7 +260,7 @@ class FlowWorldModel(nn.Module):
 
         Args:
             z_t: (B, Ns, D) current world latent (the anchor's centre and the condition).
-            z_next: (B, Ns, D) target z_w(t+1).
+            z_next: (B, Ns, D) target z_w(t+1), or (B, M, Ns, D) one per trajectory (counterfactual futures).
             trajectories: (B, M, T, 3).
             condition: a precomputed :meth:`condition` of (z_t, trajectories), or None to compute it.
             generator: for eps and s.
@@ -268,14 +268,16 @@ class FlowWorldModel(nn.Module):
             (B, M) mean over tokens and channels; mask and average it over modes in the loss.
         """
         self._check_latent("z_t", z_t)
-        self._check_latent("z_next", z_next)
+        self._check_latent("z_next", z_next if z_next.ndim == 3 else z_next.flatten(0, 1))
         condition = condition if condition is not None else self.condition(z_t, trajectories)
         batch, modes = condition.batch, condition.modes
         shape = (batch, modes, self.num_tokens, self.latent_width)
+        if z_next.ndim == 4 and z_next.shape != shape:
+            raise ValueError(f"per-trajectory z_next must be (B, M, Ns, D) = {shape}, got {tuple(z_next.shape)}")
         noise = torch.randn(shape, generator=generator, device=z_t.device, dtype=z_t.dtype)
         s = torch.rand((batch, modes), generator=generator, device=z_t.device, dtype=z_t.dtype)
         start = anchor(z_t[:, None].expand(shape), noise, self.config.alpha)  # (B, M, Ns, D)
-        end = z_next[:, None].expand(shape)
+        end = z_next.expand(shape) if z_next.ndim == 4 else z_next[:, None].expand(shape)
         x_s = interpolate(start, end, s)
         target = flow_target(start, end, s, self.config.target)
         return (self.velocity_output(x_s, s, condition) - target).pow(2).mean(dim=(2, 3))

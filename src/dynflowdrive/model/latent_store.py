@@ -22,7 +22,7 @@ from safetensors.torch import save
 from tqdm import tqdm
 
 from dynflowdrive.data.store import atomic_write_bytes
-from dynflowdrive.model.world_features import NEXT_SUFFIX, FrozenVaeLatents, encode_views
+from dynflowdrive.model.world_features import COUNTERFACTUAL_SUFFIX, NEXT_SUFFIX, FrozenVaeLatents, encode_views
 
 FORMAT = 1
 
@@ -105,3 +105,92 @@ def prepare_latents(features: FrozenVaeLatents, dataset, cache_dir: str | Path, 
     path, _ = load_or_encode(features, dataset, cache_dir, progress)
     fill_cache(features, dataset, path)
     return path
+
+
+COUNTERFACTUAL_SEED = 0  # the alternatives are the same for every run (and seed) on a dataset: one cache
+
+
+def counterfactual_folder(cache_dir: str | Path, features: FrozenVaeLatents, dataset, count: int) -> Path:
+    """Where the counterfactual latents of ``dataset`` (a SyntheticDataset) live, one file per scene.
+
+    The name hashes what they depend on: the VAE and its pooling, the split's image and log files, delta, T,
+    the number of alternatives and the family's version.
+    """
+    from dynflowdrive.data.counterfactual import FAMILY_VERSION
+
+    files = {name: record for name, record in dataset.manifest["files"].items()
+             if name.startswith(f"{dataset.split}/") and name.endswith(("/images.npy", "/log.npz"))}
+    data = dataset.data
+    text = (f"{vae_digest(features)}|{features.config.latent_pool}|{dataset.split}|{data.delta}|{data.num_future}|"
+            f"{count}|{FAMILY_VERSION}|{COUNTERFACTUAL_SEED}|")
+    key = hashlib.sha256(text.encode() + json.dumps(files, sort_keys=True).encode()).hexdigest()[:20]
+    return Path(cache_dir) / f"counterfactuals-{dataset.split}-{key}"
+
+
+def encode_counterfactual_scene(features: FrozenVaeLatents, dataset, scene_index: int, count: int,
+                                batch_size: int = 16) -> dict[str, torch.Tensor]:
+    """Render and encode one scene's counterfactual futures (``data/counterfactual.py``).
+
+    Returns:
+        ``latents`` (K, A, V, C, h, w) float16, ``trajectories`` (K, A, T, 3) and ``valid`` (K,) uint8.
+    """
+    from dynflowdrive.data.counterfactual import render_counterfactuals
+    from dynflowdrive.data.synthetic import SPLITS
+
+    name = dataset.scene_names[scene_index]
+    dataset.scene(scene_index)  # checks the scene's files against the manifest before they are read
+    scene = render_counterfactuals(dataset.root / name, dataset.manifest["world"], dataset.data.delta,
+                                   dataset.data.num_future, count, COUNTERFACTUAL_SEED,
+                                   SPLITS.index(dataset.split), scene_index)
+    frames, alternatives = scene.images.shape[:2]
+    images = torch.from_numpy(scene.images).flatten(0, 1)  # (K*A, V, 3, H, W)
+    parts = [encode_views(features.vae, images[start:start + batch_size], features.config.latent_pool)
+             for start in range(0, len(images), batch_size)]
+    latents = torch.cat(parts).unflatten(0, (frames, alternatives)).to(torch.float16)
+    return {"latents": latents, "trajectories": torch.from_numpy(scene.trajectories),
+            "valid": torch.from_numpy(scene.valid.astype(np.uint8))}
+
+
+def prepare_counterfactuals(features: FrozenVaeLatents, dataset, cache_dir: str | Path, count: int,
+                            progress: bool = True) -> Path:
+    """Encode the counterfactual futures of every scene of ``dataset`` (each scene once, kept in its own file,
+    so an interrupted run resumes where it stopped), then fill ``features`` with those of every sample.
+
+    Returns:
+        The folder of the per-scene files.
+    """
+    folder = counterfactual_folder(cache_dir, features, dataset, count)
+    folder.mkdir(parents=True, exist_ok=True)
+    scenes = range(len(dataset.scene_names))
+    for i in tqdm(scenes, desc=f"counterfactual futures ({dataset.split})", unit="scene", disable=not progress):
+        path = folder / f"{dataset.scene_names[i].rsplit('/', 1)[-1]}.safetensors"
+        if not path.is_file():
+            tensors = encode_counterfactual_scene(features, dataset, i, count)
+            atomic_write_bytes(path, save(tensors, metadata={"format": str(FORMAT), "alternatives": str(count)}))
+    fill_counterfactuals(features, dataset, folder)
+    return folder
+
+
+def fill_counterfactuals(features: FrozenVaeLatents, dataset, folder: str | Path) -> int:
+    """Give ``features`` the alternatives (``counterfactual_trajectories``) and their latents (the cache, under
+    the token plus COUNTERFACTUAL_SUFFIX) of every sample of ``dataset`` that has a frame at t + delta.
+
+    Returns:
+        The number of samples filled.
+    """
+    by_scene: dict[int, dict[str, torch.Tensor]] = {}
+    filled = 0
+    for scene_index, k in dataset.index:
+        if scene_index not in by_scene:
+            by_scene.clear()  # the index is scene-major: one scene in memory at a time
+            name = dataset.scene_names[scene_index].rsplit("/", 1)[-1]
+            with safe_open(str(Path(folder) / f"{name}.safetensors"), framework="pt") as handle:
+                by_scene[scene_index] = {key: handle.get_tensor(key) for key in handle.keys()}
+        scene = by_scene[scene_index]
+        if not bool(scene["valid"][k]):
+            continue
+        token = dataset.token(scene_index, k)
+        features.cache[token + COUNTERFACTUAL_SUFFIX] = scene["latents"][k]  # (A, V, C, h, w) float16
+        features.counterfactual_trajectories[token] = scene["trajectories"][k]  # (A, T, 3)
+        filled += 1
+    return filled

@@ -46,6 +46,7 @@ if TYPE_CHECKING:
 
 SceneEncoderFn = Callable[[Tensor, Tensor, Tensor], Tensor]  # (images, intrinsics, extrinsics) -> (B, Ns, D)
 NEXT_SUFFIX = "@next"  # cache key suffix of a sample's next_images
+COUNTERFACTUAL_SUFFIX = "@counterfactual"  # cache key suffix of a sample's counterfactual futures (A, V, C, h, w)
 
 
 def build_small_vae(config: VaeConfig, seed: int = 0) -> AutoencoderKL:
@@ -115,6 +116,8 @@ class FrozenVaeLatents(nn.Module):
         self.config = config
         self.vae = vae.requires_grad_(False).eval()
         self.cache: dict[str, Tensor] = {}  # sample key -> (V, C, h, w) latents on the CPU
+        # sample key -> (A, T, 3) the alternatives whose futures the cache holds (model/latent_store.py)
+        self.counterfactual_trajectories: dict[str, Tensor] = {}
 
     def train(self, mode: bool = True) -> FrozenVaeLatents:
         """Set the training mode of the trainable parts; the VAE stays in eval mode."""
@@ -145,6 +148,36 @@ class FrozenVaeLatents(nn.Module):
         if images.device.type == "cuda":
             latents = latents.pin_memory()  # so that the copy is asynchronous: no wait for the queued work
         return latents.to(images.device, non_blocking=True)
+
+    def read(self, latents: Tensor, queries: Tensor) -> Tensor:
+        """z_w of VAE latents (B, V, C, h, w) already at hand (each feature kind says how)."""
+        raise NotImplementedError
+
+    def counterfactuals(self, keys: list[str] | None, queries: Tensor) -> tuple[Tensor, Tensor, Tensor] | None:
+        """The counterfactual alternatives of a batch and their targets, without gradient; None when no sample
+        of the batch has any (``world_model.counterfactuals``, filled by ``model/latent_store.py``).
+
+        Args:
+            keys: the B sample tokens.
+            queries: (B, Ns, D) the scene queries of t (what ``vae`` features read the frames with).
+        Returns:
+            trajectories (B, A, T, 3), targets (B, A, Ns, D) z_w of each alternative's future, and valid (B,);
+            a sample without alternatives holds zeros and valid False.
+        """
+        known = [key for key in keys or () if key in self.counterfactual_trajectories]
+        if not known:
+            return None
+        no_path = torch.zeros_like(self.counterfactual_trajectories[known[0]])  # (A, T, 3)
+        no_frame = torch.zeros_like(self.cache[known[0] + COUNTERFACTUAL_SUFFIX])  # (A, V, C, h, w)
+        trajectories = torch.stack([self.counterfactual_trajectories.get(key, no_path) for key in keys])
+        latents = torch.stack([self.cache.get(key + COUNTERFACTUAL_SUFFIX, no_frame) for key in keys])
+        valid = torch.tensor([key in self.counterfactual_trajectories for key in keys])
+        batch, alternatives = latents.shape[:2]
+        device = queries.device
+        with torch.no_grad():
+            repeated = queries.detach().repeat_interleave(alternatives, dim=0)  # (B*A, Ns, D)
+            targets = self.read(latents.flatten(0, 1).to(device, torch.float32), repeated)
+        return (trajectories.to(device), targets.unflatten(0, (batch, alternatives)), valid.to(device))
 
     def target(self, next_images: Tensor, queries: Tensor, keys: list[str] | None = None,
                stop_gradient: bool = True) -> Tensor:
@@ -188,7 +221,10 @@ class GridWorldFeatures(FrozenVaeLatents):
         Returns:
             (B, V * rows * columns, D), no gradient.
         """
-        latents = self.latents(images, keys)  # (B, V, C, h, w)
+        return self.read(self.latents(images, keys), queries)
+
+    def read(self, latents: Tensor, queries: Tensor | None = None) -> Tensor:
+        """The latent grid of latents (B, V, C, h, w): (B, V * rows * columns, D), as ``forward``."""
         batch = latents.shape[0]
         cells = F.adaptive_avg_pool2d(latents.flatten(0, 1), tuple(self.config.grid))  # (B*V, C, rows, columns)
         tokens = cells.flatten(2).transpose(1, 2).reshape(batch, -1, cells.shape[1])  # (B, V*rows*columns, C)
@@ -287,6 +323,10 @@ class VaeWorldFeatures(FrozenVaeLatents):
         if queries.ndim != 3 or queries.shape[0] != images.shape[0]:
             raise ValueError(f"queries must be (B, Ns, D) with B={images.shape[0]}, got {tuple(queries.shape)}")
         return self.attend(queries, self.latents(images, keys))
+
+    def read(self, latents: Tensor, queries: Tensor) -> Tensor:
+        """z_w of latents (B, V, C, h, w) at hand: :meth:`attend`."""
+        return self.attend(queries, latents)
 
 
 def build_world_features(config: WorldModelConfig, vae_config: VaeConfig, width: int, max_views: int = 8,

@@ -112,15 +112,28 @@ class SafetensorsCheckpoint(L.Callback):
 
 def prepare_world_latents(module: PlannerModule, config: Config, data_train: Dataset, verbose: bool) -> None:
     """With ``world_model.cache_latents`` and a latent cache folder, encode the training key frames once
-    (or read them from an earlier run) and fill the world features' cache (model/latent_store.py)."""
+    (or read them from an earlier run) and fill the world features' cache (model/latent_store.py); with
+    ``world_model.counterfactuals`` also render and encode the training split's counterfactual futures.
+
+    Raises:
+        UserError: counterfactuals asked for without a stored synthetic world or without a cache folder.
+    """
     world = config.world_model
+    synthetic = hasattr(data_train, "token") and hasattr(data_train, "scene_names")
+    if world.counterfactuals and not (synthetic and world.latent_cache_dir):
+        raise UserError("world_model.counterfactuals: needs the synthetic world (it renders the futures) and a "
+                        f"world_model.latent_cache_dir; got {type(data_train).__name__} and "
+                        f"{world.latent_cache_dir!r} (set counterfactuals: 0)")
     if module.world_features is None or not world.cache_latents or not world.latent_cache_dir:
         return
     if not hasattr(data_train, "token"):  # only stored synthetic worlds know their key frames
         return
-    from dynflowdrive.model.latent_store import prepare_latents
+    from dynflowdrive.model.latent_store import prepare_counterfactuals, prepare_latents
 
     prepare_latents(module.world_features, data_train, world.latent_cache_dir, progress=verbose)
+    if world.counterfactuals:
+        prepare_counterfactuals(module.world_features, data_train, world.latent_cache_dir, world.counterfactuals,
+                                progress=verbose)
 
 
 def train(config: Config, out_dir: str | Path, data_train: Dataset, data_val: Dataset | None = None, *,

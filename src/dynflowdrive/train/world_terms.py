@@ -19,7 +19,7 @@ from dynflowdrive.data.sample import Batch
 from dynflowdrive.losses import closest_mode, world_model_term
 from dynflowdrive.model.flow_world_model import FlowRollout
 from dynflowdrive.model.planner import PlannerOutput
-from dynflowdrive.model.world_features import SceneEncoderFn, latent_change, world_latents
+from dynflowdrive.model.world_features import SceneEncoderFn, latent_change, sample_keys, world_latents
 from dynflowdrive.selection import reconstruction_error, selection_criterion, trajectory_error, winner_mode
 
 
@@ -37,6 +37,10 @@ class WorldTerms:
         change: () how far the world latent moves from t to t + delta (``world_features.latent_change``).
         gt_reconstruction: (B, 1) L_rec of the rollout conditioned on the GT trajectory (``loss_modes: gt``).
         gt_flow: (B, 1) L_flow conditioned on the GT trajectory (``loss_modes: gt``, when asked for).
+        counterfactual_reconstruction: (B, A) L_rec of each counterfactual alternative against its own future
+            (``counterfactuals``, training samples that have them).
+        counterfactual_flow: (B, A) L_flow of each alternative toward its own future (when asked for).
+        counterfactual_valid: (B,) the samples that have counterfactual futures.
     """
 
     reconstruction: Tensor
@@ -48,6 +52,9 @@ class WorldTerms:
     change: Tensor | None = None
     gt_reconstruction: Tensor | None = None
     gt_flow: Tensor | None = None
+    counterfactual_reconstruction: Tensor | None = None
+    counterfactual_flow: Tensor | None = None
+    counterfactual_valid: Tensor | None = None
 
 
 def world_terms(world_model: nn.Module | None, features: nn.Module | None, config: Config, batch: Batch,
@@ -80,11 +87,19 @@ def world_terms(world_model: nn.Module | None, features: nn.Module | None, confi
     change = latent_change(z_t, z_next, batch.next_valid)
     gt = batch.gt_trajectory[:, None].to(trajectories.dtype)  # (B, 1, T, 3): the trajectory the log followed
     teacher = world.loss_modes == "gt"
+    # teacher-forced conditions: the GT toward the logged future, then each counterfactual toward its own
+    conditions, targets, alternatives = gt, z_next, None
+    if teacher and world.counterfactuals and features is not None:
+        alternatives = features.counterfactuals(sample_keys(batch), scene)
+        if alternatives is not None:
+            conditions = torch.cat([gt, alternatives[0].to(gt.dtype)], dim=1)  # (B, 1+A, T, 3)
+            targets = torch.cat([z_next[:, None], alternatives[1].to(z_next.dtype)], dim=1)  # (B, 1+A, Ns, D)
     if world.kind == "static":
         predicted = world_model(z_t, trajectories)  # (B, M, Ns, D)
-        gt_reconstruction = reconstruction_error(world_model(z_t, gt), z_next) if teacher else None
-        return WorldTerms(reconstruction_error(predicted, z_next), z_t, z_next, change=change,
-                          gt_reconstruction=gt_reconstruction)
+        terms = WorldTerms(reconstruction_error(predicted, z_next), z_t, z_next, change=change)
+        if teacher:
+            _teacher_terms(terms, reconstruction_error(world_model(z_t, conditions), targets), None, alternatives)
+        return terms
     condition = world_model.condition(z_t, trajectories)  # projected once, shared by loss and rollout
     flow = world_model.flow_loss(z_t, z_next, trajectories, condition) if with_flow_loss and not teacher else None
     rollout = world_model.rollout(z_t, trajectories, condition, generator=generator)
@@ -92,24 +107,44 @@ def world_terms(world_model: nn.Module | None, features: nn.Module | None, confi
         stability = rollout.stability  # (B, M), eq. 13
     terms = WorldTerms(reconstruction_error(rollout.final, z_next), z_t, z_next, flow, stability, rollout, change)
     if teacher:
-        gt_condition = world_model.condition(z_t, gt)
-        if with_flow_loss:
-            terms.gt_flow = world_model.flow_loss(z_t, z_next, gt, gt_condition)  # (B, 1)
-        terms.gt_reconstruction = reconstruction_error(world_model.rollout(z_t, gt, gt_condition).final, z_next)
+        teacher_condition = world_model.condition(z_t, conditions)
+        teacher_flow = world_model.flow_loss(z_t, targets, conditions, teacher_condition) if with_flow_loss else None
+        teacher_rec = reconstruction_error(world_model.rollout(z_t, conditions, teacher_condition).final, targets)
+        _teacher_terms(terms, teacher_rec, teacher_flow, alternatives)
     return terms
+
+
+def _teacher_terms(terms: WorldTerms, reconstruction: Tensor, flow: Tensor | None,
+                   alternatives: tuple[Tensor, Tensor, Tensor] | None) -> None:
+    """Split the teacher-forced terms (B, 1 [+ A]) into the GT's and the counterfactual alternatives'."""
+    terms.gt_reconstruction = reconstruction[:, :1]
+    terms.gt_flow = None if flow is None else flow[:, :1]
+    if alternatives is not None:
+        terms.counterfactual_reconstruction = reconstruction[:, 1:]
+        terms.counterfactual_flow = None if flow is None else flow[:, 1:]
+        terms.counterfactual_valid = alternatives[2]
 
 
 def loss_terms(config: Config, batch: Batch, terms: WorldTerms, selected: Tensor,
                closest: Tensor) -> tuple[Tensor, Tensor | None]:
     """L_rec and L_flow of the loss (scalars; L_flow None for the static model), per ``loss_modes``.
 
-    Masked by ``batch.next_valid``; with ``gt`` also by a complete GT trajectory.
+    Masked by ``batch.next_valid``; with ``gt`` also by a complete GT trajectory, and with counterfactual futures
+    the GT's term and the alternatives' term (over the samples that have them) count half each.
     """
     modes, valid = config.world_model.loss_modes, batch.next_valid
     if modes == "gt":
         valid = valid & batch.gt_trajectory_mask.all(dim=1)
+        reconstruction = world_model_term(terms.gt_reconstruction, valid)
         flow = None if terms.gt_flow is None else world_model_term(terms.gt_flow, valid)
-        return world_model_term(terms.gt_reconstruction, valid), flow
+        if terms.counterfactual_reconstruction is None:
+            return reconstruction, flow
+        # the logged future and the counterfactual ones count half each
+        others = terms.counterfactual_valid
+        reconstruction = 0.5 * (reconstruction + world_model_term(terms.counterfactual_reconstruction, others))
+        if flow is not None:
+            flow = 0.5 * (flow + world_model_term(terms.counterfactual_flow, others))
+        return reconstruction, flow
     only = {"winner": selected, "closest": closest}.get(modes)
     flow = None if terms.flow is None else world_model_term(terms.flow, valid, only)
     return world_model_term(terms.reconstruction, valid, only), flow

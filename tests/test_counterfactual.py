@@ -1,0 +1,139 @@
+"""Counterfactual futures: the kinematic family, the rendered pose, the cache and the training terms."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from dynflowdrive.config import Config, DataConfig, VaeConfig, WorldModelConfig, config_from_dict, config_to_dict
+from dynflowdrive.data import counterfactual as cf
+from dynflowdrive.data.dataset import SyntheticDataset
+from dynflowdrive.data.sample import collate
+from dynflowdrive.model import latent_store
+from dynflowdrive.model.world_features import COUNTERFACTUAL_SUFFIX, build_world_features, encode_views
+
+TINY_VAE = VaeConfig(block_out_channels=(8, 16), norm_num_groups=8, latent_channels=4)
+GRID = WorldModelConfig(kind="flow", features="grid", loss_modes="gt", counterfactuals=2, cache_latents=True,
+                        heads=4, feedforward=64, width=32)
+
+
+def test_the_family_integrates_to_known_answers():
+    straight = cf.kinematic_trajectory(8.0, 0.0, 0.0, 6)
+    np.testing.assert_allclose(straight[:, 0], 4.0 * np.arange(1, 7), atol=1e-5)  # 8 m/s, 0.5 s apart
+    assert np.abs(straight[:, 1:]).max() == 0.0
+    stop = cf.kinematic_trajectory(2.0, -2.5, 0.0, 4)  # stops after 0.8 s, v0^2 / (2a) = 0.8 m on
+    np.testing.assert_allclose(stop[1:, 0], 0.8, atol=1e-5)
+    np.testing.assert_allclose(stop[0, 0], 2.0 * 0.5 - 0.5 * 2.5 * 0.25, atol=1e-5)
+    arc = cf.kinematic_trajectory(10.0, 0.0, 0.02, 6)  # a circle of radius 50 m: yaw = s / R
+    distance = 5.0 * np.arange(1, 7)
+    np.testing.assert_allclose(arc[:, 2], distance * 0.02, atol=1e-5)
+    np.testing.assert_allclose(arc[:, 0], 50 * np.sin(distance / 50), atol=1e-3)
+    np.testing.assert_allclose(arc[:, 1], 50 * (1 - np.cos(distance / 50)), atol=1e-3)
+
+
+def test_alternatives_are_distinct_members_drawn_repeatably():
+    first = cf.alternatives(6.0, 4, 6, cf.scene_rng(0, 0, 3, 7))
+    again = cf.alternatives(6.0, 4, 6, cf.scene_rng(0, 0, 3, 7))
+    other = cf.alternatives(6.0, 4, 6, cf.scene_rng(0, 0, 3, 8))
+    assert first.shape == (4, 6, 3) and np.array_equal(first, again) and not np.array_equal(first, other)
+    assert len({tuple(np.round(t[-1], 4)) for t in first}) == 4
+    with pytest.raises(ValueError, match=r"world_model.counterfactuals must be in \[1, 9\], got 10"):
+        cf.alternatives(6.0, 10, 6, np.random.default_rng(0))
+
+
+def test_world_pose_composes_the_ego_frame():
+    pose = np.array([10.0, -2.0, math.pi / 2])
+    np.testing.assert_allclose(cf.world_pose(pose, np.array([3.0, 1.0, 0.25])), [9.0, 1.0, math.pi / 2 + 0.25],
+                               atol=1e-12)
+
+
+def test_the_gt_trajectory_renders_the_logged_next_frame(tiny_dataset):
+    root, _ = tiny_dataset
+    dataset = SyntheticDataset(root, "train", DataConfig(delta=3))
+    scene = cf.FutureRenderer(root / dataset.scene_names[0], dataset.manifest["world"])
+    sample = dataset[2]
+    log = dataset.scene(0).log
+    steps = log["keyframe_steps"]
+    # the pose the trajectory reaches at t + delta is the logged one
+    reached = cf.world_pose(log["ego"][steps[2], :3], sample.gt_trajectory[2].astype(np.float64))
+    np.testing.assert_allclose(reached, log["ego"][steps[5], :3], atol=1e-4)
+    image = scene.render(2, sample.gt_trajectory[None], 3)[0].astype(int)
+    difference = np.abs(image - sample.next_images.astype(int))  # only the map's stored rounding differs
+    assert difference.mean() < 1.0 and (difference > 8).mean() < 0.01
+    shifted = sample.gt_trajectory.copy()
+    shifted[:, 1] += 2.0
+    assert np.abs(scene.render(2, shifted[None], 3)[0].astype(int) - sample.next_images).mean() > 5.0
+    with pytest.raises(ValueError, match="key frame 6 \\+ delta 3 is outside the scene's 8 key frames"):
+        scene.render(6, sample.gt_trajectory[None], 3)
+
+
+def features():
+    return build_world_features(GRID, TINY_VAE, 32)
+
+
+def test_the_cache_holds_each_alternative_s_future_and_resumes(tiny_dataset, tmp_path, monkeypatch):
+    root, _ = tiny_dataset
+    dataset = SyntheticDataset(root, "train", DataConfig(delta=3))
+    wf = features()
+    folder = latent_store.prepare_counterfactuals(wf, dataset, tmp_path, count=2, progress=False)
+    assert folder.name.startswith("counterfactuals-train-") and len(list(folder.glob("*.safetensors"))) == 1
+    frames = len(dataset.scene(0).images)
+    assert len(wf.counterfactual_trajectories) == frames - 3  # the key frames with a frame at t + delta
+    sample = dataset[1]
+    token = sample.meta["token"]
+    paths = wf.counterfactual_trajectories[token]
+    scene = cf.FutureRenderer(root / dataset.scene_names[0], dataset.manifest["world"])
+    np.testing.assert_allclose(paths.numpy(), cf.alternatives(scene.ego_speed(1), 2, 6, cf.scene_rng(0, 0, 0, 1)))
+    rendered = torch.from_numpy(scene.render(1, paths.numpy(), 3))  # (A, V, 3, H, W)
+    torch.testing.assert_close(wf.cache[token + COUNTERFACTUAL_SUFFIX].float(), encode_views(wf.vae, rendered, 2),
+                               atol=3e-3, rtol=3e-3)
+    assert dataset[frames - 1].meta["token"] not in wf.counterfactual_trajectories
+    monkeypatch.setattr(latent_store, "encode_counterfactual_scene", lambda *a, **k: pytest.fail("encoded again"))
+    again = features()
+    assert latent_store.prepare_counterfactuals(again, dataset, tmp_path, count=2, progress=False) == folder
+    assert latent_store.counterfactual_folder(tmp_path, again, dataset, 3) != folder  # another count, another cache
+
+
+def test_training_sends_each_alternative_toward_its_own_future(tiny_dataset, tmp_path):
+    from dynflowdrive.train.module import PlannerModule
+    from dynflowdrive.train.world_terms import loss_terms, selected_modes, world_terms
+
+    root, _ = tiny_dataset
+    base = config_to_dict(Config())
+    base["world_model"] = {**config_to_dict(GRID), "vae_path": ""}
+    base["vae"] = config_to_dict(TINY_VAE)
+    base["model"].update(width=32, scene_queries=4, heads=2, feedforward=64)
+    config = config_from_dict(base)
+    module = PlannerModule(config).eval()
+    dataset = SyntheticDataset(root, "train", config.data)
+    latent_store.prepare_latents(module.world_features, dataset, tmp_path, progress=False)
+    latent_store.prepare_counterfactuals(module.world_features, dataset, tmp_path, 2, progress=False)
+    batch = collate([dataset[i] for i in (0, 1, len(dataset) - 1)])  # the last one has no future
+    output = module.planner.forward_batch(batch)
+    torch.manual_seed(0)
+    terms = world_terms(module.world_model, module.world_features, config, batch, output, module.planner.encoder)
+    assert terms.counterfactual_reconstruction.shape == terms.counterfactual_flow.shape == (3, 2)
+    assert terms.counterfactual_valid.tolist() == [True, True, False]
+    # each alternative's rollout is scored against its own rendered future, not against the logged one
+    paths, targets, _ = module.world_features.counterfactuals(list(m["token"] for m in batch.meta), output.scene)
+    rollout = module.world_model.rollout(terms.z_t, paths, module.world_model.condition(terms.z_t, paths)).final
+    expected = (rollout - targets).pow(2).mean(dim=(2, 3))
+    torch.testing.assert_close(terms.counterfactual_reconstruction, expected)
+    assert not torch.allclose(expected, (rollout - terms.z_next[:, None]).pow(2).mean(dim=(2, 3)))
+    selected, closest = selected_modes(config, batch, output, terms)
+    rec, _ = loss_terms(config, batch, terms, selected, closest)
+    gt_valid = batch.next_valid & batch.gt_trajectory_mask.all(dim=1)
+    gt_term = terms.gt_reconstruction[gt_valid].mean()
+    torch.testing.assert_close(rec, 0.5 * (gt_term + terms.counterfactual_reconstruction[:2].mean()))
+
+
+def test_counterfactuals_need_teacher_forcing_and_cached_vae_latents():
+    with pytest.raises(ValueError, match="counterfactuals needs loss_modes: gt"):
+        WorldModelConfig(kind="flow", counterfactuals=2, cache_latents=True)
+    with pytest.raises(ValueError, match="counterfactuals needs features vae or grid with cache_latents: true"):
+        WorldModelConfig(kind="flow", counterfactuals=2, loss_modes="gt", features="scene", cache_latents=True)
+    with pytest.raises(ValueError, match="counterfactuals"):
+        WorldModelConfig(kind="flow", counterfactuals=2, loss_modes="gt")
