@@ -139,7 +139,9 @@ def render_counterfactuals(folder: Path, world: dict, delta: int, num_future: in
         delta: key frames between t and the target frame (``data.delta``); at most ``num_future``.
         num_future: T waypoints of a trajectory.
         count: A alternatives per key frame.
-        seed, split_index, scene_index: what the alternatives are drawn from (:func:`scene_rng`).
+        seed: the draw's seed (:func:`scene_rng`).
+        split_index: the split's place in ``synthetic.SPLITS``.
+        scene_index: the scene's place in its split.
     """
     if not 1 <= delta <= num_future:
         raise ValueError(f"data.delta must be in [1, data.num_future={num_future}] for counterfactuals, got {delta}")
