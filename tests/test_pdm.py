@@ -523,20 +523,19 @@ def _expert_rows_of_val_scene(index: int) -> list[dict]:
                                    pdm.expert_trajectory(arrays, int(step))[None]).row(0) for step in keyframes]
 
 
-def test_expert_pdms_on_the_full_default_val_set():
-    # The 20 val scenes of the default world (seed 0: data/synthetic's val split), simulated without
-    # rendering, 800 key frames, scored in two processes (the scenes are independent), with NavSim's velocity
-    # fit and PDM-Closed (the defaults): PDMS 89.28 (NC 99.5, DAC 99.75, TTC 94.9, EP 80.55, C 98.5) on an AMD
-    # EPYC. NumPy's float64 sin, cos, exp, ... take other code paths (SVML) on AVX-512, their last bits differ,
+def test_expert_pdms_on_the_first_default_val_scenes():
+    # The first 8 of the 20 val scenes of the default world (seed 0: data/synthetic's val split), simulated
+    # without rendering, 320 key frames, scored in two processes (the scenes are independent), with NavSim's
+    # velocity fit and PDM-Closed (the defaults): PDMS 90.16 (NC 100, DAC 99.4, TTC 98.1, EP 79.77, C 98.4) on an
+    # AMD EPYC; all 20 scenes give 89.28 (EP 80.55), which bench/RESULTS.md records (8 scenes keep CI's time).
+    # NumPy's float64 sin, cos, exp, ... take other code paths (SVML) on AVX-512, their last bits differ,
     # and the traffic simulation carries such bits into other decisions, so the same seed gives the same world
-    # on the same kind of CPU only (the jerk fit and the old reference gave 90.66 here, 90.83 on an Intel CPU
-    # with AVX-512).
+    # on the same kind of CPU only (the jerk fit and the old reference gave 90.66 on all 20 here, 90.83 on an
+    # Intel CPU with AVX-512).
     import multiprocessing
 
-    from dynflowdrive.config import WorldConfig
-
     with multiprocessing.get_context("spawn").Pool(2) as pool:
-        rows = [row for scene in pool.map(_expert_rows_of_val_scene, range(WorldConfig().val_scenes)) for row in scene]
+        rows = [row for scene in pool.map(_expert_rows_of_val_scene, range(8)) for row in scene]
     result = pdm.aggregate_pdm(rows)
-    assert result["scenes"] == 800
-    assert result["pdms"] == pytest.approx(89.28, abs=0.3) and result["ep"] == pytest.approx(80.55, abs=0.3)
+    assert result["scenes"] == 320
+    assert result["pdms"] == pytest.approx(90.16, abs=0.3) and result["ep"] == pytest.approx(79.77, abs=0.3)
