@@ -164,6 +164,10 @@ def test_shape_errors_name_the_expected_shapes():
     with pytest.raises(ValueError, match=r"trajectories must be \(B, M, T, 3\) with B=16, T=3, got \(16, 3, 2, 3\)"):
         model.rollout(z0, trajectories[:, :, :2])
     with pytest.raises(ValueError, match=r"z_next must be \(B, Ns, D\)"):
-        model.flow_loss(z0, z1, trajectories)
+        model.flow_loss(z0, z1[..., :7], trajectories)
+    with pytest.raises(ValueError, match=r"per-trajectory z_next must be \(B, M, Ns, D\) = \(16, 3, 4, 8\), got "
+                                         r"\(16, 2, 4, 8\)"):
+        model.flow_loss(z0, z1[:, :2], trajectories)
+    assert model.flow_loss(z0, z1, trajectories).shape == (16, 3)  # one target per trajectory
     with pytest.raises(ValueError, match=r"z_t must be \(B, Ns, D\)"):
         StaticWorldModel(SMALL, WIDTH, TOKENS, FUTURE)(z0[0], trajectories)
