@@ -35,7 +35,7 @@ from unittest import mock
 import torch
 
 import dynflowdrive.train.module as module_namespace
-from common import CACHED, build_module, machine, make_batch, synchronizer
+from common import CACHED, build_module, fill_counterfactuals, machine, make_batch, synchronizer
 from dynflowdrive.model.flow_world_model import FlowRollout
 from dynflowdrive.train.module import PlannerModule
 from dynflowdrive.train.schedule import adamw
@@ -187,6 +187,7 @@ def main() -> None:
         if args.channels_last:
             module.planner.encoder.backbone.to(memory_format=torch.channels_last)
         batch = make_batch(args.batch, args.data, args.views, args.height, args.width, module.config.data)
+        fill_counterfactuals(module, batch)
         optimizer = adamw(module.parameters(), module.config.train.lr, module.config.train.weight_decay,
                           fused=not args.bf16)  # as training: fused at full precision only
         runs[name] = (module, optimizer, batch.to(device), [])

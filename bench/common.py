@@ -62,3 +62,23 @@ def build_module(variant: str, overrides: list[str], device: torch.device, seed:
     name, *own = variant.split("+")
     config = load_config(f"configs/{name}.yaml", [*UNTRAINED_VAE, *overrides, *own])
     return PlannerModule(config).train().to(device)
+
+
+def fill_counterfactuals(module: PlannerModule, batch: Batch) -> None:
+    """With ``world_model.counterfactuals``, give every sample of ``batch`` stand-in counterfactual futures (its
+    next frame's latents once per alternative, the family's trajectories from its speed): the compute of the
+    rendered ones, which only a stored world's training run prepares (model/latent_store.py)."""
+    import numpy as np
+
+    from dynflowdrive.data.counterfactual import alternatives
+    from dynflowdrive.model.world_features import COUNTERFACTUAL_SUFFIX, encode_views
+
+    count, features = module.config.world_model.counterfactuals, module.world_features
+    if not count or features is None:
+        return
+    latents = encode_views(features.vae, batch.next_images.cpu(), features.config.latent_pool)  # (B, V, C, h, w)
+    for i, meta in enumerate(batch.meta):
+        speed = float(batch.ego_status[i, 0])
+        paths = alternatives(speed, count, module.config.data.num_future, np.random.default_rng(i))
+        features.counterfactual_trajectories[meta["token"]] = torch.from_numpy(paths)
+        features.cache[meta["token"] + COUNTERFACTUAL_SUFFIX] = latents[i, None].expand(count, -1, -1, -1, -1).half()
