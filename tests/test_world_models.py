@@ -60,11 +60,14 @@ def flow_loss_all_modes(model: FlowWorldModel, z0, trajectories, z1, generator) 
     return model.flow_loss(starts, z1.reshape(BATCH * MODES, TOKENS, WIDTH), rows, generator=generator).mean()
 
 
-@pytest.mark.parametrize("target", ["displacement", "velocity"])
-def test_flow_model_learns_trajectory_conditioned_transition(target):
+@pytest.mark.parametrize(("target", "modulation"), [("displacement", False), ("velocity", False),
+                                                     ("displacement", True)])
+def test_flow_model_learns_trajectory_conditioned_transition(target, modulation):
     torch.manual_seed(0)
     z0, trajectories, z1 = toy_problem()
-    model = FlowWorldModel(dataclasses.replace(SMALL, target=target), WIDTH, TOKENS, FUTURE)
+    config = dataclasses.replace(SMALL, target=target, trajectory_modulation=modulation)
+    model = FlowWorldModel(config, WIDTH, TOKENS, FUTURE)
+    assert (model.network.trajectory_modulation is not None) == modulation  # the paper's reading: no such weights
     zero_step = reconstruction_error(z0[:, None].expand_as(z1).reshape(-1, 1, TOKENS, WIDTH),
                                      z1.reshape(-1, TOKENS, WIDTH)).mean().item()
     with torch.no_grad():

@@ -268,6 +268,9 @@ class WorldModelConfig:
     min_remaining: float = 0.01  # lower clip of 1 - s when the displacement output is turned into a velocity
     lambda_z: float = 1.0  # weight of the current latent in the condition tokens
     lambda_T: float = 1.0  # weight of the trajectory embedding in the condition tokens
+    # the trajectory embedding also shifts and scales every flow block (added to the flow-time embedding, as a
+    # class label in DiT), so that every token reads it; false: it is one condition token among Ns (eq. 8's Concat)
+    trajectory_modulation: bool = False
     width: int = 128  # width of the world model's transformer
     layers: int = 2
     heads: int = 4

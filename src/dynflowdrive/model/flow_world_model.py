@@ -57,11 +57,14 @@ class FlowCondition:
         keys_values: per layer, keys and values (B*M, H, L, W/H).
         batch: B.
         modes: M.
+        modulation: (B*M, W) the trajectory's share of every block's modulation
+            (``world_model.trajectory_modulation``), else None.
     """
 
     keys_values: list[tuple[Tensor, Tensor]]
     batch: int
     modes: int
+    modulation: Tensor | None = None
 
 
 @dataclass
@@ -173,18 +176,25 @@ class VelocityNetwork(nn.Module):
                                     for _ in range(config.layers))
         self.output_norm = nn.LayerNorm(width)
         self.output = nn.Linear(width, latent_width)
+        # the trajectory embedding (D) into the modulation of every block, beside the flow time (W)
+        self.trajectory_modulation = nn.Linear(latent_width, width) if config.trajectory_modulation else None
 
-    def forward(self, x: Tensor, s: Tensor, condition: list[tuple[Tensor, Tensor]]) -> Tensor:
+    def forward(self, x: Tensor, s: Tensor, condition: list[tuple[Tensor, Tensor]],
+                modulation: Tensor | None = None) -> Tensor:
         """The network output (displacement or velocity, as trained).
 
         Args:
             x: (R, Ns, D) x_s.
             s: (R,) flow times.
             condition: ``self.condition(h, self.position)``.
+            modulation: (R, W) added to the time embedding that shifts and scales every block (the trajectory
+                with ``trajectory_modulation``), or None.
         Returns:
             (R, Ns, D).
         """
         time = self.time(time_embedding(s, self.position.shape[1]))  # (R, W)
+        if modulation is not None:
+            time = time + modulation
         tokens = self.input(x) + self.position  # (R, Ns, W)
         for block, keys_values in zip(self.blocks, condition, strict=True):
             tokens = block(tokens, time, keys_values)
@@ -233,7 +243,10 @@ class FlowWorldModel(nn.Module):
         latent = (self.config.lambda_z * z_t)[:, None].expand(-1, modes, -1, -1)  # (B, M, Ns, D)
         h = torch.cat([latent, trajectory[:, :, None].to(latent.dtype)], dim=2)  # (B, M, Ns+1, D)
         projected = self.network.condition(h.flatten(0, 1), self.network.position)  # rows (B*M, Ns+1, D)
-        return FlowCondition(projected, batch, modes)
+        modulation = None
+        if self.network.trajectory_modulation is not None:
+            modulation = self.network.trajectory_modulation(trajectory.flatten(0, 1).to(latent.dtype))  # (B*M, W)
+        return FlowCondition(projected, batch, modes, modulation)
 
     def velocity_output(self, x: Tensor, s: Tensor, condition: FlowCondition) -> Tensor:
         """F_theta(x_s, s, h) per sample and mode (eq. 9).
@@ -249,7 +262,8 @@ class FlowWorldModel(nn.Module):
         if x.shape != (condition.batch, condition.modes, self.num_tokens, self.latent_width) or s.shape != x.shape[:2]:
             raise ValueError(f"x must be (B, M, Ns, D) and s (B, M) with B={condition.batch}, M={condition.modes}, "
                              f"got {tuple(x.shape)} and {tuple(s.shape)}")
-        output = self.network(x.reshape(rows, *x.shape[2:]), s.reshape(rows), condition.keys_values)  # (B*M, Ns, D)
+        output = self.network(x.reshape(rows, *x.shape[2:]), s.reshape(rows), condition.keys_values,
+                              condition.modulation)  # (B*M, Ns, D)
         return output.reshape(x.shape)
 
     def flow_loss(self, z_t: Tensor, z_next: Tensor, trajectories: Tensor, condition: FlowCondition | None = None,
