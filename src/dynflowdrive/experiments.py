@@ -102,7 +102,6 @@ VARIANTS = {v.key: v for v in (
     Variant("dfd_grid_cf_spread", "dynflowdrive", ("world_model.features=grid", "world_model.loss_modes=gt",
                                                    f"world_model.counterfactuals={COUNTERFACTUALS}",
                                                    "selection.normalise=spread")),
-    Variant("dfd_cf", "dynflowdrive", ("world_model.loss_modes=gt", f"world_model.counterfactuals={COUNTERFACTUALS}")),
     *(Variant(f"vanilla_lr{lr:g}", "vanilla", (f"train.lr={lr:g}",)) for lr in RETUNE_LR),
 )}
 RETUNED = "vanilla_retuned"  # not a run: the vanilla run (of the grid) with the best val L2
@@ -152,8 +151,7 @@ HEALTH_TABLE = Table("health", "World-model switches (ours): the paper's reading
                       ("latent grid + teacher-forced", "dfd_grid_gt"),
                       ("latent grid + teacher-forced + mode-gap units", "dfd_grid_gt_spread"),
                       ("latent grid + teacher-forced + counterfactual futures", "dfd_grid_cf"),
-                      ("latent grid + teacher-forced + counterfactual futures + mode-gap units", "dfd_grid_cf_spread"),
-                      ("teacher-forced + counterfactual futures (the paper's features)", "dfd_cf")))
+                      ("latent grid + teacher-forced + counterfactual futures + mode-gap units", "dfd_grid_cf_spread")))
 # "paper": every table; "components": the headline component ablation and the retuned baseline only;
 # "features": the world-latent diagnosis; "cost": the lean world model
 SUITES = {"paper": PAPER_TABLES, "components": (PAPER_TABLES[0], PAPER_TABLES[4]), "features": (FEATURE_TABLE,),
