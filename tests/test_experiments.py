@@ -204,7 +204,9 @@ def test_a_suite_other_than_paper_keeps_its_own_tables(tmp_path):
 
 def test_the_health_suite_sets_each_switch_and_tabulates_the_health_figures(tmp_path):
     keys = suite_variants(experiments.SUITES["health"])
-    assert keys[:2] == ["vanilla", "dynflowdrive"] and len(keys) == len(set(keys)) == 10
+    assert keys[:2] == ["vanilla", "dynflowdrive"] and len(keys) == len(set(keys)) == 12
+    counterfactual = experiments.run_config(experiments.VARIANTS["dfd_grid_cf"], "main", seed=0).world_model
+    assert (counterfactual.features, counterfactual.loss_modes, counterfactual.counterfactuals) == ("grid", "gt", 4)
     combined = experiments.run_config(experiments.VARIANTS["dfd_grid_gt_spread"], "main", seed=0)
     assert (combined.world_model.features, combined.world_model.loss_modes, combined.selection.normalise) == (
         "grid", "gt", "spread")
