@@ -12,6 +12,7 @@ from dynflowdrive.config import Config, DataConfig, VaeConfig, WorldModelConfig,
 from dynflowdrive.data import counterfactual as cf
 from dynflowdrive.data.dataset import SyntheticDataset
 from dynflowdrive.data.sample import collate
+from dynflowdrive.data.world import geometry as geo
 from dynflowdrive.model import latent_store
 from dynflowdrive.model.world_features import COUNTERFACTUAL_SUFFIX, build_world_features, encode_views
 
@@ -44,9 +45,9 @@ def test_alternatives_are_distinct_members_drawn_repeatably():
         cf.alternatives(6.0, 10, 6, np.random.default_rng(0))
 
 
-def test_world_pose_composes_the_ego_frame():
+def test_local_to_world_composes_the_ego_frame():
     pose = np.array([10.0, -2.0, math.pi / 2])
-    np.testing.assert_allclose(cf.world_pose(pose, np.array([3.0, 1.0, 0.25])), [9.0, 1.0, math.pi / 2 + 0.25],
+    np.testing.assert_allclose(geo.local_to_world(np.array([3.0, 1.0, 0.25]), pose), [9.0, 1.0, math.pi / 2 + 0.25],
                                atol=1e-12)
 
 
@@ -58,7 +59,8 @@ def test_the_gt_trajectory_renders_the_logged_next_frame(tiny_dataset):
     log = dataset.scene(0).log
     steps = log["keyframe_steps"]
     # the pose the trajectory reaches at t + delta is the logged one
-    reached = cf.world_pose(log["ego"][steps[2], :3], sample.gt_trajectory[2].astype(np.float64))
+    reached = geo.local_to_world(sample.gt_trajectory[2].astype(np.float64), log["ego"][steps[2], :3])
+    reached[2] = geo.wrap_angle(reached[2])
     np.testing.assert_allclose(reached, log["ego"][steps[5], :3], atol=1e-4)
     image = scene.render(2, sample.gt_trajectory[None], 3)[0].astype(int)
     difference = np.abs(image - sample.next_images.astype(int))  # only the map's stored rounding differs

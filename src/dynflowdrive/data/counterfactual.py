@@ -61,12 +61,6 @@ def alternatives(speed: float, count: int, num_future: int, rng: np.random.Gener
     return np.stack([kinematic_trajectory(speed, *FAMILY[i], num_future) for i in chosen])
 
 
-def world_pose(pose: np.ndarray, waypoint: np.ndarray) -> np.ndarray:
-    """The world (x, y, yaw) of an ego-frame ``waypoint`` (3,) seen from the world ``pose`` (3,)."""
-    xy = pose[:2] + geo.rotation(float(pose[2])) @ waypoint[:2]
-    return np.array([xy[0], xy[1], geo.wrap_angle(pose[2] + waypoint[2])])
-
-
 @dataclass
 class CounterfactualScene:
     """The counterfactual futures of one scene.
@@ -122,11 +116,8 @@ class FutureRenderer:
         t, step = int(steps[k]), int(steps[k + delta])
         shown = log["present"][step]
         others, colours = log["boxes"][step, shown][:, :7].astype(np.float64), log["colours"][shown]
-        out = np.zeros((len(trajectories), *self.image_shape), np.uint8)
-        for a, trajectory in enumerate(trajectories):
-            out[a] = self.renderer.render(self.ground, world_pose(log["ego"][t, :3], trajectory[delta - 1]), others,
-                                          colours)
-        return out
+        poses = geo.local_to_world(trajectories[:, delta - 1].astype(np.float64), log["ego"][t, :3])  # (A, 3)
+        return np.stack([self.renderer.render(self.ground, pose, others, colours) for pose in poses])
 
 
 def render_counterfactuals(folder: Path, world: dict, delta: int, num_future: int, count: int, seed: int,

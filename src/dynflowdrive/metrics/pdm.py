@@ -33,6 +33,7 @@ import numpy as np
 import shapely
 from scipy.signal import savgol_filter
 
+from dynflowdrive.data.world.geometry import local_to_world
 from dynflowdrive.metrics import pdm_sim as sim
 from dynflowdrive.metrics.pdm_sim import AX, AY, DT, NAVSIM_EGO, NUM_STATES, YAW, EgoShape, V
 
@@ -454,7 +455,7 @@ def score_trajectories(scene: PDMScene, trajectories: np.ndarray, reference: np.
     reference = np.asarray(reference, dtype=np.float64)
     if reference.shape != (NUM_STATES, 3):
         raise ValueError(f"reference must be ({NUM_STATES}, 3), got {reference.shape}")
-    world = sim.local_to_world(trajectories, scene.ego_pose)
+    world = local_to_world(trajectories, scene.ego_pose)
     poses = np.concatenate([reference[None], sim.interpolate_waypoints(world, scene.ego_pose)])  # (1 + N, 41, 3)
     start = sim.initial_state(scene.ego_pose, scene.ego_velocity, scene.ego_acceleration)
     raw = score_states(scene, sim.simulate(poses, start, regulariser))  # index 0: the reference, as NavSim stacks

@@ -85,21 +85,6 @@ def wrap(angle: np.ndarray) -> np.ndarray:
     return (angle + np.pi) % (2 * np.pi) - np.pi
 
 
-def local_to_world(local: np.ndarray, origin: np.ndarray) -> np.ndarray:
-    """Compose ego-frame poses with the ego pose (SE(2)).
-
-    Args:
-        local: (..., 3) poses (x forward, y left, yaw) in the frame of ``origin``.
-        origin: (3,) world pose of that frame.
-    Returns:
-        (..., 3) world poses; the yaw is origin yaw + local yaw, not wrapped.
-    """
-    c, s = np.cos(origin[2]), np.sin(origin[2])
-    x = origin[0] + c * local[..., 0] - s * local[..., 1]
-    y = origin[1] + s * local[..., 0] + c * local[..., 1]
-    return np.stack([x, y, origin[2] + local[..., 2]], axis=-1)
-
-
 def interpolate_waypoints(waypoints: np.ndarray, start: np.ndarray) -> np.ndarray:
     """Prepend the current pose to the 8 waypoints and sample them linearly at 10 Hz (heading unwrapped).
 

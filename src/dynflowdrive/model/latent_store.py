@@ -43,12 +43,23 @@ def store_path(cache_dir: str | Path, features: FrozenVaeLatents, dataset) -> Pa
     The name hashes the split's image files only (their checksums in the manifest): latents depend on
     nothing else, so a dataset whose logs change (a new format version) keeps its latents.
     """
-    images = {name: record for name, record in dataset.manifest["files"].items()
-              if name.startswith(f"{dataset.split}/") and name.endswith("/images.npy")}
-    manifest = json.dumps(images, sort_keys=True).encode()
     key = hashlib.sha256(f"{vae_digest(features)}|{features.config.latent_pool}|{dataset.split}|".encode()
-                         + manifest).hexdigest()[:20]
+                         + split_files(dataset, ("/images.npy",))).hexdigest()[:20]
     return Path(cache_dir) / f"latents-{dataset.split}-{key}.safetensors"
+
+
+def encode_frames(features: FrozenVaeLatents, images: torch.Tensor, batch_size: int = 16) -> torch.Tensor:
+    """Latents (N, V, C, h, w) float16 of frames (N, V, 3, H, W) uint8, ``batch_size`` frames at a time."""
+    parts = [encode_views(features.vae, images[start:start + batch_size], features.config.latent_pool)
+             for start in range(0, len(images), batch_size)]
+    return torch.cat(parts).to(torch.float16)
+
+
+def split_files(dataset, suffixes: tuple[str, ...]) -> bytes:
+    """The manifest records of the split's files ending in ``suffixes``, as canonical JSON (for a cache key)."""
+    files = {name: record for name, record in dataset.manifest["files"].items()
+             if name.startswith(f"{dataset.split}/") and name.endswith(suffixes)}
+    return json.dumps(files, sort_keys=True).encode()
 
 
 def encode_dataset(features: FrozenVaeLatents, dataset, batch_size: int = 16,
@@ -58,9 +69,7 @@ def encode_dataset(features: FrozenVaeLatents, dataset, batch_size: int = 16,
     scenes = range(len(dataset.scene_names))
     for i in tqdm(scenes, desc=f"VAE latents ({dataset.split})", unit="scene", disable=not progress):
         images = torch.from_numpy(np.array(dataset.scene(i).images))  # (K, V, 3, H, W) uint8, off the memory map
-        parts = [encode_views(features.vae, images[start:start + batch_size], features.config.latent_pool)
-                 for start in range(0, len(images), batch_size)]
-        out[dataset.scene_names[i]] = torch.cat(parts).to(torch.float16)
+        out[dataset.scene_names[i]] = encode_frames(features, images, batch_size)
     return out
 
 
@@ -118,12 +127,10 @@ def counterfactual_folder(cache_dir: str | Path, features: FrozenVaeLatents, dat
     """
     from dynflowdrive.data.counterfactual import FAMILY_VERSION
 
-    files = {name: record for name, record in dataset.manifest["files"].items()
-             if name.startswith(f"{dataset.split}/") and name.endswith(("/images.npy", "/log.npz"))}
     data = dataset.data
     text = (f"{vae_digest(features)}|{features.config.latent_pool}|{dataset.split}|{data.delta}|{data.num_future}|"
             f"{count}|{FAMILY_VERSION}|{COUNTERFACTUAL_SEED}|")
-    key = hashlib.sha256(text.encode() + json.dumps(files, sort_keys=True).encode()).hexdigest()[:20]
+    key = hashlib.sha256(text.encode() + split_files(dataset, ("/images.npy", "/log.npz"))).hexdigest()[:20]
     return Path(cache_dir) / f"counterfactuals-{dataset.split}-{key}"
 
 
@@ -142,11 +149,8 @@ def encode_counterfactual_scene(features: FrozenVaeLatents, dataset, scene_index
     scene = render_counterfactuals(dataset.root / name, dataset.manifest["world"], dataset.data.delta,
                                    dataset.data.num_future, count, COUNTERFACTUAL_SEED,
                                    SPLITS.index(dataset.split), scene_index)
-    frames, alternatives = scene.images.shape[:2]
-    images = torch.from_numpy(scene.images).flatten(0, 1)  # (K*A, V, 3, H, W)
-    parts = [encode_views(features.vae, images[start:start + batch_size], features.config.latent_pool)
-             for start in range(0, len(images), batch_size)]
-    latents = torch.cat(parts).unflatten(0, (frames, alternatives)).to(torch.float16)
+    images = torch.from_numpy(scene.images)  # (K, A, V, 3, H, W)
+    latents = encode_frames(features, images.flatten(0, 1), batch_size).unflatten(0, images.shape[:2])
     return {"latents": latents, "trajectories": torch.from_numpy(scene.trajectories),
             "valid": torch.from_numpy(scene.valid.astype(np.uint8))}
 

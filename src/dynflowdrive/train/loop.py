@@ -119,14 +119,12 @@ def prepare_world_latents(module: PlannerModule, config: Config, data_train: Dat
         UserError: counterfactuals asked for without a stored synthetic world or without a cache folder.
     """
     world = config.world_model
-    synthetic = hasattr(data_train, "token") and hasattr(data_train, "scene_names")
+    synthetic = hasattr(data_train, "token")  # only stored synthetic worlds know their key frames
     if world.counterfactuals and not (synthetic and world.latent_cache_dir):
         raise UserError("world_model.counterfactuals: needs the synthetic world (it renders the futures) and a "
                         f"world_model.latent_cache_dir; got {type(data_train).__name__} and "
                         f"{world.latent_cache_dir!r} (set counterfactuals: 0)")
-    if module.world_features is None or not world.cache_latents or not world.latent_cache_dir:
-        return
-    if not hasattr(data_train, "token"):  # only stored synthetic worlds know their key frames
+    if module.world_features is None or not world.cache_latents or not world.latent_cache_dir or not synthetic:
         return
     from dynflowdrive.model.latent_store import prepare_counterfactuals, prepare_latents
 

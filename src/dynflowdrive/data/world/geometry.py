@@ -113,3 +113,18 @@ def box_corners(boxes: np.ndarray) -> np.ndarray:
     cx = x[..., None] + c[..., None] * dx - s[..., None] * dy
     cy = y[..., None] + s[..., None] * dx + c[..., None] * dy
     return np.stack([cx, cy], axis=-1)
+
+
+def local_to_world(local: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Compose ego-frame poses with the ego pose (SE(2)).
+
+    Args:
+        local: (..., 3) poses (x forward, y left, yaw) in the frame of ``origin``.
+        origin: (3,) world pose of that frame.
+    Returns:
+        (..., 3) world poses; the yaw is origin yaw + local yaw, not wrapped.
+    """
+    c, s = np.cos(origin[2]), np.sin(origin[2])
+    x = origin[0] + c * local[..., 0] - s * local[..., 1]
+    y = origin[1] + s * local[..., 0] + c * local[..., 1]
+    return np.stack([x, y, origin[2] + local[..., 2]], axis=-1)
