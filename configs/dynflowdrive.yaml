@@ -1,11 +1,18 @@
-# DynFlowDrive = Dyn-WM + MS (paper Table 3 last row, Table 4 "+ World Feat. Design", Table 5 "+ Flow Stab."):
-# the flow world model on frozen-VAE world features trains the planner through L_rec (0.2) and L_flow (0.1),
-# and the stability-aware criterion C_n = L_traj,n + L_rec,n + 0.1 S_n picks n*, the score head's target.
-# L_traj stays on the L2-closest mode (selection.trajectory_winner: closest, the default).
+# DynFlowDrive, the recommended reading: the paper's model (Dyn-WM + MS: L_rec 0.2, L_flow 0.1, criterion
+# C_n = L_traj,n + L_rec,n + 0.1 S_n) with two of the world-model switches of docs/world_model.md:
+# - features: grid, the frozen VAE latent grid as the world latent (it cannot learn to drop the frame, so the
+#   present and the future differ: latent change 0.28 instead of 0.06 of z_w's spread);
+# - loss_modes: gt, L_rec and L_flow conditioned on the logged trajectory whose consequence the logged future
+#   is (teacher-forced), not the mean over the planner's modes.
+# Together they are the only reading that meets the latent-change and rollout-skill targets (rollout skill
+# 0.24 against -205 for the paper's) and costs the planner the least (results/world_health.md). No reading
+# ranks trajectories above chance yet, so n* stays the L2-closest mode. configs/dynflowdrive_paper.yaml is
+# the literal reading the paper's tables run.
 # vae_path: the folder `dynflowdrive pretrain-vae --data DIR --out runs/vae` writes (run it first).
 world_model:
   kind: flow
-  features: vae
+  features: grid
+  loss_modes: gt
   vae_path: runs/vae
 selection:
   criterion: l2_rec_stability

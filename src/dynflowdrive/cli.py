@@ -484,14 +484,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("ablate", help="the paper's ablation suite on the synthetic benchmark (resumable)")
     config_args(p)
-    p.add_argument("--suite", default="paper", choices=("paper", "components", "features", "cost", "health"),
+    p.add_argument("--suite", default="paper",
+                   choices=("paper", "components", "features", "cost", "health", "recommended"),
                    help="paper: every table; components: the component ablation and the retuned baseline; "
                    "features: the paper's world-feature extractor against the latent grid; cost: the lean "
                    "world model against the default; health: the world-model switches with their world-health "
-                   "figures (world_health.md)")
+                   "figures (world_health.md); recommended: the recommended reading against vanilla, then its "
+                   "component rows (run it with --scale long)")
     p.add_argument("--seeds", type=POSITIVE, default=3)
-    p.add_argument("--scale", default="default", choices=("small", "default", "main"),
-                   help="main: the default's budget with the main job's lighter world VAE")
+    p.add_argument("--scale", default="default", choices=("small", "default", "main", "long"),
+                   help="main: the default's budget with the main job's lighter world VAE; long: main's, 600 "
+                   "steps (1.2 epochs instead of 0.6)")
     p.add_argument("--data", type=Path, default=None, help="synthetic dataset (default: the config's data.path; "
                    "generated if missing)")
     p.add_argument("--out", type=Path, default=Path("results"), help="tables, figures and the runs")

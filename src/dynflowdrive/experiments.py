@@ -45,6 +45,11 @@ SCALES: dict[str, tuple[str, ...]] = {
 # in a folder of its own so the suite's VAE is never replaced by it.
 SCALES["main"] = (*SCALES["default"], "vae.block_out_channels=[16,32]", "vae.norm_num_groups=16",
                   "world_model.vae_path=runs/vae_main")
+# The budget past the planner's first epoch: 600 steps of 8 are 1.2 passes over the 4,000 train key frames
+# (the default's 300 are 0.6 of one), with the main job's VAE and latent cache
+SCALES["long"] = (*SCALES["main"], "train.max_steps=600")
+# The world-model switches of the recommended reading (configs/dynflowdrive.yaml against dynflowdrive_paper.yaml)
+RECOMMENDED = ("world_model.features=grid", "world_model.loss_modes=gt")
 DEFAULT_REGULARISER = PdmConfig().velocity_regulariser
 RETUNE_LR = (1.5e-4, 1.5e-3)  # with the scale's own lr: the vanilla planner's grid, chosen on val
 COUNTERFACTUALS = 4  # counterfactual futures per key frame in the health suite (data/counterfactual.py)
@@ -78,30 +83,32 @@ VARIANTS = {v.key: v for v in (
     Variant("static_wm", "static_wm"),
     Variant("dyn_wm", "dyn_wm"),
     Variant("ms_only", "ms_only"),
-    Variant("dynflowdrive", "dynflowdrive"),
+    Variant("dynflowdrive", "dynflowdrive_paper"),  # the paper's tables: its literal reading
     Variant("dyn_wm_scene", "dyn_wm_scene"),
-    Variant("k1", "dynflowdrive", ("world_model.num_steps=1",)),
-    Variant("k3", "dynflowdrive", ("world_model.num_steps=3",)),
-    Variant("k10", "dynflowdrive", ("world_model.num_steps=10",)),
-    Variant("select_rec", "dynflowdrive", ("selection.criterion=l2_rec",)),
+    Variant("k1", "dynflowdrive_paper", ("world_model.num_steps=1",)),
+    Variant("k3", "dynflowdrive_paper", ("world_model.num_steps=3",)),
+    Variant("k10", "dynflowdrive_paper", ("world_model.num_steps=10",)),
+    Variant("select_rec", "dynflowdrive_paper", ("selection.criterion=l2_rec",)),
     Variant("dyn_wm_grid", "dyn_wm", ("world_model.features=grid",)),
-    Variant("dfd_grid", "dynflowdrive", ("world_model.features=grid",)),
-    Variant("dfd_winner", "dynflowdrive", ("world_model.loss_modes=winner",)),
-    Variant("dfd_grid_winner", "dynflowdrive", ("world_model.features=grid", "world_model.loss_modes=winner")),
-    Variant("dfd_lean", "dynflowdrive", LEAN_WORLD_MODEL),
-    Variant("dfd_gt", "dynflowdrive", ("world_model.loss_modes=gt",)),
-    Variant("dfd_next", "dynflowdrive", ("world_model.target_queries=next",)),
-    Variant("dfd_no_residual", "dynflowdrive", ("world_model.query_residual=false",)),
-    Variant("dfd_spread", "dynflowdrive", ("selection.normalise=spread",)),
-    Variant("dfd_anchor", "dynflowdrive", ("world_model.rollout_start=anchor",)),
-    Variant("dfd_grid_gt", "dynflowdrive", ("world_model.features=grid", "world_model.loss_modes=gt")),
-    Variant("dfd_grid_gt_spread", "dynflowdrive", ("world_model.features=grid", "world_model.loss_modes=gt",
-                                                   "selection.normalise=spread")),
-    Variant("dfd_grid_cf", "dynflowdrive", ("world_model.features=grid", "world_model.loss_modes=gt",
-                                            f"world_model.counterfactuals={COUNTERFACTUALS}")),
-    Variant("dfd_grid_cf_spread", "dynflowdrive", ("world_model.features=grid", "world_model.loss_modes=gt",
-                                                   f"world_model.counterfactuals={COUNTERFACTUALS}",
-                                                   "selection.normalise=spread")),
+    Variant("dfd_grid", "dynflowdrive_paper", ("world_model.features=grid",)),
+    Variant("dfd_winner", "dynflowdrive_paper", ("world_model.loss_modes=winner",)),
+    Variant("dfd_grid_winner", "dynflowdrive_paper", ("world_model.features=grid",
+                                                      "world_model.loss_modes=winner")),
+    Variant("dfd_lean", "dynflowdrive_paper", LEAN_WORLD_MODEL),
+    Variant("dfd_gt", "dynflowdrive_paper", ("world_model.loss_modes=gt",)),
+    Variant("dfd_next", "dynflowdrive_paper", ("world_model.target_queries=next",)),
+    Variant("dfd_no_residual", "dynflowdrive_paper", ("world_model.query_residual=false",)),
+    Variant("dfd_spread", "dynflowdrive_paper", ("selection.normalise=spread",)),
+    Variant("dfd_anchor", "dynflowdrive_paper", ("world_model.rollout_start=anchor",)),
+    Variant("dfd_grid_gt", "dynflowdrive_paper", RECOMMENDED),
+    Variant("dfd_grid_gt_spread", "dynflowdrive_paper", (*RECOMMENDED, "selection.normalise=spread")),
+    Variant("dfd_grid_cf", "dynflowdrive_paper", (*RECOMMENDED, f"world_model.counterfactuals={COUNTERFACTUALS}")),
+    Variant("dfd_grid_cf_spread", "dynflowdrive_paper", (*RECOMMENDED, f"world_model.counterfactuals={COUNTERFACTUALS}",
+                                                         "selection.normalise=spread")),
+    # the recommended reading (configs/dynflowdrive.yaml) and its component rows: Dyn-WM and MS alone with it
+    Variant("dfd_recommended", "dynflowdrive"),
+    Variant("dyn_wm_recommended", "dyn_wm", RECOMMENDED),
+    Variant("ms_recommended", "ms_only", RECOMMENDED),
     *(Variant(f"vanilla_lr{lr:g}", "vanilla", (f"train.lr={lr:g}",)) for lr in RETUNE_LR),
 )}
 RETUNED = "vanilla_retuned"  # not a run: the vanilla run (of the grid) with the best val L2
@@ -152,10 +159,20 @@ HEALTH_TABLE = Table("health", "World-model switches (ours): the paper's reading
                       ("latent grid + teacher-forced + mode-gap units", "dfd_grid_gt_spread"),
                       ("latent grid + teacher-forced + counterfactual futures", "dfd_grid_cf"),
                       ("latent grid + teacher-forced + counterfactual futures + mode-gap units", "dfd_grid_cf_spread")))
+# Not in the paper: the recommended reading (configs/dynflowdrive.yaml) past the first epoch (scale "long"):
+# against vanilla over seeds first, then the component rows under it and the paper's reading beside it
+RECOMMENDED_TABLE = Table("recommended", "The recommended reading against vanilla (ours)",
+                          (("Vanilla", "vanilla"), ("DynFlowDrive, recommended reading", "dfd_recommended")))
+RECOMMENDED_COMPONENTS = Table("recommended_components", "Components under the recommended reading (ours)",
+                               (("Vanilla", "vanilla"), ("Dyn-WM", "dyn_wm_recommended"),
+                                ("MS", "ms_recommended"), ("Dyn-WM + MS (DynFlowDrive)", "dfd_recommended"),
+                                ("DynFlowDrive, the paper's reading", "dynflowdrive")))
 # "paper": every table; "components": the headline component ablation and the retuned baseline only;
 # "features": the world-latent diagnosis; "cost": the lean world model
 SUITES = {"paper": PAPER_TABLES, "components": (PAPER_TABLES[0], PAPER_TABLES[4]), "features": (FEATURE_TABLE,),
-          "cost": (COST_TABLE,), "health": (HEALTH_TABLE,)}
+          "cost": (COST_TABLE,), "health": (HEALTH_TABLE,),
+          "recommended": (RECOMMENDED_TABLE, RECOMMENDED_COMPONENTS)}
+HEALTH_SUITES = {"health": HEALTH_TABLE, "recommended": RECOMMENDED_COMPONENTS}  # their runs' world-health too
 
 
 def suite_variants(tables: tuple[Table, ...]) -> list[str]:
@@ -518,7 +535,7 @@ def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str |
                 busy.append(f"{key}/seed{seed}")
                 continue
             record = run_one(VARIANTS[key], seed, scale, data_root, folder, pdm, extra)
-            if suite == "health":
+            if suite in HEALTH_SUITES:
                 record = {**record, "world_health": run_health(record, data_root, folder)}
         results.setdefault(key, []).append(record)
     if busy:
@@ -533,9 +550,18 @@ def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str |
               f"(this invocation {wall / 60:.1f} min; finished runs are read, not redone).\n"
               f"Command: `dynflowdrive ablate --suite {suite} --seeds {seeds} --scale {scale} --data {data_root} "
               f"--out {out}{'' if pdm else ' --no-pdm'}`\n")
-    if suite == "health":
-        write_health_table(out, results, HEALTH_TABLE)
+    if suite in HEALTH_SUITES:
+        write_health_table(out, results, HEALTH_SUITES[suite], suite)
     return write_results(out, tables, results, header, suite)
+
+
+def _seed_cell(values: list[float], spec: str) -> str:
+    """A table cell: the mean over seeds, with ± their std when there are several; — when none."""
+    if not values:
+        return "—"
+    if len(values) == 1:
+        return format(values[0], spec)
+    return f"{format(float(np.mean(values)), spec)} ± {format(float(np.std(values, ddof=1)), spec)}"
 
 
 HEALTH_SAMPLES = 240  # val samples of every run's world-health figures (the first ones, about 6 scenes)
@@ -559,9 +585,9 @@ def run_health(record: dict, data_root: Path, folder: Path) -> dict | None:
     return json.loads(path.read_text())
 
 
-def write_health_table(out: Path, results: dict[str, list[dict]], table: Table) -> Path:
-    """``out/world_health.md``: every row's world-health figures (seed mean) beside its test L2; every run's
-    figures in ``out/world_health.json``."""
+def write_health_table(out: Path, results: dict[str, list[dict]], table: Table, suite: str = "health") -> Path:
+    """``out/world_health.md``: every row's world-health figures (seed mean, ± std over several) beside its
+    test L2; every run's figures in ``out/world_health.json`` (``world_health_SUITE.*`` for another suite)."""
     from dynflowdrive.data.store import atomic_write_text
 
     head = "| variant | test L2 avg (m) | " + " | ".join(HEALTH_KEYS) + " | seeds |"
@@ -573,19 +599,20 @@ def write_health_table(out: Path, results: dict[str, list[dict]], table: Table) 
         runs = results.get(key, [])
         if not runs:
             continue
-        l2 = np.mean([run["test"]["l2_avg"] for run in runs])
+        l2 = [run["test"]["l2_avg"] for run in runs]
         cells = []
         for name in HEALTH_KEYS:
             values = [run["world_health"][name] for run in runs if run.get("world_health")
                       and run["world_health"].get(name) is not None]
-            cells.append(f"{np.mean(values):.3g}" if values else "—")
-        lines.append(f"| {label} | {l2:.3f} | " + " | ".join(cells) + f" | {len(runs)} |")
-    path = out / "world_health.md"
+            cells.append(_seed_cell(values, "3g"))
+        lines.append(f"| {label} | {_seed_cell(l2, '.3f')} | " + " | ".join(cells) + f" | {len(runs)} |")
+    suffix = "" if suite == "health" else f"_{suite}"
+    path = out / f"world_health{suffix}.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
     def entry(run: dict) -> dict:
         return {"seed": run["seed"], "test_l2_avg": run["test"]["l2_avg"], "world_health": run.get("world_health")}
 
     figures = {key: [entry(run) for run in runs] for key, runs in results.items() if runs}
-    atomic_write_text(out / "world_health.json", json.dumps({"format": "dynflowdrive world-health table v1",
+    atomic_write_text(out / f"world_health{suffix}.json", json.dumps({"format": "dynflowdrive world-health table v1",
                                                              "runs": figures}, indent=1) + "\n")
     return path

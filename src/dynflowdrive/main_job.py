@@ -22,7 +22,9 @@ from dynflowdrive.experiments import VARIANTS, Table, bar_chart, run_one, summar
 
 # The main job's budget: at most 15 minutes on two CPU cores in all; 9.9 measured from nothing (bench/RESULTS.md).
 MAIN_SCALE = "main"
-MAIN_ROWS = (("Vanilla", "vanilla"), ("DynFlowDrive (Dyn-WM + MS)", "dynflowdrive"))
+# DynFlowDrive in its recommended reading (configs/dynflowdrive.yaml; the paper's tables run its literal one)
+MAIN_ROWS = (("Vanilla", "vanilla"), ("DynFlowDrive (Dyn-WM + MS)", "dfd_recommended"))
+FLOW_ROW = MAIN_ROWS[1][1]
 
 
 def reference_rows(data_root: Path, config: Config, pdm: bool) -> dict[str, dict]:
@@ -80,7 +82,9 @@ def write_report(out: Path, records: dict[str, dict], references: dict[str, dict
     lines += [_line(label, records[key]) for label, key in MAIN_ROWS]
     lines += ["", "Both planners: the ◇ setting (ego status on; one synthetic frame does not show the ego speed), "
               "the same seed, steps and learning rate. One seed: for seed noise see the ablation suite "
-              "(`dynflowdrive ablate`, results/).", "", "![comparison](comparison.png)", ""]
+              "(`dynflowdrive ablate`, results/). DynFlowDrive runs its recommended reading, configs/dynflowdrive.yaml "
+              "(the frozen VAE latent grid as world latent, world losses on the logged trajectory; "
+              "docs/world_model.md).", "", "![comparison](comparison.png)", ""]
     scored = [(name.replace("_", " "), row) for name, row in references.items()]
     scored += [(label, records[key]) for label, key in MAIN_ROWS]
     scored = [(label, row["test"]["closed_loop"]) for label, row in scored if "closed_loop" in row["test"]]
@@ -150,7 +154,7 @@ def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, 
     summary = summarise((Table("main", "", MAIN_ROWS),), {k: [v] for k, v in records.items()})["main"]
     bar_chart(Table("main", "Vanilla vs DynFlowDrive (test split, one seed)", MAIN_ROWS), summary,
               out / "comparison.png")
-    shown = visualize_checkpoint(records["dynflowdrive"]["checkpoint"], data_root, out / "pictures", pictures,
+    shown = visualize_checkpoint(records[FLOW_ROW]["checkpoint"], data_root, out / "pictures", pictures,
                                  "test", progress=False)
     names = [str(Path(p).relative_to(out)) for p in shown.images]
     health = None
@@ -158,7 +162,7 @@ def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, 
         from dynflowdrive.experiments import HEALTH_SAMPLES
         from dynflowdrive.world_health import world_health_of_checkpoint
 
-        figures = world_health_of_checkpoint(records["dynflowdrive"]["checkpoint"], data_root, "val",
+        figures = world_health_of_checkpoint(records[FLOW_ROW]["checkpoint"], data_root, "val",
                                              limit=HEALTH_SAMPLES, progress=False)
         health = format_world_health(figures)
     seconds["report, pictures and world-model health"] = time.perf_counter() - t
