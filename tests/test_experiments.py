@@ -7,9 +7,9 @@ import json
 
 import pytest
 
-from dynflowdrive import experiments
+from dynflowdrive import experiments, main_job
 from dynflowdrive.cli import main
-from dynflowdrive.config import WorldConfig
+from dynflowdrive.config import WorldConfig, load_config
 from dynflowdrive.data.synthetic import generate_dataset
 from dynflowdrive.experiments import PAPER_TABLES, RETUNED, Table, ordering_verdict, suite_variants, summarise
 
@@ -194,6 +194,34 @@ def test_a_run_from_before_a_new_switch_still_matches(tmp_path):
         experiments.check_same_config(tmp_path, {"checkpoint": str(weights)}, config)
 
 
+def test_the_recommended_config_is_the_papers_reading_with_the_recommended_switches():
+    recommended = load_config("configs/dynflowdrive.yaml")
+    assert recommended == load_config("configs/dynflowdrive_paper.yaml", list(experiments.RECOMMENDED))
+    assert (recommended.world_model.features, recommended.world_model.loss_modes) == ("grid", "gt")
+    # the paper's tables keep its literal reading; the main job runs the recommended one
+    assert experiments.VARIANTS["dynflowdrive"].config == "dynflowdrive_paper"
+    assert main_job.MAIN_ROWS[1][1] == "dfd_recommended"
+
+
+def test_the_recommended_suite_runs_past_the_first_epoch_with_its_component_rows(tmp_path):
+    keys = suite_variants(experiments.SUITES["recommended"])
+    assert keys == ["vanilla", "dfd_recommended", "dyn_wm_recommended", "ms_recommended", "dynflowdrive"]
+    configs = {key: experiments.run_config(experiments.VARIANTS[key], "long", seed=1) for key in keys}
+    train = configs["vanilla"].train
+    assert train.max_steps * train.batch_size > 4000  # the default world's 4,000 train key frames
+    for key in ("dfd_recommended", "dyn_wm_recommended", "ms_recommended"):
+        world = configs[key].world_model
+        assert (world.features, world.loss_modes, world.vae_path) == ("grid", "gt", "runs/vae_main"), key
+    assert configs["dyn_wm_recommended"].selection.criterion == "none"
+    assert configs["ms_recommended"].world_model.planner_gradient is False
+    assert configs["dynflowdrive"].world_model.features == "vae"
+    health = {key: 0.5 for key in experiments.HEALTH_KEYS}
+    results = {"dfd_recommended": [record(1.0, 0.8) | {"world_health": health}]}
+    path = experiments.write_health_table(tmp_path, results, experiments.RECOMMENDED_COMPONENTS, "recommended")
+    assert path.name == "world_health_recommended.md" and (tmp_path / "world_health_recommended.json").is_file()
+    assert "| Dyn-WM + MS (DynFlowDrive) | 0.800 | 0.5 |" in path.read_text()
+
+
 def test_a_suite_other_than_paper_keeps_its_own_tables(tmp_path):
     table = experiments.SUITES["features"][0]
     results = {"vanilla": [record(0.5, 0.6)], "dfd_grid": [record(0.4, 0.5)]}
@@ -219,7 +247,9 @@ def test_the_health_suite_sets_each_switch_and_tabulates_the_health_figures(tmp_
     assert "| Vanilla | 1.000 | — | — |" in text
     row = next(line for line in text.splitlines() if line.startswith("| + teacher-forced"))
     cells = [cell.strip() for cell in row.strip("|").split("|")]
-    assert cells[1] == "0.700" and cells[2 + experiments.HEALTH_KEYS.index("counterfactual_ranking")] == "0.8"
+    # mean ± sample std over the two seeds (0.6 and 0.8; 0.7 and 0.9)
+    assert cells[1] == "0.700 ± 0.141"
+    assert cells[2 + experiments.HEALTH_KEYS.index("counterfactual_ranking")] == "0.8 ± 0.141"
     assert cells[-1] == "2"
     figures = json.loads((tmp_path / "world_health.json").read_text())["runs"]
     assert [run["world_health"]["counterfactual_ranking"] for run in figures["dfd_gt"]] == [0.7, 0.9]

@@ -34,13 +34,14 @@ pytestmark = [pytest.mark.usefixtures("one_thread"),
               pytest.mark.filterwarnings("ignore:.*does not have many workers:UserWarning"),
               pytest.mark.filterwarnings("ignore:You defined a `validation_step` but have no `val_dataloader`")]
 
-VARIANTS = ("vanilla", "static_wm", "dyn_wm", "ms_only", "dynflowdrive", "dynflowdrive_ego", "dyn_wm_scene")
+VARIANTS = ("vanilla", "static_wm", "dyn_wm", "ms_only", "dynflowdrive_paper", "dynflowdrive_ego", "dyn_wm_scene")
 TINY = ["model.width=32", "model.scene_queries=4", "model.heads=2", "model.feedforward=64",
         "model.encoder_layers=1", "model.decoder_layers=1", "world_model.width=32", "world_model.heads=2",
         "world_model.feedforward=64", "world_model.layers=1", "world_model.vae_path=",
         "vae.block_out_channels=[8,16]", "vae.norm_num_groups=8", "data.workers=0", "train.batch_size=4",
         "train.lr=0.001", "train.warmup_steps=2", "train.log_every=1", "train.max_epochs=100"]
 STEPS = 8
+TWO_VIEWS = ("world.cameras=ring", "world.num_cameras=2")  # the fake batch's rig, for the grid's token count
 
 
 def tiny(name: str, *overrides: str):
@@ -61,7 +62,8 @@ def fake_batch(size: int = 4, seed: int = 0):
     ("static_wm", "static", "vae", "none", True, False),
     ("dyn_wm", "flow", "vae", "none", True, False),
     ("ms_only", "flow", "vae", "l2_rec_stability", False, False),
-    ("dynflowdrive", "flow", "vae", "l2_rec_stability", True, False),
+    ("dynflowdrive_paper", "flow", "vae", "l2_rec_stability", True, False),
+    ("dynflowdrive", "flow", "grid", "l2_rec_stability", True, False),
     ("dynflowdrive_ego", "flow", "vae", "l2_rec_stability", True, True),
     ("dyn_wm_scene", "flow", "scene", "none", True, False),
 ])
@@ -72,7 +74,7 @@ def test_every_variant_config_loads(name, kind, features, criterion, planner_gra
     assert (world.planner_gradient, config.model.ego_status) == (planner_gradient, ego)
     # the paper's loss weights, and a pretrained VAE wherever VAE features are used
     assert (config.loss.score_weight, world.rec_weight, world.flow_weight) == (0.5, 0.2, 0.1)
-    assert world.vae_path == ("runs/vae" if kind != "none" and features == "vae" else "")
+    assert world.vae_path == ("runs/vae" if kind != "none" and features in ("vae", "grid") else "")
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +82,7 @@ def trained(tmp_path_factory):
     runs = {}
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    for name in ("static_wm", "dyn_wm", "dynflowdrive"):
+    for name in ("static_wm", "dyn_wm", "dynflowdrive_paper"):
         config = tiny(name, f"train.max_steps={STEPS}")
         out = tmp_path_factory.mktemp(name)
         keep = KeepModule()
@@ -92,7 +94,7 @@ def trained(tmp_path_factory):
     return runs
 
 
-@pytest.mark.parametrize("name", ["static_wm", "dyn_wm", "dynflowdrive"])
+@pytest.mark.parametrize("name", ["static_wm", "dyn_wm", "dynflowdrive_paper"])
 def test_world_model_variants_train_and_log_finite_terms(trained, name):
     rows = trained[name].rows
     assert len(rows) == STEPS
@@ -104,7 +106,7 @@ def test_world_model_variants_train_and_log_finite_terms(trained, name):
     assert ("train/flow" in rows[0]) == (name != "static_wm")
     if name != "static_wm":  # an untrained rollout misses z_w(t+delta); the flow loss is not zero either
         assert float(rows[0]["train/rec"]) > 0 and float(rows[0]["train/flow"]) > 0
-    if name == "dynflowdrive":
+    if name == "dynflowdrive_paper":
         assert all(0.0 <= float(row["train/selection_changed"]) <= 1.0 for row in rows)
 
 
@@ -119,7 +121,7 @@ def test_every_variant_loss_goes_down(name, tmp_path):
     assert len(losses) == 40 and last < 0.7 * first, f"{name}: loss {first:.3f} -> {last:.3f}"
 
 
-@pytest.mark.parametrize("name", ["static_wm", "dynflowdrive", "dyn_wm_scene"])
+@pytest.mark.parametrize("name", ["static_wm", "dynflowdrive_paper", "dyn_wm_scene"])
 def test_world_model_gets_gradients_and_the_vae_none(name):
     torch.manual_seed(0)
     module = PlannerModule(tiny(name))
@@ -184,7 +186,7 @@ def test_world_model_term_by_hand():
     assert world_model_term(per_mode, torch.zeros(3, dtype=torch.bool)).item() == 0.0
 
 
-@pytest.mark.parametrize("name", ["static_wm", "dynflowdrive"])
+@pytest.mark.parametrize("name", ["static_wm", "dynflowdrive_paper"])
 def test_samples_without_next_frame_contribute_nothing(name):
     torch.manual_seed(0)
     module = PlannerModule(tiny(name))
@@ -209,7 +211,7 @@ def test_samples_without_next_frame_contribute_nothing(name):
 
 
 def test_exported_checkpoint_holds_no_world_model_and_predicts_the_same(trained, tmp_path, monkeypatch):
-    run = trained["dynflowdrive"]
+    run = trained["dynflowdrive_paper"]
     module = run.module
     path = save_checkpoint(tmp_path / "export", module.planner, run.config)
     weights = load_file(str(path))
@@ -247,8 +249,8 @@ def test_missing_vae_folder_is_a_one_line_error_naming_the_field(tmp_path):
 
 def test_the_grid_world_trains_the_planner_through_its_trajectories_and_reports_the_latent_change():
     torch.manual_seed(0)
-    module = PlannerModule(tiny("dynflowdrive", "world_model.features=grid", "world_model.grid=[2,2]",
-                                "world.cameras=ring", "world.num_cameras=2"))  # the fake batch has 2 views
+    module = PlannerModule(tiny("dynflowdrive_paper", "world_model.features=grid", "world_model.grid=[2,2]",
+                                *TWO_VIEWS))
     batch = fake_batch()
     assert module.world_model.num_tokens == 2 * 2 * 2  # 2 views x 2 x 2 cells
     _, losses = module._losses(batch)
@@ -258,3 +260,16 @@ def test_the_grid_world_trains_the_planner_through_its_trajectories_and_reports_
     assert losses["latent_change"] > 0.01
     still = dataclasses.replace(batch, next_images=batch.images)  # a world where nothing moves
     assert module._losses(still)[1]["latent_change"] == 0.0
+
+
+def test_the_recommended_reading_trains_the_world_model_beside_the_planner_not_through_it():
+    # the latent grid has no learned part and the world losses read the logged trajectory, so L_rec and L_flow
+    # reach the world model only: the planner feels it through n* alone
+    torch.manual_seed(0)
+    module = PlannerModule(tiny("dynflowdrive", "world_model.grid=[2,2]", *TWO_VIEWS))
+    assert (module.config.world_model.features, module.config.world_model.loss_modes) == ("grid", "gt")
+    _, losses = module._losses(fake_batch())
+    assert losses["rec"] > 0 and losses["flow"] > 0
+    (losses["rec"] + losses["flow"]).backward()
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in module.planner.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.world_model.parameters())

@@ -59,7 +59,7 @@ H, W = 64, 112  # the fake rig: fx = fy = 56, principal point (56, 32)
 @pytest.fixture(scope="module")
 def flow_run(one_thread, tiny_dataset, tmp_path_factory):
     root, _ = tiny_dataset
-    config = load_config("configs/dynflowdrive.yaml", TINY + ["train.max_steps=6"])
+    config = load_config("configs/dynflowdrive_paper.yaml", TINY + ["train.max_steps=6"])
     keep = KeepModule()
     out = tmp_path_factory.mktemp("visualize_flow_run")
     path = train(config, out, SyntheticDataset(root, "train", config.data), None, verbose=False, callbacks=[keep])

@@ -120,7 +120,7 @@ def _module_and_batch(tiny_dataset, *overrides):
     from tests.test_visualize import TINY
 
     root, _ = tiny_dataset
-    config = load_config("configs/dynflowdrive.yaml", [*TINY, *overrides])
+    config = load_config("configs/dynflowdrive_paper.yaml", [*TINY, *overrides])
     dataset = SyntheticDataset(root, "train", config.data)
     return PlannerModule(config).eval(), collate([dataset[i] for i in (0, 3)])
 

@@ -604,7 +604,7 @@ def write_health_table(out: Path, results: dict[str, list[dict]], table: Table, 
         for name in HEALTH_KEYS:
             values = [run["world_health"][name] for run in runs if run.get("world_health")
                       and run["world_health"].get(name) is not None]
-            cells.append(_seed_cell(values, "3g"))
+            cells.append(_seed_cell(values, ".3g"))
         lines.append(f"| {label} | {_seed_cell(l2, '.3f')} | " + " | ".join(cells) + f" | {len(runs)} |")
     suffix = "" if suite == "health" else f"_{suite}"
     path = out / f"world_health{suffix}.md"
