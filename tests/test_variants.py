@@ -19,6 +19,7 @@ from safetensors.torch import load_file
 
 from dynflowdrive.config import load_config
 from dynflowdrive.data.sample import collate
+from dynflowdrive.errors import UserError
 from dynflowdrive.flow.stability import stability
 from dynflowdrive.losses import closest_mode, world_model_term
 from dynflowdrive.model import flow_world_model, static_world_model, world_features
@@ -273,3 +274,11 @@ def test_the_recommended_reading_trains_the_world_model_beside_the_planner_not_t
     (losses["rec"] + losses["flow"]).backward()
     assert all(p.grad is None or p.grad.abs().sum() == 0 for p in module.planner.parameters())
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.world_model.parameters())
+
+
+def test_a_grid_world_latent_for_another_rig_than_the_data_is_a_one_line_error(tmp_path):
+    # the fake samples have 2 views; the default config's rig is nuScenes' 6 cameras
+    with pytest.raises(UserError, match=r"^world.cameras: the grid world latent is sized for 6 cameras") as error:
+        train(tiny("dynflowdrive", "train.max_steps=1"), tmp_path / "run", fake_data(4), verbose=False)
+    assert "\n" not in str(error.value) and "2 views" in str(error.value)
+    assert not (tmp_path / "run" / "checkpoints").exists()

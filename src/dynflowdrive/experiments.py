@@ -288,7 +288,7 @@ def run_one(variant: Variant, seed: int, scale: str, data_root: Path, out: Path,
     from dynflowdrive.data.dataset import SyntheticDataset
     from dynflowdrive.train.loop import train
 
-    config = run_config(variant, scale, seed, extra=extra)
+    config = run_config(variant, scale, seed, extra=(*data_rig(data_root), *extra))
     done = out / "metrics.json"
     if done.is_file():
         record = json.loads(done.read_text())
@@ -319,6 +319,18 @@ def run_one(variant: Variant, seed: int, scale: str, data_root: Path, out: Path,
     record["seconds"] = round(time.perf_counter() - start, 1)
     atomic_write_text(done, json.dumps(record, indent=1))
     return record
+
+
+def data_rig(data_root: Path) -> tuple[str, ...]:
+    """The camera rig of a generated world as overrides, so that a run's ``world`` section describes the
+    cameras it is trained on (the grid world latent has a token per camera); () for data without a manifest
+    world (nuScenes)."""
+    from dynflowdrive.data.store import read_manifest
+
+    world = read_manifest(data_root).get("world") if (Path(data_root) / "manifest.json").is_file() else None
+    if not world:
+        return ()
+    return (f"world.cameras={world['cameras']}", f"world.num_cameras={world['num_cameras']}")
 
 
 def pdm_fields(metrics: dict) -> dict:

@@ -169,6 +169,18 @@ def train(config: Config, out_dir: str | Path, data_train: Dataset, data_val: Da
         return _fit(config, out_dir, data_train, data_val, verbose, callbacks, restored)
 
 
+def check_grid_views(config: Config, views: int) -> None:
+    """Refuse a grid world latent sized for another rig than the data's: it holds a token per cell of each
+    of ``camera_count(config.world)`` cameras."""
+    from dynflowdrive.render.cameras import camera_count
+
+    world = config.world_model
+    if world.kind != "none" and world.features == "grid" and camera_count(config.world) != views:
+        raise UserError(f"world.cameras: the grid world latent is sized for {camera_count(config.world)} cameras "
+                        f"({config.world.cameras!r}), the training data has {views} views; set world.cameras "
+                        "(and world.num_cameras) to the data's rig")
+
+
 def _fit(config: Config, out_dir: Path, data_train: Dataset, data_val: Dataset | None, verbose: bool,
          callbacks: Sequence[L.Callback], restored: dict | None) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -177,6 +189,7 @@ def _fit(config: Config, out_dir: Path, data_train: Dataset, data_val: Dataset |
     if data_val is not None and len(data_val) < train_config.world_size:
         raise UserError(f"the validation set has {len(data_val)} samples, fewer than the "
                          f"{train_config.world_size} processes of train.devices x train.num_nodes")
+    check_grid_views(config, data_train[0].images.shape[0])
     L.seed_everything(config.seed, workers=True, verbose=False)
     module = PlannerModule(config)
     prepare_world_latents(module, config, data_train, verbose)
