@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import pytest
 import torch
@@ -10,7 +11,8 @@ import torch
 from dynflowdrive.config import WorldConfig
 from dynflowdrive.data.synthetic import generate_dataset
 
-torch.set_num_threads(2)
+# two torch threads on the 2-core machine; one per process when pytest-xdist runs the modules in parallel
+torch.set_num_threads(1 if os.environ.get("PYTEST_XDIST_WORKER") else 2)
 
 # The default world, fewer scenes: statistics of the default config are checked on these.
 DEFAULT_SUBSET = dataclasses.replace(WorldConfig(), train_scenes=10, val_scenes=2)

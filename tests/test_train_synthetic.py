@@ -1,13 +1,14 @@
 """The planner learns on the synthetic world itself, not only on the fake cue data of test_train.py.
 
-One module-scoped run: 300 CPU steps (batch 8, lr 1e-3, 20 warmup steps) of the ◇ planner (ego status on,
+One module-scoped run: 150 CPU steps (batch 8, lr 1e-3, 20 warmup steps) of the ◇ planner (ego status on,
 learned anchors, the default model) on eight train scenes of the default world seen through the front
 camera only, scored on two val scenes with the VAD protocol. The ◇ variant is used because a single camera
 frame does not show the ego speed (see the closing note of the Planner issue); constant velocity reads
 the same ego status.
-Reference values (torch 2.14.1 CPU, seed 0, measured by running this fixture's code): mean training loss
-3.87 over the first 10 steps and 0.77 over the last 50; VAD L2 avg 0.625 m against 1.129 m for constant
-velocity. The bounds below leave margin for other CPUs.
+Reference values (torch 2.14.1 CPU, one thread, seed 0, measured by running this fixture's code): mean
+training loss 3.75 over the first 10 steps and 0.80 over the last 50; VAD L2 avg 0.756 m against 1.129 m for
+constant velocity (300 steps gave 0.77 and 0.625 m for twice the time). The bounds below leave margin for
+other CPUs.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from dynflowdrive.train.loop import train
 pytestmark = [pytest.mark.filterwarnings("ignore:.*does not have many workers:UserWarning"),
               pytest.mark.filterwarnings("ignore:You defined a `validation_step` but have no `val_dataloader`")]
 
-STEPS = 300
+STEPS = 150
 
 
 # The default world through the front camera only: the run costs a sixth of the 6-camera one.
