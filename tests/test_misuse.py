@@ -364,8 +364,10 @@ def _wait_for_a_scene(folder: Path, process: subprocess.Popen, timeout: float = 
 def test_ctrl_c_during_generate_is_one_line_and_leaves_nothing(tmp_path):
     config = _config(tmp_path)
     out = tmp_path / "data"
+    # far more scenes than a loaded machine can write before the signal arrives (8 finished first once, under
+    # parallel tests); the interrupt ends the job long before they are done
     command = [sys.executable, "-m", "dynflowdrive.cli", "generate", "--out", str(out), "--quiet", "--workers", "2",
-               "--train-scenes", "8", *config]
+               "--train-scenes", "40", *config]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                start_new_session=True)
     _wait_for_a_scene(tmp_path, process)
