@@ -468,7 +468,7 @@ def write_results(out: Path, tables: tuple[Table, ...], results: dict[str, list[
                   suite: str = "paper") -> Path:
     """``out/tables.md``, ``out/summary.json`` and a bar chart per table (``tables_SUITE.md`` and
     ``summary_SUITE.json`` for a suite other than ``paper``, so suites sharing ``out`` keep their own)."""
-    suffix = "" if suite == "paper" else f"_{suite}"
+    suffix = _suffix(suite, "paper")
     summary = summarise(tables, results)
     figures = []
     for table in tables:
@@ -571,9 +571,13 @@ def _seed_cell(values: list[float], spec: str) -> str:
     """A table cell: the mean over seeds, with ± their std when there are several; — when none."""
     if not values:
         return "—"
-    if len(values) == 1:
-        return format(values[0], spec)
-    return f"{format(float(np.mean(values)), spec)} ± {format(float(np.std(values, ddof=1)), spec)}"
+    mean, std = _stats(values)
+    return format(mean, spec) if len(values) == 1 else f"{format(mean, spec)} ± {format(std, spec)}"
+
+
+def _suffix(suite: str, home: str) -> str:
+    """The file-name suffix of a suite's tables: none for the suite whose files they are, else ``_SUITE``."""
+    return "" if suite == home else f"_{suite}"
 
 
 HEALTH_SAMPLES = 240  # val samples of every run's world-health figures (the first ones, about 6 scenes)
@@ -618,7 +622,7 @@ def write_health_table(out: Path, results: dict[str, list[dict]], table: Table, 
                       and run["world_health"].get(name) is not None]
             cells.append(_seed_cell(values, ".3g"))
         lines.append(f"| {label} | {_seed_cell(l2, '.3f')} | " + " | ".join(cells) + f" | {len(runs)} |")
-    suffix = "" if suite == "health" else f"_{suite}"
+    suffix = _suffix(suite, "health")
     path = out / f"world_health{suffix}.md"
     atomic_write_text(path, "\n".join(lines) + "\n")
     def entry(run: dict) -> dict:

@@ -189,7 +189,8 @@ def _fit(config: Config, out_dir: Path, data_train: Dataset, data_val: Dataset |
     if data_val is not None and len(data_val) < train_config.world_size:
         raise UserError(f"the validation set has {len(data_val)} samples, fewer than the "
                          f"{train_config.world_size} processes of train.devices x train.num_nodes")
-    check_grid_views(config, data_train[0].images.shape[0])
+    first = data_train[0]
+    check_grid_views(config, first.images.shape[0])
     L.seed_everything(config.seed, workers=True, verbose=False)
     module = PlannerModule(config)
     prepare_world_latents(module, config, data_train, verbose)
@@ -199,7 +200,7 @@ def _fit(config: Config, out_dir: Path, data_train: Dataset, data_val: Dataset |
                                pin_memory=uses_gpu(train_config), sampler=sampler)
     val_loader = None if data_val is None else make_loader(
         data_val, local_batch, shuffle=False, workers=workers, sampler=EpochSampler(len(data_val), False, pad=False))
-    checkpoints = SafetensorsCheckpoint(out_dir / "checkpoints", config, input_spec(data_train[0]))
+    checkpoints = SafetensorsCheckpoint(out_dir / "checkpoints", config, input_spec(first))
     csv_rows = None if restored is None else read_csv_rows(out_dir / "csv" / "metrics.csv", restored["global_step"])
     state = ResumeState(resume_path, train_config.resume_every, sampler, train_config.batch_size, csv_rows)
     extra = [TQDMProgressBar(refresh_rate=config.train.log_every)] if verbose else []
