@@ -122,6 +122,15 @@ def test_latents_are_the_scaled_pooled_posterior_mean(vae_folder, batch):
     assert not latents.requires_grad
 
 
+def test_frozen_vae_encodes_channels_last_to_row_major_latents(vae_folder, batch):
+    row_major = encode_views(load_vae(vae_folder[0]), batch.images, pool=2)
+    features = features_from(vae_folder[0])
+    assert features.vae.encoder.conv_in.weight.is_contiguous(memory_format=torch.channels_last)
+    latents = features.latents(batch.images)
+    assert latents.is_contiguous()  # what the safetensors latent cache needs
+    assert torch.allclose(latents, row_major, atol=1e-5)  # the same latents, to float rounding
+
+
 def test_cache_hit_gives_identical_latents_without_encoding(vae_folder, batch):
     features = features_from(vae_folder[0], cache_latents=True).eval()
     calls = [0]

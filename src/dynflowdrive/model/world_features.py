@@ -105,7 +105,7 @@ def encode_views(vae: AutoencoderKL, images: Tensor, pool: int = 1) -> Tensor:
         latent = (mean.float() - shift) * scale
         if pool > 1:
             latent = F.avg_pool2d(latent, pool, ceil_mode=True)
-    return latent.reshape(batch, views, *latent.shape[1:])
+    return latent.contiguous().reshape(batch, views, *latent.shape[1:])  # row-major whatever the VAE's format
 
 
 class FrozenVaeLatents(nn.Module):
@@ -114,7 +114,8 @@ class FrozenVaeLatents(nn.Module):
     def __init__(self, config: WorldModelConfig, vae: AutoencoderKL) -> None:
         super().__init__()
         self.config = config
-        self.vae = vae.requires_grad_(False).eval()
+        # channels_last: the CPU convolutions encode about 1.5x faster (bench/RESULTS.md), to float rounding
+        self.vae = vae.requires_grad_(False).eval().to(memory_format=torch.channels_last)
         self.cache: dict[str, Tensor] = {}  # sample key -> (V, C, h, w) latents on the CPU
         # sample key -> (A, T, 3) the alternatives whose futures the cache holds (model/latent_store.py)
         self.counterfactual_trajectories: dict[str, Tensor] = {}
