@@ -198,8 +198,8 @@ def test_samples_without_next_frame_contribute_nothing(name):
     other.next_images[3] = 0
 
     def terms(b) -> dict:
-        torch.manual_seed(1)  # the same eps and s in the flow loss
-        return module._losses(b)[1]
+        module.on_validation_epoch_start()  # the same eps and s in the flow loss: a fresh validation stream
+        return module._losses(b, stream="val")[1]
 
     first, second = terms(batch), terms(other)
     for key in ("rec", "flow", "loss"):
@@ -282,3 +282,20 @@ def test_a_grid_world_latent_for_another_rig_than_the_data_is_a_one_line_error(t
         train(tiny("dynflowdrive", "train.max_steps=1"), tmp_path / "run", fake_data(4), verbose=False)
     assert "\n" not in str(error.value) and "2 views" in str(error.value)
     assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_paired_seeds_give_variants_that_spare_the_planner_its_exact_weights(tmp_path):
+    # Dyn-WM under the recommended reading trains its world model beside the planner, never through it: with the
+    # same seed it must leave the planner exactly as vanilla's, dropout and the flow's noise draws included (the
+    # world model draws from its own generator, so it cannot shift the planner's dropout masks)
+    common = ("model.dropout=0.2", "train.max_steps=6", *TWO_VIEWS)
+    recommended = ("world_model.features=grid", "world_model.loss_modes=gt", "world_model.grid=[2,2]")
+    weights = {}
+    for name, extra in (("vanilla", ()), ("dyn_wm", recommended)):
+        path = train(tiny(name, *common, *extra), tmp_path / name, fake_data(8), verbose=False)
+        weights[name] = load_file(path)
+    assert weights["vanilla"].keys() == weights["dyn_wm"].keys()
+    assert all(torch.equal(weights["vanilla"][k], weights["dyn_wm"][k]) for k in weights["vanilla"])
+    # and the pairing is not vacuous: another seed moves the planner
+    other = load_file(train(tiny("vanilla", *common, "seed=1"), tmp_path / "seed1", fake_data(8), verbose=False))
+    assert not all(torch.equal(weights["vanilla"][k], other[k]) for k in other)

@@ -20,12 +20,22 @@ of the global batch.
 The VAE is frozen and never reaches the optimiser; the planner is the only part a checkpoint holds
 (``train/checkpoint.py``), so inference builds neither the VAE nor the world model.
 AdamW with linear warmup + cosine decay; gradient clipping and bf16 autocast are the Trainer's (``train/loop.py``).
+
+Paired seeds: the planner is built from the global RNG; the world features and the world model initialise from
+a stream of their own, and their noise (L_flow's eps and s, an anchor rollout's eps) comes from generators of
+their own, all seeded from ``seed`` (one for training, whose state
+the resume checkpoint keeps, and one drawn afresh for each validation pass). So with the same seed every variant
+gets the same planner initialisation, data order and dropout masks, and a variant whose world model does not
+reach the planner leaves it exactly as vanilla's (tests/test_variants.py).
 Dimensions: B batch, M (= N) modes, T waypoints, Ns latent tokens, D width.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 import lightning as L
+import torch
 from torch import Tensor
 from torch.optim.lr_scheduler import LambdaLR
 
@@ -42,6 +52,9 @@ from dynflowdrive.train.schedule import adamw, warmup_cosine
 from dynflowdrive.train.world_terms import loss_terms, selected_modes, world_terms
 
 WORLD_MODEL_KINDS = ("none", "static", "flow")
+# the world model's noise streams: the run's seed plus these, apart from the global RNG the planner draws from
+INIT_STREAM, TRAIN_NOISE_STREAM, VAL_NOISE_STREAM = 1_009, 7_919, 104_729
+GENERATOR_KEY = "world_noise_generator"  # its state in the resume checkpoint
 
 
 def build_world_model(config: WorldModelConfig, latent_width: int, num_tokens: int,
@@ -81,18 +94,54 @@ class PlannerModule(L.LightningModule):
         model, world = config.model, config.world_model
         self.planner = build_planner(model, config.data.num_future)
         self.world_features = None
-        if world.kind != "none":
-            self.world_features = build_world_features(world, config.vae, model.width, model.max_views, config.seed)
-        self.world_model = world_model_of(config)
+        with torch.random.fork_rng(devices=[]):  # the world's parts initialise apart from the planner's stream
+            torch.manual_seed(config.seed + INIT_STREAM)
+            if world.kind != "none":
+                self.world_features = build_world_features(world, config.vae, model.width, model.max_views,
+                                                           config.seed)
+            self.world_model = world_model_of(config)
+        self._noise: dict[str, torch.Generator] = {}  # "train" / "val" -> the world model's noise generator
+        self._noise_state: Tensor | None = None  # a resumed training generator's state, until its first use
 
-    def _losses(self, batch: Batch, output: PlannerOutput | None = None) -> tuple[PlannerOutput, dict[str, Tensor]]:
+    def noise_generator(self, stream: str, device: torch.device) -> torch.Generator:
+        """The world model's noise generator of ``stream`` ("train" or "val") on ``device``, seeded from the run's
+        seed on first use (a resumed training one from its saved state)."""
+        generator = self._noise.get(stream)
+        if generator is None or generator.device != device:
+            offset = TRAIN_NOISE_STREAM if stream == "train" else VAL_NOISE_STREAM
+            generator = torch.Generator(device=device).manual_seed(self.config.seed + offset)
+            if stream == "train" and self._noise_state is not None:
+                generator.set_state(self._noise_state)
+                self._noise_state = None
+            self._noise[stream] = generator
+        return generator
+
+    def on_validation_epoch_start(self) -> None:
+        """Every validation pass draws the same noise, whenever it runs."""
+        self._noise.pop("val", None)
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Keep the training noise generator's state, so that a resumed run draws what the uninterrupted one would."""
+        if "train" in self._noise:
+            checkpoint[GENERATOR_KEY] = self._noise["train"].get_state()
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Restore the training noise generator's state (applied on its next use)."""
+        self._noise_state = checkpoint.get(GENERATOR_KEY)
+        self._noise.pop("train", None)
+
+    def _losses(self, batch: Batch, output: PlannerOutput | None = None,
+                stream: str = "train") -> tuple[PlannerOutput, dict[str, Tensor]]:
         """The total loss and its parts; ``selected`` is n*, ``closest`` the L2-closest mode (both (B,)).
 
-        ``output`` is the planner's output of ``batch`` when the caller already has it (the NavSim agent).
+        ``output`` is the planner's output of ``batch`` when the caller already has it (the NavSim agent);
+        ``stream`` the world model's noise generator (:meth:`noise_generator`).
         """
         config, selection = self.config, self.config.selection
         output = self.planner.forward_batch(batch) if output is None else output
-        terms = world_terms(self.world_model, self.world_features, config, batch, output, self.planner.encoder)
+        generator = self.noise_generator(stream, batch.images.device) if self.world_model is not None else None
+        terms = world_terms(self.world_model, self.world_features, config, batch, output, self.planner.encoder,
+                            generator=generator)
         gt, mask, valid = batch.gt_trajectory, batch.gt_trajectory_mask, batch.next_valid
         selected, closest = selected_modes(config, batch, output, terms)  # eq. 14
         trajectory_winner = closest if selection.trajectory_winner == "closest" else selected
@@ -148,7 +197,7 @@ class PlannerModule(L.LightningModule):
 
     def validation_step(self, batch: Batch, batch_idx: int) -> None:
         """Validation losses and L2 (mean over valid steps, metres) of the plan and of the closest mode."""
-        output, losses = self._losses(batch)
+        output, losses = self._losses(batch, stream="val")
         self._log_terms("val", losses, len(batch))
         distances = trajectory_distance(output.trajectories, batch.gt_trajectory, batch.gt_trajectory_mask)  # (B, N)
         plan = distances.gather(1, output.best_mode[:, None])[:, 0]  # (B,)

@@ -70,7 +70,8 @@ def world_terms(world_model: nn.Module | None, features: nn.Module | None, confi
         output: the planner's output of ``batch``.
         encode_scene: the planner's scene encoder (the target of ``features: scene``).
         with_flow_loss: also compute L_flow (training); diagnostics skip it.
-        generator: for the rollout's anchor noise (``rollout_start: anchor``); None uses the global RNG.
+        generator: for the world model's noise (L_flow's eps and s, an anchor rollout's eps); None uses the
+            global RNG.
     """
     world = config.world_model
     if world_model is None:
@@ -101,15 +102,18 @@ def world_terms(world_model: nn.Module | None, features: nn.Module | None, confi
             _teacher_terms(terms, reconstruction_error(world_model(z_t, conditions), targets), None, alternatives)
         return terms
     condition = world_model.condition(z_t, trajectories)  # projected once, shared by loss and rollout
-    flow = world_model.flow_loss(z_t, z_next, trajectories, condition) if with_flow_loss and not teacher else None
+    flow = (world_model.flow_loss(z_t, z_next, trajectories, condition, generator)
+            if with_flow_loss and not teacher else None)
     rollout = world_model.rollout(z_t, trajectories, condition, generator=generator)
     with torch.no_grad():
         stability = rollout.stability  # (B, M), eq. 13
     terms = WorldTerms(reconstruction_error(rollout.final, z_next), z_t, z_next, flow, stability, rollout, change)
     if teacher:
         teacher_condition = world_model.condition(z_t, conditions)
-        teacher_flow = world_model.flow_loss(z_t, targets, conditions, teacher_condition) if with_flow_loss else None
-        teacher_rec = reconstruction_error(world_model.rollout(z_t, conditions, teacher_condition).final, targets)
+        teacher_flow = (world_model.flow_loss(z_t, targets, conditions, teacher_condition, generator)
+                        if with_flow_loss else None)
+        teacher_rollout = world_model.rollout(z_t, conditions, teacher_condition, generator=generator)
+        teacher_rec = reconstruction_error(teacher_rollout.final, targets)
         _teacher_terms(terms, teacher_rec, teacher_flow, alternatives)
     return terms
 
