@@ -54,19 +54,37 @@ def test_mean_and_sample_std_over_seeds_and_the_retuned_row():
     # < 2.0), not the one with the lowest test L2
     assert rows[1]["source"] == "vanilla_lr0.0015" and rows[1]["test_l2_avg"] == pytest.approx((6.0, 2 ** 0.5))
     assert rows[2]["test_l2_avg"] == (0.5, 0.0) and "test_pdms" not in rows[2]
+    # each seed's test metrics, and the paired difference to vanilla over the seeds both rows have
+    assert rows[0]["per_seed"][1] == {"seed": 1, "test_l2_avg": 2.0, "test_collision_avg": 0.1}
+    assert rows[0]["mean"]["test_l2_avg"] == 2.0 and rows[0]["std"]["test_l2_avg"] == pytest.approx(1.0)
+    assert "paired_vs_vanilla" not in rows[0]
+    retuned = rows[1]["paired_vs_vanilla"]["test_l2_avg"]  # seeds 0 and 1: 5 - 1 and 7 - 2
+    assert retuned["mean"] == pytest.approx(4.5) and retuned["seeds"] == [0, 1]
+    # t(0.975, 1 dof) = 12.706: 4.5 -/+ 12.706 * 0.7071 / sqrt(2)
+    assert retuned["ci95"] == pytest.approx([4.5 - 6.353, 4.5 + 6.353], abs=1e-3)
+    assert rows[2]["paired_vs_vanilla"]["test_l2_avg"] == {"mean": -0.5, "ci95": None, "seeds": [0]}
     text = experiments.markdown_tables((table,), {"t": rows})
     assert "| Vanilla | 2.000 ± 1.000 | 0.10 ± 0.00 | — |" in text
+    assert "| 1 | -0.500 (1) | +0.00 (1) |" in text and "| 2 | +4.500 [-1.853, +10.853] (2) |" in text
 
 
-def test_ordering_verdict_and_distance_in_standard_errors():
+def test_ordering_verdict_with_paired_intervals():
     keys = ["dynflowdrive", "ms_only", "dyn_wm", "static_wm", "vanilla"]
-    ordered = {k: [record(0, 1.0 + 0.1 * i), record(0, 1.2 + 0.1 * i)] for i, k in enumerate(keys)}
+    vanilla = [1.5, 1.7, 1.3]  # seeds 0, 1, 2
+    ordered = {k: [record(0, l2 - 0.1 * (4 - i), seed=s) for s, l2 in enumerate(vanilla)] for i, k in enumerate(keys)}
+    # DynFlowDrive: -0.4, -0.3, -0.4 from vanilla seed by seed (noise of 0.2 m across seeds, a steady gain)
+    ordered["dynflowdrive"] = [record(0, l2, seed=s) for s, l2 in enumerate((1.1, 1.4, 0.9))]
+    # MS: +0.3, -0.3, -0.3; mean -0.1 and an interval that holds 0
+    ordered["ms_only"] = [record(0, l2, seed=s) for s, l2 in enumerate((1.8, 1.4, 1.0))]
     verdict = ordering_verdict(summarise(PAPER_TABLES[:1], ordered))
-    assert "paper order reproduced" in verdict
-    # DynFlowDrive 1.1 vs vanilla 1.5 with std 0.1414 each over 2 seeds: 0.4 / 0.1414 = 2.8 standard errors
-    assert "Dyn-WM + MS (DynFlowDrive) vs vanilla: +0.400 m better (+2.8 standard errors" in verdict
-    swapped = {**ordered, "vanilla": ordered["dynflowdrive"], "dynflowdrive": ordered["vanilla"]}
-    assert "paper order NOT reproduced" in ordering_verdict(summarise(PAPER_TABLES[:1], swapped))
+    assert "paper order NOT reproduced" in verdict  # MS's mean 1.40 is above Dyn-WM's 1.30
+    # mean -0.3667, sd 0.0577 over 3 seeds, t(0.975, 2 dof) = 4.3027: -/+ 0.1434
+    assert ("Dyn-WM + MS (DynFlowDrive) − vanilla, paired over 3 seed(s): -0.367 m, 95 % interval "
+            "[-0.510, -0.223]: better than vanilla beyond seed noise") in verdict
+    assert "- MS − vanilla, paired over 3 seed(s): -0.100 m" in verdict
+    assert "no difference at this seed count (the interval holds 0)" in verdict
+    shifted = {k: [record(0, 1.0 + 0.1 * i, seed=0), record(0, 1.2 + 0.1 * i, seed=1)] for i, k in enumerate(keys)}
+    assert "paper order reproduced" in ordering_verdict(summarise(PAPER_TABLES[:1], shifted))
 
 
 @pytest.fixture(scope="module")

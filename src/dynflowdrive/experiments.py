@@ -376,13 +376,43 @@ def retuned_runs(results: dict[str, list[dict]]) -> tuple[str, list[dict]]:
     return best, results[best]
 
 
+TEST_METRICS = ("l2_avg", "collision_avg", "pdms")
+
+
+def t_interval(differences: list[float]) -> list[float] | None:
+    """The 95 % Student-t interval of the mean of ``differences`` (n - 1 degrees of freedom); None below 2."""
+    from scipy import stats
+
+    if len(differences) < 2:
+        return None
+    array = np.asarray(differences, dtype=np.float64)
+    half = float(stats.t.ppf(0.975, len(array) - 1) * array.std(ddof=1) / math.sqrt(len(array)))
+    return [float(array.mean()) - half, float(array.mean()) + half]
+
+
+def paired_difference(runs: list[dict], base: list[dict]) -> dict[str, dict]:
+    """Per test metric, the variant minus the base (vanilla) seed by seed, over the seeds both have: the mean
+    difference, its 95 % t interval (None with one seed) and the seeds (paired seeds, train/module.py)."""
+    ours, theirs = {r["seed"]: r["test"] for r in runs}, {r["seed"]: r["test"] for r in base}
+    out = {}
+    for metric in TEST_METRICS:
+        seeds = sorted(s for s in ours.keys() & theirs.keys() if metric in ours[s] and metric in theirs[s])
+        if seeds:
+            differences = [ours[s][metric] - theirs[s][metric] for s in seeds]
+            out[f"test_{metric}"] = {"mean": float(np.mean(differences)), "ci95": t_interval(differences),
+                                     "seeds": seeds}
+    return out
+
+
 def summarise(tables: tuple[Table, ...], results: dict[str, list[dict]]) -> dict[str, list[dict]]:
-    """Per table, per row: mean and std over seeds of the test (and val) metrics."""
+    """Per table, per row: mean and std over seeds of the test (and val) metrics, each seed's test metrics
+    (``per_seed``) and the paired difference to vanilla (``paired_vs_vanilla``, when the suite has vanilla)."""
     out: dict[str, list[dict]] = {}
+    base = results.get("vanilla", [])
     for table in tables:
         rows = []
         for label, key in table.rows:
-            if key == RETUNED and not results.get("vanilla"):
+            if key == RETUNED and not base:
                 continue
             source, runs = (retuned_runs(results) if key == RETUNED else (key, results.get(key, [])))
             if not runs:
@@ -390,13 +420,30 @@ def summarise(tables: tuple[Table, ...], results: dict[str, list[dict]]) -> dict
             row = {"label": label, "key": key, "source": source, "seeds": len(runs),
                    "paper": table.paper.get(key)}
             for split in ("val", "test"):
-                for metric in ("l2_avg", "collision_avg", "pdms"):
+                for metric in TEST_METRICS:
                     values = [r[split][metric] for r in runs if metric in r[split]]
                     if values:
                         row[f"{split}_{metric}"] = _stats(values)
+            tested = [f"test_{m}" for m in TEST_METRICS if f"test_{m}" in row]
+            row["per_seed"] = [{"seed": r["seed"], **{f"test_{m}": r["test"][m] for m in TEST_METRICS
+                                                      if m in r["test"]}} for r in runs]
+            row["mean"] = {name: row[name][0] for name in tested}
+            row["std"] = {name: row[name][1] for name in tested}
+            if base and source != "vanilla":
+                row["paired_vs_vanilla"] = paired_difference(runs, base)
             rows.append(row)
         out[table.name] = rows
     return out
+
+
+def _paired_cell(row: dict, metric: str, digits: int) -> str:
+    """The paired difference to vanilla: mean [95 % interval] (seeds); — for vanilla itself or without one."""
+    paired = row.get("paired_vs_vanilla", {}).get(metric)
+    if paired is None:
+        return "—"
+    interval = paired["ci95"]
+    spread = "" if interval is None else f" [{interval[0]:+.{digits}f}, {interval[1]:+.{digits}f}]"
+    return f"{paired['mean']:+.{digits}f}{spread} ({len(paired['seeds'])})"
 
 
 def _cell(stat: tuple[float, float] | None, digits: int) -> str:
@@ -409,22 +456,28 @@ def markdown_tables(tables: tuple[Table, ...], summary: dict[str, list[dict]]) -
     for table in tables:
         lines += [f"### {table.title}", "",
                   "| variant | test L2 avg (m) | test CR avg (%) | test PDMS | val L2 avg (m) | seeds | "
-                  "paper, nuScenes: L2 / CR |", "|---|---|---|---|---|---|---|"]
+                  "test L2 − vanilla, paired (m) | test CR − vanilla, paired (%) | paper, nuScenes: L2 / CR |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         for row in summary.get(table.name, []):
             paper = "—" if row["paper"] is None else f"{row['paper'][0]:.2f} / {row['paper'][1]:.2f}"
             label = row["label"] + (f" ({row['source']})" if row["key"] == RETUNED else "")
             lines.append(f"| {label} | {_cell(row.get('test_l2_avg'), 3)} | {_cell(row.get('test_collision_avg'), 2)}"
                          f" | {_cell(row.get('test_pdms'), 1)} | {_cell(row.get('val_l2_avg'), 3)} | {row['seeds']} "
+                         f"| {_paired_cell(row, 'test_l2_avg', 3)} | {_paired_cell(row, 'test_collision_avg', 2)} "
                          f"| {paper} |")
         lines.append("")
+    lines.append("Paired columns: the variant minus vanilla seed by seed (the same seed gives both the same planner "
+                 "initialisation, data order and augmentation), mean [95 % Student-t interval over seeds] (seeds); "
+                 "an interval that holds 0 is no effect at this seed count.")
+    lines.append("")
     lines.append("The paper's columns are real nuScenes (a different dataset, different model scale), printed only "
                  "for orientation; our numbers are the synthetic world's held-out test split.")
     return "\n".join(lines) + "\n"
 
 
 def ordering_verdict(summary: dict[str, list[dict]]) -> str:
-    """Whether the paper's order (Dyn-WM + MS < Dyn-WM, MS < Static-WM < vanilla on L2) holds, and by how much
-    beyond seed noise (difference of means over the standard error of that difference)."""
+    """Whether the paper's order (Dyn-WM + MS < Dyn-WM, MS < Static-WM < vanilla on L2) holds on the means, and
+    each row's paired difference to vanilla with its 95 % interval over seeds."""
     rows = {row["key"]: row for row in summary.get("components", []) if "test_l2_avg" in row}
     if len(rows) < 2:
         return "not enough component rows to compare\n"
@@ -433,15 +486,22 @@ def ordering_verdict(summary: dict[str, list[dict]]) -> str:
     paper = ["dynflowdrive", "ms_only", "dyn_wm", "static_wm", "vanilla"]
     ours = [r["key"] for r in ranked]
     lines.append("paper order reproduced" if [k for k in paper if k in ours] == ours else "paper order NOT reproduced")
-    base = rows.get("vanilla")
-    for key, row in rows.items():
-        if key == "vanilla" or base is None:
+    for row in rows.values():
+        paired = row.get("paired_vs_vanilla", {}).get("test_l2_avg")
+        if paired is None:
             continue
-        (m1, s1), (m0, s0) = row["test_l2_avg"], base["test_l2_avg"]
-        error = math.sqrt(s1 ** 2 / row["seeds"] + s0 ** 2 / base["seeds"])
-        z = (m0 - m1) / error if error > 0 else float("inf") * np.sign(m0 - m1)
-        lines.append(f"- {row['label']} vs vanilla: {m0 - m1:+.3f} m better ({z:+.1f} standard errors of the "
-                     "difference)")
+        seeds, interval = len(paired["seeds"]), paired["ci95"]
+        if interval is None:
+            verdict = "one seed: no interval"
+        elif interval[1] < 0:
+            verdict = "better than vanilla beyond seed noise"
+        elif interval[0] > 0:
+            verdict = "worse than vanilla beyond seed noise"
+        else:
+            verdict = "no difference at this seed count (the interval holds 0)"
+        spread = "" if interval is None else f", 95 % interval [{interval[0]:+.3f}, {interval[1]:+.3f}]"
+        lines.append(f"- {row['label']} − vanilla, paired over {seeds} seed(s): {paired['mean']:+.3f} m{spread}: "
+                     f"{verdict}")
     return "\n".join(lines) + "\n"
 
 
