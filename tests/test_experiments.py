@@ -271,3 +271,19 @@ def test_the_health_suite_sets_each_switch_and_tabulates_the_health_figures(tmp_
     assert cells[-1] == "2"
     figures = json.loads((tmp_path / "world_health.json").read_text())["runs"]
     assert [run["world_health"]["counterfactual_ranking"] for run in figures["dfd_gt"]] == [0.7, 0.9]
+
+
+def test_the_paper_suite_gives_table_3_every_seed_and_tables_4_and_5_three():
+    counts = experiments.variant_seeds(PAPER_TABLES, 5)
+    assert counts["vanilla"] == counts["dynflowdrive"] == counts["static_wm"] == counts["ms_only"] == 5  # Table 3
+    assert counts["vanilla_lr0.0015"] == 5  # the retuned baseline's grid
+    assert counts["dyn_wm_scene"] == counts["k1"] == counts["k10"] == counts["select_rec"] == 3  # Tables 4, 5
+    assert experiments.variant_seeds(PAPER_TABLES, 2)["k1"] == 2
+    # a run shared with Table 3 (Dyn-WM) counts its first three seeds in Table 4, all five in Table 3
+    results = {key: [record(0, 1.0 + s, seed=s) for s in range(n)] for key, n in counts.items()}
+    summary = summarise(PAPER_TABLES, results)
+    dyn_wm = {table: next(r for r in rows if r["key"] == "dyn_wm") for table, rows in summary.items()
+              if any(r["key"] == "dyn_wm" for r in rows)}
+    assert dyn_wm["components"]["seeds"] == 5 and dyn_wm["world_model"]["seeds"] == 3
+    assert dyn_wm["world_model"]["test_l2_avg"][0] == pytest.approx(2.0)  # seeds 0-2: 1, 2, 3
+    assert dyn_wm["world_model"]["paired_vs_vanilla"]["test_l2_avg"]["seeds"] == [0, 1, 2]

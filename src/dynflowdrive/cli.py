@@ -491,7 +491,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "world model against the default; health: the world-model switches with their world-health "
                    "figures (world_health.md); recommended: the recommended reading against vanilla, then its "
                    "component rows (run it with --scale long)")
-    p.add_argument("--seeds", type=POSITIVE, default=3)
+    p.add_argument("--seeds", type=POSITIVE, default=3,
+                   help="seeds 0..N-1 of every run (the paper suite's Tables 4 and 5 read at most 3)")
     p.add_argument("--scale", default="default", choices=("small", "default", "main", "long"),
                    help="main: the default's budget with the main job's lighter world VAE; long: main's, 600 "
                    "steps (1.2 epochs instead of 0.6)")

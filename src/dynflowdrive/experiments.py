@@ -70,12 +70,18 @@ class Variant:
 
 @dataclass(frozen=True)
 class Table:
-    """Rows (label, variant key) and the paper's nuScenes numbers (L2 avg m, CR avg %) for orientation."""
+    """Rows (label, variant key), the paper's nuScenes numbers (L2 avg m, CR avg %) for orientation, and at
+    most how many seeds the table reads (``max_seeds``; None: the suite's ``--seeds``)."""
 
     name: str
     title: str
     rows: tuple[tuple[str, str], ...]
     paper: dict[str, tuple[float, float]] = field(default_factory=dict)
+    max_seeds: int | None = None
+
+    def seeds(self, requested: int) -> int:
+        """How many seeds (0 .. n-1) this table reads when the suite asks for ``requested``."""
+        return requested if self.max_seeds is None else min(requested, self.max_seeds)
 
 
 VARIANTS = {v.key: v for v in (
@@ -112,6 +118,7 @@ VARIANTS = {v.key: v for v in (
     *(Variant(f"vanilla_lr{lr:g}", "vanilla", (f"train.lr={lr:g}",)) for lr in RETUNE_LR),
 )}
 RETUNED = "vanilla_retuned"  # not a run: the vanilla run (of the grid) with the best val L2
+SECONDARY_SEEDS = 3  # Tables 4 and 5 read at most 3 seeds; Table 3 and the retuned baseline all of --seeds
 
 PAPER_TABLES = (
     Table("components", "Component ablation (paper Table 3)",
@@ -122,14 +129,15 @@ PAPER_TABLES = (
     Table("world_model", "World-model design (paper Table 4)",
           (("Static WM", "static_wm"), ("Flow WM on planner features", "dyn_wm_scene"),
            ("Flow WM on frozen-VAE world features", "dyn_wm")),
-          {"static_wm": (0.61, 0.30), "dyn_wm_scene": (0.59, 0.26), "dyn_wm": (0.57, 0.22)}),
+          {"static_wm": (0.61, 0.30), "dyn_wm_scene": (0.59, 0.26), "dyn_wm": (0.57, 0.22)}, SECONDARY_SEEDS),
     Table("steps", "Flow integration steps K (paper Table 5a), DynFlowDrive",
           (("K = 1", "k1"), ("K = 3", "k3"), ("K = 5", "dynflowdrive"), ("K = 10", "k10")),
-          {"k1": (0.60, 0.28), "k3": (0.59, 0.23), "dynflowdrive": (0.57, 0.22), "k10": (0.59, 0.24)}),
+          {"k1": (0.60, 0.28), "k3": (0.59, 0.23), "dynflowdrive": (0.57, 0.22), "k10": (0.59, 0.24)},
+          SECONDARY_SEEDS),
     Table("selection", "Selection criteria (paper Table 5b), flow WM on world features",
           (("/ (closest mode by L2; here also 'L2 only')", "dyn_wm"), ("+ Recons.", "select_rec"),
            ("+ Flow Stab. (DynFlowDrive)", "dynflowdrive")),
-          {"dyn_wm": (0.61, 0.30), "select_rec": (0.58, 0.22), "dynflowdrive": (0.57, 0.22)}),
+          {"dyn_wm": (0.61, 0.30), "select_rec": (0.58, 0.22), "dynflowdrive": (0.57, 0.22)}, SECONDARY_SEEDS),
     Table("retuned", "Against a retuned baseline",
           (("Vanilla (suite lr)", "vanilla"), ("Vanilla, lr retuned on val", RETUNED),
            ("DynFlowDrive (suite lr)", "dynflowdrive")),
@@ -175,14 +183,30 @@ SUITES = {"paper": PAPER_TABLES, "components": (PAPER_TABLES[0], PAPER_TABLES[4]
 HEALTH_SUITES = {"health": HEALTH_TABLE, "recommended": RECOMMENDED_COMPONENTS}  # their runs' world-health too
 
 
+def _table_variants(table: Table) -> list[str]:
+    """The variant keys of one table's rows (the retuned row stands for the lr grid)."""
+    keys: list[str] = []
+    for _, key in table.rows:
+        wanted = ["vanilla", *(f"vanilla_lr{lr:g}" for lr in RETUNE_LR)] if key == RETUNED else [key]
+        keys += [k for k in wanted if k not in keys]
+    return keys
+
+
 def suite_variants(tables: tuple[Table, ...]) -> list[str]:
     """The variant keys a suite trains, in first-use order (the retuned row adds the lr grid)."""
     keys: list[str] = []
     for table in tables:
-        for _, key in table.rows:
-            wanted = ["vanilla", *(f"vanilla_lr{lr:g}" for lr in RETUNE_LR)] if key == RETUNED else [key]
-            keys += [k for k in wanted if k not in keys]
+        keys += [k for k in _table_variants(table) if k not in keys]
     return keys
+
+
+def variant_seeds(tables: tuple[Table, ...], seeds: int) -> dict[str, int]:
+    """Per variant key, how many seeds the suite trains: the most any of its tables reads."""
+    out: dict[str, int] = {}
+    for table in tables:
+        for key in _table_variants(table):
+            out[key] = max(out.get(key, 0), table.seeds(seeds))
+    return out
 
 
 def run_config(variant: Variant, scale: str, seed: int, extra: tuple[str, ...] = ()) -> Config:
@@ -405,8 +429,9 @@ def paired_difference(runs: list[dict], base: list[dict]) -> dict[str, dict]:
 
 
 def summarise(tables: tuple[Table, ...], results: dict[str, list[dict]]) -> dict[str, list[dict]]:
-    """Per table, per row: mean and std over seeds of the test (and val) metrics, each seed's test metrics
-    (``per_seed``) and the paired difference to vanilla (``paired_vs_vanilla``, when the suite has vanilla)."""
+    """Per table, per row: mean and std over seeds (the first ``max_seeds`` of them) of the test (and val)
+    metrics, each seed's test metrics (``per_seed``) and the paired difference to vanilla
+    (``paired_vs_vanilla``, when the suite has vanilla)."""
     out: dict[str, list[dict]] = {}
     base = results.get("vanilla", [])
     for table in tables:
@@ -415,6 +440,8 @@ def summarise(tables: tuple[Table, ...], results: dict[str, list[dict]]) -> dict
             if key == RETUNED and not base:
                 continue
             source, runs = (retuned_runs(results) if key == RETUNED else (key, results.get(key, [])))
+            if table.max_seeds is not None:  # a run shared with a table of more seeds: this one reads its own
+                runs = [r for r in runs if r["seed"] < table.max_seeds]
             if not runs:
                 continue
             row = {"label": label, "key": key, "source": source, "seeds": len(runs),
@@ -589,10 +616,10 @@ def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str |
     tables, out, data_root = SUITES[suite], Path(out), Path(data_root)
     # seed 0 of everything first, then the other seeds of the first (headline) table, then the rest: an
     # interrupted suite has every row, and seed noise where it matters most
-    keys, headline = suite_variants(tables), suite_variants(tables[:1])
+    keys, headline, counts = suite_variants(tables), suite_variants(tables[:1]), variant_seeds(tables, seeds)
     jobs = [(key, 0) for key in keys]
-    jobs += [(key, seed) for seed in range(1, seeds) for key in headline]
-    jobs += [(key, seed) for seed in range(1, seeds) for key in keys if key not in headline]
+    jobs += [(key, seed) for seed in range(1, seeds) for key in headline if seed < counts[key]]
+    jobs += [(key, seed) for seed in range(1, seeds) for key in keys if key not in headline and seed < counts[key]]
     results: dict[str, list[dict]] = {}
     start = time.perf_counter()
     bar = tqdm(jobs, desc=f"ablate {suite}", unit="run", disable=not progress)
