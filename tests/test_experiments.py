@@ -102,6 +102,8 @@ def test_a_run_is_scored_on_val_and_test_and_never_redone(world, tmp_path, monke
     first = experiments.run_one(experiments.VARIANTS["dynflowdrive"], 0, "small", world, out, pdm=True, extra=extra)
     assert first["val"]["samples"] == first["test"]["samples"] == 8
     assert 0 <= first["test"]["pdms"] <= 100 and first["test"]["l2_avg"] > 0
+    subscores = first["test"]["pdm_subscores"]  # NavSim's sub-scores beside the PDMS, 0-100
+    assert {"nc", "dac", "ttc", "ep", "c"} <= subscores.keys() and all(0 <= v <= 100 for v in subscores.values())
     assert json.loads((out / "metrics.json").read_text()) == first
     assert list((tmp_path / "latents").glob("latents-train-*.safetensors"))  # the VAE ran once, into the file
     monkeypatch.setattr("dynflowdrive.train.loop.train", lambda *a, **k: pytest.fail("trained again"))
@@ -287,3 +289,18 @@ def test_the_paper_suite_gives_table_3_every_seed_and_tables_4_and_5_three():
     assert dyn_wm["components"]["seeds"] == 5 and dyn_wm["world_model"]["seeds"] == 3
     assert dyn_wm["world_model"]["test_l2_avg"][0] == pytest.approx(2.0)  # seeds 0-2: 1, 2, 3
     assert dyn_wm["world_model"]["paired_vs_vanilla"]["test_l2_avg"]["seeds"] == [0, 1, 2]
+
+
+def test_pdm_subscores_are_summarised_per_row_and_tabulated():
+    def scored(seed: int, nc: float) -> dict:
+        run = record(0.5, 0.5, seed=seed)
+        run["test"].update(pdms=80.0 + seed, pdm_subscores={"nc": nc, "dac": 90.0, "ttc": 85.0, "ep": 70.0, "c": 100.0})
+        return run
+
+    table = Table("t", "t", (("Vanilla", "vanilla"),))
+    rows = summarise((table,), {"vanilla": [scored(0, 96.0), scored(1, 98.0)]})["t"]
+    assert rows[0]["test_pdm_subscores"]["nc"] == pytest.approx((97.0, 2 ** 0.5))
+    assert rows[0]["per_seed"][1]["test_pdm_subscores"]["nc"] == 98.0
+    text = experiments.markdown_tables((table,), {"t": rows})
+    assert "| variant | PDMS | NC | DAC | TTC | EP | C |" in text
+    assert "| Vanilla | 80.5 ± 0.7 | 97.0 ± 1.4 | 90.0 ± 0.0 | 85.0 ± 0.0 | 70.0 ± 0.0 | 100.0 ± 0.0 |" in text

@@ -358,10 +358,15 @@ def data_rig(data_root: Path) -> tuple[str, ...]:
 
 
 def pdm_fields(metrics: dict) -> dict:
-    """The PDMS of a split's metrics and what it was computed with ({} when it was not scored)."""
+    """The PDMS of a split's metrics, its sub-scores (0-100) and what it was computed with ({} when it was not
+    scored)."""
+    from dynflowdrive.metrics.closed_loop import SCORE_NAMES
+
     if "closed_loop" not in metrics:
         return {}
-    return {"pdms": metrics["closed_loop"]["pdms"], "pdm_scorer": metrics["closed_loop"]["scorer"]}
+    closed = metrics["closed_loop"]
+    return {"pdms": closed["pdms"], "pdm_scorer": closed["scorer"],
+            "pdm_subscores": {key: closed[key] for key in SCORE_NAMES if key in closed and key != "pdms"}}
 
 
 def rescored(record: dict, data_root: Path, config: Config, done: Path) -> dict:
@@ -451,9 +456,14 @@ def summarise(tables: tuple[Table, ...], results: dict[str, list[dict]]) -> dict
                     values = [r[split][metric] for r in runs if metric in r[split]]
                     if values:
                         row[f"{split}_{metric}"] = _stats(values)
+            scored = [r["test"]["pdm_subscores"] for r in runs if "pdm_subscores" in r["test"]]
+            if scored and len(scored) == len(runs):
+                row["test_pdm_subscores"] = {key: _stats([sub[key] for sub in scored]) for key in scored[0]}
             tested = [f"test_{m}" for m in TEST_METRICS if f"test_{m}" in row]
             row["per_seed"] = [{"seed": r["seed"], **{f"test_{m}": r["test"][m] for m in TEST_METRICS
-                                                      if m in r["test"]}} for r in runs]
+                                                      if m in r["test"]},
+                                **({"test_pdm_subscores": r["test"]["pdm_subscores"]}
+                                   if "pdm_subscores" in r["test"] else {})} for r in runs]
             row["mean"] = {name: row[name][0] for name in tested}
             row["std"] = {name: row[name][1] for name in tested}
             if base and source != "vanilla":
@@ -477,6 +487,22 @@ def _cell(stat: tuple[float, float] | None, digits: int) -> str:
     return "—" if stat is None else f"{stat[0]:.{digits}f} ± {stat[1]:.{digits}f}"
 
 
+def _subscore_lines(rows: list[dict]) -> list[str]:
+    """The test PDMS sub-scores (mean ± std over seeds) of the rows that have them, as a table; [] if none."""
+    from dynflowdrive.metrics.closed_loop import SCORE_NAMES
+
+    scored = [row for row in rows if "test_pdm_subscores" in row]
+    if not scored:
+        return []
+    keys = [key for key in SCORE_NAMES if key != "pdms" and key in scored[0]["test_pdm_subscores"]]
+    lines = ["Test PDMS sub-scores:", "", "| variant | PDMS | " + " | ".join(SCORE_NAMES[k] for k in keys) + " |",
+             "|---|---|" + "---|" * len(keys)]
+    for row in scored:
+        cells = [_cell(row["test_pdm_subscores"].get(key), 1) for key in keys]
+        lines.append(f"| {row['label']} | {_cell(row.get('test_pdms'), 1)} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 def markdown_tables(tables: tuple[Table, ...], summary: dict[str, list[dict]]) -> str:
     """The suite's tables: test L2 / CR / PDMS mean ± std, val L2, and the paper's nuScenes row."""
     lines = []
@@ -493,6 +519,7 @@ def markdown_tables(tables: tuple[Table, ...], summary: dict[str, list[dict]]) -
                          f"| {_paired_cell(row, 'test_l2_avg', 3)} | {_paired_cell(row, 'test_collision_avg', 2)} "
                          f"| {paper} |")
         lines.append("")
+        lines += _subscore_lines(summary.get(table.name, []))
     lines.append("Paired columns: the variant minus vanilla seed by seed (the same seed gives both the same planner "
                  "initialisation, data order and augmentation), mean [95 % Student-t interval over seeds] (seeds); "
                  "an interval that holds 0 is no effect at this seed count.")
