@@ -174,3 +174,24 @@ def test_shape_errors_name_the_expected_shapes():
     assert model.flow_loss(z0, z1, trajectories).shape == (16, 3)  # one target per trajectory
     with pytest.raises(ValueError, match=r"z_t must be \(B, Ns, D\)"):
         StaticWorldModel(SMALL, WIDTH, TOKENS, FUTURE)(z0[0], trajectories)
+
+
+def test_zero_time_share_trains_the_first_step_where_the_rollout_starts():
+    z0, trajectories, z1 = toy_problem()
+    # every sample at s = 0, no anchor noise, the velocity target: L_flow is F(z_t, 0 | T) against z1 - z_t
+    config = dataclasses.replace(SMALL, zero_time_share=1.0, alpha=0.0, target="velocity")
+    model = FlowWorldModel(config, WIDTH, TOKENS, FUTURE)
+    loss = model.flow_loss(z0, z1, trajectories, generator=torch.Generator().manual_seed(0))  # (B, M)
+    condition = model.condition(z0, trajectories)
+    start = z0[:, None].expand_as(z1)
+    output = model.velocity_output(start, torch.zeros(BATCH, MODES), condition)
+    assert torch.allclose(loss, (output - (z1 - start)).pow(2).mean(dim=(2, 3)), atol=1e-6)
+    # and the paper's setting (share 0) draws eps and s only, as before the switch existed
+    paper = FlowWorldModel(SMALL, WIDTH, TOKENS, FUTURE)
+    generator, reference = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    paper.flow_loss(z0, z1, trajectories, generator=generator)
+    torch.randn((BATCH, MODES, TOKENS, WIDTH), generator=reference)
+    torch.rand((BATCH, MODES), generator=reference)
+    assert torch.equal(generator.get_state(), reference.get_state())
+    with pytest.raises(ValueError, match=r"zero_time_share must be in \[0.0, 1.0\], got 1.5"):
+        WorldModelConfig(zero_time_share=1.5)

@@ -264,6 +264,10 @@ class WorldModelConfig:
     num_steps: int = 5  # K integration steps
     target: Literal["displacement", "velocity"] = "displacement"  # (1-s)(z1-a) as in the paper, or z1-a
     rollout_start: Literal["current", "anchor"] = "current"  # z_w(t), as in the paper, or the noised anchor
+    # the share of L_flow's samples drawn at flow time s = 0, where the rollout starts: on the straight path every
+    # x_s with s > 0 already points at the target, so the field reads the trajectory only near s = 0
+    # (docs/world_model.md); 0: s ~ U(0, 1) for every sample, the paper
+    zero_time_share: float = 0.0
     solver: Literal["euler", "midpoint", "rk4", "dopri5"] = "euler"  # all but euler through torchdiffeq
     min_remaining: float = 0.01  # lower clip of 1 - s when the displacement output is turned into a velocity
     lambda_z: float = 1.0  # weight of the current latent in the condition tokens
@@ -308,6 +312,7 @@ class WorldModelConfig:
 
     def __post_init__(self) -> None:
         _between(self.alpha, 0.0, 1.0, "alpha")
+        _between(self.zero_time_share, 0.0, 1.0, "zero_time_share")
         _at_least(self.num_steps, 1, "num_steps")
         _check(0.0 < self.min_remaining < 1.0, "min_remaining", f"must be in (0, 1), got {self.min_remaining}")
         _at_least(self.lambda_z, 0.0, "lambda_z")

@@ -270,7 +270,8 @@ class FlowWorldModel(nn.Module):
                   generator: torch.Generator | None = None) -> Tensor:
         """L_flow per sample and mode (eq. 10): the mean squared error of F_theta against the flow target.
 
-        Each sample-mode draws its own eps and s ~ U(0, 1).
+        Each sample-mode draws its own eps and s ~ U(0, 1); with ``zero_time_share`` that share of the samples
+        is trained at s = 0 instead.
 
         Args:
             z_t: (B, Ns, D) current world latent (the anchor's centre and the condition).
@@ -290,6 +291,9 @@ class FlowWorldModel(nn.Module):
             raise ValueError(f"per-trajectory z_next must be (B, M, Ns, D) = {shape}, got {tuple(z_next.shape)}")
         noise = torch.randn(shape, generator=generator, device=z_t.device, dtype=z_t.dtype)
         s = torch.rand((batch, modes), generator=generator, device=z_t.device, dtype=z_t.dtype)
+        if self.config.zero_time_share > 0:  # drawn only then, so that the paper's reading keeps its noise stream
+            later = torch.rand((batch, 1), generator=generator, device=z_t.device) >= self.config.zero_time_share
+            s = s * later  # a sample's every mode at s = 0 together
         start = anchor(z_t[:, None].expand(shape), noise, self.config.alpha)  # (B, M, Ns, D)
         end = z_next.expand(shape) if z_next.ndim == 4 else z_next[:, None].expand(shape)
         x_s = interpolate(start, end, s)
