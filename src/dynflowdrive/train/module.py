@@ -23,10 +23,11 @@ AdamW with linear warmup + cosine decay; gradient clipping and bf16 autocast are
 
 Paired seeds: the planner is built from the global RNG; the world features and the world model initialise from
 a stream of their own, and their noise (L_flow's eps and s, an anchor rollout's eps) comes from generators of
-their own, all seeded from ``seed`` (one for training, whose state
-the resume checkpoint keeps, and one drawn afresh for each validation pass). So with the same seed every variant
-gets the same planner initialisation, data order and dropout masks, and a variant whose world model does not
-reach the planner leaves it exactly as vanilla's (tests/test_variants.py).
+their own, all seeded from ``seed``: one for training, whose state the resume checkpoint keeps, and one drawn
+afresh for each validation pass. So with the same seed every variant gets the same planner initialisation, data
+order and dropout masks, and a variant whose world model does not reach the planner leaves it exactly as
+vanilla's (tests/test_variants.py).
+
 Dimensions: B batch, M (= N) modes, T waypoints, Ns latent tokens, D width.
 """
 
