@@ -242,6 +242,20 @@ def test_the_recommended_suite_runs_past_the_first_epoch_with_its_component_rows
     assert "| Dyn-WM + MS (DynFlowDrive) | 0.800 | 0.5 |" in path.read_text()
 
 
+def test_the_live_suite_adds_one_lever_per_row_on_the_recommended_reading():
+    keys = suite_variants(experiments.SUITES["live"])
+    assert keys == ["vanilla", "dfd_recommended", "dfd_conv", "dfd_live", "dfd_live_cf"]
+    worlds = [experiments.run_config(experiments.VARIANTS[key], "long", seed=0).world_model for key in keys[1:]]
+    levers = [("field", "grid", "alpha", "target", "zero_time_share", "counterfactuals")]
+    values = [tuple(getattr(world, name) for name in levers[0]) for world in worlds]
+    assert values == [("transformer", (2, 4), 0.1, "displacement", 0.0, 0),
+                      ("conv", (4, 7), 0.0, "velocity", 0.0, 0),
+                      ("conv", (4, 7), 0.0, "velocity", 0.5, 0),
+                      ("conv", (4, 7), 0.0, "velocity", 0.5, experiments.COUNTERFACTUALS)]
+    assert all((world.features, world.loss_modes) == ("grid", "gt") for world in worlds)
+    assert "live" in experiments.HEALTH_SUITES  # its runs get their world-health figures
+
+
 def test_a_suite_other_than_paper_keeps_its_own_tables(tmp_path):
     table = experiments.SUITES["features"][0]
     results = {"vanilla": [record(0.5, 0.6)], "dfd_grid": [record(0.4, 0.5)]}

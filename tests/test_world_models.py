@@ -20,6 +20,8 @@ from dynflowdrive.selection import reconstruction_error
 
 TOKENS, WIDTH, FUTURE, MODES, BATCH = 4, 8, 3, 3, 16
 SMALL = WorldModelConfig(kind="flow", width=32, layers=2, heads=2, feedforward=64, trajectory_scale=10.0)
+# the convolutional field on the same toy: its Ns = 4 tokens read as one camera's 2 x 2 latent grid
+CONV = dataclasses.replace(SMALL, field="conv", features="grid", grid=(2, 2))
 STEPS = 400
 # Seeded reference values (torch 2.14.1 CPU, one thread, toy seeds 0 and 1, 400 Adam steps at lr 3e-3,
 # alpha 0.1): zero-step MSE 0.94-0.96; L_flow over the last 20 steps about 0.010 (displacement) and 0.020
@@ -60,14 +62,16 @@ def flow_loss_all_modes(model: FlowWorldModel, z0, trajectories, z1, generator) 
     return model.flow_loss(starts, z1.reshape(BATCH * MODES, TOKENS, WIDTH), rows, generator=generator).mean()
 
 
-@pytest.mark.parametrize(("target", "modulation"), [("displacement", False), ("velocity", False),
-                                                     ("displacement", True)])
-def test_flow_model_learns_trajectory_conditioned_transition(target, modulation):
+@pytest.mark.parametrize(("target", "modulation", "base"), [
+    ("displacement", False, SMALL), ("velocity", False, SMALL), ("displacement", True, SMALL),
+    ("displacement", False, CONV), ("velocity", False, CONV)])
+def test_flow_model_learns_trajectory_conditioned_transition(target, modulation, base):
     torch.manual_seed(0)
     z0, trajectories, z1 = toy_problem()
-    config = dataclasses.replace(SMALL, target=target, trajectory_modulation=modulation)
+    config = dataclasses.replace(base, target=target, trajectory_modulation=modulation)
     model = FlowWorldModel(config, WIDTH, TOKENS, FUTURE)
-    assert (model.network.trajectory_modulation is not None) == modulation  # the paper's reading: no such weights
+    if config.field == "transformer":  # the paper's reading: no such weights
+        assert (model.network.trajectory_modulation is not None) == modulation
     zero_step = reconstruction_error(z0[:, None].expand_as(z1).reshape(-1, 1, TOKENS, WIDTH),
                                      z1.reshape(-1, TOKENS, WIDTH)).mean().item()
     with torch.no_grad():
@@ -126,9 +130,10 @@ def test_condition_projected_once_per_rollout(solver, evaluations_per_step):
     assert first_block[0] == 5 * evaluations_per_step  # the network itself runs every step
 
 
-def test_batched_over_modes_matches_per_mode_calls():
+@pytest.mark.parametrize("config", [SMALL, CONV], ids=["transformer", "conv"])
+def test_batched_over_modes_matches_per_mode_calls(config):
     torch.manual_seed(0)
-    model = FlowWorldModel(SMALL, WIDTH, TOKENS, FUTURE).eval()
+    model = FlowWorldModel(config, WIDTH, TOKENS, FUTURE).eval()
     for parameter in model.parameters():  # the zero-initialised modulation would hide the time input
         parameter.data.add_(0.05 * torch.randn_like(parameter))
     z0, trajectories, _ = toy_problem()
@@ -195,3 +200,20 @@ def test_zero_time_share_trains_the_first_step_where_the_rollout_starts():
     assert torch.equal(generator.get_state(), reference.get_state())
     with pytest.raises(ValueError, match=r"zero_time_share must be in \[0.0, 1.0\], got 1.5"):
         WorldModelConfig(zero_time_share=1.5)
+
+
+def test_conv_field_reads_each_cameras_grid_and_needs_the_grid_features():
+    # two cameras of 2 x 3 cells: tokens are view-major, row-major, and a cell of one camera never reaches the
+    # other camera's output (the convolution runs per camera)
+    config = dataclasses.replace(CONV, grid=(2, 3))
+    model = FlowWorldModel(config, WIDTH, 12, FUTURE).eval()
+    z0 = torch.randn(2, 12, WIDTH)
+    trajectories = torch.randn(2, 1, FUTURE, 3)
+    x = torch.randn(2, 1, 12, WIDTH, requires_grad=True)
+    output = model.velocity_output(x, torch.full((2, 1), 0.3), model.condition(z0, trajectories))
+    output[:, :, :6].sum().backward()  # the first camera's six cells
+    assert x.grad[:, :, :6].abs().sum() > 0 and torch.equal(x.grad[:, :, 6:], torch.zeros_like(x.grad[:, :, 6:]))
+    with pytest.raises(ValueError, match=r"Ns = cameras x grid cells, got Ns=10 for grid \[2, 3\]"):
+        FlowWorldModel(config, WIDTH, 10, FUTURE)
+    with pytest.raises(ValueError, match=r"field conv needs features: grid .*got features 'vae'"):
+        WorldModelConfig(field="conv")

@@ -485,12 +485,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("ablate", help="the paper's ablation suite on the synthetic benchmark (resumable)")
     config_args(p)
     p.add_argument("--suite", default="paper",
-                   choices=("paper", "components", "features", "cost", "health", "recommended"),
+                   choices=("paper", "components", "features", "cost", "health", "recommended", "live"),
                    help="paper: every table; components: the component ablation and the retuned baseline; "
                    "features: the paper's world-feature extractor against the latent grid; cost: the lean "
                    "world model against the default; health: the world-model switches with their world-health "
                    "figures (world_health.md); recommended: the recommended reading against vanilla, then its "
-                   "component rows (run it with --scale long)")
+                   "component rows (run it with --scale long); live: the recommended reading with a velocity field "
+                   "that reads the trajectory, one lever at a time (--scale long)")
     p.add_argument("--seeds", type=POSITIVE, default=3,
                    help="seeds 0..N-1 of every run (the paper suite's Tables 4 and 5 read at most 3)")
     p.add_argument("--scale", default="default", choices=("small", "default", "main", "long"),

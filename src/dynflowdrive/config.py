@@ -275,7 +275,11 @@ class WorldModelConfig:
     # the trajectory embedding also shifts and scales every flow block (added to the flow-time embedding, as a
     # class label in DiT), so that every token reads it; false: it is one condition token among Ns (eq. 8's Concat)
     trajectory_modulation: bool = False
-    width: int = 128  # width of the world model's transformer
+    # the velocity field: a transformer over the latent tokens (the paper's eq. 9), or, for features grid, a
+    # convolution over each camera's latent grid with the trajectory, the flow time and the camera as FiLM in
+    # every layer (beyond the paper: every cell reads the trajectory at every layer; docs/world_model.md)
+    field: Literal["transformer", "conv"] = "transformer"
+    width: int = 128  # width of the world model's transformer (channels of the conv field)
     layers: int = 2
     heads: int = 4
     feedforward: int = 256
@@ -334,6 +338,8 @@ class WorldModelConfig:
                "needs features vae or grid with cache_latents: true (the futures are cached VAE latents)")
         _check(len(self.grid) == 2 and min(self.grid) >= 1, "grid",
                f"must be [rows, columns] >= 1, got {list(self.grid)}")
+        _check(self.field == "transformer" or self.features == "grid", "field",
+               f"conv needs features: grid (it convolves each camera's latent grid), got features {self.features!r}")
 
 
 @dataclass(frozen=True)

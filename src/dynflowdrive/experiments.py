@@ -53,6 +53,12 @@ RECOMMENDED = ("world_model.features=grid", "world_model.loss_modes=gt")
 DEFAULT_REGULARISER = PdmConfig().velocity_regulariser
 RETUNE_LR = (1.5e-4, 1.5e-3)  # with the scale's own lr: the vanilla planner's grid, chosen on val
 COUNTERFACTUALS = 4  # counterfactual futures per key frame in the health suite (data/counterfactual.py)
+# A velocity field that can read the trajectory (docs/world_model.md, the probes): the convolutional field on the
+# finer 4 x 7 latent grid, trained as a deterministic flow from z_w(t) (alpha 0, the velocity target, the rollout's
+# own start), then half of L_flow's samples at flow time 0, where the rollout starts
+CONV_FIELD = ("world_model.field=conv", "world_model.grid=[4,7]", "world_model.alpha=0",
+              "world_model.target=velocity")
+LIVE = (*CONV_FIELD, "world_model.zero_time_share=0.5")
 # A world model sized for the CPU default's small planner: a training step of 1.4x the vanilla one instead of
 # 2.4x (bench/RESULTS.md); the "cost" suite measures what it does to accuracy
 LEAN_WORLD_MODEL = ("world_model.width=64", "world_model.feedforward=128", "world_model.layers=1",
@@ -116,6 +122,11 @@ VARIANTS = {v.key: v for v in (
     Variant("dyn_wm_recommended", "dyn_wm", RECOMMENDED),
     Variant("ms_recommended", "ms_only", RECOMMENDED),
     *(Variant(f"vanilla_lr{lr:g}", "vanilla", (f"train.lr={lr:g}",)) for lr in RETUNE_LR),
+    # the live suite: the recommended reading with the convolutional field, then flow time 0, then the
+    # counterfactual futures
+    Variant("dfd_conv", "dynflowdrive", CONV_FIELD),
+    Variant("dfd_live", "dynflowdrive", LIVE),
+    Variant("dfd_live_cf", "dynflowdrive", (*LIVE, f"world_model.counterfactuals={COUNTERFACTUALS}")),
 )}
 RETUNED = "vanilla_retuned"  # not a run: the vanilla run (of the grid) with the best val L2
 SECONDARY_SEEDS = 3  # Tables 4 and 5 read at most 3 seeds; Table 3 and the retuned baseline all of --seeds
@@ -175,12 +186,19 @@ RECOMMENDED_COMPONENTS = Table("recommended_components", "Components under the r
                                (("Vanilla", "vanilla"), ("Dyn-WM", "dyn_wm_recommended"),
                                 ("MS", "ms_recommended"), ("Dyn-WM + MS (DynFlowDrive)", "dfd_recommended"),
                                 ("DynFlowDrive, the paper's reading", "dynflowdrive")))
+# Not in the paper: the recommended reading with a velocity field that reads the trajectory, one lever at a time
+LIVE_TABLE = Table("live", "A velocity field that reads the trajectory (ours)",
+                   (("Vanilla", "vanilla"), ("DynFlowDrive, recommended reading", "dfd_recommended"),
+                    ("+ convolutional field on the 4 x 7 grid (alpha 0, velocity target)", "dfd_conv"),
+                    ("+ half of L_flow at flow time 0", "dfd_live"),
+                    ("+ counterfactual futures", "dfd_live_cf")))
 # "paper": every table; "components": the headline component ablation and the retuned baseline only;
 # "features": the world-latent diagnosis; "cost": the lean world model
 SUITES = {"paper": PAPER_TABLES, "components": (PAPER_TABLES[0], PAPER_TABLES[4]), "features": (FEATURE_TABLE,),
           "cost": (COST_TABLE,), "health": (HEALTH_TABLE,),
-          "recommended": (RECOMMENDED_TABLE, RECOMMENDED_COMPONENTS)}
-HEALTH_SUITES = {"health": HEALTH_TABLE, "recommended": RECOMMENDED_COMPONENTS}  # their runs' world-health too
+          "recommended": (RECOMMENDED_TABLE, RECOMMENDED_COMPONENTS), "live": (LIVE_TABLE,)}
+# the suites whose runs get their world-health figures too
+HEALTH_SUITES = {"health": HEALTH_TABLE, "recommended": RECOMMENDED_COMPONENTS, "live": LIVE_TABLE}
 
 
 def _table_variants(table: Table) -> list[str]:

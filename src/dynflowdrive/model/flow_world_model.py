@@ -10,6 +10,11 @@ carrying the current world latent z_w(t) towards z_w(t+1):
   a = (1 - alpha) z_w(t) + alpha eps to z_w(t+1), s ~ U(0, 1) per sample and mode (eq. 10);
 - rollout: K steps from z_w(t) (or from the anchor) keeping every velocity      (eqs. 11-12).
 
+``world_model.field: conv`` (beyond the paper, for ``features: grid``) replaces the transformer by a
+convolutional field over each camera's latent grid: x_s and lambda_z z_w(t) stacked as channels, and the
+trajectory embedding, the flow time and the camera shifting and scaling every layer (FiLM), so every cell
+reads the trajectory at every layer (docs/world_model.md, the probes).
+
 Every mode of every sample is one row of a (B*M)-batch: there is no loop over modes. The condition tokens
 are projected to each layer's cross-attention keys and values once per rollout (:meth:`FlowWorldModel.condition`,
 module ``network.condition``); the K steps reuse them.
@@ -58,13 +63,15 @@ class FlowCondition:
         batch: B.
         modes: M.
         modulation: (B*M, W) the trajectory's share of every block's modulation
-            (``world_model.trajectory_modulation``), else None.
+            (``world_model.trajectory_modulation``, and always with ``field: conv``), else None.
+        context: (B*M, Ns, D) lambda_z z_w(t) per sample-mode for ``field: conv`` (stacked with x_s), else None.
     """
 
     keys_values: list[tuple[Tensor, Tensor]]
     batch: int
     modes: int
     modulation: Tensor | None = None
+    context: Tensor | None = None
 
 
 @dataclass
@@ -179,26 +186,106 @@ class VelocityNetwork(nn.Module):
         # the trajectory embedding (D) into the modulation of every block, beside the flow time (W)
         self.trajectory_modulation = nn.Linear(latent_width, width) if config.trajectory_modulation else None
 
-    def forward(self, x: Tensor, s: Tensor, condition: list[tuple[Tensor, Tensor]],
-                modulation: Tensor | None = None) -> Tensor:
+    def project(self, h: Tensor, trajectory: Tensor) -> FlowCondition:
+        """The condition of R sample-modes: h (R, Ns+1, D) projected, and the trajectory embedding (R, D)
+        into the blocks' modulation with ``trajectory_modulation`` (batch and modes are filled by the caller)."""
+        modulation = self.trajectory_modulation(trajectory) if self.trajectory_modulation is not None else None
+        return FlowCondition(self.condition(h, self.position), 0, 0, modulation)
+
+    def forward(self, x: Tensor, s: Tensor, condition: FlowCondition) -> Tensor:
         """The network output (displacement or velocity, as trained).
 
         Args:
             x: (R, Ns, D) x_s.
             s: (R,) flow times.
-            condition: ``self.condition(h, self.position)``.
-            modulation: (R, W) added to the time embedding that shifts and scales every block (the trajectory
-                with ``trajectory_modulation``), or None.
+            condition: from :meth:`project`; its modulation (R, W), when there is one, is added to the time
+                embedding that shifts and scales every block.
         Returns:
             (R, Ns, D).
         """
         time = self.time(time_embedding(s, self.position.shape[1]))  # (R, W)
-        if modulation is not None:
-            time = time + modulation
+        if condition.modulation is not None:
+            time = time + condition.modulation
         tokens = self.input(x) + self.position  # (R, Ns, W)
-        for block, keys_values in zip(self.blocks, condition, strict=True):
+        for block, keys_values in zip(self.blocks, condition.keys_values, strict=True):
             tokens = block(tokens, time, keys_values)
         return self.output(self.output_norm(tokens))
+
+
+def _groups(width: int) -> int:
+    """GroupNorm groups for ``width`` channels: 8, or the largest divisor of ``width`` below it."""
+    return math.gcd(width, 8)
+
+
+class ConvBlock(nn.Module):
+    """A residual block of two 3x3 convolutions over one camera's grid, each after a norm shifted and scaled
+    by the block's modulation (FiLM) of the condition vector (flow time, trajectory, camera)."""
+
+    def __init__(self, width: int) -> None:
+        super().__init__()
+        self.norm_first = nn.GroupNorm(_groups(width), width, affine=False)
+        self.first = nn.Conv2d(width, width, 3, padding=1)
+        self.norm_second = nn.GroupNorm(_groups(width), width, affine=False)
+        self.second = nn.Conv2d(width, width, 3, padding=1)
+        self.modulation = nn.Linear(width, 4 * width)
+
+    def forward(self, x: Tensor, condition: Tensor) -> Tensor:
+        """x (R*V, W, rows, columns), condition (R*V, W) -> (R*V, W, rows, columns)."""
+        shift_first, scale_first, shift_second, scale_second = (
+            self.modulation(F.silu(condition))[:, :, None, None].chunk(4, dim=1))  # (R*V, W, 1, 1) each
+        h = self.first(F.silu(self.norm_first(x) * (1 + scale_first) + shift_first))
+        h = self.second(F.silu(self.norm_second(h) * (1 + scale_second) + shift_second))
+        return x + h
+
+
+class ConvVelocityNetwork(nn.Module):
+    """``field: conv``: F_theta(x_s, s, z_w(t), T) as a convolution over each camera's latent grid, rows of
+    (B*M) sample-modes; ``layers`` residual blocks of ``width`` channels, FiLM-modulated by the flow time, the
+    trajectory embedding and the camera."""
+
+    def __init__(self, config: WorldModelConfig, latent_width: int, num_tokens: int) -> None:
+        super().__init__()
+        rows, columns = config.grid
+        if num_tokens % (rows * columns):
+            raise ValueError(f"world_model.field conv needs Ns = cameras x grid cells, got Ns={num_tokens} for "
+                             f"grid {list(config.grid)}")
+        width = config.width
+        self.views, self.grid = num_tokens // (rows * columns), (rows, columns)
+        self.input = nn.Conv2d(2 * latent_width, width, 1)  # x_s and lambda_z z_w(t), stacked per cell
+        self.time = nn.Sequential(nn.Linear(width, width), nn.SiLU(), nn.Linear(width, width))
+        self.trajectory = nn.Linear(latent_width, width)
+        self.view = nn.Parameter(0.02 * torch.randn(self.views, width))  # (V, W)
+        self.blocks = nn.ModuleList(ConvBlock(width) for _ in range(config.layers))
+        self.output_norm = nn.GroupNorm(_groups(width), width)
+        self.output = nn.Conv2d(width, latent_width, 3, padding=1)
+
+    def _images(self, tokens: Tensor) -> Tensor:
+        """(R, V*rows*columns, D) view-major, row-major -> (R*V, D, rows, columns)."""
+        return tokens.unflatten(1, (self.views, *self.grid)).flatten(0, 1).permute(0, 3, 1, 2)
+
+    def project(self, h: Tensor, trajectory: Tensor) -> FlowCondition:
+        """The condition of R sample-modes: the latent tokens of h (R, Ns+1, D) as the context stacked with
+        x_s, the trajectory embedding (R, D) into every block's modulation."""
+        return FlowCondition([], 0, 0, self.trajectory(trajectory), h[:, :-1])
+
+    def forward(self, x: Tensor, s: Tensor, condition: FlowCondition) -> Tensor:
+        """The network output (displacement or velocity, as trained).
+
+        Args:
+            x: (R, Ns, D) x_s.
+            s: (R,) flow times.
+            condition: from :meth:`project`.
+        Returns:
+            (R, Ns, D).
+        """
+        rows = x.shape[0]
+        vector = self.time(time_embedding(s, self.view.shape[1])) + condition.modulation  # (R, W)
+        vector = (vector[:, None] + self.view).flatten(0, 1)  # (R*V, W)
+        h = self.input(torch.cat([self._images(x), self._images(condition.context)], dim=1))  # (R*V, W, r, c)
+        for block in self.blocks:
+            h = block(h, vector)
+        out = self.output(F.silu(self.output_norm(h)))  # (R*V, D, rows, columns)
+        return out.permute(0, 2, 3, 1).reshape(rows, -1, out.shape[1])
 
 
 class FlowWorldModel(nn.Module):
@@ -220,7 +307,8 @@ class FlowWorldModel(nn.Module):
         self.latent_width, self.num_tokens, self.num_future = latent_width, num_tokens, num_future
         self.trajectory_embedding = TrajectoryEmbedding(num_future, config.width, latent_width,
                                                         config.trajectory_scale)
-        self.network = VelocityNetwork(config, latent_width, num_tokens)
+        network = ConvVelocityNetwork if config.field == "conv" else VelocityNetwork
+        self.network = network(config, latent_width, num_tokens)
 
     def _check_latent(self, name: str, z: Tensor) -> None:
         if z.ndim != 3 or z.shape[1:] != (self.num_tokens, self.latent_width):
@@ -242,11 +330,9 @@ class FlowWorldModel(nn.Module):
         trajectory = self.config.lambda_T * self.trajectory_embedding(trajectories)  # (B, M, D)
         latent = (self.config.lambda_z * z_t)[:, None].expand(-1, modes, -1, -1)  # (B, M, Ns, D)
         h = torch.cat([latent, trajectory[:, :, None].to(latent.dtype)], dim=2)  # (B, M, Ns+1, D)
-        projected = self.network.condition(h.flatten(0, 1), self.network.position)  # rows (B*M, Ns+1, D)
-        modulation = None
-        if self.network.trajectory_modulation is not None:
-            modulation = self.network.trajectory_modulation(trajectory.flatten(0, 1).to(latent.dtype))  # (B*M, W)
-        return FlowCondition(projected, batch, modes, modulation)
+        condition = self.network.project(h.flatten(0, 1), trajectory.flatten(0, 1).to(latent.dtype))  # B*M rows
+        condition.batch, condition.modes = batch, modes
+        return condition
 
     def velocity_output(self, x: Tensor, s: Tensor, condition: FlowCondition) -> Tensor:
         """F_theta(x_s, s, h) per sample and mode (eq. 9).
@@ -262,8 +348,7 @@ class FlowWorldModel(nn.Module):
         if x.shape != (condition.batch, condition.modes, self.num_tokens, self.latent_width) or s.shape != x.shape[:2]:
             raise ValueError(f"x must be (B, M, Ns, D) and s (B, M) with B={condition.batch}, M={condition.modes}, "
                              f"got {tuple(x.shape)} and {tuple(s.shape)}")
-        output = self.network(x.reshape(rows, *x.shape[2:]), s.reshape(rows), condition.keys_values,
-                              condition.modulation)  # (B*M, Ns, D)
+        output = self.network(x.reshape(rows, *x.shape[2:]), s.reshape(rows), condition)  # (B*M, Ns, D)
         return output.reshape(x.shape)
 
     def flow_loss(self, z_t: Tensor, z_next: Tensor, trajectories: Tensor, condition: FlowCondition | None = None,
