@@ -4,12 +4,17 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 import shapely
 
+from dynflowdrive import numpy_dispatch
 from dynflowdrive.config import DataConfig
 from dynflowdrive.data import synthetic
 from dynflowdrive.data.dataset import SyntheticDataset
@@ -33,6 +38,31 @@ def test_same_seed_same_files_other_seed_other_files(tiny_dataset, tmp_path):
     assert set(_file_checksums(other)) == set(_file_checksums(first))
     differing = [n for n, c in _file_checksums(other).items() if c != _file_checksums(first)[n]]
     assert len(differing) == len(first["files"])  # every file changes with the seed
+
+
+UNCAPPED_GENERATE = """
+import json, sys
+import numpy  # before the package: this process's NumPy dispatches to AVX-512 where the CPU has it
+from dynflowdrive import numpy_dispatch
+from dynflowdrive.data.synthetic import generate_dataset
+from tests.conftest import TINY
+manifest = generate_dataset(sys.argv[1], TINY, seed=0, progress=False)
+print(json.dumps({"uncapped": numpy_dispatch.uncapped(), "files": manifest["files"]}))
+"""
+
+
+def test_the_world_is_the_same_files_whatever_numpy_dispatches_to(tiny_dataset, tmp_path):
+    # NumPy's AVX-512 float64 functions differ from the others in the last bits, which traffic amplifies into
+    # other scenes: a process whose NumPy was imported uncapped generates through capped workers
+    environ = {k: v for k, v in os.environ.items() if k != numpy_dispatch.VARIABLE}
+    done = subprocess.run([sys.executable, "-c", UNCAPPED_GENERATE, str(tmp_path / "data")], env=environ,
+                          cwd=Path(__file__).parents[1], capture_output=True, text=True, timeout=300, check=True)
+    child = json.loads(done.stdout.splitlines()[-1])
+    if not child["uncapped"]:
+        pytest.skip("this CPU has no AVX-512: NumPy dispatches alike with and without the cap")
+    assert _file_checksums(child) == _file_checksums(tiny_dataset[1])
+    assert numpy_dispatch.capped_environment({numpy_dispatch.VARIABLE: "AVX2,AVX512F"})[numpy_dispatch.VARIABLE] == (
+        "AVX2 AVX512F " + " ".join(numpy_dispatch.AVX512_TARGETS[1:]))
 
 
 def _scenes(root):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import multiprocessing.pool
+import os
 import signal
 import threading
 import time
@@ -22,7 +23,7 @@ import numpy as np
 import shapely
 from tqdm import tqdm
 
-from dynflowdrive import __version__
+from dynflowdrive import __version__, numpy_dispatch
 from dynflowdrive.config import WorldConfig, config_to_dict
 from dynflowdrive.data.store import (
     FORMAT,
@@ -227,20 +228,27 @@ def _ignore_interrupts() -> None:
 def _start_pool(processes: int) -> multiprocessing.pool.Pool:
     """A spawn pool whose workers ignore Ctrl-C from their first instruction: an ignored signal stays ignored
     across exec, so the parent ignores it while it starts them (a worker still importing would otherwise print
-    a traceback of its own)."""
+    a traceback of its own). The workers' NumPy is capped below AVX-512 (numpy_dispatch.py)."""
     context = multiprocessing.get_context("spawn")
-    if threading.current_thread() is not threading.main_thread():  # only the main thread may set handlers
-        return context.Pool(processes, initializer=_ignore_interrupts)
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    variable, before = numpy_dispatch.VARIABLE, os.environ.get(numpy_dispatch.VARIABLE)
+    os.environ[variable] = numpy_dispatch.capped_environment(os.environ)[variable]  # what the workers start with
+    main = threading.current_thread() is threading.main_thread()  # only the main thread may set handlers
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
     try:
         return context.Pool(processes, initializer=_ignore_interrupts)
     finally:
-        signal.signal(signal.SIGINT, previous)
+        if main:
+            signal.signal(signal.SIGINT, previous)
+        if before is None:
+            del os.environ[variable]
+        else:
+            os.environ[variable] = before
 
 
 def _run_jobs(args: list[tuple], workers: int, bar: tqdm) -> list[tuple]:
     results = []
-    if workers > 1 and len(args) > 1:
+    # in this process only when its NumPy is capped, as the workers' is: the files must not depend on the CPU
+    if (workers > 1 and len(args) > 1) or numpy_dispatch.uncapped():
         with _start_pool(min(workers, len(args))) as pool:
             for result in pool.imap_unordered(_job, args):  # the context terminates the workers on Ctrl-C
                 results.append(result)
