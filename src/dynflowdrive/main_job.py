@@ -68,11 +68,23 @@ def with_test_pdms(record: dict, data_root: Path, regulariser: str) -> dict:
                                "pdm_scorer": metrics["closed_loop"]["scorer"], "closed_loop": metrics["closed_loop"]}}
 
 
+def processor() -> str:
+    """The CPU's model name and whether it has AVX-512 (from /proc/cpuinfo; the architecture elsewhere). Training
+    numbers depend on it: torch's kernels differ in the last bits from one CPU to another."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.machine()
+    names = [line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")]
+    extension = "AVX-512" if " avx512f" in info else "no AVX-512"
+    return f"{names[0] if names else platform.machine()} ({platform.machine()}, {extension})"
+
+
 def write_report(out: Path, records: dict[str, dict], references: dict[str, dict], pictures: list[str],
                  seconds: dict[str, float], command: str, health: str | None = None) -> Path:
     """``out/report.md``: the comparison table, the chart, the pictures, the steps' wall times."""
     lines = ["# DynFlowDrive on the synthetic world", "",
-             f"Command: `{command}` — {platform.machine()}, {torch.get_num_threads()} torch threads, "
+             f"Command: `{command}` — {processor()}, {torch.get_num_threads()} torch threads, "
              f"torch {torch.__version__}, {time.strftime('%Y-%m-%d')}.", "",
              "Open loop: VAD protocol (L2 and collision averaged over the steps up to 1, 2, 3 s, then over the "
              "three horizons). Closed loop: NavSim v1.1 PDM score (non-reactive) on the stored scene logs.", "",
