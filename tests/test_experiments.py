@@ -143,7 +143,7 @@ def test_main_job_writes_the_report_and_reuses_its_runs(tmp_path, monkeypatch):
         assert row in text
     assert "## Closed loop on the test split" in text and "![comparison](comparison.png)" in text
     assert "## DynFlowDrive's world model" in text and "world-model health over" in text
-    assert "counterfactual ranking" in text
+    assert "counterfactual ranking" in text and "## One seed against the seed noise" in text
     assert (tmp_path / "main" / "comparison.png").stat().st_size > 5000
     pictures = [line for line in text.splitlines() if line.startswith("![") and "pictures/" in line]
     assert pictures and all((tmp_path / "main" / line.split("(")[1].rstrip(")")).is_file() for line in pictures)
@@ -152,6 +152,24 @@ def test_main_job_writes_the_report_and_reuses_its_runs(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="holds a run of another config"):
         main_job(config, tmp_path / "main", progress=False, pictures=1, extra=(*extra, "train.lr=0.01"),
                  scale="small")
+
+
+def test_the_main_report_quotes_the_suites_seed_noise_beside_its_one_seed(tmp_path):
+    from dynflowdrive.main_job import seed_noise
+
+    records = {"vanilla": record(0.6, 0.60), "dfd_recommended": record(0.55, 0.55)}
+    vanilla = {"key": "vanilla", "seeds": 3, "test_l2_avg": [0.675, 0.176]}
+    flow = {"key": "dfd_recommended", "seeds": 3,
+            "paired_vs_vanilla": {"test_l2_avg": {"mean": -0.012, "ci95": [-0.05, 0.026], "seeds": [0, 1, 2]}}}
+    (tmp_path / "summary.json").write_text(json.dumps({"components": [vanilla]}))
+    (tmp_path / "summary_recommended.json").write_text(json.dumps({"recommended": [vanilla, flow]}))
+    text = "\n".join(seed_noise(tmp_path, records))
+    assert "This job, one seed: DynFlowDrive − vanilla, test L2 avg -0.050 m." in text
+    assert "vanilla over 3 seeds at the suite's default budget (300 steps, this job's): test L2 avg 0.675 ± 0.1" in text
+    assert "paired (same seed) over seeds 0, 1, 2 at 600 steps: -0.012 m, 95 % t interval [-0.050, +0.026]" in text
+    (tmp_path / "summary.json").write_text("{not json")  # unreadable, and no recommended suite: says how to run them
+    (tmp_path / "summary_recommended.json").unlink()
+    assert "`dynflowdrive ablate --suite components`" in "\n".join(seed_noise(tmp_path, records))
 
 
 def test_run_lock_excludes_a_second_process_and_is_taken_over_from_a_dead_one(tmp_path):

@@ -25,6 +25,8 @@ MAIN_SCALE = "main"
 # DynFlowDrive in its recommended reading (configs/dynflowdrive.yaml; the paper's tables run its literal one)
 MAIN_ROWS = (("Vanilla", "vanilla"), ("DynFlowDrive (Dyn-WM + MS)", "dfd_recommended"))
 FLOW_ROW = MAIN_ROWS[1][1]
+# the ablation suite's tables as the repository keeps them (read for the seed noise beside this job's one seed)
+SUITE_RESULTS = Path("results")
 
 
 def reference_rows(data_root: Path, config: Config, pdm: bool) -> dict[str, dict]:
@@ -80,8 +82,44 @@ def processor() -> str:
     return f"{names[0] if names else platform.machine()} ({platform.machine()}, {extension})"
 
 
+def _suite_row(path: Path, table: str, key: str) -> dict | None:
+    """Row ``key`` of ``table`` in a suite summary (``ablate``'s summary*.json), or None when there is none."""
+    try:
+        rows = json.loads(path.read_text())[table]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return next((row for row in rows if isinstance(row, dict) and row.get("key") == key), None)
+
+
+def seed_noise(results: Path, records: dict[str, dict]) -> list[str]:
+    """The report's section on seed noise: this job's one-seed difference beside the suite's spread of vanilla
+    over seeds at the same budget and its paired difference of DynFlowDrive's reading to vanilla."""
+    own = records[FLOW_ROW]["test"]["l2_avg"] - records["vanilla"]["test"]["l2_avg"]
+    lines = ["## One seed against the seed noise", "",
+             f"This job, one seed: DynFlowDrive − vanilla, test L2 avg {own:+.3f} m. The ablation suite's figures:", ""]
+    vanilla = _suite_row(results / "summary.json", "components", "vanilla")
+    if vanilla is not None and vanilla.get("seeds", 0) > 1:
+        mean, std = vanilla["test_l2_avg"]
+        lines.append(f"- vanilla over {vanilla['seeds']} seeds at the suite's default budget (300 steps, this job's): "
+                     f"test L2 avg {mean:.3f} ± {std:.3f} m ({results / 'summary.json'}), how far one seed lands from "
+                     "another (another CPU moves it too: README, Determinism).")
+    flow = _suite_row(results / "summary_recommended.json", "recommended", FLOW_ROW)
+    paired = (flow or {}).get("paired_vs_vanilla", {}).get("test_l2_avg")
+    if paired is not None and paired.get("ci95") is not None:
+        low, high = paired["ci95"]
+        lines.append(f"- DynFlowDrive's reading − vanilla, paired (same seed) over seeds "
+                     f"{', '.join(map(str, paired['seeds']))} at 600 steps: {paired['mean']:+.3f} m, 95 % t interval "
+                     f"[{low:+.3f}, {high:+.3f}] ({results / 'summary_recommended.json'}): the difference that holds "
+                     "over seeds.")
+    if lines[-1] == "":
+        lines.append(f"- none in {results}/: `dynflowdrive ablate --suite components` and `dynflowdrive ablate "
+                     "--suite recommended --scale long` measure them.")
+    return [*lines, ""]
+
+
 def write_report(out: Path, records: dict[str, dict], references: dict[str, dict], pictures: list[str],
-                 seconds: dict[str, float], command: str, health: str | None = None) -> Path:
+                 seconds: dict[str, float], command: str, health: str | None = None,
+                 results: Path = SUITE_RESULTS) -> Path:
     """``out/report.md``: the comparison table, the chart, the pictures, the steps' wall times."""
     lines = ["# DynFlowDrive on the synthetic world", "",
              f"Command: `{command}` — {processor()}, {torch.get_num_threads()} torch threads, "
@@ -107,6 +145,7 @@ def write_report(out: Path, records: dict[str, dict], references: dict[str, dict
                   + " |" for label, scores in scored]
         lines += ["", "Plans of 6 waypoints (3 s), the expert's GT too, are extended to the PDM score's 4 s by "
                   "repeating their last step (metrics/closed_loop.py).", ""]
+    lines += seed_noise(results, records)
     lines += ["## DynFlowDrive's plans", ""] + [f"![{p}]({p})" for p in pictures] + [""]
     if health:
         lines += ["## DynFlowDrive's world model (`dynflowdrive world-health`, the first val samples)", "",
@@ -124,11 +163,12 @@ def write_report(out: Path, records: dict[str, dict], references: dict[str, dict
 
 def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, progress: bool = True,
              pictures: int = 3, extra: tuple[str, ...] = (), runs: str | Path | None = None,
-             scale: str = MAIN_SCALE, overwrite: bool = False) -> Path:
+             scale: str = MAIN_SCALE, overwrite: bool = False, results: str | Path = SUITE_RESULTS) -> Path:
     """Run the main job into ``out``; returns the report's path.
 
     ``runs`` is where the two runs live, as ``RUNS/VARIANT/seedN`` like the ablation suite's: pointing it at
     a suite's ``results/runs`` reuses that suite's seed runs of the same config instead of training again.
+    ``results`` holds the suite's summaries the report quotes for the seed noise (the repository's results/).
     ``out`` must be new, empty or the main job's own (``overwrite``: write into another folder, deleting
     nothing there); a data folder that holds another dataset than the config's is refused, never replaced.
     """
@@ -179,7 +219,7 @@ def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, 
         health = format_world_health(figures)
     seconds["report, pictures and world-model health"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - start
-    report = write_report(out, records, references, names, seconds, "dynflowdrive main", health)
+    report = write_report(out, records, references, names, seconds, "dynflowdrive main", health, Path(results))
     atomic_write_text(out / "main.json", json.dumps({"runs": records, "references": references,
                                                      "seconds": seconds}, indent=1))
     return report
