@@ -287,15 +287,17 @@ def test_a_grid_world_latent_for_another_rig_than_the_data_is_a_one_line_error(t
 def test_paired_seeds_give_variants_that_spare_the_planner_its_exact_weights(tmp_path):
     # Dyn-WM under the recommended reading trains its world model beside the planner, never through it: with the
     # same seed it must leave the planner exactly as vanilla's, dropout and the flow's noise draws included (the
-    # world model draws from its own generator, so it cannot shift the planner's dropout masks)
-    common = ("model.dropout=0.2", "train.max_steps=6", *TWO_VIEWS)
+    # world model draws from its own generator, so it cannot shift the planner's dropout masks), and with a clip
+    # that binds at every step (the world's gradients are clipped apart from the planner's), the conv field too
+    common = ("model.dropout=0.2", "train.max_steps=6", "train.grad_clip=0.01", *TWO_VIEWS)
     recommended = ("world_model.features=grid", "world_model.loss_modes=gt", "world_model.grid=[2,2]")
-    weights = {}
-    for name, extra in (("vanilla", ()), ("dyn_wm", recommended)):
-        path = train(tiny(name, *common, *extra), tmp_path / name, fake_data(8), verbose=False)
-        weights[name] = load_file(path)
-    assert weights["vanilla"].keys() == weights["dyn_wm"].keys()
-    assert all(torch.equal(weights["vanilla"][k], weights["dyn_wm"][k]) for k in weights["vanilla"])
+    runs = {"vanilla": ("vanilla", ()), "transformer": ("dyn_wm", recommended),
+            "conv": ("dyn_wm", (*recommended, "world_model.field=conv"))}
+    weights = {name: load_file(train(tiny(variant, *common, *extra), tmp_path / name, fake_data(8), verbose=False))
+               for name, (variant, extra) in runs.items()}
+    for name in ("transformer", "conv"):
+        assert weights["vanilla"].keys() == weights[name].keys()
+        assert all(torch.equal(weights["vanilla"][k], weights[name][k]) for k in weights["vanilla"]), name
     # and the pairing is not vacuous: another seed moves the planner
     other = load_file(train(tiny("vanilla", *common, "seed=1"), tmp_path / "seed1", fake_data(8), verbose=False))
     assert not all(torch.equal(weights["vanilla"][k], other[k]) for k in other)

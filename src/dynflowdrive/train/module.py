@@ -19,7 +19,9 @@ of the global batch.
 
 The VAE is frozen and never reaches the optimiser; the planner is the only part a checkpoint holds
 (``train/checkpoint.py``), so inference builds neither the VAE nor the world model.
-AdamW with linear warmup + cosine decay; gradient clipping and bf16 autocast are the Trainer's (``train/loop.py``).
+AdamW with linear warmup + cosine decay; bf16 autocast is the Trainer's (``train/loop.py``). Gradients are
+clipped to ``train.grad_clip`` per part, the planner's apart from the world's (:meth:`configure_gradient_clipping`),
+so the world model's gradients never rescale the planner's.
 
 Paired seeds: the planner is built from the global RNG; the world features and the world model initialise from
 a stream of their own, and their noise (L_flow's eps and s, an anchor rollout's eps) comes from generators of
@@ -205,6 +207,19 @@ class PlannerModule(L.LightningModule):
         metrics = {"val/l2": plan.mean(), "val/min_l2": distances.min(dim=1).values.mean(),
                    "val/score_accuracy": (output.best_mode == losses["selected"]).float().mean()}
         self.log_dict(metrics, batch_size=len(batch), prog_bar=False, sync_dist=self._distributed)  # weighted mean
+
+    def configure_gradient_clipping(self, optimizer: torch.optim.Optimizer, gradient_clip_val: float | None = None,
+                                    gradient_clip_algorithm: str | None = None) -> None:
+        """Clip the gradient norm of the planner and of the world's trainable parts each on its own: one norm
+        over both would let the world model's gradients scale the planner's down, so a world model that never
+        reaches the planner would still change it (paired seeds)."""
+        if not gradient_clip_val:
+            return
+        world = [p for part in (self.world_features, self.world_model) if part is not None for p in part.parameters()]
+        for parameters in (list(self.planner.parameters()), world):
+            grads = [p for p in parameters if p.grad is not None]
+            if grads:
+                torch.nn.utils.clip_grad_norm_(grads, gradient_clip_val)
 
     def configure_optimizers(self) -> dict:
         """AdamW over the planner, the world features' trainable part and the world model (not the VAE)."""
