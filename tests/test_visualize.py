@@ -234,7 +234,14 @@ def test_world_health_command_writes_its_figures_and_keeps_foreign_files(flow_ru
     assert 0.0 <= health["counterfactual_ranking"] <= 1.0 and set(health["counterfactual_by_kind"]) == {
         "left", "right", "slower", "faster", "other"}
     assert health["mode_spread_s"] >= 0 and health["noise_spread_s"] == 0.0  # rollouts start from the clean z_w(t)
-    assert 0.0 <= health["nstar_changed"] <= 1.0
+    assert 0.0 <= health["nstar_changed"] <= 1.0 and "rendered_ranking" not in health  # only when asked for
+    rendered = tmp_path / "rendered.json"
+    assert main(["world-health", "--checkpoint", str(flow_run.path), "--data", str(flow_run.root), "--limit", "6",
+                 "--batch-size", "3", "--rendered", "2", "--out", str(rendered), "--quiet"]) == 0
+    assert "rendered ranking" in capsys.readouterr().out
+    again = json.loads(rendered.read_text())
+    assert 0.0 <= again["rendered_ranking"] <= 1.0
+    assert again["counterfactual_ranking"] == health["counterfactual_ranking"]  # the rest as without renders
     foreign = tmp_path / "mine.json"
     foreign.write_text("{}")
     assert main(["world-health", "--checkpoint", str(flow_run.path), "--data", str(flow_run.root),

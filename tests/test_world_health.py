@@ -20,6 +20,7 @@ from dynflowdrive.world_health import (
     auroc,
     bootstrap_interval,
     counterfactual_errors,
+    family_ranking,
     perturbed_trajectories,
     similar_pairs,
 )
@@ -54,6 +55,20 @@ def test_auroc_pairs_and_interval_on_hand_values():
     # modes 0 and 2 are within 0.3 m of ADE and differ in safety; 1 is far; 3 is as unsafe as 0
     unsafe, safe = similar_pairs(np.array([1.0, 2.0, 1.2, 1.1]), np.array([True, False, False, True]))
     assert sorted(zip(unsafe.tolist(), safe.tolist(), strict=True)) == [(0, 2), (3, 2)]
+
+
+def test_family_ranking_on_hand_values():
+    futures = torch.randn(2, 3, TOKENS, WIDTH, generator=torch.Generator().manual_seed(0))
+    assert family_ranking(futures, futures).tolist() == [1.0, 1.0]  # every trajectory's own consequence
+    same = futures[:, :1].expand_as(futures)  # one prediction whatever the trajectory: every pair a tie
+    assert family_ranking(same, futures).tolist() == [0.5, 0.5]
+    swapped = futures[:, :2].flip(1)  # two conditions, each predicting the other's future
+    assert family_ranking(swapped, futures[:, :2]).tolist() == [0.0, 0.0]
+    # by hand: futures 0, 1, 10 (one token, one channel) and predictions 0, 5, 10 under the three conditions:
+    # for future 1 the prediction under 0 (error 1) beats its own (16); every other ordered pair succeeds
+    hand = family_ranking(torch.tensor([0.0, 5.0, 10.0]).reshape(1, 3, 1, 1), torch.tensor([0.0, 1.0, 10.0])
+                          .reshape(1, 3, 1, 1))
+    assert hand.item() == pytest.approx(5 / 6)
 
 
 def _toy(count: int, generator: torch.Generator, mixing: torch.Tensor) -> tuple[torch.Tensor, ...]:

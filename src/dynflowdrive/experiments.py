@@ -713,13 +713,15 @@ def _suffix(suite: str, home: str) -> str:
 
 
 HEALTH_SAMPLES = 240  # val samples of every run's world-health figures (the first ones, about 6 scenes)
-HEALTH_KEYS = ("latent_change", "rollout_skill", "counterfactual_ranking", "mode_spread_s", "mode_spread_rec",
-               "safety_auroc_s", "safety_auroc_rec", "nstar_changed", "nstar_unsafe", "closest_unsafe")
+HEALTH_RENDERED = 4  # alternatives per sample whose futures are rendered for rendered_ranking (where readable)
+HEALTH_KEYS = ("latent_change", "rollout_skill", "counterfactual_ranking", "rendered_ranking", "mode_spread_s",
+               "mode_spread_rec", "safety_auroc_s", "safety_auroc_rec", "nstar_changed", "nstar_unsafe",
+               "closest_unsafe")
 
 
 def run_health(record: dict, data_root: Path, folder: Path) -> dict | None:
     """A flow run's world-health figures on the first HEALTH_SAMPLES val samples, kept in its folder."""
-    from dynflowdrive.train.checkpoint import world_weights_path
+    from dynflowdrive.train.checkpoint import checkpoint_record, world_weights_path
     from dynflowdrive.world_health import world_health_of_checkpoint, write_world_health
 
     path = folder / "world_health.json"
@@ -728,7 +730,10 @@ def run_health(record: dict, data_root: Path, folder: Path) -> dict | None:
     checkpoint = Path(record["checkpoint"])
     if not world_weights_path(checkpoint).is_file():
         return None  # no flow world model (vanilla)
-    health = world_health_of_checkpoint(checkpoint, data_root, "val", limit=HEALTH_SAMPLES, progress=False)
+    world = checkpoint_record(checkpoint)["config"]["world_model"]
+    readable = world["features"] != "scene" and world.get("target_queries", "current") == "current"
+    health = world_health_of_checkpoint(checkpoint, data_root, "val", limit=HEALTH_SAMPLES, progress=False,
+                                        rendered=HEALTH_RENDERED if readable else 0)
     write_world_health(health, path)
     return json.loads(path.read_text())
 

@@ -23,6 +23,12 @@ t + delta:
   with a bootstrap 95 % interval (BOOTSTRAP resamples of the pairs, seeded) and the number of pairs.
 - ``nstar_changed``: the share of samples whose n* is not the L2-closest mode; on those samples the unsafe
   rates of n* and of the L2-closest mode (``nstar_unsafe``, ``closest_unsafe``).
+- ``rendered_ranking`` (with ``rendered`` alternatives, the synthetic world only): the world renders what each
+  of ``rendered`` alternative trajectories of the counterfactual family (``data/counterfactual.py``) would have
+  led to at t + delta; over the GT and the alternatives, the share of ordered pairs (a, b) in which the rollout
+  under a is closer to a's own future than the rollout under b is (ties 1/2; :func:`family_ranking`). Chance
+  is 0.5, a world model that predicts every trajectory's consequence 1. Unlike ``counterfactual_ranking`` it
+  compares each trajectory with its own future, not every trajectory with the logged one.
 
 Dimensions: B batch, M modes, P perturbations, T waypoints, Ns tokens, D width.
 """
@@ -92,6 +98,77 @@ def counterfactual_errors(world_model, z_t: Tensor, z_next: Tensor, gt: Tensor, 
     """
     rollout = world_model.rollout(z_t, torch.cat([gt[:, None], alternatives], dim=1), generator=generator)
     return reconstruction_error(rollout.final, z_next), rollout.final[:, 0]
+
+
+def family_ranking(predictions: Tensor, futures: Tensor) -> Tensor:
+    """Per sample, the share of ordered pairs (a, b), a != b, of its C conditions in which the prediction under a
+    is closer (mean squared error) to a's own future than the prediction under b is; ties count 1/2.
+
+    Args:
+        predictions: (B, C, Ns, D) the rollout's end under each condition.
+        futures: (B, C, Ns, D) each condition's own future.
+    Returns:
+        (B,) in [0, 1].
+    """
+    conditions = predictions.shape[1]
+    errors = (predictions[:, :, None] - futures[:, None]).double().pow(2).mean(dim=(3, 4))  # (B, C under, C future)
+    own = errors.diagonal(dim1=1, dim2=2)[:, None, :]  # (B, 1, C): the prediction under a against a's future
+    better = (own < errors).double() + 0.5 * (own == errors).double()  # (B, b, a)
+    pairs = ~torch.eye(conditions, dtype=torch.bool)
+    return (better * pairs).sum(dim=(1, 2)) / pairs.sum()
+
+
+@dataclass
+class RenderedFutures:
+    """The counterfactual family's alternatives of a batch and the world latent of each one's rendered future.
+
+    Attributes:
+        trajectories: (B, A, T, 3) ego frame at t.
+        latents: (B, A, Ns, D) z_w of the cameras at t + delta seen from where each alternative is then.
+        valid: (B,) whether the sample has a frame at t + delta.
+    """
+
+    trajectories: Tensor
+    latents: Tensor
+    valid: Tensor
+
+
+def rendered_futures(dataset, samples: list[int], count: int, features, queries: Tensor) -> RenderedFutures:
+    """Render and read the futures of ``count`` alternatives for samples ``samples`` of a SyntheticDataset.
+
+    The alternatives are drawn as training draws its counterfactuals (``data/counterfactual.py``, seeded per
+    split, scene and key frame); z_w is read from the frozen VAE latents as the logged future's is.
+
+    Args:
+        dataset: the SyntheticDataset the batch came from.
+        samples: its indices of the batch's samples.
+        count: A alternatives per sample.
+        features: the run's world features (``features: vae`` or ``grid``).
+        queries: (B, Ns, D) the planner's scene queries at t (what ``vae`` features read the future with).
+    """
+    from dynflowdrive.data.counterfactual import FutureRenderer, alternatives, scene_rng
+    from dynflowdrive.data.synthetic import SPLITS
+    from dynflowdrive.model.latent_store import COUNTERFACTUAL_SEED
+
+    delta, steps = dataset.data.delta, dataset.data.num_future
+    renderer, scene_of = None, None
+    trajectories, images, valid = [], [], []
+    for i in samples:
+        scene_index, k = dataset.index[i]
+        if scene_index != scene_of:  # samples are scene-major: one scene's renderer at a time
+            renderer, scene_of = FutureRenderer(dataset.root / dataset.scene_names[scene_index],
+                                                dataset.manifest["world"]), scene_index
+        rng = scene_rng(COUNTERFACTUAL_SEED, SPLITS.index(dataset.split), scene_index, k)
+        drawn = alternatives(renderer.ego_speed(k), count, steps, rng)  # (A, T, 3)
+        ok = k + delta < renderer.keyframes
+        trajectories.append(drawn)
+        images.append(renderer.render(k, drawn, delta) if ok else np.zeros((count, *renderer.image_shape), np.uint8))
+        valid.append(ok)
+    frames = torch.from_numpy(np.stack(images))  # (B, A, V, 3, H, W)
+    latents = features.latents(frames.flatten(0, 1))  # (B*A, V, C, h, w)
+    repeated = queries.repeat_interleave(count, dim=0)  # (B*A, Ns, D)
+    read = features.read(latents, repeated).unflatten(0, (len(samples), count))  # (B, A, Ns, D)
+    return RenderedFutures(torch.from_numpy(np.stack(trajectories)), read, torch.tensor(valid))
 
 
 def unsafe_modes(trajectories: np.ndarray, batch: Batch, cell_size: float) -> np.ndarray:
@@ -167,6 +244,12 @@ class HealthAccumulator:
     changed: list[bool] = field(default_factory=list)
     nstar_unsafe: list[bool] = field(default_factory=list)
     closest_unsafe: list[bool] = field(default_factory=list)
+    family: list[float] = field(default_factory=list)
+
+    def add_family(self, batch: Batch, ranking: Tensor, valid: Tensor) -> None:
+        """Add one batch's :func:`family_ranking` (B,), counted where the sample and its renders have a future."""
+        keep = batch.next_valid.numpy() & batch.gt_trajectory_mask.all(dim=1).numpy() & valid.numpy()
+        self.family += ranking.numpy()[keep].tolist()
 
     def update(self, batch: Batch, trajectories: Tensor, stability: Tensor, reconstruction: Tensor,
                z_t: Tensor, z_next: Tensor, selected: Tensor, closest: Tensor, gt_final: Tensor,
@@ -243,6 +326,8 @@ class HealthAccumulator:
         result["nstar_changed"] = _mean(self.changed)
         result["nstar_unsafe"] = _mean(self.nstar_unsafe)
         result["closest_unsafe"] = _mean(self.closest_unsafe)
+        if self.family:
+            result["rendered_ranking"] = _mean(self.family)
         result["targets"] = TARGETS
         return result
 
@@ -287,15 +372,18 @@ def format_world_health(health: dict) -> str:
         f"- safety AUROC of S {pick('safety_auroc_s')} [{low:.2f}, {high:.2f}], of L_rec "
         f"{health['safety_auroc_rec']:.3g}, over {health['safety_pairs']} mode pairs within {SIMILAR_ADE} m of ADE",
         f"- n* differs from the L2-closest mode in {100 * health['nstar_changed']:.1f}% of samples "
-        f"(unsafe there: n* {health['nstar_unsafe']:.2f}, L2-closest {health['closest_unsafe']:.2f})"])
+        f"(unsafe there: n* {health['nstar_unsafe']:.2f}, L2-closest {health['closest_unsafe']:.2f})",
+        *([f"- rendered ranking {health['rendered_ranking']:.3g} (chance 0.5): each trajectory's rollout against its "
+           "own rendered future"] if "rendered_ranking" in health else [])])
 
 
 @torch.inference_mode()
 def measure_batch(flow, planner, batch: Batch, accumulator: HealthAccumulator, times: Tensor,
-                  output=None) -> None:
+                  output=None, rendered: RenderedFutures | None = None) -> None:
     """Run the world model of ``flow`` (``visualize.FlowWorld``) on one batch and add it to ``accumulator``.
 
-    ``output`` is the planner's output of ``batch`` when the caller already has it.
+    ``output`` is the planner's output of ``batch`` when the caller already has it; ``rendered`` the batch's
+    rendered counterfactual futures, for ``rendered_ranking``.
     """
     from dynflowdrive.train.world_terms import selected_modes, world_terms
 
@@ -313,10 +401,15 @@ def measure_batch(flow, planner, batch: Batch, accumulator: HealthAccumulator, t
     noise_rec = torch.stack([reconstruction_error(draw.final, terms.z_next)[:, 0] for draw in draws])
     accumulator.update(batch, output.trajectories, terms.stability, terms.reconstruction, terms.z_t, terms.z_next,
                        selected, closest, gt_final, counterfactual, noise_s, noise_rec)
+    if rendered is not None:
+        conditions = torch.cat([gt[:, None], rendered.trajectories.to(gt.dtype)], dim=1)  # (B, 1 + A, T, 3)
+        finals = world.rollout(terms.z_t, conditions, generator=generator).final
+        futures = torch.cat([terms.z_next[:, None], rendered.latents.to(terms.z_next.dtype)], dim=1)
+        accumulator.add_family(batch, family_ranking(finals, futures), rendered.valid)
 
 
 def world_health_of_checkpoint(checkpoint: str | Path, data: str | Path, split: str = "val", batch_size: int = 16,
-                               limit: int | None = None, progress: bool = True) -> dict:
+                               limit: int | None = None, progress: bool = True, rendered: int = 0) -> dict:
     """The health figures of a run's flow world model on a split of a synthetic dataset.
 
     Args:
@@ -326,6 +419,11 @@ def world_health_of_checkpoint(checkpoint: str | Path, data: str | Path, split: 
         batch_size: samples per batch.
         limit: score only the first ``limit`` samples (None: the whole split).
         progress: a tqdm bar over batches.
+        rendered: alternatives per sample whose futures are rendered for ``rendered_ranking`` (0: none). Needs
+            ``features: vae`` (read with the queries of t) or ``grid``.
+    Raises:
+        UserError: no flow world model beside the checkpoint, an empty split, or ``rendered`` for features the
+            rendered futures cannot be read with.
     """
     from tqdm import tqdm
 
@@ -343,13 +441,24 @@ def world_health_of_checkpoint(checkpoint: str | Path, data: str | Path, split: 
     if len(dataset) == 0:
         raise UserError(f"{data}: split {split!r} has no samples")
     check_inputs(checkpoint_record(checkpoint).get("inputs"), dataset[0], Path(checkpoint), f"{data} ({split})")
+    world = config.world_model
+    if rendered and (world.features == "scene" or world.target_queries == "next"):
+        raise UserError(f"{checkpoint}: rendered futures are read like the logged one only with world_model.features "
+                        f"vae or grid and target_queries current; this run has {world.features} and "
+                        f"{world.target_queries}")
     count = len(dataset) if limit is None else min(limit, len(dataset))
     times = torch.arange(1, config.data.num_future + 1, dtype=torch.float32) / config.world.keyframe_hz
     accumulator = HealthAccumulator(config.data.drivable_resolution)
     starts = range(0, count, batch_size)
     for start in tqdm(starts, desc="world-health", unit="batch", disable=not progress):
-        batch = collate([dataset[i] for i in range(start, min(start + batch_size, count))])
-        measure_batch(flow, planner, batch, accumulator, times)
+        indices = list(range(start, min(start + batch_size, count)))
+        batch = collate([dataset[i] for i in indices])
+        output = futures = None
+        if rendered:
+            with torch.inference_mode():
+                output = planner.forward_batch(batch)
+                futures = rendered_futures(dataset, indices, rendered, flow.features, output.scene)
+        measure_batch(flow, planner, batch, accumulator, times, output, futures)
     return accumulator.compute()
 
 
