@@ -262,8 +262,10 @@ def test_the_recommended_suite_runs_past_the_first_epoch_with_its_component_rows
 
 def test_the_live_suite_adds_one_lever_per_row_on_the_recommended_reading():
     keys = suite_variants(experiments.SUITES["live"])
-    assert keys == ["vanilla", "dfd_recommended", "dfd_conv", "dfd_live", "dfd_live_cf"]
-    worlds = [experiments.run_config(experiments.VARIANTS[key], "long", seed=0).world_model for key in keys[1:]]
+    assert keys == ["vanilla", "dfd_recommended", "dfd_conv", "dfd_live", "dfd_live_cf", "dfd_live_cf_spread"]
+    configs = [experiments.run_config(experiments.VARIANTS[key], "long", seed=0) for key in keys[1:]]
+    assert [config.selection.normalise for config in configs] == ["none"] * 4 + ["spread"]
+    worlds = [config.world_model for config in configs[:4]]
     levers = [("field", "grid", "alpha", "target", "zero_time_share", "counterfactuals")]
     values = [tuple(getattr(world, name) for name in levers[0]) for world in worlds]
     assert values == [("transformer", (2, 4), 0.1, "displacement", 0.0, 0),
