@@ -725,7 +725,7 @@ HEALTH_KEYS = ("latent_change", "rollout_skill", "counterfactual_ranking", "rend
 def run_health(record: dict, data_root: Path, folder: Path) -> dict | None:
     """A flow run's world-health figures on the first HEALTH_SAMPLES val samples, kept in its folder."""
     from dynflowdrive.train.checkpoint import checkpoint_record, world_weights_path
-    from dynflowdrive.world_health import world_health_of_checkpoint, write_world_health
+    from dynflowdrive.world_health import can_render, world_health_of_checkpoint, write_world_health
 
     path = folder / "world_health.json"
     if path.is_file():
@@ -734,7 +734,7 @@ def run_health(record: dict, data_root: Path, folder: Path) -> dict | None:
     if not world_weights_path(checkpoint).is_file():
         return None  # no flow world model (vanilla)
     world = checkpoint_record(checkpoint)["config"]["world_model"]
-    readable = world["features"] != "scene" and world.get("target_queries", "current") == "current"
+    readable = can_render(world["features"], world.get("target_queries", "current"))
     health = world_health_of_checkpoint(checkpoint, data_root, "val", limit=HEALTH_SAMPLES, progress=False,
                                         rendered=HEALTH_RENDERED if readable else 0)
     write_world_health(health, path)

@@ -146,7 +146,7 @@ def rendered_futures(dataset, samples: list[int], count: int, features, queries:
         features: the run's world features (``features: vae`` or ``grid``).
         queries: (B, Ns, D) the planner's scene queries at t (what ``vae`` features read the future with).
     """
-    from dynflowdrive.data.counterfactual import FutureRenderer, alternatives, scene_rng
+    from dynflowdrive.data.counterfactual import FutureRenderer
     from dynflowdrive.data.synthetic import SPLITS
     from dynflowdrive.model.latent_store import COUNTERFACTUAL_SEED
 
@@ -158,8 +158,7 @@ def rendered_futures(dataset, samples: list[int], count: int, features, queries:
         if scene_index != scene_of:  # samples are scene-major: one scene's renderer at a time
             renderer, scene_of = FutureRenderer(dataset.root / dataset.scene_names[scene_index],
                                                 dataset.manifest["world"]), scene_index
-        rng = scene_rng(COUNTERFACTUAL_SEED, SPLITS.index(dataset.split), scene_index, k)
-        drawn = alternatives(renderer.ego_speed(k), count, steps, rng)  # (A, T, 3)
+        drawn = renderer.draw(k, count, steps, COUNTERFACTUAL_SEED, SPLITS.index(dataset.split), scene_index)
         ok = k + delta < renderer.keyframes
         trajectories.append(drawn)
         images.append(renderer.render(k, drawn, delta) if ok else np.zeros((count, *renderer.image_shape), np.uint8))
@@ -248,7 +247,7 @@ class HealthAccumulator:
 
     def add_family(self, batch: Batch, ranking: Tensor, valid: Tensor) -> None:
         """Add one batch's :func:`family_ranking` (B,), counted where the sample and its renders have a future."""
-        keep = batch.next_valid.numpy() & batch.gt_trajectory_mask.all(dim=1).numpy() & valid.numpy()
+        keep = _scored(batch) & valid.numpy()
         self.family += ranking.numpy()[keep].tolist()
 
     def update(self, batch: Batch, trajectories: Tensor, stability: Tensor, reconstruction: Tensor,
@@ -270,7 +269,7 @@ class HealthAccumulator:
             noise_stability: (R, B) S of mode 0 over R noise draws.
             noise_reconstruction: (R, B) its L_rec over the same draws.
         """
-        valid = batch.next_valid.numpy() & batch.gt_trajectory_mask.all(dim=1).numpy()
+        valid = _scored(batch)
         if not valid.any():
             return
         keep = torch.from_numpy(valid)
@@ -330,6 +329,16 @@ class HealthAccumulator:
             result["rendered_ranking"] = _mean(self.family)
         result["targets"] = TARGETS
         return result
+
+
+def _scored(batch: Batch) -> np.ndarray:
+    """(B,) the samples the figures count: a frame at t + delta and a complete GT."""
+    return batch.next_valid.numpy() & batch.gt_trajectory_mask.all(dim=1).numpy()
+
+
+def can_render(features: str, target_queries: str) -> bool:
+    """Whether rendered futures read like the logged one: ``vae`` (with the queries of t) or ``grid`` features."""
+    return features != "scene" and target_queries == "current"
 
 
 def _mean(values: list) -> float:
@@ -442,7 +451,7 @@ def world_health_of_checkpoint(checkpoint: str | Path, data: str | Path, split: 
         raise UserError(f"{data}: split {split!r} has no samples")
     check_inputs(checkpoint_record(checkpoint).get("inputs"), dataset[0], Path(checkpoint), f"{data} ({split})")
     world = config.world_model
-    if rendered and (world.features == "scene" or world.target_queries == "next"):
+    if rendered and not can_render(world.features, world.target_queries):
         raise UserError(f"{checkpoint}: rendered futures are read like the logged one only with world_model.features "
                         f"vae or grid and target_queries current; this run has {world.features} and "
                         f"{world.target_queries}")

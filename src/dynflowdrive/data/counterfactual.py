@@ -107,6 +107,11 @@ class FutureRenderer:
         """The ego's speed (m/s) at key frame k."""
         return float(self.log["ego"][int(self.log["keyframe_steps"][k]), 3])
 
+    def draw(self, k: int, count: int, num_future: int, seed: int, split_index: int, scene_index: int) -> np.ndarray:
+        """Key frame k's ``count`` alternatives (A, T, 3), drawn from :func:`scene_rng` of this scene's place (its
+        split's index in ``synthetic.SPLITS`` and its own in the split) at the ego's logged speed."""
+        return alternatives(self.ego_speed(k), count, num_future, scene_rng(seed, split_index, scene_index, k))
+
     def render(self, k: int, trajectories: np.ndarray, delta: int) -> np.ndarray:
         """The cameras (A, V, 3, H, W) uint8 at key frame k + delta from the pose each trajectory (A, T, 3), in
         the ego frame of key frame k, reaches then; the other road users are where the log has them."""
@@ -142,7 +147,6 @@ def render_counterfactuals(folder: Path, world: dict, delta: int, num_future: in
     images = np.zeros((frames, count, *scene.image_shape), np.uint8)
     valid = np.arange(frames) + delta < frames
     for k in np.nonzero(valid)[0]:
-        rng = scene_rng(seed, split_index, scene_index, int(k))
-        trajectories[k] = alternatives(scene.ego_speed(int(k)), count, num_future, rng)
+        trajectories[k] = scene.draw(int(k), count, num_future, seed, split_index, scene_index)
         images[k] = scene.render(int(k), trajectories[k], delta)
     return CounterfactualScene(trajectories, images, valid)

@@ -186,11 +186,11 @@ class VelocityNetwork(nn.Module):
         # the trajectory embedding (D) into the modulation of every block, beside the flow time (W)
         self.trajectory_modulation = nn.Linear(latent_width, width) if config.trajectory_modulation else None
 
-    def project(self, h: Tensor, trajectory: Tensor) -> FlowCondition:
-        """The condition of R sample-modes: h (R, Ns+1, D) projected, and the trajectory embedding (R, D)
-        into the blocks' modulation with ``trajectory_modulation`` (batch and modes are filled by the caller)."""
+    def project(self, h: Tensor, trajectory: Tensor, batch: int, modes: int) -> FlowCondition:
+        """The condition of R = batch * modes sample-modes: h (R, Ns+1, D) projected, and the trajectory
+        embedding (R, D) into the blocks' modulation with ``trajectory_modulation``."""
         modulation = self.trajectory_modulation(trajectory) if self.trajectory_modulation is not None else None
-        return FlowCondition(self.condition(h, self.position), 0, 0, modulation)
+        return FlowCondition(self.condition(h, self.position), batch, modes, modulation)
 
     def forward(self, x: Tensor, s: Tensor, condition: FlowCondition) -> Tensor:
         """The network output (displacement or velocity, as trained).
@@ -263,10 +263,10 @@ class ConvVelocityNetwork(nn.Module):
         """(R, V*rows*columns, D) view-major, row-major -> (R*V, D, rows, columns)."""
         return tokens.unflatten(1, (self.views, *self.grid)).flatten(0, 1).permute(0, 3, 1, 2)
 
-    def project(self, h: Tensor, trajectory: Tensor) -> FlowCondition:
-        """The condition of R sample-modes: the latent tokens of h (R, Ns+1, D) as the context stacked with
-        x_s, the trajectory embedding (R, D) into every block's modulation."""
-        return FlowCondition([], 0, 0, self.trajectory(trajectory), h[:, :-1])
+    def project(self, h: Tensor, trajectory: Tensor, batch: int, modes: int) -> FlowCondition:
+        """The condition of R = batch * modes sample-modes: the latent tokens of h (R, Ns+1, D) as the context
+        stacked with x_s, the trajectory embedding (R, D) into every block's modulation."""
+        return FlowCondition([], batch, modes, self.trajectory(trajectory), h[:, :-1])
 
     def forward(self, x: Tensor, s: Tensor, condition: FlowCondition) -> Tensor:
         """The network output (displacement or velocity, as trained).
@@ -330,9 +330,7 @@ class FlowWorldModel(nn.Module):
         trajectory = self.config.lambda_T * self.trajectory_embedding(trajectories)  # (B, M, D)
         latent = (self.config.lambda_z * z_t)[:, None].expand(-1, modes, -1, -1)  # (B, M, Ns, D)
         h = torch.cat([latent, trajectory[:, :, None].to(latent.dtype)], dim=2)  # (B, M, Ns+1, D)
-        condition = self.network.project(h.flatten(0, 1), trajectory.flatten(0, 1).to(latent.dtype))  # B*M rows
-        condition.batch, condition.modes = batch, modes
-        return condition
+        return self.network.project(h.flatten(0, 1), trajectory.flatten(0, 1).to(latent.dtype), batch, modes)
 
     def velocity_output(self, x: Tensor, s: Tensor, condition: FlowCondition) -> Tensor:
         """F_theta(x_s, s, h) per sample and mode (eq. 9).
