@@ -29,7 +29,8 @@ import torch
 from bench_train_step import interleaved_steps
 from common import CACHED, build_module, machine, synchronizer
 from dynflowdrive.config import load_config
-from dynflowdrive.data.dataset import SyntheticDataset, make_loader
+from dynflowdrive.data.loader import make_loader
+from dynflowdrive.data.synthetic.dataset import SyntheticDataset
 from dynflowdrive.train.schedule import adamw
 
 

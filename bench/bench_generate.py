@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from dynflowdrive.config import load_config
-from dynflowdrive.data.synthetic import generate_dataset
+from dynflowdrive.data.synthetic.generate import generate_dataset
 
 
 def main() -> None:

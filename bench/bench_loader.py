@@ -15,8 +15,9 @@ import time
 
 import torch
 
-from dynflowdrive.data.dataset import SCENE_FILES, SyntheticDataset, make_loader
+from dynflowdrive.data.loader import make_loader
 from dynflowdrive.data.store import check_files
+from dynflowdrive.data.synthetic.dataset import SCENE_FILES, SyntheticDataset
 
 
 def scene_costs(data: str, scenes: int) -> tuple[float, float]:

@@ -23,7 +23,8 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from dynflowdrive.config import WorldConfig  # noqa: E402
-from dynflowdrive.data.synthetic import generate_dataset  # noqa: E402
+from dynflowdrive.data.synthetic.generate import generate_dataset  # noqa: E402
+from dynflowdrive.data.synthetic.logs import build_scene_from_log  # noqa: E402
 from dynflowdrive.metrics import pdm, pdm_reference  # noqa: E402
 
 
@@ -57,7 +58,7 @@ def main() -> None:
         with np.load(folder / "log.npz") as log:
             arrays = {key: log[key] for key in log.files}
         map_data = json.loads((folder / "map.json").read_text())
-    scene = pdm.build_scene_from_log(arrays, map_data, args.step)
+    scene = build_scene_from_log(arrays, map_data, args.step)
     print(f"scene {folder.name} step {args.step}: {int(scene.agent_present[0].sum())} road users, "
           f"{len(scene.lanes)} lanes, {len(scene.drivable_area)} drivable polygons, "
           f"ego {scene.ego_velocity[0]:.1f} m/s")

@@ -17,8 +17,8 @@ import time  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dynflowdrive.render import GroundRaster, Renderer, lidar_bev, make_rig, tile_views  # noqa: E402
-from dynflowdrive.render.renderer import (  # noqa: E402
+from dynflowdrive.data.synthetic.lidar import lidar_bev  # noqa: E402
+from dynflowdrive.data.synthetic.renderer import (  # noqa: E402
     CROSSWALK,
     JUNCTION,
     MARKING_WHITE,
@@ -26,7 +26,10 @@ from dynflowdrive.render.renderer import (  # noqa: E402
     ROAD,
     SHOULDER,
     SIDEWALK,
+    GroundRaster,
+    Renderer,
 )
+from dynflowdrive.geometry.cameras import make_rig, tile_views  # noqa: E402
 
 RESOLUTION = 0.1  # metres per cell of the 2000 x 2000 raster (200 m square centred on the world origin)
 

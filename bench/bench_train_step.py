@@ -34,7 +34,7 @@ from unittest import mock
 
 import torch
 
-import dynflowdrive.train.module as module_namespace
+import dynflowdrive.train.world_terms as module_namespace
 from common import CACHED, build_module, fill_counterfactuals, machine, make_batch, synchronizer
 from dynflowdrive.model.flow_world_model import FlowRollout
 from dynflowdrive.train.module import PlannerModule

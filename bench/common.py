@@ -15,8 +15,8 @@ import torch
 from tests.fakes import CueDataset
 
 from dynflowdrive.config import DataConfig, load_config
-from dynflowdrive.data.dataset import SyntheticDataset
 from dynflowdrive.data.sample import Batch, collate
+from dynflowdrive.data.synthetic.dataset import SyntheticDataset
 from dynflowdrive.train.module import PlannerModule
 
 # latents cached in memory per sample token (the VAE is frozen): the first step encodes, later steps read them,
@@ -70,7 +70,7 @@ def fill_counterfactuals(module: PlannerModule, batch: Batch) -> None:
     rendered ones, which only a stored world's training run prepares (model/latent_store.py)."""
     import numpy as np
 
-    from dynflowdrive.data.counterfactual import alternatives
+    from dynflowdrive.data.synthetic.counterfactual import alternatives
     from dynflowdrive.model.world_features import COUNTERFACTUAL_SUFFIX, encode_views
 
     count, features = module.config.world_model.counterfactuals, module.world_features

@@ -1,4 +1,4 @@
-# The embedded default: the procedural driving world (DESIGN.md section 7).
+# The embedded default: the procedural driving world (docs/design.md section 7).
 # Only values that differ from the defaults in src/dynflowdrive/config.py need to be here;
 # these are spelled out so the file documents the main knobs.
 seed: 0

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from dynflowdrive.config import WorldConfig
-from dynflowdrive.data.synthetic import generate_dataset
+from dynflowdrive.data.synthetic.generate import generate_dataset
 
 # two torch threads on the 2-core machine; one per process when pytest-xdist runs the modules in parallel
 torch.set_num_threads(1 if os.environ.get("PYTEST_XDIST_WORKER") else 2)

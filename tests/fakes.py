@@ -10,12 +10,19 @@ status (x = v t, y = 0) misses the whole curve, which is what a planner that rea
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from dynflowdrive.data.loader import make_loader
 from dynflowdrive.data.sample import Sample, command_from_trajectory
+from dynflowdrive.metrics import pdm_sim as sim
+from dynflowdrive.metrics.pdm import PDMScene
+from dynflowdrive.metrics.pdm_reference import reference_trajectory
+from dynflowdrive.metrics.pdm_sim import DT as SIM_DT
+from dynflowdrive.model.planner import Planner
 
 KAPPA_MAX = 0.04  # 1/m; at 9 m/s for 3 s the lateral offset reaches about 12 m
 SPEED_RANGE = (5.0, 9.0)  # m/s
@@ -125,3 +132,60 @@ def constant_velocity(ego_status: torch.Tensor, num_future: int) -> torch.Tensor
     trajectory = torch.zeros(len(ego_status), num_future, 3)
     trajectory[..., 0] = ego_status[:, :1] * t
     return trajectory
+
+
+def expert_trajectory(log_arrays: Mapping[str, np.ndarray], step: int) -> np.ndarray:
+    """(8, 3) the logged ego poses 0.5, 1.0, ..., 4.0 s after ``step``, in the ego frame at ``step``."""
+    ego = np.asarray(log_arrays["ego"], dtype=np.float64)
+    future = step + int(round(sim.WAYPOINT_INTERVAL / SIM_DT)) * np.arange(1, sim.NUM_WAYPOINTS + 1)
+    if future[-1] >= len(ego):
+        raise ValueError(f"the log ends at step {len(ego) - 1}; the expert at step {step} needs {future[-1]}")
+    pose = ego[step, :3]
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    d = ego[future, :2] - pose[:2]
+    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], sim.wrap(ego[future, 2] - pose[2])], 1)
+
+
+def constant_velocity_trajectory(scene: PDMScene) -> np.ndarray:
+    """(8, 3) straight ahead at the current speed: NavSim's constant-velocity agent."""
+    t = sim.WAYPOINT_INTERVAL * np.arange(1, sim.NUM_WAYPOINTS + 1)
+    return np.stack([scene.ego_velocity[0] * t, np.zeros_like(t), np.zeros_like(t)], axis=1)
+
+
+def score_trajectories(scene: PDMScene, trajectories: np.ndarray, reference: np.ndarray | None = None,
+                       regulariser: sim.VelocityRegulariser = "navsim"):
+    """``pdm.score_trajectories`` against NavSim's EP reference of the scene when none is given."""
+    from dynflowdrive.metrics import pdm
+
+    if reference is None:
+        reference = reference_trajectory(scene, regulariser)
+    return pdm.score_trajectories(scene, trajectories, reference, regulariser)
+
+
+@torch.inference_mode()
+def predict(planner: Planner, dataset: Dataset, batch_size: int = 8, device: str | torch.device = "cpu",
+            num_workers: int = 0) -> dict[str, np.ndarray]:
+    """Plans for every sample of a dataset of Samples, in dataset order.
+
+    Args:
+        planner: the model; it is moved to ``device``, run in eval mode and left in the mode it had.
+        dataset: a map-style dataset of Sample records.
+        batch_size: samples per forward pass.
+        device: where to run.
+        num_workers: DataLoader worker processes.
+    Returns:
+        trajectory (S, T, 3) the plan; trajectories (S, N, T, 3) and scores (S, N) the command's modes;
+        command (S,). NumPy float32 / int64.
+    """
+    loader = make_loader(dataset, batch_size, shuffle=False, workers=num_workers)
+    was_training = planner.training
+    planner.eval().to(device)
+    parts: dict[str, list[np.ndarray]] = {"trajectory": [], "trajectories": [], "scores": [], "command": []}
+    for batch in loader:
+        output = planner.forward_batch(batch.to(device))
+        parts["trajectory"].append(output.best_trajectory.float().cpu().numpy())
+        parts["trajectories"].append(output.trajectories.float().cpu().numpy())
+        parts["scores"].append(output.scores.float().cpu().numpy())
+        parts["command"].append(batch.command.cpu().numpy())
+    planner.train(was_training)
+    return {name: np.concatenate(values) for name, values in parts.items()}

@@ -9,10 +9,10 @@ import pytest
 import torch
 
 from dynflowdrive.config import Config, DataConfig, VaeConfig, WorldModelConfig, config_from_dict, config_to_dict
-from dynflowdrive.data import counterfactual as cf
-from dynflowdrive.data.dataset import SyntheticDataset
 from dynflowdrive.data.sample import collate
-from dynflowdrive.data.world import geometry as geo
+from dynflowdrive.data.synthetic import counterfactual as cf
+from dynflowdrive.data.synthetic.dataset import SyntheticDataset
+from dynflowdrive.geometry import planar as geo
 from dynflowdrive.model import latent_store
 from dynflowdrive.model.world_features import COUNTERFACTUAL_SUFFIX, build_world_features, encode_views
 

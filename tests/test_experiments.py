@@ -7,11 +7,12 @@ import json
 
 import pytest
 
-from dynflowdrive import experiments, main_job
 from dynflowdrive.cli import main
 from dynflowdrive.config import WorldConfig, load_config
-from dynflowdrive.data.synthetic import generate_dataset
-from dynflowdrive.experiments import PAPER_TABLES, RETUNED, Table, ordering_verdict, suite_variants, summarise
+from dynflowdrive.data.synthetic.generate import generate_dataset
+from dynflowdrive.experiments import main_job, reports, runs, suites
+from dynflowdrive.experiments.reports import ordering_verdict, summarise
+from dynflowdrive.experiments.suites import PAPER_TABLES, RETUNED, Table, suite_variants
 
 TINY_RUN = ("world_model.vae_path=", "vae.block_out_channels=[8,16]", "vae.norm_num_groups=8",
             "train.max_steps=4")
@@ -27,15 +28,15 @@ def test_the_paper_suite_trains_each_variant_once():
     assert len(keys) == len(set(keys)) == 12
     assert keys[:5] == ["vanilla", "static_wm", "dyn_wm", "ms_only", "dynflowdrive"]
     assert {"k1", "k3", "k10", "dyn_wm_scene", "select_rec", "vanilla_lr0.00015", "vanilla_lr0.0015"} <= set(keys)
-    config = experiments.run_config(experiments.VARIANTS["k10"], "default", seed=2)
+    config = suites.run_config(suites.VARIANTS["k10"], "default", seed=2)
     assert (config.world_model.num_steps, config.seed, config.model.ego_status) == (10, 2, True)
     assert config.selection.criterion == "l2_rec_stability" and config.train.max_steps == 300
 
 
 def test_the_cost_suite_reuses_the_paper_runs_and_sizes_the_lean_world_model_down():
-    assert suite_variants(experiments.SUITES["cost"]) == ["vanilla", "dynflowdrive", "dfd_lean"]
-    lean = experiments.run_config(experiments.VARIANTS["dfd_lean"], "default", seed=1)
-    default = experiments.run_config(experiments.VARIANTS["dynflowdrive"], "default", seed=1)
+    assert suite_variants(suites.SUITES["cost"]) == ["vanilla", "dynflowdrive", "dfd_lean"]
+    lean = suites.run_config(suites.VARIANTS["dfd_lean"], "default", seed=1)
+    default = suites.run_config(suites.VARIANTS["dynflowdrive"], "default", seed=1)
     world = lean.world_model
     assert (world.width, world.feedforward, world.layers, world.latent_pool) == (64, 128, 1, 4)
     assert (default.world_model.width, default.world_model.layers, default.world_model.latent_pool) == (128, 2, 2)
@@ -63,7 +64,7 @@ def test_mean_and_sample_std_over_seeds_and_the_retuned_row():
     # t(0.975, 1 dof) = 12.706: 4.5 -/+ 12.706 * 0.7071 / sqrt(2)
     assert retuned["ci95"] == pytest.approx([4.5 - 6.353, 4.5 + 6.353], abs=1e-3)
     assert rows[2]["paired_vs_vanilla"]["test_l2_avg"] == {"mean": -0.5, "ci95": None, "seeds": [0]}
-    text = experiments.markdown_tables((table,), {"t": rows})
+    text = reports.markdown_tables((table,), {"t": rows})
     assert "| Vanilla | 2.000 ± 1.000 | 0.10 ± 0.00 | — |" in text
     assert "| 1 | -0.500 (1) | +0.00 (1) |" in text and "| 2 | +4.500 [-1.853, +10.853] (2) |" in text
 
@@ -99,7 +100,7 @@ def world(tmp_path_factory):
 def test_a_run_is_scored_on_val_and_test_and_never_redone(world, tmp_path, monkeypatch):
     out = tmp_path / "run"
     extra = (*TINY_RUN, f"world_model.latent_cache_dir={tmp_path / 'latents'}")
-    first = experiments.run_one(experiments.VARIANTS["dynflowdrive"], 0, "small", world, out, pdm=True, extra=extra)
+    first = runs.run_one(suites.VARIANTS["dynflowdrive"], 0, "small", world, out, pdm=True, extra=extra)
     assert first["val"]["samples"] == first["test"]["samples"] == 8
     assert 0 <= first["test"]["pdms"] <= 100 and first["test"]["l2_avg"] > 0
     subscores = first["test"]["pdm_subscores"]  # NavSim's sub-scores beside the PDMS, 0-100
@@ -107,22 +108,22 @@ def test_a_run_is_scored_on_val_and_test_and_never_redone(world, tmp_path, monke
     assert json.loads((out / "metrics.json").read_text()) == first
     assert list((tmp_path / "latents").glob("latents-train-*.safetensors"))  # the VAE ran once, into the file
     monkeypatch.setattr("dynflowdrive.train.loop.train", lambda *a, **k: pytest.fail("trained again"))
-    assert experiments.run_one(experiments.VARIANTS["dynflowdrive"], 0, "small", world, out, extra=extra) == first
+    assert runs.run_one(suites.VARIANTS["dynflowdrive"], 0, "small", world, out, extra=extra) == first
     # another scoring setting is not another run: the same run, its PDMS scored again (not trained) and kept
-    jerk = experiments.run_one(experiments.VARIANTS["dynflowdrive"], 0, "small", world, out,
+    jerk = runs.run_one(suites.VARIANTS["dynflowdrive"], 0, "small", world, out,
                                extra=(*extra, "pdm.velocity_regulariser=jerk"))
     assert jerk["test"]["pdm_scorer"].startswith("NavSim v1.1 PDM score, jerk velocity fit")
     assert jerk["test"]["l2_avg"] == first["test"]["l2_avg"] and jerk["train_seconds"] == first["train_seconds"]
     assert json.loads((out / "metrics.json").read_text()) == jerk
-    monkeypatch.setattr(experiments, "evaluate_run", lambda *a, **k: pytest.fail("scored again"))
-    assert experiments.run_one(experiments.VARIANTS["dynflowdrive"], 0, "small", world, out,
+    monkeypatch.setattr(runs, "evaluate_run", lambda *a, **k: pytest.fail("scored again"))
+    assert runs.run_one(suites.VARIANTS["dynflowdrive"], 0, "small", world, out,
                                extra=(*extra, "pdm.velocity_regulariser=jerk")) == jerk  # current: read as it is
 
 
 def test_a_world_without_test_split_is_refused(tmp_path, tiny_dataset):
     root, _ = tiny_dataset
     with pytest.raises(ValueError, match="no test split; generate the world with world.test_scenes > 0"):
-        experiments.run_one(experiments.VARIANTS["vanilla"], 0, "small", root, tmp_path / "run")
+        runs.run_one(suites.VARIANTS["vanilla"], 0, "small", root, tmp_path / "run")
 
 
 def test_ablate_command_errors_are_one_line(capsys, tmp_path):
@@ -131,7 +132,7 @@ def test_ablate_command_errors_are_one_line(capsys, tmp_path):
 
 
 def test_main_job_writes_the_report_and_reuses_its_runs(tmp_path, monkeypatch):
-    from dynflowdrive.main_job import main_job
+    from dynflowdrive.experiments.main_job import main_job
 
     config = tmp_path / "world.yaml"
     config.write_text(f"world:\n  train_scenes: 1\n  val_scenes: 1\n  test_scenes: 1\n  scene_seconds: 4.0\n"
@@ -155,7 +156,7 @@ def test_main_job_writes_the_report_and_reuses_its_runs(tmp_path, monkeypatch):
 
 
 def test_the_main_report_quotes_the_suites_seed_noise_beside_its_one_seed(tmp_path):
-    from dynflowdrive.main_job import seed_noise
+    from dynflowdrive.experiments.main_job import seed_noise
 
     records = {"vanilla": record(0.6, 0.60), "dfd_recommended": record(0.55, 0.55)}
     vanilla = {"key": "vanilla", "seeds": 3, "test_l2_avg": [0.675, 0.176]}
@@ -175,7 +176,7 @@ def test_the_main_report_quotes_the_suites_seed_noise_beside_its_one_seed(tmp_pa
 def test_run_lock_excludes_a_second_process_and_is_taken_over_from_a_dead_one(tmp_path):
     import os
 
-    from dynflowdrive.experiments import run_lock
+    from dynflowdrive.experiments.runs import run_lock
 
     with run_lock(tmp_path / "a") as mine:
         assert mine and (tmp_path / "a" / ".lock").read_text() == str(os.getpid())
@@ -190,7 +191,7 @@ def test_run_lock_excludes_a_second_process_and_is_taken_over_from_a_dead_one(tm
 
 def test_tables_only_trains_nothing_and_says_what_is_missing(world, tmp_path, monkeypatch):
     monkeypatch.setattr("dynflowdrive.train.loop.train", lambda *a, **k: pytest.fail("trained"))
-    text = experiments.ablate("components", 2, "small", world, tmp_path, progress=False, train=False).read_text()
+    text = runs.ablate("components", 2, "small", world, tmp_path, progress=False, train=False).read_text()
     assert "**14 of the 14 runs are not finished yet**" in text  # 7 variants (with the lr grid) x 2 seeds
 
 
@@ -205,46 +206,46 @@ def test_a_vae_folder_of_another_architecture_is_refused(tmp_path, monkeypatch):
     (folder / "pretrain_vae.json").write_text(json.dumps(record))
     monkeypatch.setattr("dynflowdrive.train.pretrain_vae.pretrain_vae", lambda *a, **k: pytest.fail("pretrained"))
     same = load_config("configs/dynflowdrive.yaml", [f"world_model.vae_path={folder}"])
-    experiments.ensure_vae(same, tmp_path, progress=False)  # the folder's VAE fits: kept
+    runs.ensure_vae(same, tmp_path, progress=False)  # the folder's VAE fits: kept
     other = load_config("configs/dynflowdrive.yaml", [f"world_model.vae_path={folder}",
                                                       "vae.block_out_channels=[16,32]", "vae.norm_num_groups=16"])
     with pytest.raises(ValueError, match=r"pretrain_vae.json: the VAE there was pretrained with block_out_channels "
                                          r"\[32, 64\], the config asks for \[16, 32\]"):
-        experiments.ensure_vae(other, tmp_path, progress=False)
+        runs.ensure_vae(other, tmp_path, progress=False)
 
 
 def test_a_run_from_before_a_new_switch_still_matches(tmp_path):
     from dynflowdrive.config import config_to_dict
 
-    config = experiments.run_config(experiments.VARIANTS["dynflowdrive"], "small", 0)
+    config = suites.run_config(suites.VARIANTS["dynflowdrive"], "small", 0)
     stored = config_to_dict(config)
     del stored["world_model"]["feature_training"]  # a run made before the switch existed
     weights = tmp_path / "last.safetensors"
     weights.with_suffix(".json").write_text(json.dumps({"config": stored}))
-    experiments.check_same_config(tmp_path, {"checkpoint": str(weights)}, config)
+    runs.check_same_config(tmp_path, {"checkpoint": str(weights)}, config)
     stored["data"]["path"], stored["data"]["workers"] = "elsewhere/synthetic", 0  # moved data, read otherwise
     stored["pdm"]["velocity_regulariser"] = "jerk"  # scored otherwise
     weights.with_suffix(".json").write_text(json.dumps({"config": stored}))
-    experiments.check_same_config(tmp_path, {"checkpoint": str(weights)}, config)  # still the same run
+    runs.check_same_config(tmp_path, {"checkpoint": str(weights)}, config)  # still the same run
     stored["world_model"]["alpha"] = 0.5
     weights.with_suffix(".json").write_text(json.dumps({"config": stored}))
     with pytest.raises(ValueError, match=r"differs in world_model.alpha"):
-        experiments.check_same_config(tmp_path, {"checkpoint": str(weights)}, config)
+        runs.check_same_config(tmp_path, {"checkpoint": str(weights)}, config)
 
 
 def test_the_recommended_config_is_the_papers_reading_with_the_recommended_switches():
     recommended = load_config("configs/dynflowdrive.yaml")
-    assert recommended == load_config("configs/dynflowdrive_paper.yaml", list(experiments.RECOMMENDED))
+    assert recommended == load_config("configs/dynflowdrive_paper.yaml", list(suites.RECOMMENDED))
     assert (recommended.world_model.features, recommended.world_model.loss_modes) == ("grid", "gt")
     # the paper's tables keep its literal reading; the main job runs the recommended one
-    assert experiments.VARIANTS["dynflowdrive"].config == "dynflowdrive_paper"
+    assert suites.VARIANTS["dynflowdrive"].config == "dynflowdrive_paper"
     assert main_job.MAIN_ROWS[1][1] == "dfd_recommended"
 
 
 def test_the_recommended_suite_runs_past_the_first_epoch_with_its_component_rows(tmp_path):
-    keys = suite_variants(experiments.SUITES["recommended"])
+    keys = suite_variants(suites.SUITES["recommended"])
     assert keys == ["vanilla", "dfd_recommended", "dyn_wm_recommended", "ms_recommended", "dynflowdrive"]
-    configs = {key: experiments.run_config(experiments.VARIANTS[key], "long", seed=1) for key in keys}
+    configs = {key: suites.run_config(suites.VARIANTS[key], "long", seed=1) for key in keys}
     train = configs["vanilla"].train
     assert train.max_steps * train.batch_size > 4000  # the default world's 4,000 train key frames
     for key in ("dfd_recommended", "dyn_wm_recommended", "ms_recommended"):
@@ -253,17 +254,17 @@ def test_the_recommended_suite_runs_past_the_first_epoch_with_its_component_rows
     assert configs["dyn_wm_recommended"].selection.criterion == "none"
     assert configs["ms_recommended"].world_model.planner_gradient is False
     assert configs["dynflowdrive"].world_model.features == "vae"
-    health = {key: 0.5 for key in experiments.HEALTH_KEYS}
+    health = {key: 0.5 for key in reports.HEALTH_KEYS}
     results = {"dfd_recommended": [record(1.0, 0.8) | {"world_health": health}]}
-    path = experiments.write_health_table(tmp_path, results, experiments.RECOMMENDED_COMPONENTS, "recommended")
+    path = reports.write_health_table(tmp_path, results, suites.RECOMMENDED_COMPONENTS, "recommended")
     assert path.name == "world_health_recommended.md" and (tmp_path / "world_health_recommended.json").is_file()
     assert "| Dyn-WM + MS (DynFlowDrive) | 0.800 | 0.5 |" in path.read_text()
 
 
 def test_the_live_suite_adds_one_lever_per_row_on_the_recommended_reading():
-    keys = suite_variants(experiments.SUITES["live"])
+    keys = suite_variants(suites.SUITES["live"])
     assert keys == ["vanilla", "dfd_recommended", "dfd_conv", "dfd_live", "dfd_live_cf", "dfd_live_cf_spread"]
-    configs = [experiments.run_config(experiments.VARIANTS[key], "long", seed=0) for key in keys[1:]]
+    configs = [suites.run_config(suites.VARIANTS[key], "long", seed=0) for key in keys[1:]]
     assert [config.selection.normalise for config in configs] == ["none"] * 4 + ["spread"]
     worlds = [config.world_model for config in configs[:4]]
     levers = [("field", "grid", "alpha", "target", "zero_time_share", "counterfactuals")]
@@ -271,50 +272,50 @@ def test_the_live_suite_adds_one_lever_per_row_on_the_recommended_reading():
     assert values == [("transformer", (2, 4), 0.1, "displacement", 0.0, 0),
                       ("conv", (4, 7), 0.0, "velocity", 0.0, 0),
                       ("conv", (4, 7), 0.0, "velocity", 0.5, 0),
-                      ("conv", (4, 7), 0.0, "velocity", 0.5, experiments.COUNTERFACTUALS)]
+                      ("conv", (4, 7), 0.0, "velocity", 0.5, suites.COUNTERFACTUALS)]
     assert all((world.features, world.loss_modes) == ("grid", "gt") for world in worlds)
-    assert "live" in experiments.HEALTH_SUITES  # its runs get their world-health figures
+    assert "live" in suites.HEALTH_SUITES  # its runs get their world-health figures
 
 
 def test_a_suite_other_than_paper_keeps_its_own_tables(tmp_path):
-    table = experiments.SUITES["features"][0]
+    table = suites.SUITES["features"][0]
     results = {"vanilla": [record(0.5, 0.6)], "dfd_grid": [record(0.4, 0.5)]}
-    path = experiments.write_results(tmp_path, (table,), results, "# header\n", "features")
+    path = reports.write_results(tmp_path, (table,), results, "# header\n", "features")
     assert path.name == "tables_features.md" and (tmp_path / "summary_features.json").is_file()
     assert not (tmp_path / "tables.md").exists() and "Ordering" not in path.read_text()
 
 
 def test_the_health_suite_sets_each_switch_and_tabulates_the_health_figures(tmp_path):
-    keys = suite_variants(experiments.SUITES["health"])
+    keys = suite_variants(suites.SUITES["health"])
     assert keys[:2] == ["vanilla", "dynflowdrive"] and len(keys) == len(set(keys)) == 12
-    counterfactual = experiments.run_config(experiments.VARIANTS["dfd_grid_cf"], "main", seed=0).world_model
+    counterfactual = suites.run_config(suites.VARIANTS["dfd_grid_cf"], "main", seed=0).world_model
     assert (counterfactual.features, counterfactual.loss_modes, counterfactual.counterfactuals) == ("grid", "gt", 4)
-    combined = experiments.run_config(experiments.VARIANTS["dfd_grid_gt_spread"], "main", seed=0)
+    combined = suites.run_config(suites.VARIANTS["dfd_grid_gt_spread"], "main", seed=0)
     assert (combined.world_model.features, combined.world_model.loss_modes, combined.selection.normalise) == (
         "grid", "gt", "spread")
     assert combined.world_model.vae_path == "runs/vae_main"
-    health = {key: 0.5 for key in experiments.HEALTH_KEYS}
+    health = {key: 0.5 for key in reports.HEALTH_KEYS}
     results = {"vanilla": [record(1.0, 1.0) | {"world_health": None}],
                "dfd_gt": [record(1.0, 0.8) | {"world_health": health | {"counterfactual_ranking": 0.7}},
                           record(1.0, 0.6, seed=1) | {"world_health": health | {"counterfactual_ranking": 0.9}}]}
-    text = experiments.write_health_table(tmp_path, results, experiments.HEALTH_TABLE).read_text()
+    text = reports.write_health_table(tmp_path, results, suites.HEALTH_TABLE).read_text()
     assert "| Vanilla | 1.000 | — | — |" in text
     row = next(line for line in text.splitlines() if line.startswith("| + teacher-forced"))
     cells = [cell.strip() for cell in row.strip("|").split("|")]
     # mean ± sample std over the two seeds (0.6 and 0.8; 0.7 and 0.9)
     assert cells[1] == "0.700 ± 0.141"
-    assert cells[2 + experiments.HEALTH_KEYS.index("counterfactual_ranking")] == "0.8 ± 0.141"
+    assert cells[2 + reports.HEALTH_KEYS.index("counterfactual_ranking")] == "0.8 ± 0.141"
     assert cells[-1] == "2"
     figures = json.loads((tmp_path / "world_health.json").read_text())["runs"]
     assert [run["world_health"]["counterfactual_ranking"] for run in figures["dfd_gt"]] == [0.7, 0.9]
 
 
 def test_the_paper_suite_gives_table_3_every_seed_and_tables_4_and_5_three():
-    counts = experiments.variant_seeds(PAPER_TABLES, 5)
+    counts = suites.variant_seeds(PAPER_TABLES, 5)
     assert counts["vanilla"] == counts["dynflowdrive"] == counts["static_wm"] == counts["ms_only"] == 5  # Table 3
     assert counts["vanilla_lr0.0015"] == 5  # the retuned baseline's grid
     assert counts["dyn_wm_scene"] == counts["k1"] == counts["k10"] == counts["select_rec"] == 3  # Tables 4, 5
-    assert experiments.variant_seeds(PAPER_TABLES, 2)["k1"] == 2
+    assert suites.variant_seeds(PAPER_TABLES, 2)["k1"] == 2
     # a run shared with Table 3 (Dyn-WM) counts its first three seeds in Table 4, all five in Table 3
     results = {key: [record(0, 1.0 + s, seed=s) for s in range(n)] for key, n in counts.items()}
     summary = summarise(PAPER_TABLES, results)
@@ -335,6 +336,6 @@ def test_pdm_subscores_are_summarised_per_row_and_tabulated():
     rows = summarise((table,), {"vanilla": [scored(0, 96.0), scored(1, 98.0)]})["t"]
     assert rows[0]["test_pdm_subscores"]["nc"] == pytest.approx((97.0, 2 ** 0.5))
     assert rows[0]["per_seed"][1]["test_pdm_subscores"]["nc"] == 98.0
-    text = experiments.markdown_tables((table,), {"t": rows})
+    text = reports.markdown_tables((table,), {"t": rows})
     assert "| variant | PDMS | NC | DAC | TTC | EP | C |" in text
     assert "| Vanilla | 80.5 ± 0.7 | 97.0 ± 1.4 | 90.0 ± 0.0 | 85.0 ± 0.0 | 70.0 ± 0.0 | 100.0 ± 0.0 |" in text

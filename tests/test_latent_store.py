@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from dynflowdrive.config import DataConfig, VaeConfig, WorldModelConfig
-from dynflowdrive.data.dataset import SyntheticDataset
 from dynflowdrive.data.sample import collate
+from dynflowdrive.data.synthetic.dataset import SyntheticDataset
 from dynflowdrive.model import latent_store
 from dynflowdrive.model.world_features import NEXT_SUFFIX, build_world_features, encode_views
 

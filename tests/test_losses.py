@@ -6,15 +6,30 @@ import math
 
 import pytest
 import torch
+from torch import Tensor
 
-from dynflowdrive.losses import (
-    closest_mode,
-    score_loss,
-    trajectory_distance,
-    vanilla_loss,
-    winner_l1,
-    wrap_angle,
-)
+from dynflowdrive.losses import closest_mode, score_loss, total_loss, trajectory_distance, winner_l1, wrap_angle
+
+
+def vanilla_loss(trajectories: Tensor, scores: Tensor, gt: Tensor, mask: Tensor,
+                 score_weight: float) -> dict[str, Tensor]:
+    """The vanilla planner's objective as training composes it: L1 on the closest mode + weighted score CE.
+
+    Args:
+        trajectories: (B, M, T, 3) the command's modes.
+        scores: (B, M) their logits.
+        gt: (B, T, 3).
+        mask: (B, T) bool.
+        score_weight: lambda_score.
+    Returns:
+        loss (total), trajectory (L_traj), score (L_score): scalars; winner: (B,) int64.
+    """
+    winner = closest_mode(trajectories, gt, mask)
+    trajectory = winner_l1(trajectories, gt, mask, winner)
+    score = score_loss(scores, winner, valid=mask.any(dim=1))
+    zero = torch.zeros(())
+    return {"loss": total_loss(trajectory, score, zero, zero, score_weight, 0.2, 0.1), "trajectory": trajectory,
+            "score": score, "winner": winner}
 
 
 def straight(offset_x: float = 0.0, offset_y: float = 0.0, steps: int = 4) -> torch.Tensor:
@@ -104,3 +119,4 @@ def test_shape_errors_name_the_argument():
         closest_mode(torch.zeros(4, 2, 6, 3), gt, mask[:, :3])
     with pytest.raises(ValueError, match=r"winner must be \(B,\)"):
         winner_l1(torch.zeros(4, 2, 6, 3), gt, mask, torch.zeros(3, dtype=torch.long))
+

@@ -31,9 +31,9 @@ import pytest
 
 import dynflowdrive.train.loop as loop
 from dynflowdrive.cli import main
-from dynflowdrive.data.store import file_record
-from dynflowdrive.data.synthetic import generate_dataset
-from dynflowdrive.outputs import output_lock
+from dynflowdrive.data.synthetic.generate import generate_dataset
+from dynflowdrive.io.files import file_record
+from dynflowdrive.io.outputs import output_lock
 from tests.test_reliability import TINY, WORLD
 
 pytestmark = [pytest.mark.filterwarnings("ignore:.*does not have many workers:UserWarning"),
@@ -295,7 +295,7 @@ def test_the_count_of_misuse_classes_is_the_one_the_readme_states():
 
 
 def test_an_internal_fault_keeps_its_traceback_and_a_user_error_does_not(world, monkeypatch, capsys):
-    import dynflowdrive.data.inspect as inspect
+    import dynflowdrive.viz.inspect as inspect
 
     def broken(*args, **kwargs):
         raise ValueError("an internal fault")
@@ -418,16 +418,16 @@ def test_ctrl_c_during_train_exits_130_marks_the_run_unfinished_and_resume_finis
 
 
 def test_an_interrupted_ablate_run_resumes_from_its_resume_state(tmp_path, monkeypatch):
-    from dynflowdrive import experiments
+    from dynflowdrive.experiments import runs, suites
     from dynflowdrive.train.resume import RESUME_FILE, read_resume_state
 
     root = tmp_path / "world"
     generate_dataset(root, dataclasses.replace(WORLD, train_scenes=1, test_scenes=1), seed=0, progress=False)
-    variant, extra = experiments.VARIANTS["vanilla"], ("train.max_steps=8", "train.resume_every=2",
+    variant, extra = suites.VARIANTS["vanilla"], ("train.max_steps=8", "train.resume_every=2",
                                                        "model.ego_status=true")
 
     def run(folder: Path) -> dict:
-        return experiments.run_one(variant, 0, "small", root, folder, pdm=False, extra=extra)
+        return runs.run_one(variant, 0, "small", root, folder, pdm=False, extra=extra)
 
     reference = run(tmp_path / "reference")
     interrupted = tmp_path / "interrupted"
@@ -449,7 +449,7 @@ INTERRUPT_CASES = ("Ctrl-C during generate", "SIGKILL during generate", "Ctrl-C 
 
 
 def test_only_the_package_s_own_staging_folders_count_as_stale(tmp_path):
-    from dynflowdrive.outputs import clean_stale_staging
+    from dynflowdrive.io.outputs import clean_stale_staging
 
     for name in (".data.abcd1234.partial", ".data.old-4242", ".data.mine.partial", ".data.old-copy"):
         (tmp_path / name).mkdir()

@@ -16,10 +16,10 @@ from safetensors.torch import save_file
 from dynflowdrive.config import ModelConfig
 from dynflowdrive.data.sample import collate
 from dynflowdrive.model.backbone import build_backbone, widen_input
-from dynflowdrive.model.planner import Planner, predict
+from dynflowdrive.model.planner import Planner
 from dynflowdrive.model.positional import fourier_features, ray_directions, sine_embedding_2d
 from dynflowdrive.model.trajectory_decoder import select_command
-from tests.fakes import CueDataset, Modified, rig
+from tests.fakes import CueDataset, Modified, predict, rig
 
 H, W = 64, 112
 

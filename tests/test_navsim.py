@@ -18,20 +18,24 @@ import numpy as np
 import pytest
 import torch
 
-from dynflowdrive import navsim_agent
 from dynflowdrive.cli import main
 from dynflowdrive.config import ConfigError, DataConfig, WorldConfig, load_config
-from dynflowdrive.data.dataset import SyntheticDataset, make_loader
+from dynflowdrive.data import navsim as navsim_data
+from dynflowdrive.data.loader import make_loader
 from dynflowdrive.data.sample import GO_STRAIGHT, TURN_LEFT, TURN_RIGHT, collate
-from dynflowdrive.data.synthetic import generate_dataset
-from dynflowdrive.evaluate import evaluate_open_loop, expert, pdm_logs
+from dynflowdrive.data.synthetic import logs
+from dynflowdrive.data.synthetic.dataset import SyntheticDataset
+from dynflowdrive.data.synthetic.generate import generate_dataset
+from dynflowdrive.data.synthetic.lidar import bev_histogram
+from dynflowdrive.data.synthetic.logs import SyntheticLogs
+from dynflowdrive.evaluation import navsim_agent
+from dynflowdrive.evaluation.evaluate import evaluate_open_loop, expert, pdm_logs
 from dynflowdrive.metrics import pdm
-from dynflowdrive.metrics.closed_loop import SyntheticLogs, extend_to_pdm_horizon
+from dynflowdrive.metrics.closed_loop import extend_to_pdm_horizon
 from dynflowdrive.model.anchors import compute_anchors
 from dynflowdrive.model.planner import Planner, build_planner
-from dynflowdrive.render.lidar import bev_histogram
 from dynflowdrive.train.checkpoint import save_checkpoint
-from tests.fakes import arc
+from tests.fakes import arc, expert_trajectory, score_trajectories
 
 NAVSIM_WORLD = dataclasses.replace(WorldConfig(), train_scenes=1, val_scenes=1, scene_seconds=4.0, workers=1,
                                    cameras="front3", lidar=True)
@@ -102,8 +106,8 @@ def test_evaluate_reports_the_pdm_score_of_every_sample(expert_closed_loop):
         arrays = {key: log[key] for key in log.files}
     map_data = json.loads((default_subset / sample.meta["scene"] / "map.json").read_text())
     step = int(arrays["keyframe_steps"][sample.meta["keyframe"]])
-    by_hand = pdm.score_trajectories(pdm.build_scene_from_log(arrays, map_data, step),
-                                     pdm.expert_trajectory(arrays, step)[None]).row(0)
+    by_hand = score_trajectories(logs.build_scene_from_log(arrays, map_data, step),
+                                     expert_trajectory(arrays, step)[None]).row(0)
     for key in pdm.SCORE_KEYS:
         assert rows[5][key] == pytest.approx(by_hand[key], abs=1e-4), key
     assert SyntheticLogs(default_subset).scene(sample.meta).agent_boxes.shape[0] == pdm.NUM_FRAMES
@@ -209,7 +213,7 @@ def test_agent_features_of_a_sample_plan_like_the_planner(samples):
     agent = navsim_agent.AgentCore(small_config()).eval()
     settings = agent.settings
     assert settings.cameras == ("cam_f0", "cam_r0", "cam_l0") and settings.lidar_size == 128
-    features = [navsim_agent.features_from_sample(sample, settings) for sample in samples]
+    features = [navsim_data.features_from_sample(sample, settings) for sample in samples]
     assert set(features[0]) == {"images", "intrinsics", "extrinsics", "ego_status", "command", "lidar_bev"}
     batched = {key: torch.stack([f[key] for f in features]) for key in features[0]}
     with torch.no_grad():
@@ -222,8 +226,8 @@ def test_agent_features_of_a_sample_plan_like_the_planner(samples):
 def fake_agent_input(sample, scale: int = 1):
     """NavSim's AgentInput (two frames) that shows what ``sample`` shows; images ``scale`` x larger."""
     ns = types.SimpleNamespace
-    cameras = {name: ns(image=None) for name in navsim_agent.ALL_CAMERAS}
-    for v, name in enumerate(navsim_agent.NAVSIM_RIGS["front3"]):
+    cameras = {name: ns(image=None) for name in navsim_data.ALL_CAMERAS}
+    for v, name in enumerate(navsim_data.NAVSIM_RIGS["front3"]):
         image = sample.images[v].transpose(1, 2, 0).repeat(scale, axis=0).repeat(scale, axis=1)
         intrinsics = np.diag([scale, scale, 1.0]) @ sample.intrinsics[v]
         cameras[name] = ns(image=image, intrinsics=intrinsics, sensor2lidar_rotation=sample.extrinsics[v, :3, :3],
@@ -245,25 +249,25 @@ def fake_agent_input(sample, scale: int = 1):
 
 
 def test_navsim_inputs_become_the_features_of_the_same_sample(samples):
-    settings = navsim_agent.agent_settings(small_config())
+    settings = navsim_data.agent_settings(small_config())
     for sample in samples:
-        from_navsim = navsim_agent.features_from_agent_input(fake_agent_input(sample), settings)
-        from_sample = navsim_agent.features_from_sample(sample, settings)
+        from_navsim = navsim_data.features_from_agent_input(fake_agent_input(sample), settings)
+        from_sample = navsim_data.features_from_sample(sample, settings)
         for key in ("images", "intrinsics", "extrinsics", "command"):
             torch.testing.assert_close(from_navsim[key], from_sample[key], rtol=0, atol=1e-6, msg=key)
         # the stored raster is float16: 0.2 per point reads 0.19995
         torch.testing.assert_close(from_navsim["lidar_bev"], from_sample["lidar_bev"], rtol=0, atol=3e-4)
         torch.testing.assert_close(from_navsim["ego_status"], from_sample["ego_status"], rtol=0, atol=1e-5)
     # a camera at twice the resolution: resized, its intrinsics halved
-    larger = navsim_agent.features_from_agent_input(fake_agent_input(samples[0], scale=2), settings)
-    original = navsim_agent.features_from_sample(samples[0], settings)
+    larger = navsim_data.features_from_agent_input(fake_agent_input(samples[0], scale=2), settings)
+    original = navsim_data.features_from_sample(samples[0], settings)
     torch.testing.assert_close(larger["intrinsics"], original["intrinsics"], rtol=0, atol=1e-5)
     assert (larger["images"].float() - torch.from_numpy(np.array(samples[0].images)).float()).abs().mean() < 8.0
-    assert navsim_agent.navsim_command(np.array([0, 0, 0, 1])) == GO_STRAIGHT  # "unknown"
+    assert navsim_data.navsim_command(np.array([0, 0, 0, 1])) == GO_STRAIGHT  # "unknown"
     with pytest.raises(ValueError, match="sensor config must load it"):
         empty = fake_agent_input(samples[0])
         empty.lidars[-1].lidar_pc = None
-        navsim_agent.features_from_agent_input(empty, settings)
+        navsim_data.features_from_agent_input(empty, settings)
 
 
 def test_targets_and_the_loss_equal_our_training_module(samples):
@@ -273,11 +277,11 @@ def test_targets_and_the_loss_equal_our_training_module(samples):
     settings = agent.settings
     future = types.SimpleNamespace(poses=samples[0].gt_trajectory)
     scene = types.SimpleNamespace(get_future_trajectory=lambda n: future if n == 8 else None)
-    for key, value in navsim_agent.targets_from_scene(scene, settings).items():
-        torch.testing.assert_close(value, navsim_agent.targets_from_sample(samples[0], settings)[key])
-    features = {key: torch.stack([navsim_agent.features_from_sample(s, settings)[key] for s in samples])
+    for key, value in navsim_data.targets_from_scene(scene, settings).items():
+        torch.testing.assert_close(value, navsim_data.targets_from_sample(samples[0], settings)[key])
+    features = {key: torch.stack([navsim_data.features_from_sample(s, settings)[key] for s in samples])
                 for key in ("images", "intrinsics", "extrinsics", "ego_status", "command", "lidar_bev")}
-    targets = {key: torch.stack([navsim_agent.targets_from_sample(s, settings)[key] for s in samples])
+    targets = {key: torch.stack([navsim_data.targets_from_sample(s, settings)[key] for s in samples])
                for key in ("trajectory", "trajectory_mask")}
     loss = agent.compute_loss(features, targets, agent(features))
     expected = agent.module._losses(collate(samples))[1]["loss"]
@@ -296,9 +300,9 @@ def test_dynflowdrive_agent_trains_with_its_world_model(samples):
                                                                "world_model.layers=1"])
     agent = navsim_agent.AgentCore(config, training=True)
     assert agent.settings.delta == 3
-    features = {key: torch.stack([navsim_agent.features_from_sample(s, agent.settings)[key] for s in samples])
+    features = {key: torch.stack([navsim_data.features_from_sample(s, agent.settings)[key] for s in samples])
                 for key in ("images", "intrinsics", "extrinsics", "ego_status", "command", "lidar_bev")}
-    targets = {key: torch.stack([navsim_agent.targets_from_sample(s, agent.settings)[key] for s in samples])
+    targets = {key: torch.stack([navsim_data.targets_from_sample(s, agent.settings)[key] for s in samples])
                for key in ("trajectory", "trajectory_mask", "next_images", "next_valid")}
     assert targets["next_valid"].any()
     loss = agent.compute_loss(features, targets, agent(features))
@@ -311,7 +315,7 @@ def test_agent_loads_our_checkpoint_and_its_navsim_training_checkpoint(samples, 
     torch.manual_seed(0)
     config = small_config()
     trained = navsim_agent.AgentCore(config, training=True).eval()
-    features = {key: torch.stack([navsim_agent.features_from_sample(s, trained.settings)[key] for s in samples])
+    features = {key: torch.stack([navsim_data.features_from_sample(s, trained.settings)[key] for s in samples])
                 for key in ("images", "intrinsics", "extrinsics", "ego_status", "command", "lidar_bev")}
     with torch.no_grad():
         expected = trained(features)["trajectory"]

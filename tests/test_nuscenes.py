@@ -18,11 +18,9 @@ import numpy as np
 import pytest
 
 from dynflowdrive.config import DataConfig, NuScenesConfig, WorldConfig, load_config
-from dynflowdrive.data import nuscenes_cache
-from dynflowdrive.data.dataset import SyntheticDataset
-from dynflowdrive.data.nuscenes import NuScenesDataset, ego_status_from_poses, load_nuscenes, vad_command
-from dynflowdrive.data.nuscenes_cache import NuScenesCacheDataset, make_nuscenes_dataset, prepare_nuscenes
-from dynflowdrive.data.nuscenes_export import (
+from dynflowdrive.data.nuscenes import cache as nuscenes_cache
+from dynflowdrive.data.nuscenes.cache import NuScenesCacheDataset, make_nuscenes_dataset, prepare_nuscenes
+from dynflowdrive.data.nuscenes.export import (
     BASE_UTIME,
     LIDAR_TRANSLATION,
     SCENE_GAP_US,
@@ -31,9 +29,11 @@ from dynflowdrive.data.nuscenes_export import (
     write_category_table,
     yaw_quaternion,
 )
+from dynflowdrive.data.nuscenes.reader import NuScenesDataset, ego_status_from_poses, load_nuscenes, vad_command
 from dynflowdrive.data.sample import GO_STRAIGHT, PARKED, PEDESTRIAN, TURN_LEFT, TURN_RIGHT, VEHICLE
-from dynflowdrive.data.store import DatasetError
-from dynflowdrive.data.synthetic import generate_dataset
+from dynflowdrive.data.synthetic.dataset import SyntheticDataset
+from dynflowdrive.data.synthetic.generate import generate_dataset
+from dynflowdrive.errors import DatasetError
 
 pytest.importorskip("nuscenes")
 
@@ -534,7 +534,7 @@ def test_a_download_with_only_some_splits_is_prepared_and_the_rest_named(tmp_pat
     import types
 
     from dynflowdrive.cli import main
-    from dynflowdrive.data.nuscenes_cache import present_splits
+    from dynflowdrive.data.nuscenes.cache import present_splits
 
     generate_dataset(tmp_path / "d", WorldConfig(train_scenes=1, val_scenes=0, scene_seconds=3.0, workers=1), seed=0,
                      progress=False)

@@ -17,7 +17,7 @@ from dynflowdrive.metrics import OpenLoopAccumulator, format_metrics_table, plan
 from dynflowdrive.metrics.open_loop import (
     PROTOCOLS,
     boxes_overlap,
-    ego_boxes,
+    ego_box_poses,
     trajectory_heading,
     vad_collisions,
     vad_ego_footprint,
@@ -239,7 +239,7 @@ def test_heading_from_consecutive_positions_keeps_the_previous_one_when_standing
     expected = [0, np.pi / 4, np.pi / 4, np.pi / 4, np.pi, np.pi / 2]  # steps 3 and 4 keep pi/4
     np.testing.assert_allclose(trajectory_heading(xy)[0], expected)
     np.testing.assert_array_equal(trajectory_heading(np.zeros((1, 6, 2))), 0.0)
-    centre, _ = ego_boxes(xy)
+    centre, _ = ego_box_poses(xy)
     np.testing.assert_allclose(centre[0, 5], [1.0, 3.5])  # 0.5 m ahead along the heading
 
 

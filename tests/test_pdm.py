@@ -15,8 +15,10 @@ import numpy as np
 import pytest
 import shapely
 
+from dynflowdrive.data.synthetic import logs
 from dynflowdrive.metrics import pdm, pdm_reference
 from dynflowdrive.metrics import pdm_sim as sim
+from tests.fakes import constant_velocity_trajectory, expert_trajectory, score_trajectories
 
 ROAD = shapely.box(-60.0, -3.75, 400.0, 3.75)
 LANE = shapely.box(-60.0, -1.75, 400.0, 1.75)
@@ -53,7 +55,7 @@ def braking(speed: float, decel: float) -> np.ndarray:
 
 def test_free_road_at_constant_speed_scores_one():
     scene = straight_scene(speed=10.0, speed_limit=10.0)
-    scores = pdm.score_trajectories(scene, constant_speed(10.0))
+    scores = score_trajectories(scene, constant_speed(10.0))
     for key in ("nc", "dac", "ddc", "ttc", "c"):
         assert getattr(scores, key)[0] == 1.0, key
     # the reference (IDM at the 10 m/s limit, braking for 0.1 s at its first step) drives a little under 40 m,
@@ -65,26 +67,26 @@ def test_free_road_at_constant_speed_scores_one():
 
 def test_driving_into_a_static_object_gives_half():
     barrier = (20.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, True)
-    scores = pdm.score_trajectories(straight_scene(agents=[barrier]), constant_speed(10.0))
+    scores = score_trajectories(straight_scene(agents=[barrier]), constant_speed(10.0))
     assert scores.nc[0] == 0.5
 
 
 def test_driving_into_a_stopped_car_gives_zero():
     car = (25.0, 0.0, 0.0, 4.5, 1.9, 0.0, 0.0, False)
-    scores = pdm.score_trajectories(straight_scene(agents=[car]), constant_speed(10.0))
+    scores = score_trajectories(straight_scene(agents=[car]), constant_speed(10.0))
     assert scores.nc[0] == 0.0 and scores.pdms[0] == 0.0 and scores.ep[0] == 0.0
 
 
 def test_collisions_the_ego_is_not_at_fault_for_are_ignored():
     rear_ender = (-8.0, 0.0, 0.0, 4.5, 1.9, 15.0, 0.0, False)  # hits the ego's back at 15 m/s
     overtaker = (1.0, 2.0, 0.0, 4.5, 1.9, 12.0, 0.0, False)  # grazes its left side by 0.1 m, then pulls ahead
-    scores = pdm.score_trajectories(straight_scene(agents=[rear_ender]), constant_speed(10.0))
+    scores = score_trajectories(straight_scene(agents=[rear_ender]), constant_speed(10.0))
     assert scores.nc[0] == 1.0
-    scores = pdm.score_trajectories(straight_scene(agents=[overtaker]), constant_speed(10.0))
+    scores = score_trajectories(straight_scene(agents=[overtaker]), constant_speed(10.0))
     assert scores.nc[0] == 1.0  # lateral, and the ego is in one lane on the road
     # the same hit while the ego straddles two lanes is its fault
     two_lanes = (shapely.box(-60.0, -1.75, 400.0, 1.0), shapely.box(-60.0, 1.0, 400.0, 3.75))
-    scores = pdm.score_trajectories(straight_scene(agents=[overtaker], lanes=two_lanes), constant_speed(10.0))
+    scores = score_trajectories(straight_scene(agents=[overtaker], lanes=two_lanes), constant_speed(10.0))
     assert scores.nc[0] == 0.0
 
 
@@ -94,18 +96,18 @@ def test_one_corner_off_the_road_fails_dac():
     np.testing.assert_allclose(fl, [4.049, 1.1485])
     notch = ROAD.difference(shapely.box(fl[0] - 0.1, fl[1] - 0.1, fl[0] + 0.1, fl[1] + 0.1))
     standstill = np.zeros((1, 8, 3))
-    assert pdm.score_trajectories(straight_scene(speed=0.0), standstill).dac[0] == 1.0
-    assert pdm.score_trajectories(straight_scene(speed=0.0, drivable=(notch,)), standstill).dac[0] == 0.0
+    assert score_trajectories(straight_scene(speed=0.0), standstill).dac[0] == 1.0
+    assert score_trajectories(straight_scene(speed=0.0, drivable=(notch,)), standstill).dac[0] == 0.0
     # per corner: corners in two abutting polygons are on the road (a whole-box test would say no)
     halves = (shapely.box(-60.0, -3.75, 2.0, 3.75), shapely.box(2.0, -3.75, 400.0, 3.75))
-    assert pdm.score_trajectories(straight_scene(speed=0.0, drivable=halves), standstill).dac[0] == 1.0
+    assert score_trajectories(straight_scene(speed=0.0, drivable=halves), standstill).dac[0] == 1.0
     # driving onto the verge: 3.0 m left puts the left corners at y = 4.15 > 3.75
-    assert pdm.score_trajectories(straight_scene(), constant_speed(10.0, y=3.0)).dac[0] == 0.0
+    assert score_trajectories(straight_scene(), constant_speed(10.0, y=3.0)).dac[0] == 0.0
 
 
 def test_standing_still_gets_full_progress_by_the_5m_rule():
     car = (8.0, 0.0, 0.0, 4.5, 1.9, 0.0, 0.0, False)  # its rear is 1.7 m ahead of the ego's front
-    scores = pdm.score_trajectories(straight_scene(speed=0.0, agents=[car]), np.zeros((1, 8, 3)))
+    scores = score_trajectories(straight_scene(speed=0.0, agents=[car]), np.zeros((1, 8, 3)))
     assert scores.reference_progress < pdm.PROGRESS_THRESHOLD  # the IDM reference creeps up to the car
     assert scores.ep[0] == 1.0 and scores.nc[0] == 1.0 and scores.ttc[0] == 1.0
     assert scores.pdms[0] == 1.0
@@ -122,11 +124,11 @@ def test_ego_progress_is_relative_to_the_reference():
     scene = straight_scene(speed=10.0, speed_limit=10.0)
     reference = pdm_reference.reference_trajectory(scene)
     slow = braking(10.0, 1.25)  # 40 - 0.5 * 1.25 * 16 = 30 m of rear-axle travel
-    scores = pdm.score_trajectories(scene, np.concatenate([constant_speed(10.0), slow]), reference)
+    scores = score_trajectories(scene, np.concatenate([constant_speed(10.0), slow]), reference)
     np.testing.assert_allclose(scores.ep, np.minimum(scores.progress / scores.reference_progress, 1.0))
     assert scores.ep[0] == 1.0 and 0.7 < scores.ep[1] < 0.8
     # going faster than the reference is not rewarded beyond 1
-    fast = pdm.score_trajectories(straight_scene(speed=12.0, speed_limit=10.0), constant_speed(12.0))
+    fast = score_trajectories(straight_scene(speed=12.0, speed_limit=10.0), constant_speed(12.0))
     assert fast.ep[0] == 1.0 and fast.progress[0] > fast.reference_progress
 
 
@@ -134,10 +136,10 @@ def test_ttc_fires_for_a_projection_into_a_stopped_car():
     # the ego's front reaches 44.05 m at 4 s; projected 0.6-0.9 s ahead at 10 m/s it reaches 50-53 m
     near = (50.3, 0.0, 0.0, 4.5, 1.9, 0.0, 0.0, False)  # rear at 48.05 m: only the projections touch it
     far = (57.3, 0.0, 0.0, 4.5, 1.9, 0.0, 0.0, False)  # rear at 55.05 m: out of reach
-    scores = pdm.score_trajectories(straight_scene(agents=[near]), constant_speed(10.0))
+    scores = score_trajectories(straight_scene(agents=[near]), constant_speed(10.0))
     assert scores.nc[0] == 1.0 and scores.ttc[0] == 0.0
     assert scores.pdms[0] == pytest.approx((5 * scores.ep[0] + 0 + 2) / 12)
-    assert pdm.score_trajectories(straight_scene(agents=[far]), constant_speed(10.0)).ttc[0] == 1.0
+    assert score_trajectories(straight_scene(agents=[far]), constant_speed(10.0)).ttc[0] == 1.0
 
 
 # ------------------------------------------------------------------ the EP reference: NavSim's PDM-Closed
@@ -239,10 +241,10 @@ def test_a_red_connector_stops_the_reference_unless_the_ego_stands_inside_it():
     assert np.diff(stop[:, 0]).min() >= -1e-9  # no reversing
     # the ego that stops there too now earns full progress; the one that runs the light still does
     halt = braking(10.0, 2.0)  # stops after 25 m of rear-axle travel, its front bumper 1 m short of the entry
-    scores = pdm.score_trajectories(red, np.concatenate([halt, constant_speed(10.0)]))
+    scores = score_trajectories(red, np.concatenate([halt, constant_speed(10.0)]))
     assert scores.reference_progress < 27.0
     assert scores.ep[0] > 0.95 and scores.ep[1] == 1.0
-    assert pdm.score_trajectories(free, halt).ep[0] < 0.7
+    assert score_trajectories(free, halt).ep[0] < 0.7
     inside = dataclasses.replace(free, red_lights=(shapely.box(-5.0, -2.0, 30.0, 2.0),))  # holds the whole ego box
     np.testing.assert_array_equal(pdm_reference.reference_trajectory(inside), go)
     touching = dataclasses.replace(free, red_lights=(shapely.box(3.0, -2.0, 30.0, 2.0),))  # under the front bumper
@@ -255,15 +257,15 @@ def test_the_scene_ego_box_decides_a_close_pass():
     parked = (20.0, -2.0, 0.0, 4.5, 1.9, 0.0, 0.0, False)
     navsim = straight_scene(agents=[parked])
     synthetic = dataclasses.replace(navsim, ego_shape=sim.EgoShape(4.8, 1.9, 1.4))
-    assert pdm.score_trajectories(navsim, constant_speed(10.0)).nc[0] == 0.0
-    assert pdm.score_trajectories(synthetic, constant_speed(10.0)).nc[0] == 1.0
+    assert score_trajectories(navsim, constant_speed(10.0)).nc[0] == 0.0
+    assert score_trajectories(synthetic, constant_speed(10.0)).nc[0] == 1.0
     assert synthetic.ego_shape.front == pytest.approx(3.8)
 
 
 def test_harsh_brake_and_fast_yaw_fail_comfort():
     scene = straight_scene(speed=10.0)
-    assert pdm.score_trajectories(scene, braking(10.0, 2.0)).c[0] == 1.0
-    assert pdm.score_trajectories(scene, braking(10.0, 8.0)).c[0] == 0.0  # -8 m/s^2 < -4.05
+    assert score_trajectories(scene, braking(10.0, 2.0)).c[0] == 1.0
+    assert score_trajectories(scene, braking(10.0, 8.0)).c[0] == 0.0  # -8 m/s^2 < -4.05
     yaw_rate = 1.5  # rad/s > 0.95, at 5 m/s: a circle of 3.3 m radius, within the steering limit
     t = np.r_[0.0, TIMES]
     yaw = yaw_rate * t
@@ -406,7 +408,7 @@ def test_tracker_follows_feasible_trajectories():
 def test_shapes_are_checked():
     scene = straight_scene()
     with pytest.raises(ValueError, match=r"trajectories must be \(N, 8, 3\), got \(8, 3\)"):
-        pdm.score_trajectories(scene, np.zeros((8, 3)))
+        score_trajectories(scene, np.zeros((8, 3)))
     with pytest.raises(ValueError, match="agent_present must be"):
         dataclasses.replace(scene, agent_present=np.ones((40, 0), bool))
     with pytest.raises(ValueError, match="red_lights must be polygons"):
@@ -428,33 +430,33 @@ def val_scene(tiny_dataset):
 def test_expert_on_the_synthetic_world(val_scene):
     log, map_data = val_scene
     step = int(log["keyframe_steps"][2])
-    scene = pdm.build_scene_from_log(log, map_data, step)
+    scene = logs.build_scene_from_log(log, map_data, step)
     assert scene.agent_boxes.shape == (pdm.NUM_FRAMES, log["boxes"].shape[1], 5)
     assert scene.route_lanes.any() and len(scene.drivable_area) > 0
-    expert = pdm.expert_trajectory(log, step)
-    scores = pdm.score_trajectories(scene, np.stack([expert, pdm.constant_velocity_trajectory(scene)]))
+    expert = expert_trajectory(log, step)
+    scores = score_trajectories(scene, np.stack([expert, constant_velocity_trajectory(scene)]))
     assert scores.nc[0] == 1.0 and scores.dac[0] == 1.0
     for key in pdm.SCORE_KEYS:
         values = getattr(scores, key)
         assert values.dtype == np.float64 and ((values >= 0) & (values <= 1)).all(), key
     # the last key frame needs road users past the log's end: they move on at constant velocity
-    last = pdm.build_scene_from_log(log, map_data, int(log["keyframe_steps"][-1]))
+    last = logs.build_scene_from_log(log, map_data, int(log["keyframe_steps"][-1]))
     assert last.agent_present[-1].sum() == log["present"][-1].sum()
 
 
 def test_vectorised_scoring_equals_one_by_one(val_scene):
     log, map_data = val_scene
     step = int(log["keyframe_steps"][1])
-    scene = pdm.build_scene_from_log(log, map_data, step)
-    expert = pdm.expert_trajectory(log, step)
+    scene = logs.build_scene_from_log(log, map_data, step)
+    expert = expert_trajectory(log, step)
     rng = np.random.default_rng(0)
-    trajectories = np.concatenate([expert[None], pdm.constant_velocity_trajectory(scene)[None],
+    trajectories = np.concatenate([expert[None], constant_velocity_trajectory(scene)[None],
                                    expert[None] * rng.uniform(0.3, 1.6, (10, 1, 1))
                                    + rng.normal(0.0, 1.5, (10, 8, 3)) * [1.0, 1.0, 0.1]])
     reference = pdm_reference.reference_trajectory(scene)
-    batch = pdm.score_trajectories(scene, trajectories, reference)
+    batch = score_trajectories(scene, trajectories, reference)
     for i, trajectory in enumerate(trajectories):
-        single = pdm.score_trajectories(scene, trajectory[None], reference)
+        single = score_trajectories(scene, trajectory[None], reference)
         for key in (*pdm.SCORE_KEYS, "progress"):
             assert getattr(single, key)[0] == getattr(batch, key)[i], (i, key)
     assert len(set(batch.pdms.round(6))) > 3  # the batch exercises different outcomes
@@ -475,8 +477,8 @@ def test_the_synthetic_log_keeps_the_ego_box_and_its_red_lights(default_subset):
         if len(waiting):  # NavSim's red light: the route connector behind the stop line
             with np.load(folder / "log.npz") as log:
                 arrays = {key: log[key] for key in log.files}
-            road = pdm.LogMap.from_dict(json.loads((folder / "map.json").read_text()))
-            scene = pdm.build_scene_from_log(arrays, road, int(waiting[0]))
+            road = logs.LogMap.from_dict(json.loads((folder / "map.json").read_text()))
+            scene = logs.build_scene_from_log(arrays, road, int(waiting[0]))
             (light,) = scene.red_lights
             index = road.lane_polygons.index(light)
             assert road.lanes[index]["junction"] >= 0 and road.lanes[index]["id"] in road.route
@@ -501,8 +503,8 @@ def test_expert_scores_at_least_90_pdms_on_the_synthetic_val_set(default_subset)
             arrays = {key: log[key] for key in log.files}
         map_data = json.loads((folder / "map.json").read_text())
         for step in arrays["keyframe_steps"]:
-            scene = pdm.build_scene_from_log(arrays, map_data, int(step))
-            rows.append(pdm.score_trajectories(scene, pdm.expert_trajectory(arrays, int(step))[None]).row(0))
+            scene = logs.build_scene_from_log(arrays, map_data, int(step))
+            rows.append(score_trajectories(scene, expert_trajectory(arrays, int(step))[None]).row(0))
     result = pdm.aggregate_pdm(rows)
     assert result["scenes"] == 80
     assert result["pdms"] >= 90.0 and result["nc"] == 100.0 and result["dac"] == 100.0
@@ -512,15 +514,15 @@ def test_expert_scores_at_least_90_pdms_on_the_synthetic_val_set(default_subset)
 def _expert_rows_of_val_scene(index: int) -> list[dict]:
     """The expert's PDM sub-scores at every key frame of val scene ``index`` of the default world (seed 0)."""
     from dynflowdrive.config import WorldConfig
-    from dynflowdrive.data.synthetic import log_arrays, simulate_scene
-    from dynflowdrive.data.world.roads import map_to_dict
+    from dynflowdrive.data.synthetic.generate import log_arrays, simulate_scene
+    from dynflowdrive.data.synthetic.world.roads import map_to_dict
 
     world = WorldConfig()
     keyframes = np.arange(world.num_keyframes) * world.keyframe_every
     road_map, log, _ = simulate_scene(world, 0, "val", index)
-    arrays, road = log_arrays(log, keyframes), pdm.LogMap.from_dict(map_to_dict(road_map))
-    return [pdm.score_trajectories(pdm.build_scene_from_log(arrays, road, int(step)),
-                                   pdm.expert_trajectory(arrays, int(step))[None]).row(0) for step in keyframes]
+    arrays, road = log_arrays(log, keyframes), logs.LogMap.from_dict(map_to_dict(road_map))
+    return [score_trajectories(logs.build_scene_from_log(arrays, road, int(step)),
+                                   expert_trajectory(arrays, int(step))[None]).row(0) for step in keyframes]
 
 
 def test_expert_pdms_on_the_first_default_val_scenes():

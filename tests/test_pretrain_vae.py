@@ -49,7 +49,7 @@ def test_saved_vae_loads_from_the_folder_with_unit_scaled_latents(pretrained, ti
     vae = load_vae(out)
     assert vae.config.scaling_factor == pytest.approx(metrics["scaling_factor"])
     assert tuple(vae.config.block_out_channels) == (8, 16)
-    from dynflowdrive.data.dataset import SyntheticDataset
+    from dynflowdrive.data.synthetic.dataset import SyntheticDataset
 
     images = torch.from_numpy(SyntheticDataset(tiny_dataset[0], "train")[0].images.copy())[None]  # (1, V, 3, H, W)
     assert 0.5 < encode_views(vae, images).std().item() < 2.0

@@ -42,13 +42,14 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-import dynflowdrive.data.store as store
+import dynflowdrive.io.files as files
 import dynflowdrive.train.loop as loop
 from dynflowdrive.cli import main
 from dynflowdrive.config import WorldConfig, load_config
 from dynflowdrive.data.sampler import EpochSampler, sharded_batches
-from dynflowdrive.data.store import DatasetError, file_record, read_json
-from dynflowdrive.data.synthetic import generate_dataset
+from dynflowdrive.data.synthetic.generate import generate_dataset
+from dynflowdrive.errors import DatasetError
+from dynflowdrive.io.files import file_record, read_json
 from dynflowdrive.model.planner import build_planner
 from dynflowdrive.train.checkpoint import save_checkpoint
 from dynflowdrive.train.faults import NonFiniteWeightsError
@@ -259,7 +260,7 @@ def test_writes_are_atomic_and_bad_weights_are_never_written(reference, tmp_path
     def interrupted(fd: int) -> None:
         raise OSError("disk full")
 
-    monkeypatch.setattr(store.os, "fsync", interrupted)  # the crash hits after the bytes, before the rename
+    monkeypatch.setattr(files.os, "fsync", interrupted)  # the crash hits after the bytes, before the rename
     with torch.no_grad():
         planner.decoder.score_head[2].bias.add_(1.0)
     with pytest.raises(OSError, match="disk full"):
@@ -351,7 +352,7 @@ def _rewrite(root: Path, name: str, change) -> None:
     else:
         with np.load(path) as stored:
             arrays = {key: stored[key] for key in stored.files}
-        store.save_npz(path, **change(arrays))
+        files.save_npz(path, **change(arrays))
     manifest = json.loads((root / "manifest.json").read_text())
     manifest["files"][name] = file_record(path)
     (root / "manifest.json").write_text(json.dumps(manifest))

@@ -5,30 +5,22 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dynflowdrive.render import (
-    NEAR_PLANE,
-    PALETTE,
-    GroundRaster,
-    LidarSensor,
-    Renderer,
-    back_project,
-    lidar_bev,
-    make_rig,
-    project_points,
-    scale_rig,
-    tile_views,
-)
-from dynflowdrive.render import renderer as renderer_module
-from dynflowdrive.render.renderer import (
+from dynflowdrive.data.synthetic import renderer as renderer_module
+from dynflowdrive.data.synthetic.lidar import LidarSensor, lidar_bev
+from dynflowdrive.data.synthetic.renderer import (
     AMBIENT,
     DIFFUSE,
     FAR_DARKENING,
     HORIZON,
     OFFROAD,
+    PALETTE,
     ROAD,
     SUN_DIRECTION,
+    GroundRaster,
+    Renderer,
     fog_weight,
 )
+from dynflowdrive.geometry.cameras import NEAR_PLANE, back_project, make_rig, project_points, scale_rig, tile_views
 
 H, W = 64, 112
 REAR = ("CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")

@@ -16,12 +16,12 @@ import shapely
 
 from dynflowdrive import numpy_dispatch
 from dynflowdrive.config import DataConfig
-from dynflowdrive.data import synthetic
-from dynflowdrive.data.dataset import SyntheticDataset
 from dynflowdrive.data.sample import GO_STRAIGHT, TURN_LEFT, TURN_RIGHT, collate
-from dynflowdrive.data.store import DatasetError
-from dynflowdrive.data.synthetic import ego_boxes, generate_dataset
-from dynflowdrive.data.world import geometry as geo
+from dynflowdrive.data.synthetic import generate as synthetic
+from dynflowdrive.data.synthetic.dataset import SyntheticDataset
+from dynflowdrive.data.synthetic.generate import ego_boxes, generate_dataset
+from dynflowdrive.errors import DatasetError
+from dynflowdrive.geometry import planar as geo
 
 from .conftest import TINY
 
@@ -44,7 +44,7 @@ UNCAPPED_GENERATE = """
 import json, sys
 import numpy  # before the package: this process's NumPy dispatches to AVX-512 where the CPU has it
 from dynflowdrive import numpy_dispatch
-from dynflowdrive.data.synthetic import generate_dataset
+from dynflowdrive.data.synthetic.generate import generate_dataset
 from tests.conftest import TINY
 manifest = generate_dataset(sys.argv[1], TINY, seed=0, progress=False)
 print(json.dumps({"uncapped": numpy_dispatch.uncapped(), "files": manifest["files"]}))

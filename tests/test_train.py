@@ -25,11 +25,11 @@ from dynflowdrive.config import ConfigError, config_to_dict, load_config
 from dynflowdrive.data.sample import collate
 from dynflowdrive.losses import trajectory_distance
 from dynflowdrive.model.anchors import save_anchors
-from dynflowdrive.model.planner import build_planner, predict
+from dynflowdrive.model.planner import build_planner
 from dynflowdrive.train.checkpoint import load_planner, read_checkpoint, save_checkpoint
 from dynflowdrive.train.loop import resolve_precision, train
 from dynflowdrive.train.schedule import adamw, warmup_cosine
-from tests.fakes import CueDataset, Modified, constant_velocity
+from tests.fakes import CueDataset, Modified, constant_velocity, predict
 
 pytestmark = [pytest.mark.filterwarnings("ignore:.*does not have many workers:UserWarning"),
               pytest.mark.filterwarnings("ignore:You defined a `validation_step` but have no `val_dataloader`")]

@@ -20,9 +20,10 @@ import numpy as np
 import pytest
 
 from dynflowdrive.config import WorldConfig, load_config
-from dynflowdrive.data.dataset import SyntheticDataset, make_loader
-from dynflowdrive.data.synthetic import generate_dataset
-from dynflowdrive.evaluate import constant_velocity, evaluate_open_loop
+from dynflowdrive.data.loader import make_loader
+from dynflowdrive.data.synthetic.dataset import SyntheticDataset
+from dynflowdrive.data.synthetic.generate import generate_dataset
+from dynflowdrive.evaluation.evaluate import constant_velocity, evaluate_open_loop
 from dynflowdrive.train.checkpoint import load_planner
 from dynflowdrive.train.loop import train
 

@@ -23,12 +23,11 @@ from dynflowdrive.errors import UserError
 from dynflowdrive.flow.stability import stability
 from dynflowdrive.losses import closest_mode, world_model_term
 from dynflowdrive.model import flow_world_model, static_world_model, world_features
-from dynflowdrive.model.planner import predict
 from dynflowdrive.selection import selection_criterion, trajectory_error, winner_mode
 from dynflowdrive.train.checkpoint import load_planner, save_checkpoint
 from dynflowdrive.train.loop import train
 from dynflowdrive.train.module import PlannerModule
-from tests.fakes import CueDataset
+from tests.fakes import CueDataset, predict
 from tests.test_train import KeepModule
 
 pytestmark = [pytest.mark.usefixtures("one_thread"),

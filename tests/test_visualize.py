@@ -20,22 +20,21 @@ from safetensors.torch import load_file
 
 from dynflowdrive.cli import main
 from dynflowdrive.config import load_config
-from dynflowdrive.data.dataset import SyntheticDataset
 from dynflowdrive.data.sample import collate
+from dynflowdrive.data.synthetic.dataset import SyntheticDataset
+from dynflowdrive.evaluation.flow_world import load_flow_world, rollout_path
 from dynflowdrive.flow.euler import euler_rollout
 from dynflowdrive.losses import trajectory_distance
 from dynflowdrive.train.checkpoint import load_planner, world_weights_path
 from dynflowdrive.train.loop import train
 from dynflowdrive.train.world_terms import world_terms
-from dynflowdrive.visualize import (
+from dynflowdrive.viz.figures import (
     CHOSEN_COLOUR,
     GT_COLOUR,
     front_view,
     ground_polyline,
-    load_flow_world,
     pca_2d,
     project_to_image,
-    rollout_path,
     sample_indices,
     visible_runs,
     visualize,

@@ -14,8 +14,7 @@ import pytest
 import torch
 
 from dynflowdrive.config import WorldModelConfig
-from dynflowdrive.model.flow_world_model import FlowWorldModel
-from dynflowdrive.world_health import (
+from dynflowdrive.evaluation.world_health import (
     PERTURBATIONS,
     auroc,
     bootstrap_interval,
@@ -24,6 +23,7 @@ from dynflowdrive.world_health import (
     perturbed_trajectories,
     similar_pairs,
 )
+from dynflowdrive.model.flow_world_model import FlowWorldModel
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -129,8 +129,8 @@ def test_spread_normalisation_counts_in_mode_gaps():
 
 def _module_and_batch(tiny_dataset, *overrides):
     from dynflowdrive.config import load_config
-    from dynflowdrive.data.dataset import SyntheticDataset
     from dynflowdrive.data.sample import collate
+    from dynflowdrive.data.synthetic.dataset import SyntheticDataset
     from dynflowdrive.train.module import PlannerModule
     from tests.test_visualize import TINY
 

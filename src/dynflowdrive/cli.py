@@ -46,7 +46,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
     """Generate the synthetic world."""
     import dataclasses
 
-    from dynflowdrive.data.synthetic import generate_dataset, is_generated
+    from dynflowdrive.data.synthetic.generate import generate_dataset, is_generated
 
     config = _config(args)
     world = config.world
@@ -68,7 +68,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
 
 def cmd_inspect(args: argparse.Namespace) -> int:
     """Print dataset statistics and write a contact sheet."""
-    from dynflowdrive.data.inspect import inspect_dataset
+    from dynflowdrive.viz.inspect import inspect_dataset
 
     text, _ = inspect_dataset(args.data, args.png, args.sample, _config(args).data, overwrite=args.overwrite)
     print(text)
@@ -79,26 +79,15 @@ def _data_root(args: argparse.Namespace, config) -> Path:
     return Path(args.data) if getattr(args, "data", None) is not None else Path(config.data.path)
 
 
-def _open_split(config, root: Path, split: str):
-    """The split a run reads: the synthetic world at ``root``, or nuScenes when ``data_source`` says so
-    (the ``nuscenes`` section then names the cache or the devkit tables; ``--data`` is not used)."""
-    if config.data_source == "nuscenes":
-        from dynflowdrive.data.nuscenes_cache import make_nuscenes_dataset
-
-        return make_nuscenes_dataset(config.nuscenes, config.data, split)
-    from dynflowdrive.data.dataset import SyntheticDataset
-
-    return SyntheticDataset(root, split, config.data)
-
-
 def cmd_train(args: argparse.Namespace) -> int:
     """Train a planner on a generated dataset (or nuScenes, with ``data_source: nuscenes``)."""
+    from dynflowdrive.data.sources import open_split
     from dynflowdrive.train.loop import train
 
     config = _config(args)
     root = _data_root(args, config)
-    data_train = _open_split(config, root, "train")
-    data_val = _open_split(config, root, "val")
+    data_train = open_split(config, "train", root)
+    data_val = open_split(config, "val", root)
     weights = train(config, args.out, data_train, data_val if len(data_val) else None, verbose=not args.quiet,
                     resume=args.resume, overwrite=args.overwrite)
     from lightning.pytorch.utilities import rank_zero_only
@@ -111,7 +100,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 def _planner_fn(args: argparse.Namespace):
     """(planner function, its name, the config whose data source and data section compose the samples:
     the checkpoint's for a trained planner, else ``--config``)."""
-    from dynflowdrive import evaluate
+    from dynflowdrive.evaluation import evaluate
 
     if args.planner in ("expert", "constant_velocity"):
         return getattr(evaluate, args.planner), args.planner, _config(args)
@@ -130,12 +119,13 @@ def _planner_fn(args: argparse.Namespace):
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """Open-loop metrics and the PDM score of a planner (or a reference row) on a dataset split."""
-    from dynflowdrive.data.dataset import make_loader
-    from dynflowdrive.distributed import evaluate_distributed, launched_world_size
-    from dynflowdrive.evaluate import evaluate_open_loop, pdm_logs, write_metrics
+    from dynflowdrive.data.loader import make_loader
+    from dynflowdrive.data.sources import open_split
+    from dynflowdrive.evaluation.distributed import evaluate_distributed, launched_world_size
+    from dynflowdrive.evaluation.evaluate import evaluate_open_loop, pdm_logs, write_metrics
+    from dynflowdrive.io.outputs import check_file_output
     from dynflowdrive.metrics import format_metrics_table
     from dynflowdrive.metrics.closed_loop import format_pdm_table
-    from dynflowdrive.outputs import check_file_output
 
     for path, flag in ((args.out, "--out"), (args.save_predictions, "--save-predictions")):
         if path is not None:
@@ -143,7 +133,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     predict, name, source = _planner_fn(args)
     data_config = source.data
     root = _data_root(args, _config(args))
-    dataset = _open_split(source, root, args.split)
+    dataset = open_split(source, args.split, root)
     if not len(dataset):
         raise UserError(f"{root}: the {args.split} split holds no samples")
     unfinished = None
@@ -185,13 +175,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def cmd_anchors(args: argparse.Namespace) -> int:
     """k-means anchor trajectories of a dataset's train split."""
-    from dynflowdrive.data.dataset import SyntheticDataset, make_loader
+    from dynflowdrive.data.loader import make_loader
+    from dynflowdrive.data.sources import open_split
+    from dynflowdrive.io.outputs import check_file_output
     from dynflowdrive.model.anchors import compute_anchors, save_anchors
-    from dynflowdrive.outputs import check_file_output
 
     check_file_output(args.out, args.overwrite)
     config = _config(args)
-    dataset = SyntheticDataset(args.data, "train", config.data)
+    dataset = open_split(config, "train", args.data)
     parts = {"gt": [], "command": []}
     for batch in make_loader(dataset, 64, shuffle=False, workers=config.data.workers):
         valid = batch.gt_trajectory_mask.all(dim=1)
@@ -212,7 +203,7 @@ def cmd_anchors(args: argparse.Namespace) -> int:
 
 def cmd_pretrain_vae(args: argparse.Namespace) -> int:
     """Pretrain the small world VAE on a dataset's camera images."""
-    from dynflowdrive.outputs import claim_folder
+    from dynflowdrive.io.outputs import claim_folder
     from dynflowdrive.train.pretrain_vae import METRICS_NAME, pretrain_vae
 
     config = _config(args)
@@ -225,13 +216,14 @@ def cmd_pretrain_vae(args: argparse.Namespace) -> int:
 
 def cmd_train_ego_mlp(args: argparse.Namespace) -> int:
     """Fit the ego-status MLP reference row."""
-    from dynflowdrive.data.dataset import SyntheticDataset, make_loader
+    from dynflowdrive.data.loader import make_loader
+    from dynflowdrive.data.sources import open_split
+    from dynflowdrive.io.outputs import claim_folder
     from dynflowdrive.model.ego_mlp import train_ego_mlp
-    from dynflowdrive.outputs import claim_folder
 
     config = _config(args)
     claim_folder(args.out, "train-ego-mlp", args.overwrite, "the ego-status MLP", legacy=("ego_mlp.json",))
-    dataset = SyntheticDataset(args.data, "train", config.data)
+    dataset = open_split(config, "train", args.data)
     loader = make_loader(dataset, 64, shuffle=False, workers=config.data.workers)
     print(f"ego MLP: {train_ego_mlp(loader, args.out, steps=args.steps, seed=config.seed)}")
     return 0
@@ -239,7 +231,7 @@ def cmd_train_ego_mlp(args: argparse.Namespace) -> int:
 
 def cmd_prepare_nuscenes(args: argparse.Namespace) -> int:
     """Cache nuScenes into the package's on-disk format (resumable)."""
-    from dynflowdrive.data.nuscenes_cache import prepare_nuscenes
+    from dynflowdrive.data.nuscenes.cache import prepare_nuscenes
 
     config = _config(args)
     manifest = prepare_nuscenes(args.dataroot, args.version, args.out, options=config.nuscenes, data=config.data,
@@ -254,7 +246,7 @@ def cmd_prepare_nuscenes(args: argparse.Namespace) -> int:
 
 def cmd_export_nuscenes(args: argparse.Namespace) -> int:
     """Write a synthetic dataset as nuScenes v1.0 tables + JPEGs that the devkit loads."""
-    from dynflowdrive.data.nuscenes_export import export_nuscenes
+    from dynflowdrive.data.nuscenes.export import export_nuscenes
 
     export_nuscenes(args.data, args.out, version=args.version, overwrite=args.overwrite)
     print(f"exported {args.data} as nuScenes {args.version} into {args.out}")
@@ -263,8 +255,8 @@ def cmd_export_nuscenes(args: argparse.Namespace) -> int:
 
 def cmd_visualize(args: argparse.Namespace) -> int:
     """BEV, front-camera and flow-diagnostic PNGs of a checkpoint on samples of a dataset split."""
-    from dynflowdrive.visualize import visualize_checkpoint
-    from dynflowdrive.world_health import format_world_health
+    from dynflowdrive.evaluation.world_health import format_world_health
+    from dynflowdrive.viz.figures import visualize_checkpoint
 
     pictures = visualize_checkpoint(args.checkpoint, args.data, args.out, args.samples, args.split,
                                     progress=not args.quiet, overwrite=args.overwrite)
@@ -278,8 +270,12 @@ def cmd_visualize(args: argparse.Namespace) -> int:
 
 def cmd_world_health(args: argparse.Namespace) -> int:
     """Whether a run's flow world model can steer the selection, measured on a split."""
-    from dynflowdrive.outputs import check_file_output
-    from dynflowdrive.world_health import format_world_health, world_health_of_checkpoint, write_world_health
+    from dynflowdrive.evaluation.world_health import (
+        format_world_health,
+        world_health_of_checkpoint,
+        write_world_health,
+    )
+    from dynflowdrive.io.outputs import check_file_output
 
     if args.out is not None:
         check_file_output(args.out, args.overwrite, "world-health JSON")  # before any work
@@ -293,7 +289,7 @@ def cmd_world_health(args: argparse.Namespace) -> int:
 
 def cmd_ablate(args: argparse.Namespace) -> int:
     """The paper's ablation suite on the synthetic benchmark (resumable)."""
-    from dynflowdrive.experiments import ablate
+    from dynflowdrive.experiments.runs import ablate
 
     if args.threads is not None:
         import torch
@@ -302,7 +298,7 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     data = args.data if args.data is not None else Path(_config(args).data.path)
     if not args.tables_only:  # tabulating reads the finished runs only
         _ensure_dataset(args, data)
-    from dynflowdrive.outputs import claim_folder
+    from dynflowdrive.io.outputs import claim_folder
 
     claim_folder(args.out, "ablate", args.overwrite, "the suite's tables and runs", legacy=("summary.json",))
     tables = ablate(args.suite, args.seeds, args.scale, data, args.out, pdm=not args.no_pdm,
@@ -317,7 +313,7 @@ def cmd_main(args: argparse.Namespace) -> int:
     import time
 
     from dynflowdrive.config import default_config_path
-    from dynflowdrive.main_job import main_job
+    from dynflowdrive.experiments.main_job import main_job
 
     start = time.perf_counter()
     config_path = args.config if args.config is not None else default_config_path()
@@ -332,7 +328,7 @@ def cmd_main(args: argparse.Namespace) -> int:
 
 def _ensure_dataset(args: argparse.Namespace, root: Path) -> None:
     """Generate the config's synthetic world into ``root`` unless it is already there."""
-    from dynflowdrive.data.synthetic import ensure_dataset, is_generated
+    from dynflowdrive.data.synthetic.generate import ensure_dataset, is_generated
 
     config = _config(args)
     if not is_generated(root, config.world, config.seed):

@@ -19,6 +19,14 @@ import yaml
 
 from dynflowdrive.errors import UserError
 
+# the option lists other modules check against: one definition each, here
+WorldModelKind = Literal["none", "static", "flow"]
+Solver = Literal["euler", "midpoint", "rk4", "dopri5"]  # all but euler through torchdiffeq
+Criterion = Literal["none", "l2", "l2_rec", "l2_rec_stability"]
+WORLD_MODEL_KINDS: tuple[str, ...] = typing.get_args(WorldModelKind)
+SOLVERS: tuple[str, ...] = typing.get_args(Solver)
+CRITERIA: tuple[str, ...] = typing.get_args(Criterion)
+
 
 class ConfigError(UserError):
     """A config value is missing, unknown, of the wrong type or out of range."""
@@ -123,7 +131,7 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """The planner: scene encoder and multi-mode trajectory decoder (DESIGN.md section 3.1-3.2)."""
+    """The planner: scene encoder and multi-mode trajectory decoder (docs/design.md section 3.1-3.2)."""
 
     backbone: Literal["small_cnn", "resnet18", "resnet34", "resnet50", "swin_t"] = "small_cnn"
     backbone_weights: str = "none"  # "none" or a local .pth / .safetensors state dict; never downloaded
@@ -167,7 +175,7 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class LossConfig:
-    """Weights of the training objective (DESIGN.md section 4); the vanilla planner uses the first."""
+    """Weights of the training objective (docs/design.md section 4); the vanilla planner uses the first."""
 
     score_weight: float = 0.5  # lambda_score
 
@@ -254,9 +262,9 @@ class VaeConfig:
 
 @dataclass(frozen=True)
 class WorldModelConfig:
-    """World features and the latent world model, training only (DESIGN.md sections 3.3-3.5)."""
+    """World features and the latent world model, training only (docs/design.md sections 3.3-3.5)."""
 
-    kind: Literal["none", "static", "flow"] = "none"  # none: the vanilla planner
+    kind: WorldModelKind = "none"  # none: the vanilla planner
     # vae: frozen-VAE latents read by the scene queries (the paper); grid: the frozen-VAE latent grid itself,
     # each view pooled to grid cells (no learned part, so it cannot collapse); scene: the planner's own queries
     features: Literal["vae", "grid", "scene"] = "vae"
@@ -268,7 +276,7 @@ class WorldModelConfig:
     # x_s with s > 0 already points at the target, so the field reads the trajectory only near s = 0
     # (docs/world_model.md); 0: s ~ U(0, 1) for every sample, the paper
     zero_time_share: float = 0.0
-    solver: Literal["euler", "midpoint", "rk4", "dopri5"] = "euler"  # all but euler through torchdiffeq
+    solver: Solver = "euler"
     min_remaining: float = 0.01  # lower clip of 1 - s when the displacement output is turned into a velocity
     lambda_z: float = 1.0  # weight of the current latent in the condition tokens
     lambda_T: float = 1.0  # weight of the trajectory embedding in the condition tokens
@@ -344,11 +352,11 @@ class WorldModelConfig:
 
 @dataclass(frozen=True)
 class SelectionConfig:
-    """Stability-aware multi-mode selection: which mode n* supervises the score head (DESIGN.md section 4)."""
+    """Stability-aware multi-mode selection: which mode n* supervises the score head (docs/design.md section 4)."""
 
     # none: the vanilla rule (closest mode by mean L2); l2: C = traj_weight L_traj; l2_rec: + rec_weight L_rec;
     # l2_rec_stability: + stability_weight S (the paper's full criterion)
-    criterion: Literal["none", "l2", "l2_rec", "l2_rec_stability"] = "none"
+    criterion: Criterion = "none"
     traj_weight: float = 1.0  # lambda_traj
     rec_weight: float = 1.0  # lambda_rec of the criterion (not of the loss)
     stability_weight: float = 0.1  # lambda_theta, radians

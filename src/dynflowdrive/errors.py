@@ -28,3 +28,11 @@ class OutputError(UserError):
 
 class Interrupted(KeyboardInterrupt):
     """Ctrl-C, with what the user can do next (``str(error)``); the CLI prints it on one line, exit 130."""
+
+
+class DatasetError(UserError):
+    """A dataset folder is missing, of another format, incomplete or corrupted."""
+
+
+class CheckpointError(UserError):
+    """A checkpoint file is truncated, corrupted, pickled, or does not fit its config."""

@@ -1,11 +1,11 @@
-"""Training losses of the planner (DESIGN.md section 4, paper eq. 7), as pure functions.
+"""Training losses of the planner (docs/design.md section 4, paper eq. 7), as pure functions.
 
 The vanilla objective (no world model): L = L_traj + lambda_score L_score, where L_traj is the L1 error of
 the winner mode, the mode closest to the GT over the valid steps, and L_score the cross-entropy of the
 command's N scores against that mode. The world-model terms and the stability-aware winner n* plug into
 the same functions: :func:`winner_l1` and :func:`score_loss` take the winner as an argument;
 :func:`world_model_term` reduces L_rec / L_flow over modes and samples, :func:`total_loss` adds them up
-(DESIGN.md section 4: L = L_traj + lambda_score L_score + lambda_rec L_rec + lambda_flow L_flow).
+(docs/design.md section 4: L = L_traj + lambda_score L_score + lambda_rec L_rec + lambda_flow L_flow).
 
 Dimensions: B batch, M modes, T waypoints. Poses are (x, y, yaw) in the ego frame at t, metres and radians.
 """
@@ -99,24 +99,6 @@ def score_loss(scores: Tensor, winner: Tensor, valid: Tensor | None = None) -> T
     return (per_sample * weight).sum() / weight.sum().clamp(min=1.0)
 
 
-def vanilla_loss(trajectories: Tensor, scores: Tensor, gt: Tensor, mask: Tensor,
-                 score_weight: float) -> dict[str, Tensor]:
-    """The planner's objective without a world model: L1 on the closest mode + weighted score cross-entropy.
-
-    Args:
-        trajectories: (B, M, T, 3) the command's modes.
-        scores: (B, M) their logits.
-        gt: (B, T, 3).
-        mask: (B, T) bool.
-        score_weight: lambda_score.
-    Returns:
-        loss (total), trajectory (L_traj), score (L_score): scalars; winner: (B,) int64.
-    """
-    winner = closest_mode(trajectories, gt, mask)
-    trajectory = winner_l1(trajectories, gt, mask, winner)
-    score = score_loss(scores, winner, valid=mask.any(dim=1))
-    return {"loss": trajectory + score_weight * score, "trajectory": trajectory, "score": score,
-            "winner": winner}
 
 
 def world_model_term(per_mode: Tensor, valid: Tensor, winner: Tensor | None = None) -> Tensor:

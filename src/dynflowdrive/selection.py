@@ -1,4 +1,4 @@
-"""Stability-aware multi-mode selection (DESIGN.md section 4, paper eq. 14), as pure functions.
+"""Stability-aware multi-mode selection (docs/design.md section 4, paper eq. 14), as pure functions.
 
 Per mode n of a sample: C_n = lambda_traj L_traj,n + lambda_rec L_rec,n + lambda_theta S_n, and the mode
 n* = argmin_n C_n supervises the score head (no gradient through the argmin). The paper's ablation of the
@@ -24,10 +24,8 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from dynflowdrive.config import CRITERIA, Criterion
 from dynflowdrive.losses import trajectory_distance, wrap_angle
-
-Criterion = Literal["none", "l2", "l2_rec", "l2_rec_stability"]
-CRITERIA: tuple[str, ...] = ("none", "l2", "l2_rec", "l2_rec_stability")
 
 
 def trajectory_error(trajectories: Tensor, gt: Tensor, mask: Tensor, metric: Literal["l2", "l1"] = "l2") -> Tensor:

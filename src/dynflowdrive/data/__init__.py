@@ -1,0 +1,1 @@
+"""Data sources and the contract they share: the Sample (``sample``), the loader, ``open_split``."""

@@ -1,4 +1,4 @@
-"""The canonical Sample (one key frame) and the collated Batch (DESIGN.md section 2).
+"""The canonical Sample (one key frame) and the collated Batch (docs/design.md section 2).
 
 Every data source produces these records. Dimensions: V cameras, T future waypoints, A agents,
 E ego-status values, P route points. Units are metres, radians and seconds; positions are in the ego
@@ -26,7 +26,7 @@ EGO_STATUS_FIELDS = ("vx", "vy", "ax", "ay", "yaw_rate")  # ego frame at t: m/s,
 
 
 def command_from_trajectory(xy: np.ndarray, threshold: float = 2.0) -> int:
-    """The driving command from the GT position at the last future step (DESIGN.md section 2).
+    """The driving command from the GT position at the last future step (docs/design.md section 2).
 
     Args:
         xy: (T, 2) future positions in the ego frame (x forward, y left), metres; the last one decides.
@@ -68,49 +68,41 @@ def _check_dims(name: str, shape: tuple, dims: dict[str, int], letters: str, exp
 
 FLOAT = ("float32",)
 FLOATS = ("float32", "float64", "float16", "bfloat16")
-# name: (dims with a leading batch dimension dropped, dtypes, what it means)
-SPEC: dict[str, tuple[str, tuple[str, ...]]] = {
-    "images": ("V3HW", ("uint8",)),
-    "next_images": ("V3HW", ("uint8",)),
-    "intrinsics": ("V33", FLOAT),
-    "extrinsics": ("V44", FLOAT),
-    "ego_status": ("E", FLOAT),
-    "gt_trajectory": ("T3", FLOAT),
-    "gt_trajectory_mask": ("T", ("bool",)),
-    "agent_boxes": ("A5", FLOAT),
-    "agent_types": ("A", ("int64",)),
-    "agent_mask": ("A", ("bool",)),
-    "agent_boxes_future": ("TA5", FLOAT),
-    "agent_future_mask": ("TA", ("bool",)),
-    "drivable_area": ("XY", ("bool",)),
-    "route": ("P2", FLOAT),
+# name: (dims with a leading batch dimension dropped, dtypes, what the values are)
+SPEC: dict[str, tuple[str, tuple[str, ...], str]] = {
+    "images": ("V3HW", ("uint8",), ""),
+    "next_images": ("V3HW", ("uint8",), "like images"),
+    "intrinsics": ("V33", FLOAT, ""),
+    "extrinsics": ("V44", FLOAT, ""),
+    "ego_status": ("E", FLOAT, ""),
+    "gt_trajectory": ("T3", FLOAT, "as (x, y, yaw)"),
+    "gt_trajectory_mask": ("T", ("bool",), ""),
+    "agent_boxes": ("A5", FLOAT, "as (x, y, length, width, yaw)"),
+    "agent_types": ("A", ("int64",), ""),
+    "agent_mask": ("A", ("bool",), ""),
+    "agent_boxes_future": ("TA5", FLOAT, ""),
+    "agent_future_mask": ("TA", ("bool",), ""),
+    "drivable_area": ("XY", ("bool",), "raster"),
+    "route": ("P2", FLOAT, ""),
 }
 FINITE_FIELDS = ("ego_status", "gt_trajectory", "intrinsics", "extrinsics")
 OPTIONAL = ("lidar_bev", "prev_images")  # fields a source may leave out (None in every sample of a batch)
-_EXPECTED = {
-    "images": "(V, 3, H, W) uint8",
-    "next_images": "(V, 3, H, W) uint8 like images",
-    "intrinsics": "(V, 3, 3)",
-    "extrinsics": "(V, 4, 4)",
-    "ego_status": "(E,)",
-    "gt_trajectory": "(T, 3) as (x, y, yaw)",
-    "gt_trajectory_mask": "(T,)",
-    "agent_boxes": "(A, 5) as (x, y, length, width, yaw)",
-    "agent_types": "(A,)",
-    "agent_mask": "(A,)",
-    "agent_boxes_future": "(T, A, 5)",
-    "agent_future_mask": "(T, A)",
-    "drivable_area": "(X, Y) raster",
-    "route": "(P, 2)",
-}
+
+
+def expected_shape(name: str) -> str:
+    """The field's shape as error messages print it, e.g. "(V, 3, H, W) uint8" or "(T, 3) as (x, y, yaw)"."""
+    letters, dtypes, note = SPEC[name]
+    shape = "(" + ", ".join(letters) + ("," if len(letters) == 1 else "") + ")"
+    words = [shape] + (["uint8"] if dtypes == ("uint8",) else []) + ([note] if note else [])
+    return " ".join(words)
 
 
 def _validate(record: Any, batched: bool) -> None:
     dims: dict[str, int] = {}
     lead = "B" if batched else ""
-    for name, (letters, dtypes) in SPEC.items():
+    for name, (letters, dtypes, _) in SPEC.items():
         value = getattr(record, name)
-        expected = ("(B, " + _EXPECTED[name][1:]) if batched else _EXPECTED[name]
+        expected = ("(B, " + expected_shape(name)[1:]) if batched else expected_shape(name)
         _check_array(name, value, len(lead + letters), dtypes, expected)
         _check_dims(name, tuple(value.shape), dims, lead + letters, expected)
     if record.lidar_bev is not None:

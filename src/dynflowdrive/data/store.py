@@ -15,110 +15,32 @@ SHA-256; loading refuses a dataset whose files are missing, truncated or changed
 
 from __future__ import annotations
 
-import gc
-import hashlib
 import json
-import os
-import shutil
-import tempfile
-import zipfile
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from dynflowdrive.errors import UserError
+from dynflowdrive.errors import DatasetError
+from dynflowdrive.io.files import sha256
 
 FORMAT = "dynflowdrive-synthetic"
 FORMAT_VERSION = 2  # 2: log.npz records ego_red_light
 MANIFEST = "manifest.json"
 
 
-class DatasetError(UserError):
-    """A dataset folder is missing, of another format, incomplete or corrupted."""
 
 
-def sha256(path: Path) -> str:
-    """Hex SHA-256 of a file (``hashlib.file_digest`` reads into one reused buffer: 1 GB/s here, against
-    0.6 GB/s for a loop of 4 MB reads, whose every block is a new bytes object)."""
-    with open(path, "rb") as handle:
-        return hashlib.file_digest(handle, "sha256").hexdigest()
 
 
-def read_json(path: Path) -> Any:
-    """A JSON file's document, decoded with the cyclic garbage collector paused.
-
-    A decoded document holds no reference cycles, but a scene's map.json makes ~30,000 objects, and the
-    collections their allocation triggers traverse every live object of the process (torch's included):
-    decoding took 20 ms a scene that way, 3.4 ms without (bench/RESULTS.md).
-    """
-    text = Path(path).read_text()
-    enabled = gc.isenabled()
-    gc.disable()
-    try:
-        return json.loads(text)
-    finally:
-        if enabled:
-            gc.enable()
 
 
-def save_npz(path: Path, **arrays: np.ndarray) -> None:
-    """Like ``np.savez`` (uncompressed) but byte-for-byte reproducible: fixed member timestamps."""
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED) as archive:
-        for name, array in arrays.items():
-            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            with archive.open(info, "w", force_zip64=True) as handle:
-                np.lib.format.write_array(handle, np.asanyarray(array), allow_pickle=False)
 
 
-def file_record(path: Path) -> dict:
-    """Size and checksum of a file, as the manifest stores them."""
-    return {"bytes": path.stat().st_size, "sha256": sha256(path)}
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write a text file through a temporary file and a rename."""
-    atomic_write_bytes(path, text.encode())
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write a file through a temporary file in the same folder and a rename: never half written."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            os.fchmod(handle.fileno(), 0o644)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
-@contextmanager
-def staging_dir(final: Path) -> Iterator[Path]:
-    """A temporary folder beside ``final`` that replaces it on success and is removed on failure."""
-    final = Path(os.path.abspath(final))  # "." and ".." have no name to stage beside
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent))
-    tmp.chmod(0o755)
-    try:
-        yield tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    old = None
-    if final.exists():
-        old = final.with_name(f".{final.name}.old-{os.getpid()}")
-        os.replace(final, old)
-    os.replace(tmp, final)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
 
 
 def parse_manifest(path: Path, expected_format: str, expected_version: int, remedy: str) -> dict:

@@ -1,4 +1,4 @@
-"""Rectified-flow math of the latent world model (DESIGN.md sections 3.4 and 4), as pure functions.
+"""Rectified-flow math of the latent world model (docs/design.md sections 3.4 and 4), as pure functions.
 
 - :mod:`~dynflowdrive.flow.path`: the anchor, the interpolation x_s, the flow target and the sampler velocity;
 - :mod:`~dynflowdrive.flow.euler`: the K-step rollout that keeps every velocity (Euler, or torchdiffeq);

@@ -1,4 +1,4 @@
-"""The K-step rollout of dz/ds = v(z, s) from s=0 to s=1 that keeps every velocity (DESIGN.md section 3.4).
+"""The K-step rollout of dz/ds = v(z, s) from s=0 to s=1 that keeps every velocity (docs/design.md section 3.4).
 
 Euler is the reference (paper eq. 12): z_{k+1} = z_k + (1/K) v(z_k, s_k), s_k = k/K, and the K velocities
 v(z_k, s_k) feed the stability measure. torchdiffeq's solvers are an alternative on the same grid of K
@@ -12,16 +12,14 @@ tensor shaped like z. Gradients flow through every step (no adjoint).
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Literal
 
 import torch
 from torch import Tensor
 
+from dynflowdrive.config import SOLVERS, Solver
 from dynflowdrive.errors import MissingDependencyError
 
 VelocityFn = Callable[[Tensor, Tensor], Tensor]
-Solver = Literal["euler", "midpoint", "rk4", "dopri5"]
-SOLVERS: tuple[str, ...] = ("euler", "midpoint", "rk4", "dopri5")
 ADAPTIVE_RTOL, ADAPTIVE_ATOL = 1e-5, 1e-6  # dopri5 tolerances
 
 

@@ -1,4 +1,4 @@
-"""The rectified-flow path from the anchor to the next latent (DESIGN.md section 3.4, paper eqs. 6-10).
+"""The rectified-flow path from the anchor to the next latent (docs/design.md section 3.4, paper eqs. 6-10).
 
 - anchor a = (1 - alpha) z_t + alpha eps, eps ~ N(0, I)                                   (eq. 6)
 - interpolation x_s = (1 - s) a + s z1, s in [0, 1]                                       (eq. 7)

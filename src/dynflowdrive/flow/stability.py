@@ -1,4 +1,4 @@
-"""Flow stability: the mean angle between successive velocity directions (DESIGN.md section 4, paper eq. 13).
+"""Flow stability: the mean angle between successive velocity directions (docs/design.md section 4, paper eq. 13).
 
 u_k = v_k / ||v_k|| with the norm over all of a sample's tokens and channels, and
 S = 1/(K-1) sum_{k=2..K} arccos(clamp(u_k . u_{k-1}, -1, 1)), in radians; S = 0 when K = 1 (no angle).

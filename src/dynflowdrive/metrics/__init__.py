@@ -1,10 +1,5 @@
-"""Planning metrics (metrics.md): open-loop L2 and collision rate."""
+"""Planning metrics (docs/metrics.md): open-loop L2 and collision rate."""
 
-from dynflowdrive.metrics.open_loop import (
-    PROTOCOLS,
-    OpenLoopAccumulator,
-    format_metrics_table,
-    planning_metrics,
-)
+from dynflowdrive.metrics.open_loop import PROTOCOLS, OpenLoopAccumulator, format_metrics_table, planning_metrics
 
 __all__ = ["PROTOCOLS", "OpenLoopAccumulator", "format_metrics_table", "planning_metrics"]

@@ -1,4 +1,4 @@
-"""Closed-loop evaluation of a planner's samples with the NavSim v1.1 PDM score (metrics.md "Closed loop").
+"""Closed-loop evaluation of a planner's samples with the NavSim v1.1 PDM score (docs/metrics.md "Closed loop").
 
 Each sample of a split becomes one PDM scene: the stored scene log and map at the sample's key frame
 (``pdm.build_scene_from_log``), the planned trajectory scored against it (``pdm.score_trajectories``),
@@ -20,11 +20,10 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
-from dynflowdrive.data.store import read_json
 from dynflowdrive.metrics import pdm
 from dynflowdrive.metrics import pdm_sim as sim
 from dynflowdrive.metrics.pdm_sim import NUM_WAYPOINTS
@@ -80,53 +79,15 @@ def horizon_rule(num_future: int) -> str:
             "the last step's motion (constant speed and yaw rate)")
 
 
-class SyntheticLogs:
-    """The PDM scenes of a stored synthetic split; one scene's log and map are kept in memory at a time.
 
-    The EP reference of a scene depends on the scene alone, so it is planned once per process and reused
-    by every planner scored on it (the main job scores four on one split); the cache is keyed by the log
-    file and its modification time.
 
-    Args:
-        root: the dataset folder (``dynflowdrive generate``).
-        regulariser: the LQR velocity fit's penalty (``pdm.velocity_regulariser``): the jerk or NavSim's.
-    """
+class SceneSource(Protocol):
+    """Where the PDM scenes of a split's samples come from (``data.synthetic.logs.SyntheticLogs``)."""
 
-    _references: dict[tuple[str, int, int, str], np.ndarray] = {}
-
-    def __init__(self, root: str | Path, regulariser: sim.VelocityRegulariser = "navsim") -> None:
-        self.root = Path(root)
-        self.regulariser = regulariser
-        self._name: str | None = None
-        self._log: dict[str, np.ndarray] = {}
-        self._map: pdm.LogMap | None = None
-        self._stamp: tuple[str, int] = ("", 0)
-
-    def _load(self, name: str) -> None:
-        if name == self._name:
-            return
-        folder = self.root / name
-        with np.load(folder / "log.npz", allow_pickle=False) as log:
-            self._log = {key: log[key] for key in log.files}
-        self._map = pdm.LogMap.from_dict(read_json(folder / "map.json"))
-        path = (folder / "log.npz").resolve()
-        self._stamp = (str(path), path.stat().st_mtime_ns)
-        self._name = name
-
-    def scene(self, meta: dict) -> pdm.PDMScene:
-        """The PDM scene of a sample, from its ``meta`` ("scene": "val/scene_00000", "keyframe": k)."""
-        self._load(meta["scene"])
-        return pdm.build_scene_from_log(self._log, self._map, int(self._log["keyframe_steps"][int(meta["keyframe"])]))
+    regulariser: sim.VelocityRegulariser
 
     def scene_and_reference(self, meta: dict) -> tuple[pdm.PDMScene, np.ndarray]:
-        """The sample's PDM scene and its EP reference (41, 3), planned at the first request only."""
-        from dynflowdrive.metrics.pdm_reference import reference_trajectory
-
-        scene = self.scene(meta)
-        key = (*self._stamp, int(meta["keyframe"]), self.regulariser)
-        if key not in self._references:
-            self._references[key] = reference_trajectory(scene, self.regulariser)
-        return scene, self._references[key]
+        """The sample's PDM scene and its EP reference trajectory (41, 3)."""
 
 
 class ClosedLoopAccumulator:
@@ -136,7 +97,7 @@ class ClosedLoopAccumulator:
         logs: where the samples' PDM scenes come from.
     """
 
-    def __init__(self, logs: SyntheticLogs) -> None:
+    def __init__(self, logs: SceneSource) -> None:
         self.logs = logs
         self.rows: list[dict[str, float]] = []
         self.tokens: list[str] = []

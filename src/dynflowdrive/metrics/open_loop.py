@@ -1,4 +1,4 @@
-"""Open-loop planning metrics, nuScenes style (metrics.md, "Open loop").
+"""Open-loop planning metrics, nuScenes style (docs/metrics.md, "Open loop").
 
 L2 error and collision rate of a planned trajectory over the horizons 1, 2 and 3 s, in three labelled
 protocols:
@@ -17,8 +17,8 @@ Dimensions: B samples, T = 6 future steps at 0.5 s (k = 1..6), A agents. Inputs 
 (x forward, y left; metres, radians). The VAD grid works in VAD's LiDAR frame (x right, y forward):
 x_right = -y_left, y_fwd = x_fwd.
 
-Where metrics.md and reference/planners.md differ, metrics.md wins:
-- the ego footprint is the 32 cells metrics.md lists, whatever a scikit-image version would rasterise;
+Where docs/metrics.md and VAD's code differ, docs/metrics.md wins:
+- the ego footprint is the 32 cells docs/metrics.md lists, whatever a scikit-image version would rasterise;
 - the frame change is the axis swap above, with no origin shift (VAD's origin is the LiDAR, ours the
   ego frame's origin);
 - VAD picks agents by its category indices (planners.md section 3.6 doubts them); here ``agent_mask``
@@ -73,7 +73,7 @@ def vad_ego_footprint() -> np.ndarray:
 
     The rectangle is x_right in [-W/2, W/2], y_fwd in [-H/2 + 0.5, H/2 + 0.5], mapped with
     (p - bx) / dx; a cell belongs to it when its integer coordinate lies inside (skimage's polygon rule,
-    none of the edges falls on an integer). metrics.md fixes the result, which this reproduces: 32 cells,
+    none of the edges falls on an integer). docs/metrics.md fixes the result, which this reproduces: 32 cells,
     row offsets 97..104, column offsets 98..101 (planners.md derived them with one scikit-image version;
     the spec, not the library version, is authoritative here).
 
@@ -280,7 +280,7 @@ def boxes_overlap(
     )
 
 
-def ego_boxes(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def ego_box_poses(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The polygon protocol's ego box at each trajectory point.
 
     The 4.084 m x 1.85 m box is rotated with the trajectory heading and its centre is shifted 0.5 m
@@ -314,7 +314,7 @@ def polygon_collisions(
     reach = np.hypot(*half_ego) + np.hypot(agent_boxes[..., 2], agent_boxes[..., 3]) / 2 + 1e-6  # (B, T, A)
     hits = []
     for xy in (pred, gt):
-        centre, heading = ego_boxes(xy)  # (B, T, 2), (B, T)
+        centre, heading = ego_box_poses(xy)  # (B, T, 2), (B, T)
         offset = agent_boxes[..., :2] - centre[:, :, None]  # (B, T, A, 2)
         b, k, a = np.nonzero(agent_mask & ((offset**2).sum(-1) <= reach**2))
         box = agent_boxes[b, k, a]  # (N, 5)
@@ -420,7 +420,7 @@ def planning_metrics(
     agent_mask: np.ndarray | Tensor,
     protocol: str,
 ) -> dict[str, Any]:
-    """Open-loop L2 and collision rate over 1, 2 and 3 s (metrics.md, "Open loop").
+    """Open-loop L2 and collision rate over 1, 2 and 3 s (docs/metrics.md, "Open loop").
 
     - ``"vad"``: L2_T = (1/2T) sum_{k<=2T} ||pred_k - gt_k||; collision on the VAD BEV grid, averaged over
       k <= 2T (the "CR %" of the VAD/LAW/SSR tables).

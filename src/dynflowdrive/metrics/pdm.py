@@ -1,4 +1,4 @@
-"""The NavSim v1.1 PDM score, closed loop and non-reactive (metrics.md "Closed loop", reference/navsim_pdms.md).
+"""The NavSim v1.1 PDM score, closed loop and non-reactive (docs/metrics.md "Closed loop").
 
 A planner's 8 ego-frame poses over 4 s are interpolated to 10 Hz, tracked by the LQR and the kinematic
 bicycle model (``pdm_sim``) and the simulated states are scored against the logged road users and the
@@ -33,7 +33,7 @@ import numpy as np
 import shapely
 from scipy.signal import savgol_filter
 
-from dynflowdrive.data.world.geometry import local_to_world
+from dynflowdrive.geometry.planar import local_to_world
 from dynflowdrive.metrics import pdm_sim as sim
 from dynflowdrive.metrics.pdm_sim import AX, AY, DT, NAVSIM_EGO, NUM_STATES, YAW, EgoShape, V
 
@@ -429,15 +429,15 @@ def pdm_score(nc: np.ndarray, dac: np.ndarray, ep: np.ndarray, ttc: np.ndarray, 
     return np.asarray(nc, dtype=np.float64) * dac * weighted / sum(WEIGHTS.values())
 
 
-def score_trajectories(scene: PDMScene, trajectories: np.ndarray, reference: np.ndarray | None = None,
+def score_trajectories(scene: PDMScene, trajectories: np.ndarray, reference: np.ndarray,
                        regulariser: sim.VelocityRegulariser = "navsim") -> PDMScores:
     """The PDM score of N planned trajectories of one scene, each against the scene's reference.
 
     Args:
         scene: the scene (``build_scene_from_log`` or hand-made).
         trajectories: (N, 8, 3) ego-frame rear-axle poses (x, y, yaw) at 0.5, 1.0, ..., 4.0 s.
-        reference: (41, 3) world poses of the EP reference at 10 Hz; ``pdm_reference.reference_trajectory``
-            when None (pass it to score several batches of one scene without planning it again).
+        reference: (41, 3) world poses of the EP reference at 10 Hz (``pdm_reference.reference_trajectory``
+            plans NavSim's; the scorer takes it as input and plans nothing itself).
         regulariser: the LQR velocity fit's penalty, NavSim's (default) or the jerk it is described with
             (``pdm.velocity_regulariser``; pdm_sim.acceleration_regulariser).
     Returns:
@@ -448,10 +448,6 @@ def score_trajectories(scene: PDMScene, trajectories: np.ndarray, reference: np.
         raise ValueError(f"trajectories must be (N, {sim.NUM_WAYPOINTS}, 3), got {trajectories.shape}")
     if not np.isfinite(trajectories).all():
         raise ValueError("trajectories must be finite")
-    if reference is None:
-        from dynflowdrive.metrics.pdm_reference import reference_trajectory  # it imports this module
-
-        reference = reference_trajectory(scene, regulariser)
     reference = np.asarray(reference, dtype=np.float64)
     if reference.shape != (NUM_STATES, 3):
         raise ValueError(f"reference must be ({NUM_STATES}, 3), got {reference.shape}")
@@ -487,159 +483,19 @@ def aggregate_pdm(rows: Sequence[Mapping[str, float]]) -> dict[str, float | int 
             "scenes": len(rows)}
 
 
-# ---------------------------------------------------------------------------------------- our logs
-def _polygon(points: Sequence) -> shapely.Geometry:
-    polygon = shapely.Polygon(np.asarray(points, dtype=np.float64))
-    return polygon if polygon.is_valid else shapely.make_valid(polygon)
 
 
-def _direction_at(points: np.ndarray, near: np.ndarray) -> np.ndarray:
-    """(2,) travel direction of a polyline (P, 2) at the vertex nearest to ``near`` (2,)."""
-    i = int(np.argmin(((points - near) ** 2).sum(axis=1)))
-    return points[min(i + 1, len(points) - 1)] - points[max(i - 1, 0)]
 
 
-def _roadblock_lanes(lanes: Sequence[Mapping], route: Sequence[int]) -> np.ndarray:
-    """(L,) the lanes of the route's roadblocks: same-direction lanes of route roads, connectors between them."""
-    by_id = {lane["id"]: lane for lane in lanes}
-    on_route = set(route)
-    for lane_id in route:
-        lane = by_id[lane_id]
-        if lane["road"] < 0:
-            continue
-        middle = np.asarray(lane["centreline"])[len(lane["centreline"]) // 2]
-        ahead = _direction_at(np.asarray(lane["centreline"]), middle)
-        for other in lanes:
-            if other["road"] == lane["road"] and _direction_at(np.asarray(other["centreline"]), middle) @ ahead > 0:
-                on_route.add(other["id"])
-    for lane in lanes:  # connectors from a route lane to a route lane
-        ends = set(lane["predecessors"]) | set(lane["successors"])
-        if lane["junction"] >= 0 and lane["predecessors"] and lane["successors"] and ends <= on_route:
-            on_route.add(lane["id"])
-    return np.array([lane["id"] in on_route for lane in lanes])
 
 
-def _start_speed_limit(road: LogMap, pose: np.ndarray) -> float:
-    """Speed limit of the route lane holding the rear axle with the smallest heading error, else the nearest."""
-    index = {lane["id"]: i for i, lane in enumerate(road.lanes)}
-    keys = []
-    for lane_id in road.route:
-        lane = road.lanes[index[lane_id]]
-        points = np.asarray(lane["centreline"])
-        ahead = _direction_at(points, pose[:2])
-        error = abs(float(sim.wrap(np.arctan2(ahead[1], ahead[0]) - pose[2])))
-        inside = bool(shapely.contains_xy(road.lane_polygons[index[lane_id]], pose[0], pose[1]))
-        distance = float(np.sqrt(((points - pose[:2]) ** 2).sum(axis=1).min()))
-        keys.append((not inside, error if inside else distance, lane_id))
-    return float(road.lanes[index[min(keys)[2]]]["speed_limit"])
 
 
-def red_connector(road: LogMap, stop_line: np.ndarray) -> shapely.Geometry:
-    """The polygon of the route's junction connector that a red light's stop line (2,) guards.
-
-    The world logs where the ego must stop; NavSim's red light is the lane connector behind it, so the
-    connector whose centreline starts nearest to the stop line is taken.
-    """
-    connectors = [i for i, lane in enumerate(road.lanes) if lane["junction"] >= 0 and lane["id"] in road.route]
-    if not connectors:
-        raise ValueError("the log has a red light but its route crosses no junction")
-    starts = np.array([road.lanes[i]["centreline"][0] for i in connectors], dtype=np.float64)
-    return road.lane_polygons[connectors[int(np.argmin(((starts - stop_line) ** 2).sum(axis=1)))]]
 
 
-@dataclass(frozen=True, eq=False)
-class LogMap:
-    """A scene's ``map.json`` parsed once into the polygons every step of its log shares.
-
-    Attributes:
-        lanes: the lane dicts of the map, in file order.
-        lane_polygons: (L,) their polygons.
-        route_lanes: (L,) which lanes belong to the route's roadblocks.
-        route: the route's lane ids, in travel order.
-        drivable_area: drivable polygons.
-        intersections: junction polygons.
-        centreline: (P, 2) the route centreline.
-    """
-
-    lanes: tuple[Mapping, ...]
-    lane_polygons: tuple[shapely.Geometry, ...]
-    route_lanes: np.ndarray
-    route: tuple[int, ...]
-    drivable_area: tuple[shapely.Geometry, ...]
-    intersections: tuple[shapely.Geometry, ...]
-    centreline: np.ndarray
-
-    @classmethod
-    def from_dict(cls, map_data: Mapping) -> LogMap:
-        """Parse a ``roads.map_to_dict`` record."""
-        lanes = tuple(map_data["lanes"])
-        return cls(lanes=lanes, lane_polygons=tuple(_polygon(lane["polygon"]) for lane in lanes),
-                   route_lanes=_roadblock_lanes(lanes, map_data["route_lanes"]),
-                   route=tuple(map_data["route_lanes"]),
-                   drivable_area=tuple(map(_polygon, map_data["drivable_area"])),
-                   intersections=tuple(_polygon(junction["polygon"]) for junction in map_data["junctions"]),
-                   centreline=np.asarray(map_data["route"], dtype=np.float64))
 
 
-def build_scene_from_log(log_arrays: Mapping[str, np.ndarray], map_data: Mapping | LogMap, step: int) -> PDMScene:
-    """The PDM scene of a stored synthetic scene at a 10 Hz step of its log.
-
-    Args:
-        log_arrays: a scene's ``log.npz`` as arrays (ego (S, 7), boxes (S, M, 9), present (S, M), ...).
-        map_data: the scene's parsed ``map.json`` (``roads.map_to_dict``), or its :class:`LogMap` (parse it
-            once to build many steps of one scene).
-        step: the 10 Hz index of t = 0 in the log.
-    Returns:
-        The scene: the road users over the next 5 s (moved on at constant velocity past the log's end),
-        the map polygons within 100 m of the ego, and from format version 2 logs the ego's red light at
-        t = 0 and the ego's own box.
-    """
-    road = map_data if isinstance(map_data, LogMap) else LogMap.from_dict(map_data)
-    ego = np.asarray(log_arrays["ego"], dtype=np.float64)
-    if not 0 <= step < len(ego):
-        raise ValueError(f"step must be in [0, {len(ego)}), got {step}")
-    last = len(ego) - 1
-    frames = step + np.arange(NUM_FRAMES)
-    logged = np.asarray(log_arrays["boxes"], dtype=np.float64)[np.minimum(frames, last)]  # (F, M, 9)
-    beyond = (np.maximum(frames - last, 0) * DT)[:, None]
-    boxes = np.stack([logged[..., 0] + beyond * logged[..., 7], logged[..., 1] + beyond * logged[..., 8],
-                      logged[..., 6], logged[..., 3], logged[..., 4]], axis=-1)
-    pose = ego[step, :3]
-    point = shapely.Point(pose[:2])
-    keep = [i for i, polygon in enumerate(road.lane_polygons) if shapely.dwithin(polygon, point, MAP_RADIUS)]
-
-    def near(polygons: Sequence[shapely.Geometry]) -> tuple[shapely.Geometry, ...]:
-        return tuple(p for p in polygons if shapely.dwithin(p, point, MAP_RADIUS))
-
-    v, a, yaw_rate = ego[step, 3:6]
-    red = np.asarray(log_arrays.get("ego_red_light", np.full((len(ego), 2), np.nan)), dtype=np.float64)[step]
-    types = np.asarray(log_arrays.get("types", np.zeros(logged.shape[1], np.int64)))
-    shape = EgoShape(*map(float, log_arrays["ego_shape"])) if "ego_shape" in log_arrays else NAVSIM_EGO
-    return PDMScene(
-        ego_pose=pose, ego_velocity=np.array([v, 0.0]), ego_acceleration=np.array([a, v * yaw_rate]),
-        agent_boxes=boxes, agent_velocity=logged[..., 7:9].copy(),
-        agent_present=np.asarray(log_arrays["present"], bool)[np.minimum(frames, last)],
-        agent_static=np.zeros(logged.shape[1], bool), drivable_area=near(road.drivable_area),
-        lanes=tuple(road.lane_polygons[i] for i in keep), route_lanes=road.route_lanes[keep],
-        intersections=near(road.intersections), centreline=road.centreline,
-        speed_limit=_start_speed_limit(road, pose),
-        red_lights=(red_connector(road, red),) if np.isfinite(red).all() else (),
-        ego_shape=shape, agent_class=np.where(types == LOG_PEDESTRIAN, AGENT_CLASSES.index("pedestrian"), 0))
 
 
-def expert_trajectory(log_arrays: Mapping[str, np.ndarray], step: int) -> np.ndarray:
-    """(8, 3) the logged ego poses 0.5, 1.0, ..., 4.0 s after ``step``, in the ego frame at ``step``."""
-    ego = np.asarray(log_arrays["ego"], dtype=np.float64)
-    future = step + int(round(sim.WAYPOINT_INTERVAL / DT)) * np.arange(1, sim.NUM_WAYPOINTS + 1)
-    if future[-1] >= len(ego):
-        raise ValueError(f"the log ends at step {len(ego) - 1}; the expert at step {step} needs {future[-1]}")
-    pose = ego[step, :3]
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    d = ego[future, :2] - pose[:2]
-    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], sim.wrap(ego[future, 2] - pose[2])], 1)
 
 
-def constant_velocity_trajectory(scene: PDMScene) -> np.ndarray:
-    """(8, 3) straight ahead at the current speed: NavSim's constant-velocity agent."""
-    t = sim.WAYPOINT_INTERVAL * np.arange(1, sim.NUM_WAYPOINTS + 1)
-    return np.stack([scene.ego_velocity[0] * t, np.zeros_like(t), np.zeros_like(t)], axis=1)

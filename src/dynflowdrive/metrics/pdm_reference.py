@@ -40,6 +40,7 @@ import numpy as np
 import shapely
 import shapely.ops
 
+from dynflowdrive.geometry.planar import oriented_box_corners
 from dynflowdrive.metrics import pdm_sim as sim
 from dynflowdrive.metrics.pdm import AGENT_CLASSES, PDMScene, normalised_progress, pdm_score, score_states
 
@@ -188,7 +189,7 @@ class _Obstacles:
     @classmethod
     def of(cls, forecast: PDMScene, red_lights: tuple[shapely.Geometry, ...], steps: np.ndarray) -> _Obstacles:
         boxes = forecast.agent_boxes[steps]  # (U, M, 5)
-        agents = shapely.polygons(sim.box_corners(boxes[..., :2], boxes[..., 2], boxes[..., 3], boxes[..., 4]))
+        agents = shapely.polygons(oriented_box_corners(boxes[..., :2], boxes[..., 2], boxes[..., 3], boxes[..., 4]))
         lights = np.broadcast_to(np.asarray(red_lights, dtype=object).reshape(1, -1), (len(steps), len(red_lights)))
         polygons = np.concatenate([agents.reshape(len(steps), -1), lights], axis=1).astype(object)
         speed = np.where(forecast.agent_static, 0.0, np.hypot(*forecast.agent_velocity[0].T))

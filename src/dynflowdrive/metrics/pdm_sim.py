@@ -1,7 +1,7 @@
 """The ego in the NavSim v1.1 PDM score: how a planned trajectory becomes simulated states, and its box.
 
 The planner's poses are interpolated to 10 Hz, tracked by NavSim's batch LQR controller and driven
-through a kinematic bicycle model (reference/navsim_pdms.md sections 1.2 to 1.4); the scorer reads the
+through a kinematic bicycle model (docs/metrics.md "Closed loop"); the scorer reads the
 simulated states, never the waypoints. The ego's footprint and the box tests the scorer needs close the
 module. Every function is vectorised over N trajectories of one scene.
 
@@ -18,6 +18,8 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+
+from dynflowdrive.geometry.planar import oriented_box_corners
 
 VelocityRegulariser = Literal["navsim", "jerk"]
 VELOCITY_REGULARISERS: tuple[VelocityRegulariser, ...] = typing.get_args(VelocityRegulariser)
@@ -322,32 +324,12 @@ def simulate(poses: np.ndarray, start: np.ndarray, regulariser: VelocityRegulari
 
 
 # ---------------------------------------------------------------------------------------- footprint
-def box_corners(centre: np.ndarray, yaw: np.ndarray, length: np.ndarray | float,
-                width: np.ndarray | float) -> np.ndarray:
-    """Corners (..., 4, 2) of oriented boxes, ordered front-left, rear-left, rear-right, front-right.
-
-    Args:
-        centre: (..., 2) box centres.
-        yaw: (...,) headings.
-        length: (...,) or scalar, along the heading.
-        width: (...,) or scalar, across it.
-    Returns:
-        (..., 4, 2) corners.
-    """
-    c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
-    along = np.array([1.0, -1.0, -1.0, 1.0]) * (np.asarray(length)[..., None] / 2)
-    across = np.array([1.0, 1.0, -1.0, -1.0]) * (np.asarray(width)[..., None] / 2)
-    x = centre[..., :1] + c * along - s * across
-    y = centre[..., 1:] + s * along + c * across
-    return np.stack([x, y], axis=-1)
-
-
 def ego_footprint(states: np.ndarray, shape: EgoShape = NAVSIM_EGO) -> tuple[np.ndarray, np.ndarray]:
     """Box centres (..., 2) and corners (..., 4, 2) of rear-axle states or poses (..., >= 3: x, y, yaw first);
     the front edge is FL-FR."""
     yaw = states[..., YAW]
     centre = states[..., :2] + shape.rear_axle_to_centre * np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
-    return centre, box_corners(centre, yaw, shape.length, shape.width)
+    return centre, oriented_box_corners(centre, yaw, shape.length, shape.width)
 
 
 def boxes_intersect(centre_a: np.ndarray, yaw_a: np.ndarray, half_a: np.ndarray, centre_b: np.ndarray,

@@ -1,4 +1,4 @@
-"""K-means anchor trajectories from training trajectories (`dynflowdrive anchors`, DESIGN.md section 3.2).
+"""K-means anchor trajectories from training trajectories (`dynflowdrive anchors`, docs/design.md section 3.2).
 
 Trajectories are clustered on their flattened (x, y) waypoints with scikit-learn's KMeans at a fixed seed,
 either per command (Nm x N centres, the World4Drive / SparseDrive setting) or globally (N centres shared by
@@ -24,8 +24,8 @@ from safetensors.numpy import save as save_safetensors
 from sklearn.cluster import KMeans
 
 from dynflowdrive.data.sample import COMMAND_NAMES, Sample
-from dynflowdrive.data.store import atomic_write_bytes, atomic_write_text
 from dynflowdrive.errors import MissingInputError, UserError
+from dynflowdrive.io.files import atomic_write_bytes, atomic_write_text
 
 FORMAT = "dynflowdrive-anchors-v1"
 FRAME = "ego frame at t: x forward, y left, metres; yaw radians; 0.5 s steps"

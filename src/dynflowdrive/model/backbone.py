@@ -1,4 +1,4 @@
-"""Image backbones: one camera image in, a feature map out (DESIGN.md section 3.1).
+"""Image backbones: one camera image in, a feature map out (docs/design.md section 3.1).
 
 torchvision ResNet-18/34/50 and Swin-T (the LAW setting) or a small CNN, the CPU default. Weights come
 from ``"none"`` (random initialisation) or a local state-dict file; nothing is ever downloaded.
@@ -84,7 +84,7 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
     if not path.is_file():
         raise MissingInputError(f"weight file {path} does not exist (weights are never downloaded)")
     if path.suffix == ".safetensors":
-        from dynflowdrive.train.checkpoint import read_safetensors  # refuses pickles, truncated and corrupted files
+        from dynflowdrive.io.files import read_safetensors
 
         return read_safetensors(path)[0]
     try:

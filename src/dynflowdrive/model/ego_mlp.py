@@ -10,12 +10,12 @@ import json
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 from tqdm import tqdm
 
 from dynflowdrive.data.sample import Batch
-from dynflowdrive.data.store import DatasetError, atomic_write_text
+from dynflowdrive.errors import CheckpointError, DatasetError
+from dynflowdrive.io.files import atomic_write_text, read_safetensors, write_safetensors
 
 NUM_COMMANDS = 3
 
@@ -71,11 +71,9 @@ def train_ego_mlp(batches, out_dir: str | Path, steps: int = 2000, batch_size: i
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     weights = out_dir / "ego_mlp.safetensors"
-    tmp = weights.with_suffix(".safetensors.tmp")
-    save_file(model.state_dict(), str(tmp))
-    tmp.replace(weights)
+    digest = write_safetensors(weights, model.state_dict(), {"format": "dynflowdrive-ego-mlp-v1"})
     meta = {"kind": "ego_mlp", "status_dim": model.status_dim, "num_future": num_future, "hidden": model.hidden,
-            "steps": steps, "seed": seed, "final_loss": loss.item()}
+            "steps": steps, "seed": seed, "final_loss": loss.item(), "sha256": digest}
     atomic_write_text(out_dir / "ego_mlp.json", json.dumps(meta, indent=1))
     return weights
 
@@ -90,9 +88,10 @@ def load_ego_mlp(path: str | Path) -> EgoMLP:
     if meta.get("kind") != "ego_mlp":
         raise DatasetError(f"{sidecar}: kind must be 'ego_mlp', got {meta.get('kind')!r}")
     model = EgoMLP(meta["status_dim"], meta["num_future"], meta["hidden"])
+    tensors, _ = read_safetensors(path, meta.get("sha256"), origin=str(sidecar))  # the checked path
     try:
-        model.load_state_dict(load_file(str(path)))
-    except Exception as error:  # safetensors raises its own error types for truncated files
-        raise DatasetError(f"{path}: not a readable ego-MLP checkpoint ({error})") from None
+        model.load_state_dict(tensors)
+    except RuntimeError as error:
+        raise CheckpointError(f"{path}: does not fit the ego MLP its sidecar describes ({error})") from None
     return model.eval()
 

@@ -1,4 +1,4 @@
-"""The flow-based latent world model (DESIGN.md section 3.4, paper eqs. 6-12).
+"""The flow-based latent world model (docs/design.md section 3.4, paper eqs. 6-12).
 
 For every candidate trajectory T_n it learns a trajectory-conditioned velocity field F_theta(x_s, s, h_n)
 carrying the current world latent z_w(t) towards z_w(t+1):

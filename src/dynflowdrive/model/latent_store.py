@@ -21,7 +21,7 @@ from safetensors import safe_open
 from safetensors.torch import save
 from tqdm import tqdm
 
-from dynflowdrive.data.store import atomic_write_bytes
+from dynflowdrive.io.files import atomic_write_bytes
 from dynflowdrive.model.world_features import COUNTERFACTUAL_SUFFIX, NEXT_SUFFIX, FrozenVaeLatents, encode_views
 
 FORMAT = 1
@@ -125,7 +125,7 @@ def counterfactual_folder(cache_dir: str | Path, features: FrozenVaeLatents, dat
     The name hashes what they depend on: the VAE and its pooling, the split's image and log files, delta, T,
     the number of alternatives and the family's version.
     """
-    from dynflowdrive.data.counterfactual import FAMILY_VERSION
+    from dynflowdrive.data.synthetic.counterfactual import FAMILY_VERSION
 
     data = dataset.data
     text = (f"{vae_digest(features)}|{features.config.latent_pool}|{dataset.split}|{data.delta}|{data.num_future}|"
@@ -141,8 +141,8 @@ def encode_counterfactual_scene(features: FrozenVaeLatents, dataset, scene_index
     Returns:
         ``latents`` (K, A, V, C, h, w) float16, ``trajectories`` (K, A, T, 3) and ``valid`` (K,) uint8.
     """
-    from dynflowdrive.data.counterfactual import render_counterfactuals
-    from dynflowdrive.data.synthetic import SPLITS
+    from dynflowdrive.data.synthetic.counterfactual import render_counterfactuals
+    from dynflowdrive.data.synthetic.generate import SPLITS
 
     name = dataset.scene_names[scene_index]
     dataset.scene(scene_index)  # checks the scene's files against the manifest before they are read

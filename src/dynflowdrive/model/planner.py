@@ -1,4 +1,4 @@
-"""The planner: images -> scene queries -> multi-mode trajectories and scores (DESIGN.md sections 3.1-3.2).
+"""The planner: images -> scene queries -> multi-mode trajectories and scores (docs/design.md sections 3.1-3.2).
 
 Inference reads only the current images (with ``model.history`` also those one key frame earlier), their
 calibration, the command, (in the ◇ variant) the ego status and (with ``model.lidar``) the LiDAR raster:
@@ -13,13 +13,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import Tensor, nn
-from torch.utils.data import Dataset
 
 from dynflowdrive.config import ModelConfig
-from dynflowdrive.data.dataset import make_loader
 from dynflowdrive.data.sample import Batch
 from dynflowdrive.errors import UserError
 from dynflowdrive.model.anchors import anchor_tensor
@@ -142,30 +139,3 @@ def empty_anchors(config: ModelConfig, num_future: int) -> Tensor | None:
     return torch.zeros(NUM_COMMANDS, config.num_modes, num_future, 3)
 
 
-@torch.inference_mode()
-def predict(planner: Planner, dataset: Dataset, batch_size: int = 8, device: str | torch.device = "cpu",
-            num_workers: int = 0) -> dict[str, np.ndarray]:
-    """Plans for every sample of a dataset of Samples, in dataset order.
-
-    Args:
-        planner: the model; it is moved to ``device``, run in eval mode and left in the mode it had.
-        dataset: a map-style dataset of Sample records.
-        batch_size: samples per forward pass.
-        device: where to run.
-        num_workers: DataLoader worker processes.
-    Returns:
-        trajectory (S, T, 3) the plan; trajectories (S, N, T, 3) and scores (S, N) the command's modes;
-        command (S,). NumPy float32 / int64.
-    """
-    loader = make_loader(dataset, batch_size, shuffle=False, workers=num_workers)
-    was_training = planner.training
-    planner.eval().to(device)
-    parts: dict[str, list[np.ndarray]] = {"trajectory": [], "trajectories": [], "scores": [], "command": []}
-    for batch in loader:
-        output = planner.forward_batch(batch.to(device))
-        parts["trajectory"].append(output.best_trajectory.float().cpu().numpy())
-        parts["trajectories"].append(output.trajectories.float().cpu().numpy())
-        parts["scores"].append(output.scores.float().cpu().numpy())
-        parts["command"].append(batch.command.cpu().numpy())
-    planner.train(was_training)
-    return {name: np.concatenate(values) for name, values in parts.items()}

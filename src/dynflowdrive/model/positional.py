@@ -1,4 +1,4 @@
-"""Camera-aware positional embeddings of the per-view feature cells (DESIGN.md section 3.1).
+"""Camera-aware positional embeddings of the per-view feature cells (docs/design.md section 3.1).
 
 Two readings, switched by ``model.positional``:
 

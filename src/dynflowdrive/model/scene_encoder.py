@@ -1,4 +1,4 @@
-"""Scene encoder: surround images -> learnable scene queries (DESIGN.md section 3.1, paper eq. 1).
+"""Scene encoder: surround images -> learnable scene queries (docs/design.md section 3.1, paper eq. 1).
 
 Each view goes through the backbone and a 1x1 projection to D, gets its camera-aware positional
 embedding, and the Ns learnable scene queries cross-attend to the cells of all views together:

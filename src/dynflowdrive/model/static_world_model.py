@@ -1,4 +1,4 @@
-"""The static latent world model, the LAW-style baseline (DESIGN.md section 3.5).
+"""The static latent world model, the LAW-style baseline (docs/design.md section 3.5).
 
 One-shot regression of the next world latent under each candidate trajectory:
 z_hat(t+1) = z_w(t) + Transformer([z_w(t) tokens, TrajEmb(T_n)]), trained with L_rec only. The residual

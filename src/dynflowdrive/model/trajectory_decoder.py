@@ -1,4 +1,4 @@
-"""Multi-modal trajectory decoder (DESIGN.md section 3.2, paper eqs. 2-3).
+"""Multi-modal trajectory decoder (docs/design.md section 3.2, paper eqs. 2-3).
 
 Nm x N trajectory queries (Nm commands x N modes), each tied to an anchor trajectory, cross-attend to the
 scene queries: Q_traj = CrossAttn(Q_traj, Q_scene). Two heads read them: the residual trajectory head

@@ -1,6 +1,6 @@
 """TrajEmb: an MLP over a candidate trajectory's waypoints, the world models' trajectory condition.
 
-Both latent world models (flow and static) read each mode's trajectory through it (DESIGN.md section 3.4,
+Both latent world models (flow and static) read each mode's trajectory through it (docs/design.md section 3.4,
 paper eq. 8). The (x, y) waypoints are divided by ``trajectory_scale`` metres first, yaw stays in radians,
 so the MLP sees values of order one.
 

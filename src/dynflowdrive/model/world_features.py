@@ -1,4 +1,4 @@
-"""World features z_w for the latent world models (DESIGN.md section 3.3, paper eqs. 4-5).
+"""World features z_w for the latent world models (docs/design.md section 3.3, paper eqs. 4-5).
 
 ``features: vae`` (the paper's design): a frozen diffusers ``AutoencoderKL`` encodes each view (the
 posterior mean, scaled by the VAE's ``scaling_factor``, under ``no_grad``), the latent is average-pooled by

@@ -17,7 +17,6 @@ a truncated, corrupted or pickled file (``torch.save``, a Lightning ``.ckpt``) i
 
 from __future__ import annotations
 
-import hashlib
 import json
 import subprocess
 from importlib.metadata import version
@@ -25,75 +24,21 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load, save
 
 import dynflowdrive
 from dynflowdrive.config import Config, config_from_dict, config_to_dict
-from dynflowdrive.data.store import atomic_write_bytes, atomic_write_text
-from dynflowdrive.errors import MissingInputError, UserError
+from dynflowdrive.errors import CheckpointError, MissingInputError
+from dynflowdrive.io.files import atomic_write_text, read_safetensors, write_safetensors
 from dynflowdrive.model.planner import Planner, empty_anchors
 from dynflowdrive.train.faults import check_finite_state
 
 FORMAT = "dynflowdrive-checkpoint-v1"
-PICKLE_SIGNATURES = (b"PK\x03\x04", b"\x80")  # torch.save's zip archive, a raw pickle (protocol >= 2)
 
 
-class CheckpointError(UserError):
-    """A checkpoint file is truncated, corrupted, pickled, or does not fit its config."""
 
 
-def write_safetensors(path: str | Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> str:
-    """Write tensors as one safetensors file through a temporary file and a rename.
-
-    Args:
-        path: the target file (its folder is created).
-        tensors: contiguous CPU tensors that share no memory.
-        metadata: string entries of the file's header.
-    Returns:
-        The hex SHA-256 of the written file.
-    """
-    data = save(tensors, metadata=metadata)
-    atomic_write_bytes(Path(path), data)
-    return hashlib.sha256(data).hexdigest()
 
 
-def read_safetensors(path: str | Path, sha256: str | None = None,
-                     origin: str = "") -> tuple[dict[str, torch.Tensor], dict[str, str]]:
-    """The tensors and header metadata of a safetensors file, refusing anything else.
-
-    The file is read whole and checked before any tensor is built: a pickle is refused without being
-    unpickled (unpickling can run code), a wrong checksum or a header that does not cover the file means
-    truncation or corruption.
-
-    Args:
-        path: the file.
-        sha256: the expected hex SHA-256 of the whole file (from a sidecar), or None.
-        origin: what recorded ``sha256``, for the message (e.g. the sidecar's path).
-    Raises:
-        FileNotFoundError: the file does not exist.
-        CheckpointError: one line naming the file and what is wrong with it.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise MissingInputError(f"checkpoint file {path} does not exist")
-    data = path.read_bytes()
-    if data.startswith(PICKLE_SIGNATURES) and data[8:9] != b"{":  # a safetensors header is JSON from byte 8
-        raise CheckpointError(f"{path}: holds a pickle (torch.save or a Lightning .ckpt), which is never loaded "
-                              "because unpickling can run code; checkpoints of this package are safetensors")
-    if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
-        raise CheckpointError(f"{path}: SHA-256 differs from the one in {origin or 'its sidecar'}: the file is "
-                              "truncated, corrupted or from another run")
-    try:
-        size = int.from_bytes(data[:8], "little")
-        if len(data) < 8 or size > len(data) - 8:
-            raise ValueError(f"its header claims {size} bytes, the file has {len(data)}")
-        header = json.loads(data[8:8 + size])
-        tensors = load(data)
-    except Exception as error:  # safetensors raises its own error types; any of them means the same here
-        reason = str(error).splitlines()[0] if str(error) else type(error).__name__
-        raise CheckpointError(f"{path}: not a readable safetensors file ({reason}); it is truncated, corrupted "
-                              "or not a checkpoint") from None
-    return tensors, dict(header.get("__metadata__") or {})
 
 
 def checkpoint_paths(path: str | Path) -> tuple[Path, Path]:

@@ -33,7 +33,7 @@ from lightning.pytorch.trainer.states import TrainerStatus
 from torch.utils.data import Dataset
 
 from dynflowdrive.config import Config, TrainConfig
-from dynflowdrive.data.dataset import make_loader
+from dynflowdrive.data.loader import make_loader
 from dynflowdrive.data.sampler import EpochSampler
 from dynflowdrive.errors import Interrupted, UserError
 from dynflowdrive.train.checkpoint import mark_complete, save_checkpoint, save_world_weights
@@ -172,7 +172,7 @@ def train(config: Config, out_dir: str | Path, data_train: Dataset, data_val: Da
 def check_grid_views(config: Config, views: int) -> None:
     """Refuse a grid world latent sized for another rig than the data's: it holds a token per cell of each
     of ``camera_count(config.world)`` cameras."""
-    from dynflowdrive.render.cameras import camera_count
+    from dynflowdrive.geometry.cameras import camera_count
 
     world = config.world_model
     if world.kind != "none" and world.features == "grid" and camera_count(config.world) != views:

@@ -1,6 +1,6 @@
 """LightningModule of the planner and, for training only, the world model: wiring only.
 
-The math is in ``losses.py`` and ``selection.py``. One training step (DESIGN.md sections 3.3-4):
+The math is in ``losses.py`` and ``selection.py``. One training step (docs/design.md sections 3.3-4):
 
 1. planner forward -> the command's N modes T_n, their scores and the scene queries;
 2. world latents z_w(t), z_w(t+delta) (``world_features.world_latents``: frozen-VAE features, or the scene
@@ -42,49 +42,23 @@ import torch
 from torch import Tensor
 from torch.optim.lr_scheduler import LambdaLR
 
-from dynflowdrive.config import Config, WorldModelConfig, config_to_dict
+from dynflowdrive.config import Config, config_to_dict
 from dynflowdrive.data.sample import Batch
 from dynflowdrive.losses import score_loss, total_loss, trajectory_distance, winner_l1, world_model_term
-from dynflowdrive.model.flow_world_model import FlowWorldModel
 from dynflowdrive.model.planner import PlannerOutput, build_planner
-from dynflowdrive.model.static_world_model import StaticWorldModel
-from dynflowdrive.model.world_features import build_world_features, world_latent_tokens
-from dynflowdrive.render.cameras import camera_count
+from dynflowdrive.model.world_features import build_world_features
+from dynflowdrive.model.world_models import world_model_of
 from dynflowdrive.train.faults import CHECKED_TERMS, NonFiniteLossError, non_finite_flags, non_finite_loss_message
 from dynflowdrive.train.schedule import adamw, warmup_cosine
 from dynflowdrive.train.world_terms import loss_terms, selected_modes, world_terms
 
-WORLD_MODEL_KINDS = ("none", "static", "flow")
 # the world model's noise streams: the run's seed plus these, apart from the global RNG the planner draws from
 INIT_STREAM, TRAIN_NOISE_STREAM, VAL_NOISE_STREAM = 1_009, 7_919, 104_729
 GENERATOR_KEY = "world_noise_generator"  # its state in the resume checkpoint
 
 
-def build_world_model(config: WorldModelConfig, latent_width: int, num_tokens: int,
-                      num_future: int) -> FlowWorldModel | StaticWorldModel | None:
-    """The latent world model of ``config.kind``: None for the vanilla planner.
-
-    Args:
-        config: the world_model section.
-        latent_width: D of z_w (the planner's width).
-        num_tokens: Ns tokens of z_w (the planner's scene queries).
-        num_future: T waypoints.
-    """
-    if config.kind == "none":
-        return None
-    if config.kind == "static":
-        return StaticWorldModel(config, latent_width, num_tokens, num_future)
-    if config.kind == "flow":
-        return FlowWorldModel(config, latent_width, num_tokens, num_future)
-    raise ValueError(f"world_model.kind must be one of {', '.join(map(repr, WORLD_MODEL_KINDS))}, "
-                     f"got {config.kind!r}")
 
 
-def world_model_of(config: Config) -> FlowWorldModel | StaticWorldModel | None:
-    """The world model of a run's config: z_w is D = model.width wide, with the planner's scene queries as
-    tokens, or the latent grid's cells of every camera (``world_model.features: grid``)."""
-    tokens = world_latent_tokens(config.world_model, config.model.scene_queries, camera_count(config.world))
-    return build_world_model(config.world_model, config.model.width, tokens, config.data.num_future)
 
 
 class PlannerModule(L.LightningModule):

@@ -32,7 +32,7 @@ from torch.nn import functional as F
 from tqdm import tqdm
 
 from dynflowdrive.config import VaeConfig, config_to_dict
-from dynflowdrive.data.dataset import SyntheticDataset
+from dynflowdrive.data.synthetic.dataset import SyntheticDataset
 from dynflowdrive.errors import UserError
 from dynflowdrive.model.world_features import build_small_vae, vae_input
 

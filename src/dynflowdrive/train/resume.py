@@ -38,9 +38,8 @@ from lightning.pytorch.loggers import CSVLogger
 
 from dynflowdrive.config import Config, config_from_dict, config_to_dict
 from dynflowdrive.data.sampler import EpochSampler
-from dynflowdrive.data.store import atomic_write_text
-from dynflowdrive.errors import MissingInputError
-from dynflowdrive.train.checkpoint import CheckpointError, read_safetensors, write_safetensors
+from dynflowdrive.errors import CheckpointError, MissingInputError
+from dynflowdrive.io.files import atomic_write_text, read_safetensors, write_safetensors
 from dynflowdrive.train.faults import check_finite_state
 
 RESUME_FORMAT = "dynflowdrive-resume-v1"

@@ -6,7 +6,7 @@ new ``train --out OUT`` refuses a folder that holds a run (finished or not) unle
 ``--overwrite`` starts it anew, and refuses a non-empty folder that holds no run unless ``--overwrite``;
 ``--overwrite`` removes only the run's own parts (:data:`RUN_PARTS`), and only from a folder that holds a run;
 in someone else's folder it deletes nothing. One process trains a folder at a time
-(:func:`dynflowdrive.outputs.output_lock`); under DDP only the global rank 0 takes the lock and writes the
+(:func:`dynflowdrive.io.outputs.output_lock`); under DDP only the global rank 0 takes the lock and writes the
 record, the other ranks train beside it.
 
 :func:`input_spec` is what a checkpoint's planner reads (cameras, image size, previous frame, LiDAR,
@@ -24,9 +24,9 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from dynflowdrive.data.store import atomic_write_text
 from dynflowdrive.errors import MissingInputError, OutputError, UserError
-from dynflowdrive.outputs import check_folder_output, clean_stale_staging, json_format, output_lock
+from dynflowdrive.io.files import atomic_write_text
+from dynflowdrive.io.outputs import check_folder_output, clean_stale_staging, json_format, output_lock
 
 RUN_FILE = "run.json"
 RUN_FORMAT = "dynflowdrive-run-v1"

@@ -1,0 +1,259 @@
+"""A NavSim (v1.1 devkit) agent around the planner: ``DynFlowDriveAgent`` (README "NavSim").
+
+The devkit is not on the package index, so it is imported guardedly: without navsim this module still
+imports and its plain functions work (they do the feature and target builders' work, and the tests run
+them on our canonical Samples); ``DynFlowDriveAgent`` and the builder classes then raise a
+ModuleNotFoundError naming the missing package.
+
+What the agent reads of NavSim's AgentInput (the current frame, and with ``model.history`` the one before):
+- cameras: for ``world.cameras: front3`` NavSim's cam_f0, cam_r0, cam_l0 (the order of our rig's V axis),
+  each resized to world.image_height x world.image_width with its intrinsics scaled; the extrinsics are
+  NavSim's sensor2lidar rotation and translation, the LiDAR frame taken as the ego frame (NavSim's
+  TransFuser does the same);
+- LiDAR (``model.lidar``): the merged point cloud's x, y, z rows as the raster the synthetic world
+  renders (``data.synthetic.lidar.bev_histogram``: +-32 m, points above 0.2 m, counts clipped at 5);
+- ego status (vx, vy, ax, ay, yaw rate), the yaw rate from the last two ego poses (0 with one frame);
+- the command: NavSim's one-hot [left, straight, right, unknown] mapped to ours, unknown as straight
+  (the index order follows NavSim's documentation; it is not checked against NavSim's code).
+Targets from the Scene: the 8 future poses; with a world model also ``next_images``, the cameras
+``data.delta`` frames (0.5 s each) ahead, which the sensor config then asks NavSim to load.
+
+Feature dict (one sample; NavSim adds the batch dimension B): images (V, 3, H, W) uint8, intrinsics
+(V, 3, 3), extrinsics (V, 4, 4), ego_status (5,), command () int64, lidar_bev (1, S, S) and prev_images
+(V, 3, H, W) when the model reads them. Targets: trajectory (8, 3), trajectory_mask (8,), and with a
+world model next_images (V, 3, H, W) and next_valid (). Poses (x, y, yaw) in the rear-axle frame at t.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+from dynflowdrive.config import Config, load_config
+from dynflowdrive.data.navsim import (
+    ALL_CAMERAS,
+    AgentSettings,
+    agent_settings,
+    batch_from_features,
+    features_from_agent_input,
+    targets_from_scene,
+)
+from dynflowdrive.model.planner import Planner, PlannerOutput, build_planner
+from dynflowdrive.train.schedule import adamw
+
+try:  # the devkit is optional: github.com/autonomousvision/navsim, installed from source
+    from navsim.agents.abstract_agent import AbstractAgent
+    from navsim.common.dataclasses import SensorConfig
+    from navsim.planning.training.abstract_feature_target_builder import AbstractFeatureBuilder, AbstractTargetBuilder
+except ImportError as _error:
+    NAVSIM_IMPORT_ERROR: ImportError | None = _error
+else:
+    NAVSIM_IMPORT_ERROR = None
+
+
+
+def missing_navsim() -> ModuleNotFoundError:
+    """The error raised when a navsim class is used without the devkit."""
+    return ModuleNotFoundError(f"DynFlowDriveAgent needs the NavSim devkit (package 'navsim', installed from "
+                               f"https://github.com/autonomousvision/navsim), which failed to import: "
+                               f"{NAVSIM_IMPORT_ERROR}")
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+
+# ---------------------------------------------------------------------------------------- the agent
+class AgentCore(nn.Module):
+    """Everything of the NavSim agent that needs no navsim import; ``DynFlowDriveAgent`` adds the base class.
+
+    Args:
+        config: our YAML config file (e.g. configs/navsim_dynflowdrive.yaml) or a Config; None takes the
+            checkpoint's.
+        checkpoint_path: weights loaded by :meth:`initialize`: our ``.safetensors`` checkpoint, or the
+            ``.ckpt`` of a NavSim training run of this agent.
+        training: build the world model and its features for ``compute_loss`` (NavSim training).
+        current_frame: index of the frame at t in NavSim's scenes.
+    """
+
+    def __init__(self, config: str | Config | None = None, checkpoint_path: str | None = None,
+                 training: bool = False, current_frame: int = 3) -> None:
+        super().__init__()
+        self.requires_scene = False
+        self.checkpoint_path = checkpoint_path
+        self.config = self._load_config(config, checkpoint_path)
+        self.settings = agent_settings(self.config, training and self.config.world_model.kind != "none",
+                                       current_frame)
+        self.module = None
+        if training:
+            from dynflowdrive.train.module import PlannerModule
+
+            self.module = PlannerModule(self.config)
+            self.planner: Planner = self.module.planner
+        elif checkpoint_path is not None and str(checkpoint_path).endswith(".safetensors"):
+            from dynflowdrive.model.planner import empty_anchors
+
+            num_future = self.config.data.num_future
+            self.planner = Planner(self.config.model, num_future, empty_anchors(self.config.model, num_future))
+        else:
+            self.planner = build_planner(self.config.model, self.config.data.num_future)
+
+    @staticmethod
+    def _load_config(config: str | Config | None, checkpoint_path: str | None) -> Config:
+        if isinstance(config, Config):
+            return config
+        if config is not None:
+            return load_config(config)
+        if checkpoint_path is None or not str(checkpoint_path).endswith(".safetensors"):
+            raise ValueError("the agent needs a config, or a .safetensors checkpoint_path whose sidecar has it")
+        from dynflowdrive.config import config_from_dict
+        from dynflowdrive.train.checkpoint import read_checkpoint
+
+        return config_from_dict(read_checkpoint(checkpoint_path)[1]["config"])
+
+    def name(self) -> str:
+        """The agent's name (NavSim names its result files after it)."""
+        return "DynFlowDriveAgent"
+
+    def initialize(self) -> None:
+        """Load the checkpoint's weights (NavSim calls this once per worker before planning)."""
+        if self.checkpoint_path is None:
+            return
+        path = Path(self.checkpoint_path)
+        if path.suffix == ".safetensors":
+            from dynflowdrive.train.checkpoint import read_checkpoint
+
+            self.planner.load_state_dict(read_checkpoint(path)[0], strict=True)
+            return
+        state = torch.load(path, map_location="cpu", weights_only=True)["state_dict"]  # NavSim's Lightning .ckpt
+        state = {key.removeprefix("agent."): value for key, value in state.items()}
+        own = self.state_dict()
+        missing = sorted(set(own) - set(state))
+        if missing:
+            raise ValueError(f"{path}: not a checkpoint of this agent; missing {missing[:3]}")
+        self.load_state_dict({key: state[key] for key in own}, strict=True)
+
+    def get_sensor_config(self):
+        """NavSim's SensorConfig: the rig's cameras at t (and t - 0.5 s, t + delta), the LiDAR at t."""
+        if NAVSIM_IMPORT_ERROR is not None:
+            raise missing_navsim()
+        now = self.settings.current_frame
+        frames = [now - 1, now] if self.settings.history else [now]
+        if self.settings.delta:
+            frames.append(now + self.settings.delta)
+        cameras = {name: frames if name in self.settings.cameras else False for name in ALL_CAMERAS}
+        return SensorConfig(**cameras, lidar_pc=[now] if self.settings.lidar_size else False)
+
+    def get_feature_builders(self) -> list:
+        """One builder: :func:`features_from_agent_input`."""
+        if NAVSIM_IMPORT_ERROR is not None:
+            raise missing_navsim()
+        return [DynFlowDriveFeatureBuilder(self.settings)]
+
+    def get_target_builders(self) -> list:
+        """One builder: :func:`targets_from_scene`."""
+        if NAVSIM_IMPORT_ERROR is not None:
+            raise missing_navsim()
+        return [DynFlowDriveTargetBuilder(self.settings)]
+
+    def forward(self, features: dict[str, Tensor]) -> dict[str, Tensor]:
+        """The plan of batched features: "trajectory" (B, 8, 3), and the planner's outputs for the loss.
+
+        Returns:
+            trajectory (B, 8, 3) on the features' device; trajectories (B, N, 8, 3), scores (B, N),
+            all_trajectories (B, Nm, N, 8, 3), all_scores (B, Nm, N), scene (B, Ns, D).
+        """
+        model = self.config.model
+        device = next(self.planner.parameters()).device
+        inputs = {key: value.to(device) for key, value in features.items()}
+        output = self.planner(inputs["images"], inputs["intrinsics"], inputs["extrinsics"], inputs["command"],
+                              ego_status=inputs["ego_status"] if model.ego_status else None,
+                              prev_images=inputs.get("prev_images"), lidar_bev=inputs.get("lidar_bev"))
+        return {"trajectory": output.best_trajectory.to(features["images"].device),
+                "trajectories": output.trajectories, "scores": output.scores,
+                "all_trajectories": output.all_trajectories, "all_scores": output.all_scores, "scene": output.scene}
+
+    def compute_loss(self, features: dict[str, Tensor], targets: dict[str, Tensor],
+                     predictions: dict[str, Tensor]) -> Tensor:
+        """Our training loss (``train/module.py``, world model included) of a batch and its predictions."""
+        if self.module is None:
+            raise ValueError("the agent was built with training=False: it has no loss")
+        output = PlannerOutput(predictions["trajectories"], predictions["scores"], predictions["all_trajectories"],
+                               predictions["all_scores"], predictions["scene"])
+        return self.module._losses(batch_from_features(features, targets), output)[1]["loss"]
+
+    def get_optimizers(self) -> torch.optim.Optimizer:
+        """AdamW at train.lr and train.weight_decay (configs/navsim*.yaml: 1e-4 and 0, i.e. Adam 1e-4); not fused,
+        since the devkit's trainer may clip gradients under mixed precision, which refuses a fused optimiser."""
+        return adamw(self.parameters(), self.config.train.lr, self.config.train.weight_decay, fused=False)
+
+
+if NAVSIM_IMPORT_ERROR is None:
+
+    class DynFlowDriveFeatureBuilder(AbstractFeatureBuilder):
+        """NavSim feature builder: :func:`features_from_agent_input`."""
+
+        def __init__(self, settings: AgentSettings) -> None:
+            self.settings = settings
+
+        def get_unique_name(self) -> str:
+            """The cache key of these features."""
+            return "dynflowdrive_feature"
+
+        def compute_features(self, agent_input) -> dict[str, Tensor]:
+            """The features of one AgentInput."""
+            return features_from_agent_input(agent_input, self.settings)
+
+    class DynFlowDriveTargetBuilder(AbstractTargetBuilder):
+        """NavSim target builder: :func:`targets_from_scene`."""
+
+        def __init__(self, settings: AgentSettings) -> None:
+            self.settings = settings
+
+        def get_unique_name(self) -> str:
+            """The cache key of these targets."""
+            return "dynflowdrive_target"
+
+        def compute_targets(self, scene) -> dict[str, Tensor]:
+            """The targets of one Scene."""
+            return targets_from_scene(scene, self.settings)
+
+    class DynFlowDriveAgent(AgentCore, AbstractAgent):
+        """The NavSim agent (see :class:`AgentCore` for the arguments)."""
+
+else:
+
+    class _Missing:
+        """Stands in for a navsim-based class when the devkit is not installed."""
+
+        def __init__(self, *args, **kwargs) -> None:
+            raise missing_navsim()
+
+    class DynFlowDriveFeatureBuilder(_Missing):
+        """Needs navsim."""
+
+    class DynFlowDriveTargetBuilder(_Missing):
+        """Needs navsim."""
+
+    class DynFlowDriveAgent(_Missing):
+        """Needs navsim."""

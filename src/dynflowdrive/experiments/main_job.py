@@ -1,0 +1,228 @@
+"""The main job (`dynflowdrive main`, the README's first command): the whole method on the embedded world.
+
+It generates the default synthetic world (once; later runs reuse it), pretrains the world VAE (once),
+trains the vanilla planner and DynFlowDrive with the same budget and seed, scores both and the reference
+rows on the val and held-out test splits (open loop, VAD protocol, and the PDM score), and writes
+``<out>/report.md`` with the comparison table, a bar chart and pictures of DynFlowDrive's plans. Each step
+shows progress; finished steps are read, not redone.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from pathlib import Path
+
+import torch
+
+from dynflowdrive.config import Config, load_config
+from dynflowdrive.experiments.reports import bar_chart, summarise
+from dynflowdrive.experiments.runs import run_one
+from dynflowdrive.experiments.suites import VARIANTS, Table
+from dynflowdrive.io.files import atomic_write_text
+
+# The main job's budget: at most 15 minutes on two CPU cores in all; 9.9 measured from nothing (bench/RESULTS.md).
+MAIN_SCALE = "main"
+# DynFlowDrive in its recommended reading (configs/dynflowdrive.yaml; the paper's tables run its literal one)
+MAIN_ROWS = (("Vanilla", "vanilla"), ("DynFlowDrive (Dyn-WM + MS)", "dfd_recommended"))
+FLOW_ROW = MAIN_ROWS[1][1]
+# the ablation suite's tables as the repository keeps them (read for the seed noise beside this job's one seed)
+SUITE_RESULTS = Path("results")
+
+
+def reference_rows(data_root: Path, config: Config, pdm: bool) -> dict[str, dict]:
+    """Expert and constant velocity on val and test, scored by the same code as the planners."""
+    from dynflowdrive.data.loader import make_loader
+    from dynflowdrive.data.sources import open_split
+    from dynflowdrive.evaluation import evaluate
+
+    rows = {}
+    for name in ("expert", "constant_velocity"):
+        row = {}
+        for split in ("val", "test"):
+            dataset = open_split(config, split, data_root)
+            logs = evaluate.pdm_logs(dataset, config.pdm.velocity_regulariser)[0] if pdm and split == "test" else None
+            metrics = evaluate.evaluate_open_loop(make_loader(dataset, 32, shuffle=False, workers=0),
+                                                  getattr(evaluate, name), progress=False, closed_loop=logs)
+            vad = metrics["open_loop"]["vad"]
+            row[split] = {"l2_avg": vad["l2_avg"], "collision_avg": vad["collision_avg"]}
+            if "closed_loop" in metrics:
+                row[split].update(pdms=metrics["closed_loop"]["pdms"], closed_loop=metrics["closed_loop"])
+        rows[name] = row
+    return rows
+
+
+def _line(label: str, record: dict) -> str:
+    test, val = record["test"], record["val"]
+    pdms = f"{test['pdms']:.1f}" if "pdms" in test else "—"
+    cells = [f"{test['l2_avg']:.3f}", f"{test['collision_avg']:.2f}", pdms, f"{val['l2_avg']:.3f}",
+             f"{val['collision_avg']:.2f}"]
+    return f"| {label} | " + " | ".join(cells) + " |"
+
+
+def with_test_pdms(record: dict, data_root: Path, regulariser: str) -> dict:
+    """The run's record with the test split's PDMS and sub-scores as today's scorer computes them."""
+    from dynflowdrive.experiments.runs import evaluate_run
+    from dynflowdrive.metrics.closed_loop import scorer_id
+
+    if "closed_loop" in record["test"] and record["test"].get("pdm_scorer") == scorer_id(regulariser):
+        return record
+    metrics = evaluate_run(Path(record["checkpoint"]), data_root, "test", True, regulariser)
+    return {**record, "test": {**record["test"], "pdms": metrics["closed_loop"]["pdms"],
+                               "pdm_scorer": metrics["closed_loop"]["scorer"], "closed_loop": metrics["closed_loop"]}}
+
+
+def processor() -> str:
+    """The CPU's model name and whether it has AVX-512 (from /proc/cpuinfo; the architecture elsewhere). Training
+    numbers depend on it: torch's kernels differ in the last bits from one CPU to another."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.machine()
+    names = [line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")]
+    extension = "AVX-512" if " avx512f" in info else "no AVX-512"
+    return f"{names[0] if names else platform.machine()} ({platform.machine()}, {extension})"
+
+
+def _suite_row(path: Path, table: str, key: str) -> dict | None:
+    """Row ``key`` of ``table`` in a suite summary (``ablate``'s summary*.json), or None when there is none."""
+    try:
+        rows = json.loads(path.read_text())[table]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return next((row for row in rows if isinstance(row, dict) and row.get("key") == key), None)
+
+
+def seed_noise(results: Path, records: dict[str, dict]) -> list[str]:
+    """The report's section on seed noise: this job's one-seed difference beside the suite's spread of vanilla
+    over seeds at the same budget and its paired difference of DynFlowDrive's reading to vanilla."""
+    own = records[FLOW_ROW]["test"]["l2_avg"] - records["vanilla"]["test"]["l2_avg"]
+    lines = ["## One seed against the seed noise", "",
+             f"This job, one seed: DynFlowDrive − vanilla, test L2 avg {own:+.3f} m. The ablation suite's figures:", ""]
+    vanilla = _suite_row(results / "summary.json", "components", "vanilla")
+    if vanilla is not None and vanilla.get("seeds", 0) > 1:
+        mean, std = vanilla["test_l2_avg"]
+        lines.append(f"- vanilla over {vanilla['seeds']} seeds at the suite's default budget (300 steps, this job's): "
+                     f"test L2 avg {mean:.3f} ± {std:.3f} m ({results / 'summary.json'}), how far one seed lands from "
+                     "another (another CPU moves it too: README, Determinism).")
+    flow = _suite_row(results / "summary_recommended.json", "recommended", FLOW_ROW)
+    paired = (flow or {}).get("paired_vs_vanilla", {}).get("test_l2_avg")
+    if paired is not None and paired.get("ci95") is not None:
+        low, high = paired["ci95"]
+        lines.append(f"- DynFlowDrive's reading − vanilla, paired (same seed) over seeds "
+                     f"{', '.join(map(str, paired['seeds']))} at 600 steps: {paired['mean']:+.3f} m, 95 % t interval "
+                     f"[{low:+.3f}, {high:+.3f}] ({results / 'summary_recommended.json'}): the difference that holds "
+                     "over seeds.")
+    if lines[-1] == "":
+        lines.append(f"- none in {results}/: `dynflowdrive ablate --suite components` and `dynflowdrive ablate "
+                     "--suite recommended --scale long` measure them.")
+    return [*lines, ""]
+
+
+def write_report(out: Path, records: dict[str, dict], references: dict[str, dict], pictures: list[str],
+                 seconds: dict[str, float], command: str, health: str | None = None,
+                 results: Path = SUITE_RESULTS) -> Path:
+    """``out/report.md``: the comparison table, the chart, the pictures, the steps' wall times."""
+    lines = ["# DynFlowDrive on the synthetic world", "",
+             f"Command: `{command}` — {processor()}, {torch.get_num_threads()} torch threads, "
+             f"torch {torch.__version__}, {time.strftime('%Y-%m-%d')}.", "",
+             "Open loop: VAD protocol (L2 and collision averaged over the steps up to 1, 2, 3 s, then over the "
+             "three horizons). Closed loop: NavSim v1.1 PDM score (non-reactive) on the stored scene logs.", "",
+             "| planner | test L2 avg (m) | test CR avg (%) | test PDMS | val L2 avg (m) | val CR avg (%) |",
+             "|---|---|---|---|---|---|"]
+    lines += [_line(name.replace("_", " "), row) for name, row in references.items()]
+    lines += [_line(label, records[key]) for label, key in MAIN_ROWS]
+    lines += ["", "Both planners: the ◇ setting (ego status on; one synthetic frame does not show the ego speed), "
+              "the same seed, steps and learning rate. One seed: for seed noise see the ablation suite "
+              "(`dynflowdrive ablate`, results/). DynFlowDrive runs its recommended reading, configs/dynflowdrive.yaml "
+              "(the frozen VAE latent grid as world latent, world losses on the logged trajectory; "
+              "docs/world_model.md).", "", "![comparison](comparison.png)", ""]
+    scored = [(name.replace("_", " "), row) for name, row in references.items()]
+    scored += [(label, records[key]) for label, key in MAIN_ROWS]
+    scored = [(label, row["test"]["closed_loop"]) for label, row in scored if "closed_loop" in row["test"]]
+    if scored:
+        lines += ["## Closed loop on the test split (NavSim v1.1 PDM score, 0-100)", "",
+                  "| planner | PDMS | NC | DAC | TTC | EP | C |", "|---|---|---|---|---|---|---|"]
+        lines += [f"| {label} | " + " | ".join(f"{scores[k]:.1f}" for k in ("pdms", "nc", "dac", "ttc", "ep", "c"))
+                  + " |" for label, scores in scored]
+        lines += ["", "Plans of 6 waypoints (3 s), the expert's GT too, are extended to the PDM score's 4 s by "
+                  "repeating their last step (metrics/closed_loop.py).", ""]
+    lines += seed_noise(results, records)
+    lines += ["## DynFlowDrive's plans", ""] + [f"![{p}]({p})" for p in pictures] + [""]
+    if health:
+        lines += ["## DynFlowDrive's world model (`dynflowdrive world-health`, the first val samples)", "",
+                  health, "", "results/README.md explains what these say.", ""]
+    lines += ["## Wall time", "", "| step | seconds |", "|---|---|"]
+    lines += [f"| {step} | {value:.0f} |" for step, value in seconds.items()]
+    lines += ["", "Each run's own training and scoring time, from its record (a run read, not redone, costs only its "
+              "PDM scoring above):",
+              ""] + [f"- {label}: trained in {records[key]['train_seconds']:.0f} s, scored in "
+                     f"{records[key]['seconds'] - records[key]['train_seconds']:.0f} s" for label, key in MAIN_ROWS]
+    path = out / "report.md"
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return path
+
+
+def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, progress: bool = True,
+             pictures: int = 3, extra: tuple[str, ...] = (), runs: str | Path | None = None,
+             scale: str = MAIN_SCALE, overwrite: bool = False, results: str | Path = SUITE_RESULTS) -> Path:
+    """Run the main job into ``out``; returns the report's path.
+
+    ``runs`` is where the two runs live, as ``RUNS/VARIANT/seedN`` like the ablation suite's: pointing it at
+    a suite's ``results/runs`` reuses that suite's seed runs of the same config instead of training again.
+    ``results`` holds the suite's summaries the report quotes for the seed noise (the repository's results/).
+    ``out`` must be new, empty or the main job's own (``overwrite``: write into another folder, deleting
+    nothing there); a data folder that holds another dataset than the config's is refused, never replaced.
+    """
+    from dynflowdrive.data.synthetic.generate import ensure_dataset, is_generated
+    from dynflowdrive.evaluation.world_health import format_world_health
+    from dynflowdrive.io.outputs import claim_folder
+    from dynflowdrive.viz.figures import visualize_checkpoint
+
+    out = claim_folder(out, "main", overwrite, "the main job's report and runs", legacy=("main.json",))
+    config = load_config(config_path, list(extra)) if config_path else load_config(None, list(extra))
+    data_root = Path(config.data.path)
+    seconds: dict[str, float] = {}
+    start = time.perf_counter()
+    if not is_generated(data_root, config.world, config.seed):
+        print(f"[1/5] generating the synthetic world into {data_root} (once)")
+        ensure_dataset(data_root, config.world, config.seed, progress=progress)
+    else:
+        print(f"[1/5] synthetic world: {data_root} (already generated)")
+    seconds["generate the world"] = time.perf_counter() - start
+    records = {}
+    runs = Path(runs) if runs is not None else out / "runs"
+    for step, (label, key) in enumerate(MAIN_ROWS, start=2):
+        print(f"[{step}/5] {label}: train and evaluate" + (" (the VAE is pretrained first)" if step == 3 else ""))
+        t = time.perf_counter()
+        record = run_one(VARIANTS[key], config.seed, scale, data_root, runs / key / f"seed{config.seed}",
+                         pdm=False, extra=extra, progress=progress)
+        records[key] = with_test_pdms(record, data_root, config.pdm.velocity_regulariser) if pdm else record
+        seconds[f"{label}: train + evaluate"] = time.perf_counter() - t
+    print("[4/5] reference rows: expert, constant velocity")
+    t = time.perf_counter()
+    references = reference_rows(data_root, config, pdm)
+    seconds["reference rows"] = time.perf_counter() - t
+    print("[5/5] report and pictures")
+    t = time.perf_counter()
+    summary = summarise((Table("main", "", MAIN_ROWS),), {k: [v] for k, v in records.items()})["main"]
+    bar_chart(Table("main", "Vanilla vs DynFlowDrive (test split, one seed)", MAIN_ROWS), summary,
+              out / "comparison.png")
+    shown = visualize_checkpoint(records[FLOW_ROW]["checkpoint"], data_root, out / "pictures", pictures,
+                                 "test", progress=False)
+    names = [str(Path(p).relative_to(out)) for p in shown.images]
+    health = None
+    if shown.health is not None:  # the flow world model is there: its figures on the first val samples
+        from dynflowdrive.evaluation.world_health import world_health_of_checkpoint
+        from dynflowdrive.experiments.suites import HEALTH_SAMPLES
+
+        figures = world_health_of_checkpoint(records[FLOW_ROW]["checkpoint"], data_root, "val",
+                                             limit=HEALTH_SAMPLES, progress=False)
+        health = format_world_health(figures)
+    seconds["report, pictures and world-model health"] = time.perf_counter() - t
+    seconds["total"] = time.perf_counter() - start
+    report = write_report(out, records, references, names, seconds, "dynflowdrive main", health, Path(results))
+    atomic_write_text(out / "main.json", json.dumps({"runs": records, "references": references,
+                                                     "seconds": seconds}, indent=1))
+    return report

@@ -1,0 +1,303 @@
+"""Running a suite: one run's training, scoring and world-health figures, resumable and shared through locks."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+import warnings
+from contextlib import contextmanager
+from pathlib import Path
+
+from dynflowdrive.config import Config, config_to_dict
+from dynflowdrive.errors import UserError
+from dynflowdrive.experiments.reports import write_health_table, write_results
+from dynflowdrive.experiments.suites import (
+    DEFAULT_REGULARISER,
+    HEALTH_RENDERED,
+    HEALTH_SAMPLES,
+    HEALTH_SUITES,
+    SUITES,
+    VARIANTS,
+    Variant,
+    run_config,
+    suite_variants,
+    variant_seeds,
+)
+from dynflowdrive.io.files import atomic_write_text
+from dynflowdrive.metrics.pdm_sim import VelocityRegulariser
+
+
+def ensure_vae(config: Config, data_root: Path, progress: bool = True) -> None:
+    """Pretrain the world VAE into ``world_model.vae_path`` unless a VAE is already there (or none is used).
+
+    Raises:
+        ValueError: the folder holds a VAE this package pretrained with another ``vae`` section.
+    """
+    path = config.world_model.vae_path
+    if config.world_model.kind == "none" or config.world_model.features == "scene" or not path:
+        return
+    from dynflowdrive.train.pretrain_vae import METRICS_NAME, pretrain_vae
+
+    if (Path(path) / "config.json").is_file():
+        record = Path(path) / METRICS_NAME
+        wanted = config_to_dict(config.vae)
+        if record.is_file():
+            found = json.loads(record.read_text()).get("vae", wanted)
+            architecture = ("block_out_channels", "layers_per_block", "latent_channels", "norm_num_groups",
+                            "mid_block_attention")
+            if any(found.get(key) != wanted[key] for key in architecture):
+                raise UserError(f"{record}: the VAE there was pretrained with block_out_channels "
+                                 f"{found.get('block_out_channels')}, the config asks for "
+                                 f"{wanted['block_out_channels']}; point world_model.vae_path at another folder")
+        return
+    if progress:
+        print(f"pretraining the world VAE on {data_root} into {path}")
+    pretrain_vae(data_root, path, config.vae, seed=config.seed, progress=progress)
+
+
+@contextmanager
+def quiet_lightning(quiet: bool):
+    """Silence Lightning's per-run banners (accelerator, tips) while many runs go by under one progress bar."""
+    logger = logging.getLogger("lightning.pytorch")
+    level = logger.level
+    if quiet:
+        logger.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            if quiet:
+                warnings.filterwarnings("ignore", module="lightning")
+            yield
+    finally:
+        logger.setLevel(level)
+
+
+def check_same_config(out: Path, record: dict, config: Config) -> None:
+    """Refuse to reuse a finished run whose resolved config (its checkpoint's sidecar) is another one.
+
+    The stored config is read with today's defaults filled in, so a switch added since the run was made
+    counts as its default, which is what the run used. The ``pdm`` section (how to score), ``data.path`` and
+    ``data.workers`` (where the data lie, how they are read) are left out.
+    """
+    from dynflowdrive.config import config_from_dict
+
+    sidecar = Path(record["checkpoint"]).with_suffix(".json")
+    if not sidecar.is_file():
+        raise UserError(f"{out}: finished run without its checkpoint record {sidecar}; remove the folder to redo it")
+    stored = config_to_dict(config_from_dict(json.loads(sidecar.read_text())["config"]))
+    wanted = config_to_dict(config)
+    for config_dict in (stored, wanted):  # how a run is scored and where its data lie are not part of it
+        config_dict.pop("pdm", None)  # a stale score is scored again (rescored)
+        for key in ("path", "workers"):
+            config_dict.get("data", {}).pop(key, None)
+    if stored != wanted:
+        keys = sorted(f"{section}.{key}" for section in wanted if isinstance(wanted[section], dict)
+                      for key in wanted[section] if stored.get(section, {}).get(key) != wanted[section][key])
+        raise UserError(f"{out}: holds a run of another config (differs in {', '.join(keys[:4]) or 'seed'}); "
+                         "remove it or write elsewhere")
+
+
+def evaluate_run(weights: Path, data_root: Path, split: str, pdm: bool,
+                 regulariser: VelocityRegulariser = DEFAULT_REGULARISER) -> dict:
+    """Open-loop (and, with ``pdm``, closed-loop) metrics of a checkpoint on one split.
+
+    ``regulariser`` is the scoring's velocity fit: the suite's or the main job's config decides how to score,
+    not the checkpoint (a run trained before a scoring change is scored as today).
+    """
+    from dynflowdrive.data.loader import make_loader
+    from dynflowdrive.data.sources import open_split
+    from dynflowdrive.evaluation.evaluate import evaluate_open_loop, pdm_logs
+    from dynflowdrive.train.checkpoint import load_planner
+
+    planner, config = load_planner(weights)
+    dataset = open_split(config, split, data_root)
+    logs = pdm_logs(dataset, regulariser)[0] if pdm else None
+    loader = make_loader(dataset, 32, shuffle=False, workers=min(2, config.data.workers))
+    return evaluate_open_loop(loader, planner.plan, progress=False, closed_loop=logs)
+
+
+def run_one(variant: Variant, seed: int, scale: str, data_root: Path, out: Path, pdm: bool = True,
+            extra: tuple[str, ...] = (), progress: bool = False) -> dict:
+    """Train and score one run in ``out``. It resumes: an existing ``metrics.json`` is returned as is, and an
+    interrupted training continues from its resume state (its train_seconds then count the last part only)."""
+    from dynflowdrive.data.sources import open_split
+    from dynflowdrive.train.loop import train
+
+    config = run_config(variant, scale, seed, extra=(*data_rig(data_root), *extra))
+    done = out / "metrics.json"
+    if done.is_file():
+        record = json.loads(done.read_text())
+        check_same_config(out, record, config)
+        return rescored(record, data_root, config, done) if pdm else record
+    from dynflowdrive.data.store import read_manifest
+
+    if "test" not in read_manifest(data_root)["splits"]:
+        raise UserError(f"{data_root}: no test split; generate the world with world.test_scenes > 0 "
+                         "(configs/synthetic.yaml has 20)")
+    ensure_vae(config, data_root, progress)
+    from dynflowdrive.train.resume import RESUME_FILE
+
+    # an interrupted run goes on from its resume state; a run killed before its first one starts anew
+    resume = (out / "checkpoints" / RESUME_FILE).is_file()
+    start = time.perf_counter()
+    with quiet_lightning(not progress):
+        weights = train(config, out, open_split(config, "train", data_root), verbose=progress,
+                        resume=resume, overwrite=not resume)
+    trained = time.perf_counter() - start
+    record = {"variant": variant.key, "seed": seed, "scale": scale, "train_seconds": round(trained, 1),
+              "checkpoint": str(weights)}
+    for split in ("val", "test"):
+        metrics = evaluate_run(weights, data_root, split, pdm, config.pdm.velocity_regulariser)
+        record[split] = {"l2_avg": metrics["open_loop"]["vad"]["l2_avg"],
+                         "collision_avg": metrics["open_loop"]["vad"]["collision_avg"],
+                         "samples": metrics["samples"], **pdm_fields(metrics)}
+    record["seconds"] = round(time.perf_counter() - start, 1)
+    atomic_write_text(done, json.dumps(record, indent=1))
+    return record
+
+
+def data_rig(data_root: Path) -> tuple[str, ...]:
+    """The camera rig of a generated world as overrides, so that a run's ``world`` section describes the
+    cameras it is trained on (the grid world latent has a token per camera); () for data without a manifest
+    world (nuScenes)."""
+    from dynflowdrive.data.store import read_manifest
+
+    world = read_manifest(data_root).get("world") if (Path(data_root) / "manifest.json").is_file() else None
+    if not world:
+        return ()
+    return (f"world.cameras={world['cameras']}", f"world.num_cameras={world['num_cameras']}")
+
+
+def pdm_fields(metrics: dict) -> dict:
+    """The PDMS of a split's metrics, its sub-scores (0-100) and what it was computed with ({} when it was not
+    scored)."""
+    from dynflowdrive.metrics.closed_loop import SCORE_NAMES
+
+    if "closed_loop" not in metrics:
+        return {}
+    closed = metrics["closed_loop"]
+    return {"pdms": closed["pdms"], "pdm_scorer": closed["scorer"],
+            "pdm_subscores": {key: closed[key] for key in SCORE_NAMES if key in closed and key != "pdms"}}
+
+
+def rescored(record: dict, data_root: Path, config: Config, done: Path) -> dict:
+    """A finished run's record whose PDMS was computed by another scorer (or not at all), scored again
+    without training and written back; the record as it is when its PDMS is current."""
+    from dynflowdrive.metrics.closed_loop import scorer_id
+
+    current = scorer_id(config.pdm.velocity_regulariser)
+    if all(record[split].get("pdm_scorer") == current for split in ("val", "test")):
+        return record
+    record = dict(record)
+    for split in ("val", "test"):
+        metrics = evaluate_run(Path(record["checkpoint"]), data_root, split, True, config.pdm.velocity_regulariser)
+        record[split] = {**record[split], **pdm_fields(metrics)}
+    atomic_write_text(done, json.dumps(record, indent=1))
+    return record
+
+
+@contextmanager
+def run_lock(folder: Path):
+    """Whether this process may work on the run in ``folder``: a lock file holding the owner's pid, taken
+    over when that process is gone. Several `ablate` processes (one thread each) can share a suite."""
+    import os
+
+    folder.mkdir(parents=True, exist_ok=True)
+    lock = folder / ".lock"
+    if (folder / "metrics.json").is_file():
+        yield True
+        return
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                owner = int(lock.read_text() or 0)
+                os.kill(owner, 0)
+            except (ValueError, ProcessLookupError, FileNotFoundError):
+                lock.unlink(missing_ok=True)  # its owner died: take it over
+                continue
+            yield False
+            return
+        os.write(fd, str(os.getpid()).encode())
+        os.close(fd)
+        try:
+            yield True
+        finally:
+            lock.unlink(missing_ok=True)
+        return
+    yield False
+
+
+def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str | Path, pdm: bool = True,
+           progress: bool = True, extra: tuple[str, ...] = (), train: bool = True) -> Path:
+    """Run (or resume) every run of a suite and write its tables; returns ``out/tables.md``.
+
+    With ``train`` false only the finished runs are read and tabulated (nothing is trained).
+    """
+    from tqdm import tqdm
+
+    if suite not in SUITES:
+        raise UserError(f"unknown suite {suite!r}; valid: {', '.join(SUITES)}")
+    tables, out, data_root = SUITES[suite], Path(out), Path(data_root)
+    # seed 0 of everything first, then the other seeds of the first (headline) table, then the rest: an
+    # interrupted suite has every row, and seed noise where it matters most
+    keys, headline, counts = suite_variants(tables), suite_variants(tables[:1]), variant_seeds(tables, seeds)
+    jobs = [(key, 0) for key in keys]
+    jobs += [(key, seed) for seed in range(1, seeds) for key in headline if seed < counts[key]]
+    jobs += [(key, seed) for seed in range(1, seeds) for key in keys if key not in headline and seed < counts[key]]
+    results: dict[str, list[dict]] = {}
+    start = time.perf_counter()
+    bar = tqdm(jobs, desc=f"ablate {suite}", unit="run", disable=not progress)
+    busy = []
+    for key, seed in bar:
+        bar.set_postfix_str(f"{key} seed {seed}")
+        folder = out / "runs" / key / f"seed{seed}"
+        if not train and not (folder / "metrics.json").is_file():
+            continue
+        with run_lock(folder) as mine:
+            if not mine:  # another `ablate` process is training it: its result is read next time
+                busy.append(f"{key}/seed{seed}")
+                continue
+            record = run_one(VARIANTS[key], seed, scale, data_root, folder, pdm, extra)
+            if suite in HEALTH_SUITES:
+                record = {**record, "world_health": run_health(record, data_root, folder)}
+        results.setdefault(key, []).append(record)
+    if busy:
+        print(f"left to other ablate processes (rerun the command to read them): {', '.join(busy)}")
+    wall = time.perf_counter() - start
+    trained = sum(r["seconds"] for runs in results.values() for r in runs)
+    missing = len(jobs) - sum(len(runs) for runs in results.values())
+    note = (f"**{missing} of the {len(jobs)} runs are not finished yet**: rows show the seeds they have.\n\n"
+            if missing else "")
+    header = (f"# Ablation suite `{suite}` — scale `{scale}`, {seeds} seeds\n\n{note}"
+              f"Data: `{data_root}`. Runs: {len(jobs)}; their own time {trained / 60:.1f} min "
+              f"(this invocation {wall / 60:.1f} min; finished runs are read, not redone).\n"
+              f"Command: `dynflowdrive ablate --suite {suite} --seeds {seeds} --scale {scale} --data {data_root} "
+              f"--out {out}{'' if pdm else ' --no-pdm'}`\n")
+    if suite in HEALTH_SUITES:
+        write_health_table(out, results, HEALTH_SUITES[suite], suite)
+    return write_results(out, tables, results, header, suite)
+
+
+
+
+
+
+def run_health(record: dict, data_root: Path, folder: Path) -> dict | None:
+    """A flow run's world-health figures on the first HEALTH_SAMPLES val samples, kept in its folder."""
+    from dynflowdrive.evaluation.world_health import can_render, world_health_of_checkpoint, write_world_health
+    from dynflowdrive.train.checkpoint import checkpoint_record, world_weights_path
+
+    path = folder / "world_health.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    checkpoint = Path(record["checkpoint"])
+    if not world_weights_path(checkpoint).is_file():
+        return None  # no flow world model (vanilla)
+    world = checkpoint_record(checkpoint)["config"]["world_model"]
+    readable = can_render(world["features"], world.get("target_queries", "current"))
+    health = world_health_of_checkpoint(checkpoint, data_root, "val", limit=HEALTH_SAMPLES, progress=False,
+                                        rendered=HEALTH_RENDERED if readable else 0)
+    write_world_health(health, path)
+    return json.loads(path.read_text())

@@ -1,0 +1,4 @@
+"""The I/O floor: files written whole (``files``) and the outputs a command may replace (``outputs``).
+
+Nothing here imports the package above ``dynflowdrive.errors``; every other layer may import it.
+"""
