@@ -4,7 +4,7 @@
 # with headings, 256 global k-means anchors (x, y, yaw), batch 16, Adam 1e-4 (AdamW without weight decay,
 # constant rate). configs/navsim_dynflowdrive.yaml adds the flow world model. Closed-loop score: the
 # NavSim v1.1 PDMS that `dynflowdrive evaluate` reports. The command comes from the GT at 4 s (the last
-# future step); NavSim's own devkit gives a route-based one (src/dynflowdrive/navsim_agent.py).
+# future step); NavSim's own devkit gives a route-based one (src/dynflowdrive/evaluation/navsim_agent.py).
 # Make the data and the anchors once (see README "NavSim setting"):
 #   dynflowdrive generate --config configs/navsim.yaml
 #   dynflowdrive anchors --config configs/navsim.yaml --data data/navsim --modes 256 --global \

@@ -1,4 +1,4 @@
-"""World-model health (world_health.py): its pieces on hand values, and the mechanism on a toy world.
+"""World-model health (evaluation/world_health.py): its pieces on hand values, and the mechanism on a toy world.
 
 Toy world: z(t + delta) = z(t) + W vec(T) exactly, Ns = 2 tokens of width D = 8, T = 6 waypoints; W fixed at
 random. A flow trained on the GT condition must rank the GT above other trajectories; one trained on the

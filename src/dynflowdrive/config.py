@@ -303,7 +303,8 @@ class WorldModelConfig:
     target_queries: Literal["current", "next"] = "current"
     # counterfactual futures (synthetic world only): this many alternatives per key frame of a fixed kinematic
     # family, rendered at t+delta from the pose each reaches and cached as latents; each alternative's rollout is
-    # trained toward its own future next to the GT's (data/counterfactual.py); 0: logged futures only (the paper)
+    # trained toward its own future next to the GT's (data/synthetic/counterfactual.py); 0: logged futures only
+    # (the paper)
     counterfactuals: int = 0
     query_residual: bool = True  # vae features: z_w keeps the scene queries' residual stream (the paper's eq. 5)
     stop_gradient_target: bool = True  # z_w(t+delta) without gradient; otherwise the latent can collapse

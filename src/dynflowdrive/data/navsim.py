@@ -17,7 +17,7 @@ from dynflowdrive.config import Config
 from dynflowdrive.data.sample import GO_STRAIGHT, TURN_LEFT, TURN_RIGHT, Batch, Sample
 from dynflowdrive.data.synthetic.lidar import bev_histogram
 
-# NavSim camera names in the order of our rigs' V axis (render/cameras.py PRESETS)
+# NavSim camera names in the order of our rigs' V axis (geometry/cameras.py PRESETS)
 NAVSIM_RIGS = {"front3": ("cam_f0", "cam_r0", "cam_l0"), "front": ("cam_f0",),
                "nuscenes": ("cam_f0", "cam_r0", "cam_l0", "cam_b0", "cam_l2", "cam_r2")}
 

@@ -24,11 +24,12 @@ t + delta:
 - ``nstar_changed``: the share of samples whose n* is not the L2-closest mode; on those samples the unsafe
   rates of n* and of the L2-closest mode (``nstar_unsafe``, ``closest_unsafe``).
 - ``rendered_ranking`` (with ``rendered`` alternatives, the synthetic world only): the world renders what each
-  of ``rendered`` alternative trajectories of the counterfactual family (``data/counterfactual.py``) would have
-  led to at t + delta; over the GT and the alternatives, the share of ordered pairs (a, b) in which the rollout
-  under a is closer to a's own future than the rollout under b is (ties 1/2; :func:`family_ranking`). Chance
-  is 0.5, a world model that predicts every trajectory's consequence 1. Unlike ``counterfactual_ranking`` it
-  compares each trajectory with its own future, not every trajectory with the logged one.
+  of ``rendered`` alternative trajectories of the counterfactual family (``data/synthetic/counterfactual.py``)
+  would have led to at t + delta; over the GT and the alternatives, the share of ordered pairs (a, b) in which
+  the rollout under a is closer to a's own future than the rollout under b is (ties 1/2;
+  :func:`family_ranking`). Chance is 0.5, a world model that predicts every trajectory's consequence 1. Unlike
+  ``counterfactual_ranking`` it compares each trajectory with its own future, not every trajectory with the
+  logged one.
 
 Dimensions: B batch, M modes, P perturbations, T waypoints, Ns tokens, D width.
 """
@@ -136,7 +137,7 @@ class RenderedFutures:
 def rendered_futures(dataset, samples: list[int], count: int, features, queries: Tensor) -> RenderedFutures:
     """Render and read the futures of ``count`` alternatives for samples ``samples`` of a SyntheticDataset.
 
-    The alternatives are drawn as training draws its counterfactuals (``data/counterfactual.py``, seeded per
+    The alternatives are drawn as training draws its counterfactuals (``data/synthetic/counterfactual.py``, seeded per
     split, scene and key frame); z_w is read from the frozen VAE latents as the logged future's is.
 
     Args:
@@ -389,7 +390,7 @@ def format_world_health(health: dict) -> str:
 @torch.inference_mode()
 def measure_batch(flow, planner, batch: Batch, accumulator: HealthAccumulator, times: Tensor,
                   output=None, rendered: RenderedFutures | None = None) -> None:
-    """Run the world model of ``flow`` (``visualize.FlowWorld``) on one batch and add it to ``accumulator``.
+    """Run the world model of ``flow`` (``evaluation.flow_world.FlowWorld``) on one batch and add it to ``accumulator``.
 
     ``output`` is the planner's output of ``batch`` when the caller already has it; ``rendered`` the batch's
     rendered counterfactual futures, for ``rendered_ranking``.

@@ -42,7 +42,7 @@ SCALES["long"] = (*SCALES["main"], "train.max_steps=600")
 RECOMMENDED = ("world_model.features=grid", "world_model.loss_modes=gt")
 DEFAULT_REGULARISER = PdmConfig().velocity_regulariser
 RETUNE_LR = (1.5e-4, 1.5e-3)  # with the scale's own lr: the vanilla planner's grid, chosen on val
-COUNTERFACTUALS = 4  # counterfactual futures per key frame in the health suite (data/counterfactual.py)
+COUNTERFACTUALS = 4  # counterfactual futures per key frame in the health suite (data/synthetic/counterfactual.py)
 # A velocity field that can read the trajectory (docs/world_model.md, the probes): the convolutional field on the
 # finer 4 x 7 latent grid, trained as a deterministic flow from z_w(t) (alpha 0, the velocity target, the rollout's
 # own start), then half of L_flow's samples at flow time 0, where the rollout starts
@@ -158,7 +158,7 @@ FEATURE_TABLE = Table("features", "World latent: the paper's extractor vs the fr
 COST_TABLE = Table("cost", "World-model size on the CPU default (ours)",
                    (("Vanilla", "vanilla"), ("DynFlowDrive, default world model", "dynflowdrive"),
                     ("DynFlowDrive, lean world model (width 64, 1 layer, latent_pool 4)", "dfd_lean")))
-# Not in the paper: the world-model switches of world_health.py, each alone and combined
+# Not in the paper: the world-model switches of evaluation/world_health.py, each alone and combined
 HEALTH_TABLE = Table("health", "World-model switches (ours): the paper's reading, each switch alone, combined",
                      (("Vanilla", "vanilla"), ("DynFlowDrive, the paper's reading", "dynflowdrive"),
                       ("+ teacher-forced world losses (loss_modes gt)", "dfd_gt"),

@@ -223,7 +223,7 @@ def output_lock(path: str | Path, flag: str = "--out") -> Iterator[None]:
 
 
 def staging_folders(parent: Path, name: str = "*") -> list[Path]:
-    """The staging folders ``data.store.staging_dir`` makes for ``parent/NAME`` (``.NAME.<8 random>.partial``,
+    """The staging folders ``io.files.staging_dir`` makes for ``parent/NAME`` (``.NAME.<8 random>.partial``,
     and ``.NAME.old-<pid>`` for the folder it replaces); ``name`` may be a glob pattern."""
     patterns = (f".{name}.????????.partial", f".{name}.old-[0-9]*")
     return [p for pattern in patterns for p in Path(parent).glob(pattern) if p.is_dir()]

@@ -1,10 +1,10 @@
 """Closed-loop evaluation of a planner's samples with the NavSim v1.1 PDM score (docs/metrics.md "Closed loop").
 
 Each sample of a split becomes one PDM scene: the stored scene log and map at the sample's key frame
-(``pdm.build_scene_from_log``), the planned trajectory scored against it (``pdm.score_trajectories``),
-and the dataset PDMS is the mean over these scenes (``pdm.aggregate_pdm``). The synthetic world stores
-what the score needs (a 10 Hz log of every road user, lanes, drivable area, route); a source without
-scene logs and maps (nuScenes) is skipped with a note.
+(``data.synthetic.logs.build_scene_from_log``), the planned trajectory scored against it
+(``pdm.score_trajectories``), and the dataset PDMS is the mean over these scenes (``pdm.aggregate_pdm``). The
+synthetic world stores what the score needs (a 10 Hz log of every road user, lanes, drivable area, route); a
+source without scene logs and maps (nuScenes) is skipped with a note.
 
 The planner's horizon. PDMS scores 8 poses over 4 s. A planner with T >= 8 waypoints gives its first 8;
 one with T < 8 (the nuScenes-style default T = 6, 3 s) is extended to 4 s by repeating its last step's

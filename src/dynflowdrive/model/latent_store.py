@@ -136,7 +136,7 @@ def counterfactual_folder(cache_dir: str | Path, features: FrozenVaeLatents, dat
 
 def encode_counterfactual_scene(features: FrozenVaeLatents, dataset, scene_index: int, count: int,
                                 batch_size: int = 16) -> dict[str, torch.Tensor]:
-    """Render and encode one scene's counterfactual futures (``data/counterfactual.py``).
+    """Render and encode one scene's counterfactual futures (``data/synthetic/counterfactual.py``).
 
     Returns:
         ``latents`` (K, A, V, C, h, w) float16, ``trajectories`` (K, A, T, 3) and ``valid`` (K,) uint8.

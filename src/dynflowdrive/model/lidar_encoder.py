@@ -9,7 +9,7 @@ LiDAR tokens together (``scene_encoder.SceneEncoder``): fusion by attention, not
 multi-scale feature exchange.
 
 Dimensions: B batch, C raster channels, Hb x Wb raster cells, hb x wb token cells, D width. The raster's
-row 0 is the front (+x), column 0 the left (+y), ego frame at t (``render.lidar.lidar_bev``).
+row 0 is the front (+x), column 0 the left (+y), ego frame at t (``data.synthetic.lidar.lidar_bev``).
 """
 
 from __future__ import annotations

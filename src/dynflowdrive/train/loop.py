@@ -1,6 +1,6 @@
 """`train(config, out_dir, data_train, data_val)`: the library function behind `dynflowdrive train`.
 
-It seeds everything, builds the DataLoaders (``data.dataset.make_loader`` with an
+It seeds everything, builds the DataLoaders (``data.loader.make_loader`` with an
 ``data.sampler.EpochSampler``: a seeded order per epoch, sharded over processes, resumable), the
 :class:`PlannerModule` and a Lightning Trainer (bf16 autocast only when a GPU is used, gradient clipping
 by norm, TensorBoard + CSV loggers, a tqdm progress bar), and writes safetensors checkpoints with their

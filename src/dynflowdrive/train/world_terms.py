@@ -1,8 +1,8 @@
 """The world model's terms of a batch and the mode n* they select: one implementation for training and diagnostics.
 
-Training (``train/module.py``), the pictures (``visualize.py``) and the health metrics (``world_health.py``)
-all call :func:`world_terms` and :func:`selected_modes`, so the n* a diagnostic reports is the n* that
-supervised the score head.
+Training (``train/module.py``), the pictures (``viz/figures.py``) and the health metrics
+(``evaluation/world_health.py``) all call :func:`world_terms` and :func:`selected_modes`, so the n* a
+diagnostic reports is the n* that supervised the score head.
 
 Dimensions: B batch, M modes, T waypoints, Ns latent tokens, D width.
 """

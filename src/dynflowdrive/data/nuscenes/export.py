@@ -24,7 +24,7 @@ frame shares that frame's pose (the real cameras fire a few ms apart).
 Annotations. Every road user present at a key frame gets a box (centre, size as width/length/height,
 yaw quaternion): moving vehicles are ``vehicle.car`` (``vehicle.truck`` from 6 m long), parked cars
 ``vehicle.car`` with attribute ``vehicle.parked``, pedestrians ``human.pedestrian.adult``.
-``num_lidar_pts`` counts the key-frame LiDAR returns inside the box (2D ray casting of render/lidar.py,
+``num_lidar_pts`` counts the key-frame LiDAR returns inside the box (2D ray casting of data/synthetic/lidar.py,
 so occluded and distant agents have none); there is no radar. Category tokens depend only on the
 name, so the table can be rewritten in either list order (``write_category_table``).
 """

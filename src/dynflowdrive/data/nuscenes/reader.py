@@ -13,7 +13,7 @@ v1.0-trainval, mini_train/mini_val of v1.0-mini, test of v1.0-test), composed as
   (and the row zero) where the scene has ended, so the last 6 samples of a scene are not fully valid.
 - **Command** by the VAD rule on the last available GT position: y <= -2 m right, y >= 2 m left, else
   straight (VAD: x_lidar >= 2 right, <= -2 left).
-- **Cameras.** The 6 key-frame images (order of ``render.cameras.PRESETS["nuscenes"]``), resized to
+- **Cameras.** The 6 key-frame images (order of ``geometry.cameras.PRESETS["nuscenes"]``), resized to
   ``image_height x image_width`` with the intrinsics scaled; extrinsics camera -> sample frame through each
   camera's own ego pose (real cameras fire a few ms from the LiDAR).
 - **next_images** from the key frame ``delta`` ahead in the same scene, masked (zeros, ``next_valid``
