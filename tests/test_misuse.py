@@ -133,6 +133,12 @@ def _float_images(world: Path, tmp: Path) -> Path:
     return root
 
 
+def _without(world: Path, tmp: Path, rel: str) -> Path:
+    root = _copy(world, tmp / "data")
+    (root / rel).unlink()
+    return root
+
+
 def _no_train(tmp: Path) -> Path:
     root = tmp / "empty_train"
     generate_dataset(root, dataclasses.replace(WORLD, train_scenes=0), seed=0, progress=False)
@@ -234,6 +240,18 @@ CASES: dict[str, Callable[[Path, Path, Path], Case]] = {
     "evaluate on an empty split, --no-pdm": lambda w, r, t: Case(
         ["evaluate", "--checkpoint", _ckpt(r), "--data", str(_no_train(t)), "--split", "train", "--quiet",
          "--no-pdm"], 2, "empty_train: the train split holds no samples", []),
+    "drive an unknown planner": lambda w, r, t: Case(
+        ["drive", "--planner", "autopilot", "--data", str(w), "--split", "val", "--out", str(t / "drive")], 2,
+        "argument --planner: invalid choice: 'autopilot'", []),
+    "drive a checkpoint on data of another camera count": lambda w, r, t: Case(
+        ["drive", "--checkpoint", _ckpt(r), "--data", str(_six_cameras(t)), "--split", "val", "--quiet",
+         "--out", str(t / "drive")], 2, "was trained on other inputs than", []),
+    "drive on a split without scene logs": lambda w, r, t: Case(
+        ["drive", "--planner", "constant_velocity", "--data", str(_without(w, t, "val/scene_00000/log.npz")),
+         "--split", "val", "--quiet", "--out", str(t / "drive")], 2, "val/scene_00000/log.npz", [t / "data"]),
+    "drive longer than the scenes' logs": lambda w, r, t: Case(
+        ["drive", "--planner", "constant_velocity", "--data", str(w), "--split", "val", "--seconds", "30", "--quiet",
+         "--out", str(t / "drive")], 2, "--seconds 30: the scenes of", []),
     # tracebacks that are now one line
     "world keyframe_hz 0": lambda w, r, t: Case(
         ["generate", "--out", str(t / "d"), *GEN, *_config(t, "world:\n  keyframe_hz: 0\n")], 2,

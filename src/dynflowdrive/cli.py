@@ -287,6 +287,71 @@ def cmd_world_health(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number of seconds, got {text!r}") from None
+    if not 0.0 < value <= 3600.0:
+        raise argparse.ArgumentTypeError(f"must be in (0, 3600] seconds, got {value:g}")
+    return value
+
+
+def cmd_drive(args: argparse.Namespace) -> int:
+    """Drive a planner (or a reference row) in the loop on a split of the synthetic world."""
+    import json
+
+    from dynflowdrive.data.sources import open_split
+    from dynflowdrive.data.synthetic.dataset import SyntheticDataset
+    from dynflowdrive.evaluation.drive import FORMAT, REPLAN_STEPS, DriveOptions, check_time_limit, drive
+    from dynflowdrive.evaluation.evaluate import write_metrics
+    from dynflowdrive.io.outputs import claim_folder, output_lock
+
+    out = args.out if args.out is not None else Path("runs/drive") / f"{args.planner}-{args.traffic}"
+    predict, name, source = _planner_fn(args)
+    root = _data_root(args, _config(args))
+    dataset = open_split(source, args.split, root)
+    if not isinstance(dataset, SyntheticDataset):
+        raise UserError(f"{root}: closed-loop driving needs the synthetic world's scene logs and maps (a dataset of "
+                        f"`dynflowdrive generate`), got a {type(dataset).__name__}")
+    if args.planner == "model":
+        from dynflowdrive.train.checkpoint import checkpoint_record
+        from dynflowdrive.train.run_folder import check_inputs
+
+        check_inputs(checkpoint_record(args.checkpoint).get("inputs"), dataset[0], args.checkpoint,
+                     f"{root} ({args.split})")
+    options = DriveOptions(seconds=args.seconds, traffic=args.traffic, start_keyframe=args.start_keyframe,
+                           record=args.video)
+    check_time_limit(dataset, options, REPLAN_STEPS * source.data.num_future if args.planner == "expert" else 0)
+    claim_folder(out, "drive", args.overwrite, "closed-loop episodes")
+    with output_lock(out):
+        records, episodes, summary = drive(dataset, predict, source, options, args.scenes,
+                                           expert=args.planner == "expert", progress=not args.quiet)
+        header = {"format": FORMAT, "planner": name, "traffic": args.traffic, "seconds": args.seconds,
+                  "start_keyframe": args.start_keyframe, "data": {"path": str(root), "split": args.split}}
+        (out / "scenes").mkdir(exist_ok=True)
+        for record in records:
+            write_metrics(out / "scenes" / f"{record['scene'].rsplit('/', 1)[-1]}.json", {**header, **record})
+        write_metrics(out / "summary.json", {**header, **summary})
+        if args.video:
+            from dynflowdrive.evaluation.drive import SceneWorld
+            from dynflowdrive.viz.drive_video import write_episode_gif
+            from dynflowdrive.viz.figures import front_view
+
+            (out / "videos").mkdir(exist_ok=True)
+            for index, episode in enumerate(episodes):
+                world = SceneWorld.from_dataset(dataset, index)
+                write_episode_gif(out / "videos" / f"{episode.scene.rsplit('/', 1)[-1]}.gif", world.map.drivable_area,
+                                  episode, front_view(world.log["extrinsics"]), f"{args.planner}, {args.traffic}")
+    print(f"{name} in the loop on {root} ({args.split}, {summary['episodes']} episodes of {args.seconds:g} s, "
+          f"{args.traffic} traffic)")
+    keys = ("driving_score", "route_completion", "at_fault_collisions_per_km", "off_road_episodes",
+            "red_light_infractions", "ttc_violation_rate", "comfort_violation_rate")
+    print(json.dumps({key: summary[key] for key in keys}, indent=1))
+    print(f"episodes: {out / 'scenes'}; summary: {out / 'summary.json'}")
+    return 0
+
+
 def cmd_ablate(args: argparse.Namespace) -> int:
     """The paper's ablation suite on the synthetic benchmark (resumable)."""
     from dynflowdrive.experiments.runs import ablate
@@ -467,6 +532,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace an --out file dynflowdrive did not write")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_world_health)
+
+    p = sub.add_parser("drive", help="drive a planner in the loop in the synthetic world: cameras rendered where the "
+                       "car is, traffic that reacts to it; route completion, infractions, a driving score")
+    config_args(p)
+    p.add_argument("--checkpoint", type=Path, default=None)
+    p.add_argument("--planner", choices=("model", "expert", "constant_velocity", "ego_mlp"), default="model")
+    p.add_argument("--data", type=Path, default=None, help="synthetic dataset (default: data.path of the config)")
+    p.add_argument("--split", default="test")
+    p.add_argument("--scenes", type=POSITIVE, default=None, help="only the split's first N scenes (default: all)")
+    p.add_argument("--seconds", type=_positive_seconds, default=20.0, help="time limit of an episode (default 20)")
+    p.add_argument("--start-keyframe", type=POSITIVE, default=1, help="the key frame episodes start from (default 1)")
+    p.add_argument("--traffic", choices=("reactive", "log"), default="reactive",
+                   help="reactive: the world's road users react to the ego; log: the log is replayed")
+    p.add_argument("--out", type=Path, default=None, help="episodes and summary (default runs/drive/PLANNER-TRAFFIC)")
+    p.add_argument("--video", action="store_true", help="a GIF per episode: bird's-eye view and front camera")
+    p.add_argument("--overwrite", action="store_true", help="write into an --out folder dynflowdrive did not make "
+                   "(nothing there is deleted)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_drive)
 
     p = sub.add_parser("main", help="the main job: generate, pretrain the VAE, train and score vanilla and "
                        "DynFlowDrive, write a report (about 15 CPU minutes)")

@@ -256,6 +256,31 @@ def bearing(states: np.ndarray, target: np.ndarray) -> np.ndarray:
     return np.abs(sim.wrap(np.arctan2(d[:, 1], d[:, 0]) - states[:, YAW]))
 
 
+def collision_at_fault(states: np.ndarray, corners: np.ndarray, boxes: np.ndarray, stopped_track: np.ndarray,
+                       off_road: np.ndarray, lanes: Sequence[shapely.Geometry]) -> np.ndarray:
+    """Which ego-box overlaps are the ego's fault (section 1.8): never while the ego stands; always when the
+    other road user stands; else when it is hit by the ego's front edge, or from the side while the ego is off
+    the road or across lanes, but never from behind.
+
+    Args:
+        states: (E,) ego states at the overlaps, (E, 7).
+        corners: (E, 4, 2) the ego's corners there, FL, RL, RR, FR.
+        boxes: (E, 5) the road users' boxes (x, y, yaw, length, width).
+        stopped_track: (E,) whether each road user counts as stopped.
+        off_road: (E,) whether the ego is outside the drivable area.
+        lanes: the lane polygons that "across lanes" is tested against.
+    Returns:
+        (E,) bool.
+    """
+    stopped_ego = np.abs(states[:, V]) <= STOPPED_SPEED
+    rear = bearing(states, boxes[:, :2]) > BEHIND_ANGLE
+    front = sim.segment_hits_box(corners[:, 0], corners[:, 3], boxes[:, :2], boxes[:, 2], boxes[:, 3:5] / 2)
+    lateral = ~(stopped_ego | stopped_track | rear | front)
+    area = np.array(off_road, dtype=bool, copy=True)
+    area[lateral] |= multiple_lanes(lanes, corners[lateral])
+    return ~stopped_ego & (stopped_track | (~rear & (front | area)))
+
+
 def no_at_fault_collisions(scene: PDMScene, states: np.ndarray, corners: np.ndarray, off_road: np.ndarray,
                            events: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
     """NC (section 1.8): the worst at-fault collision; a track is ignored after a not-at-fault one.
@@ -270,14 +295,8 @@ def no_at_fault_collisions(scene: PDMScene, states: np.ndarray, corners: np.ndar
         (N,) in {0, 0.5, 1}.
     """
     n, t, m = (e[first_per_track(events[0], events[2], events[1])] for e in events)
-    state, box, stopped_track = states[n, t], scene.agent_boxes[t, m], scene.agent_stopped[m]
-    stopped_ego = np.abs(state[:, V]) <= STOPPED_SPEED
-    rear = bearing(state, box[:, :2]) > BEHIND_ANGLE
-    front = sim.segment_hits_box(corners[n, t, 0], corners[n, t, 3], box[:, :2], box[:, 2], box[:, 3:5] / 2)
-    lateral = ~(stopped_ego | stopped_track | rear | front)
-    area = off_road[n, t].copy()
-    area[lateral] |= multiple_lanes(scene.lanes, corners[n[lateral], t[lateral]])
-    at_fault = ~stopped_ego & (stopped_track | (~rear & (front | area)))
+    at_fault = collision_at_fault(states[n, t], corners[n, t], scene.agent_boxes[t, m], scene.agent_stopped[m],
+                                  off_road[n, t], scene.lanes)
     nc = np.ones(len(states))
     np.minimum.at(nc, n[at_fault], np.where(scene.agent_static[m[at_fault]], STATIC_PENALTY, 0.0))
     return nc

@@ -83,16 +83,27 @@ def scene_seed(seed: int, split: str, index: int, attempt: int) -> np.random.See
     return np.random.SeedSequence([seed, SPLITS.index(split), index, attempt])
 
 
-def simulate_scene(world: WorldConfig, seed: int, split: str, index: int) -> tuple[RoadMap, SceneLog, int]:
-    """Draw a map and simulate its traffic until the expert drives the scene cleanly."""
-    steps = int(round((world.scene_seconds + world.future_seconds) * world.sim_hz)) + 1
+def log_steps(world: WorldConfig) -> int:
+    """10 Hz steps in a scene's log: the key frames' span and the futures after it."""
+    return int(round((world.scene_seconds + world.future_seconds) * world.sim_hz)) + 1
+
+
+def scene_simulator(world: WorldConfig, seed: int, split: str, index: int, attempt: int,
+                    simulator: type[Simulator] = Simulator) -> tuple[RoadMap, Simulator]:
+    """One attempt's map and its traffic before the first step (``simulator`` may be a subclass)."""
     seconds = WARMUP_SECONDS + world.scene_seconds + world.future_seconds
     route_length = EGO_START_S + MAX_SPEED * seconds + 40.0
+    rng = np.random.default_rng(scene_seed(seed, split, index, attempt))
+    road_map = generate_map(rng, route_length, world.lanes_per_direction, world.parked_car_probability)
+    return road_map, simulator(rng, road_map, 1.0 / world.sim_hz, world.vehicle_density,
+                               world.pedestrians_per_crosswalk)
+
+
+def simulate_scene(world: WorldConfig, seed: int, split: str, index: int) -> tuple[RoadMap, SceneLog, int]:
+    """Draw a map and simulate its traffic until the expert drives the scene cleanly; returns the attempts made."""
     for attempt in range(MAX_ATTEMPTS):
-        rng = np.random.default_rng(scene_seed(seed, split, index, attempt))
-        road_map = generate_map(rng, route_length, world.lanes_per_direction, world.parked_car_probability)
-        sim = Simulator(rng, road_map, 1.0 / world.sim_hz, world.vehicle_density, world.pedestrians_per_crosswalk)
-        log = sim.run(steps)
+        road_map, sim = scene_simulator(world, seed, split, index, attempt)
+        log = sim.run(log_steps(world))
         if expert_violations(log, road_map) == (0, 0):
             return road_map, log, attempt + 1
     raise RuntimeError(f"scene {split}/{index}: the expert failed in {MAX_ATTEMPTS} attempts")

@@ -407,10 +407,15 @@ class Simulator:
             rows[ped.track] = ([*ped.position, 0.0, *ped.size, ped.yaw, *ped.velocity], PEDESTRIAN, ped.colour)
         return ego_row, rows
 
-    def run(self, steps: int) -> SceneLog:
-        """Warm up, then record ``steps`` steps (the first one at the end of the warm-up)."""
+    def warm_up(self) -> None:
+        """The steps before the log's first one (WARMUP_SECONDS), so that traffic has settled."""
         for _ in range(int(round(WARMUP_SECONDS / self.dt))):
             self.step()
+
+    def run(self, steps: int) -> SceneLog:
+        """Warm up, then record ``steps`` steps (the first one at the end of the warm-up); ``tracks`` then holds
+        the track id of every column of the log."""
+        self.warm_up()
         ego_rows, ego_s, red_lights, snapshots = [], [], [], []
         for k in range(steps):
             if k:
@@ -421,6 +426,7 @@ class Simulator:
             red_lights.append(self.ego_red_light.copy())
             snapshots.append(rows)
         tracks = sorted({t for rows in snapshots for t in rows})
+        self.tracks = tracks
         column = {t: j for j, t in enumerate(tracks)}
         boxes = np.zeros((steps, len(tracks), len(BOX_FIELDS)), np.float32)
         present = np.zeros((steps, len(tracks)), bool)
