@@ -33,6 +33,7 @@ def _count(low: int):
 
 
 POSITIVE, NONNEGATIVE = _count(1), _count(0)
+PLANNERS = ("model", "expert", "constant_velocity", "ego_mlp")  # evaluation.evaluate.planner_function
 
 
 def _config(args: argparse.Namespace):
@@ -98,23 +99,10 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def _planner_fn(args: argparse.Namespace):
-    """(planner function, its name, the config whose data source and data section compose the samples:
-    the checkpoint's for a trained planner, else ``--config``)."""
-    from dynflowdrive.evaluation import evaluate
+    """(planner function, its name, the config that composes its samples); ``evaluate.planner_function``."""
+    from dynflowdrive.evaluation.evaluate import planner_function
 
-    if args.planner in ("expert", "constant_velocity"):
-        return getattr(evaluate, args.planner), args.planner, _config(args)
-    if args.checkpoint is None:
-        raise UserError(f"--planner {args.planner} needs --checkpoint")
-    if args.planner == "ego_mlp":
-        from dynflowdrive.model.ego_mlp import load_ego_mlp
-
-        mlp = load_ego_mlp(args.checkpoint)
-        return mlp.plan, "ego_mlp", _config(args)
-    from dynflowdrive.train.checkpoint import load_planner
-
-    planner, config = load_planner(args.checkpoint)
-    return planner.plan, f"model:{args.checkpoint}", config
+    return planner_function(args.planner, args.checkpoint, _config(args))
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -302,53 +290,51 @@ def cmd_drive(args: argparse.Namespace) -> int:
     import json
 
     from dynflowdrive.data.sources import open_split
-    from dynflowdrive.data.synthetic.dataset import SyntheticDataset
-    from dynflowdrive.evaluation.drive import FORMAT, REPLAN_STEPS, DriveOptions, check_time_limit, drive
-    from dynflowdrive.evaluation.evaluate import write_metrics
+    from dynflowdrive.evaluation.drive import FORMAT, REPLAN_STEPS, DriveOptions, check_time_limit
+    from dynflowdrive.experiments.closed_loop import check_drivable, write_drive
     from dynflowdrive.io.outputs import claim_folder, output_lock
 
     out = args.out if args.out is not None else Path("runs/drive") / f"{args.planner}-{args.traffic}"
     predict, name, source = _planner_fn(args)
     root = _data_root(args, _config(args))
-    dataset = open_split(source, args.split, root)
-    if not isinstance(dataset, SyntheticDataset):
-        raise UserError(f"{root}: closed-loop driving needs the synthetic world's scene logs and maps (a dataset of "
-                        f"`dynflowdrive generate`), got a {type(dataset).__name__}")
-    if args.planner == "model":
-        from dynflowdrive.train.checkpoint import checkpoint_record
-        from dynflowdrive.train.run_folder import check_inputs
-
-        check_inputs(checkpoint_record(args.checkpoint).get("inputs"), dataset[0], args.checkpoint,
-                     f"{root} ({args.split})")
+    dataset = check_drivable(open_split(source, args.split, root), args.planner, args.checkpoint)
     options = DriveOptions(seconds=args.seconds, traffic=args.traffic, start_keyframe=args.start_keyframe,
                            record=args.video)
     check_time_limit(dataset, options, REPLAN_STEPS * source.data.num_future if args.planner == "expert" else 0)
     claim_folder(out, "drive", args.overwrite, "closed-loop episodes")
+    header = {"format": FORMAT, "planner": name, "traffic": args.traffic, "seconds": args.seconds,
+              "start_keyframe": args.start_keyframe, "data": {"path": str(root), "split": args.split}}
     with output_lock(out):
-        records, episodes, summary = drive(dataset, predict, source, options, args.scenes,
-                                           expert=args.planner == "expert", progress=not args.quiet)
-        header = {"format": FORMAT, "planner": name, "traffic": args.traffic, "seconds": args.seconds,
-                  "start_keyframe": args.start_keyframe, "data": {"path": str(root), "split": args.split}}
-        (out / "scenes").mkdir(exist_ok=True)
-        for record in records:
-            write_metrics(out / "scenes" / f"{record['scene'].rsplit('/', 1)[-1]}.json", {**header, **record})
-        write_metrics(out / "summary.json", {**header, **summary})
-        if args.video:
-            from dynflowdrive.evaluation.drive import SceneWorld
-            from dynflowdrive.viz.drive_video import write_episode_gif
-            from dynflowdrive.viz.figures import front_view
-
-            (out / "videos").mkdir(exist_ok=True)
-            for index, episode in enumerate(episodes):
-                world = SceneWorld.from_dataset(dataset, index)
-                write_episode_gif(out / "videos" / f"{episode.scene.rsplit('/', 1)[-1]}.gif", world.map.drivable_area,
-                                  episode, front_view(world.log["extrinsics"]), f"{args.planner}, {args.traffic}")
+        summary = write_drive(out, dataset, predict, source, options, header, args.scenes,
+                              expert=args.planner == "expert", videos=len(dataset.scene_names) if args.video else 0,
+                              label=f"{args.planner}, {args.traffic}", progress=not args.quiet)
     print(f"{name} in the loop on {root} ({args.split}, {summary['episodes']} episodes of {args.seconds:g} s, "
           f"{args.traffic} traffic)")
     keys = ("driving_score", "route_completion", "at_fault_collisions_per_km", "off_road_episodes",
             "red_light_infractions", "ttc_violation_rate", "comfort_violation_rate")
     print(json.dumps({key: summary[key] for key in keys}, indent=1))
     print(f"episodes: {out / 'scenes'}; summary: {out / 'summary.json'}")
+    return 0
+
+
+def cmd_closed_loop(args: argparse.Namespace) -> int:
+    """The closed-loop reference rows: every planner driven on the test split, in log and reactive traffic."""
+    from dynflowdrive.data.sources import open_split
+    from dynflowdrive.experiments.closed_loop import closed_loop_suite
+    from dynflowdrive.io.outputs import claim_folder
+
+    if not args.runs.is_dir():
+        raise UserError(f"--runs {args.runs}: no such folder (the seed runs, RUNS/VARIANT/seedN, e.g. "
+                        "`dynflowdrive main`'s runs/main/runs)")
+    config = _config(args)
+    dataset = open_split(config, "test", _data_root(args, config))
+    claim_folder(args.out, "closed-loop", args.overwrite, "closed-loop episodes")
+    claim_folder(args.results, "closed-loop", args.overwrite, "the closed-loop table", flag="--results",
+                 legacy=("summary.json", "closed_loop.json"))
+    path = closed_loop_suite(dataset, config, args.runs, args.ego_mlp, args.out, args.results, seeds=args.seeds,
+                             seconds=args.seconds, scenes=args.scenes, videos=args.videos, progress=not args.quiet)
+    print(path.read_text())
+    print(f"table: {path}")
     return 0
 
 
@@ -451,7 +437,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="open-loop metrics and PDM score of a checkpoint or a reference planner")
     config_args(p)
     p.add_argument("--checkpoint", type=Path, default=None)
-    p.add_argument("--planner", choices=("model", "expert", "constant_velocity", "ego_mlp"), default="model")
+    p.add_argument("--planner", choices=PLANNERS, default="model")
     p.add_argument("--data", type=Path, default=None, help="dataset folder (default: data.path of the config)")
     p.add_argument("--split", default="val")
     p.add_argument("--out", type=Path, default=None, help="metrics JSON")
@@ -537,7 +523,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "car is, traffic that reacts to it; route completion, infractions, a driving score")
     config_args(p)
     p.add_argument("--checkpoint", type=Path, default=None)
-    p.add_argument("--planner", choices=("model", "expert", "constant_velocity", "ego_mlp"), default="model")
+    p.add_argument("--planner", choices=PLANNERS, default="model")
     p.add_argument("--data", type=Path, default=None, help="synthetic dataset (default: data.path of the config)")
     p.add_argument("--split", default="test")
     p.add_argument("--scenes", type=POSITIVE, default=None, help="only the split's first N scenes (default: all)")
@@ -551,6 +537,25 @@ def build_parser() -> argparse.ArgumentParser:
                    "(nothing there is deleted)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_drive)
+
+    p = sub.add_parser("closed-loop", help="the closed-loop reference rows (resumable): expert, constant velocity, "
+                       "ego MLP and the seed runs of vanilla and DynFlowDrive, in log and reactive traffic")
+    config_args(p)
+    p.add_argument("--runs", type=Path, default=Path("runs/main/runs"), help="the seed runs, RUNS/VARIANT/seedN "
+                   "(default runs/main/runs)")
+    p.add_argument("--ego-mlp", type=Path, default=Path("runs/ego_mlp/ego_mlp.safetensors"),
+                   help="the ego-status MLP's weights (`dynflowdrive train-ego-mlp`)")
+    p.add_argument("--data", type=Path, default=None, help="synthetic dataset (default: data.path of the config)")
+    p.add_argument("--seeds", type=POSITIVE, default=3, help="seeds of each trained row (default 3)")
+    p.add_argument("--scenes", type=POSITIVE, default=None, help="only the test split's first N scenes")
+    p.add_argument("--seconds", type=_positive_seconds, default=20.0, help="time limit of an episode (default 20)")
+    p.add_argument("--videos", type=NONNEGATIVE, default=3, help="GIFs of the first N episodes of a few rows")
+    p.add_argument("--out", type=Path, default=Path("runs/closed_loop"), help="the episodes (default runs/closed_loop)")
+    p.add_argument("--results", type=Path, default=Path("results"), help="closed_loop.md, .json and the GIFs")
+    p.add_argument("--overwrite", action="store_true", help="write into folders dynflowdrive did not make "
+                   "(nothing there is deleted)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_closed_loop)
 
     p = sub.add_parser("main", help="the main job: generate, pretrain the VAE, train and score vanilla and "
                        "DynFlowDrive, write a report (about 15 CPU minutes)")

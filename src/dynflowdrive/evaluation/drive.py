@@ -369,6 +369,7 @@ def score_episode(world: SceneWorld, episode: Episode) -> dict[str, Any]:
     windows = np.stack([episode.states[w : w + driving.WINDOW_STEPS] for w in starts]) if len(starts) else None
     ttc, comfort = driving.window_checks(scenes, windows) if windows is not None else (np.zeros(0), np.zeros(0))
     distance = float(np.abs(episode.states[:-1, sim.V]).sum() * sim.DT)
+    deviation = np.linalg.norm(episode.states[:, :2] - episode.expert[: driven + 1, :2], axis=1).max()
     return {
         "scene": episode.scene,
         "termination": episode.termination,
@@ -379,6 +380,7 @@ def score_episode(world: SceneWorld, episode: Episode) -> dict[str, Any]:
         "expert_progress_m": expert_progress,
         "progress_ratio": ego_progress / expert_progress if expert_progress >= driving.PROGRESS_THRESHOLD else None,
         "route_completion": 100.0 * completion,
+        "max_deviation_m": float(deviation),
         "collisions": collisions,
         "at_fault_collisions": {kind: at_fault.count(kind) for kind in driving.COLLISION_KINDS},
         "off_road_time": off_road,

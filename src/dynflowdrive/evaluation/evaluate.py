@@ -17,6 +17,7 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
+from dynflowdrive.config import Config
 from dynflowdrive.data.sample import Batch
 from dynflowdrive.data.synthetic.logs import SyntheticLogs
 from dynflowdrive.errors import UserError
@@ -43,6 +44,27 @@ def constant_velocity(batch: Batch) -> Tensor:
     out = torch.zeros(len(batch), steps, 3)
     out[..., 0] = speed * t
     return out
+
+
+
+
+def planner_function(planner: str, checkpoint: str | Path | None, config: Config
+                     ) -> tuple[Callable[[Batch], Tensor], str, Config]:
+    """(planner function, its name, the config whose data source and data section compose its samples): the
+    checkpoint's config for a trained planner (``model``), else ``config``."""
+    scripted = {"expert": expert, "constant_velocity": constant_velocity}
+    if planner in scripted:
+        return scripted[planner], planner, config
+    if checkpoint is None:
+        raise UserError(f"--planner {planner} needs --checkpoint")
+    if planner == "ego_mlp":
+        from dynflowdrive.model.ego_mlp import load_ego_mlp
+
+        return load_ego_mlp(checkpoint).plan, "ego_mlp", config
+    from dynflowdrive.train.checkpoint import load_planner
+
+    model, trained = load_planner(checkpoint)
+    return model.plan, f"model:{checkpoint}", trained
 
 
 def scored_agents(batch: Batch) -> Tensor:

@@ -143,7 +143,8 @@ def summarise(episodes: Sequence[Mapping], wall_seconds: float) -> dict:
     km = sum(e["distance_m"] for e in episodes) / 1000.0
 
     def mean(key: str) -> float:
-        return float(np.mean([e[key] for e in episodes])) if count else float("nan")
+        values = [e[key] for e in episodes if e[key] is not None]  # progress_ratio: None where the expert stood
+        return float(np.mean(values)) if values else float("nan")
 
     def per_km(value: float) -> float:
         return value / km if km > 0 else float("nan")
@@ -160,6 +161,7 @@ def summarise(episodes: Sequence[Mapping], wall_seconds: float) -> dict:
         "driving_score": mean("driving_score"),
         "route_completion": mean("route_completion"),
         "progress_ratio": mean("progress_ratio"),
+        "max_deviation_m": mean("max_deviation_m"),
         "km": km,
         "at_fault_collisions": at_fault,
         "at_fault_collisions_per_km": per_km(sum(at_fault.values())),
