@@ -398,6 +398,11 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--config", type=Path, default=None,
                        help="YAML config (default: configs/synthetic.yaml if present, else built-in defaults)")
 
+    def episode_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--data", type=Path, default=None, help="synthetic dataset (default: data.path of the config)")
+        p.add_argument("--scenes", type=POSITIVE, default=None, help="only the split's first N scenes (default: all)")
+        p.add_argument("--seconds", type=_positive_seconds, default=20.0, help="time limit of an episode (default 20)")
+
     p = sub.add_parser("generate", help="generate the synthetic driving world")
     p.add_argument("--out", type=Path, default=None, help="dataset folder (default: data.path of the config)")
     config_args(p)
@@ -524,10 +529,8 @@ def build_parser() -> argparse.ArgumentParser:
     config_args(p)
     p.add_argument("--checkpoint", type=Path, default=None)
     p.add_argument("--planner", choices=PLANNERS, default="model")
-    p.add_argument("--data", type=Path, default=None, help="synthetic dataset (default: data.path of the config)")
+    episode_args(p)
     p.add_argument("--split", default="test")
-    p.add_argument("--scenes", type=POSITIVE, default=None, help="only the split's first N scenes (default: all)")
-    p.add_argument("--seconds", type=_positive_seconds, default=20.0, help="time limit of an episode (default 20)")
     p.add_argument("--start-keyframe", type=POSITIVE, default=1, help="the key frame episodes start from (default 1)")
     p.add_argument("--traffic", choices=("reactive", "log"), default="reactive",
                    help="reactive: the world's road users react to the ego; log: the log is replayed")
@@ -545,10 +548,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default runs/main/runs)")
     p.add_argument("--ego-mlp", type=Path, default=Path("runs/ego_mlp/ego_mlp.safetensors"),
                    help="the ego-status MLP's weights (`dynflowdrive train-ego-mlp`)")
-    p.add_argument("--data", type=Path, default=None, help="synthetic dataset (default: data.path of the config)")
+    episode_args(p)
     p.add_argument("--seeds", type=POSITIVE, default=3, help="seeds of each trained row (default 3)")
-    p.add_argument("--scenes", type=POSITIVE, default=None, help="only the test split's first N scenes")
-    p.add_argument("--seconds", type=_positive_seconds, default=20.0, help="time limit of an episode (default 20)")
     p.add_argument("--videos", type=NONNEGATIVE, default=3, help="GIFs of the first N episodes of a few rows")
     p.add_argument("--out", type=Path, default=Path("runs/closed_loop"), help="the episodes (default runs/closed_loop)")
     p.add_argument("--results", type=Path, default=Path("results"), help="closed_loop.md, .json and the GIFs")
