@@ -39,9 +39,27 @@ def test_paired_differences_over_seeds_and_the_verdict_they_give():
     collisions = row["paired_vs_vanilla"]["at_fault_collisions_per_km"]  # +0.5, -1.0, +0.5
     assert collisions["mean"] == pytest.approx(0.0) and collisions["ci95"][0] < 0 < collisions["ci95"][1]
     assert "paired_vs_vanilla" not in table["log"]["vanilla"] and table["reactive"]["expert"]["seeds"] == []
-    lines = verdict(table)
-    assert lines == ["- log traffic, DynFlowDrive, recommended reading: DS higher than vanilla (better; interval "
-                     "excludes 0); at-fault coll./km not distinguishable from vanilla (interval contains 0)."]
+    assert verdict(table) == ["- log traffic, DynFlowDrive, recommended reading: DS better than vanilla (+5.67, "
+                              "interval excludes 0); RC % better than vanilla (+5.67, interval excludes 0); at-fault "
+                              "coll./km indistinguishable; off-road ep. indistinguishable."]
+
+
+def test_episodes_pair_by_seed_and_scene_and_a_row_that_drove_as_vanilla_is_named_so():
+    def with_episodes(score: float, scores: dict[str, float]) -> dict:
+        return {**summary(score, 1.0), "episode_scores": scores}
+
+    driven = {"log": {"vanilla/seed0": with_episodes(50, {"a": 40.0, "b": 60.0}),
+                      "vanilla/seed1": with_episodes(60, {"a": 70.0, "b": 50.0}),
+                      "dynflowdrive/seed0": with_episodes(55, {"a": 50.0, "b": 60.0}),
+                      "dynflowdrive/seed1": with_episodes(60, {"a": 70.0, "b": 50.0, "c": 1.0}),
+                      "dfd_recommended/seed0": with_episodes(50, {"a": 40.0, "b": 60.0}),
+                      "dfd_recommended/seed1": with_episodes(60, {"a": 70.0, "b": 50.0})},
+              "reactive": {}}
+    table = tabulate(driven, seeds=2)
+    by_episode = table["log"]["dynflowdrive"]["paired_vs_vanilla"]["driving_score_by_episode"]
+    assert by_episode["pairs"] == 4 and by_episode["mean"] == pytest.approx(2.5)  # 10, 0, 0, 0; scene c unpaired
+    assert verdict(table)[0] == "- log traffic, DynFlowDrive, recommended reading: the same episodes as vanilla on " \
+                                "every seed."
 
 
 def test_the_suite_drives_the_scripted_rows_names_the_missing_ones_and_resumes(tiny_dataset, tmp_path, monkeypatch):

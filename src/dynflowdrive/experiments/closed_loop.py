@@ -33,6 +33,7 @@ from dynflowdrive.evaluation.evaluate import planner_function, write_metrics
 from dynflowdrive.experiments.reports import t_interval
 from dynflowdrive.io.files import atomic_write_bytes, atomic_write_text
 from dynflowdrive.io.outputs import claim_folder, output_lock
+from dynflowdrive.metrics import driving
 
 TRAFFIC = ("log", "reactive")
 SUMMARY = "summary.json"
@@ -60,7 +61,9 @@ ROWS = (
     DriveRow("DynFlowDrive, paper's literal reading", "model", "dynflowdrive"),
 )
 BASE = "vanilla"
-VIDEO_ROWS = ("expert", "vanilla", "dfd_recommended")  # GIFs of seed 0's first episodes, reactive traffic
+# GIFs of seed 0's first episodes in reactive traffic: the expert and two planners that drive differently (the
+# recommended reading's planner is vanilla's to the bit at this budget, results/README.md)
+VIDEO_ROWS = ("expert", "vanilla", "dynflowdrive")
 # (summary key, column header, digits, scale): what the table shows of each run
 COLUMNS = (
     ("driving_score", "DS", 1, 1.0),
@@ -73,6 +76,9 @@ COLUMNS = (
     ("max_deviation_m", "max dev. from log (m)", 2, 1.0),
 )
 PAIRED = ("driving_score", "route_completion", "at_fault_collisions_per_km", "off_road_episodes")
+EPISODE_DS = "driving_score_by_episode"
+BETTER = {"driving_score": 1, "route_completion": 1, "at_fault_collisions_per_km": -1, "off_road_episodes": -1,
+          EPISODE_DS: 1}
 
 
 def write_drive(out: Path, dataset: SyntheticDataset, planner: PlannerFn, config: Config, options: DriveOptions,
@@ -136,8 +142,23 @@ def drive_row(row: DriveRow, seed: int | None, traffic: str, dataset: SyntheticD
               progress: bool) -> dict | None:
     """One row's summary, driven unless its folder is finished; None where its checkpoint does not exist."""
     folder = run_folder(out, traffic, row, seed)
-    if (folder / SUMMARY).is_file():
-        return json.loads((folder / SUMMARY).read_text())
+    if not (folder / SUMMARY).is_file():
+        driven = _drive_new(row, seed, traffic, dataset, config, runs, ego_mlp, folder, seconds, scenes, videos,
+                            progress)
+        if driven is None:
+            return None
+    return {**json.loads((folder / SUMMARY).read_text()), "episode_scores": episode_scores(folder)}
+
+
+def episode_scores(folder: Path) -> dict[str, float]:
+    """Scene -> driving score of a finished folder's episodes."""
+    records = (json.loads(path.read_text()) for path in sorted((folder / "scenes").glob("*.json")))
+    return {record["scene"]: record["driving_score"] for record in records}
+
+
+def _drive_new(row: DriveRow, seed: int | None, traffic: str, dataset: SyntheticDataset, config: Config,
+               runs: Path, ego_mlp: Path | None, folder: Path, seconds: float, scenes: int | None, videos: int,
+               progress: bool) -> dict | None:
     checkpoint = checkpoint_of(row, seed, runs, ego_mlp)
     if row.planner in ("model", "ego_mlp") and (checkpoint is None or not checkpoint.is_file()):
         return None
@@ -166,7 +187,9 @@ def _stats(values: Sequence[float]) -> dict:
 
 def paired_vs_base(summaries: dict[int, dict], base: dict[int, dict]) -> dict[str, dict]:
     """Per metric, the row minus vanilla seed by seed: the mean difference, its 95 % Student-t interval over the
-    seeds both have (None with one seed) and those seeds."""
+    seeds both have (None with one seed) and those seeds; and ``EPISODE_DS``, the driving score's difference
+    paired by seed and scene, its t interval over those pairs (tighter, but it treats the episodes of one seed's
+    planner as independent)."""
     seeds = sorted(summaries.keys() & base.keys())
     out = {}
     for metric in PAIRED:
@@ -174,6 +197,12 @@ def paired_vs_base(summaries: dict[int, dict], base: dict[int, dict]) -> dict[st
         differences = [a - b for a, b in pairs if a is not None and b is not None]
         if differences:
             out[metric] = {"mean": float(np.mean(differences)), "ci95": t_interval(differences), "seeds": seeds}
+    episodes = [summaries[s]["episode_scores"][scene] - base[s]["episode_scores"][scene] for s in seeds
+                if "episode_scores" in summaries[s] and "episode_scores" in base[s]
+                for scene in sorted(summaries[s]["episode_scores"].keys() & base[s]["episode_scores"].keys())]
+    if episodes:
+        out[EPISODE_DS] = {"mean": float(np.mean(episodes)), "ci95": t_interval(episodes), "seeds": seeds,
+                           "pairs": len(episodes)}
     return out
 
 
@@ -234,7 +263,8 @@ def markdown(table: dict, seeds: int, scenes: int, seconds: float) -> str:
     for traffic in TRAFFIC:
         rows = table.get(traffic, {})
         lines += [f"## {traffic.capitalize()} traffic", "",
-                  "| Row | " + " | ".join(header for _, header, *_ in COLUMNS) + " | at-fault (veh/ped/parked) |",
+                  "| Row | " + " | ".join(header for _, header, *_ in COLUMNS)
+                  + f" | at-fault ({'/'.join(driving.COLLISION_KINDS)}) |",
                   "|" + "---|" * (len(COLUMNS) + 2)]
         for entry in rows.values():
             kinds = "/".join(str(n) for n in entry["at_fault_collisions"].values())
@@ -242,48 +272,55 @@ def markdown(table: dict, seeds: int, scenes: int, seconds: float) -> str:
             lines.append(f"| {entry['label']} | " + " | ".join(cells) + f" | {kinds} |")
         paired = [e for e in rows.values() if "paired_vs_vanilla" in e]
         if paired:
-            lines += ["", "Paired difference against vanilla (same seed), mean [95 % Student-t interval over seeds]:",
-                      "", "| Row | seeds | " + " | ".join(_header(m) for m in PAIRED) + " |",
-                      "|" + "---|" * (len(PAIRED) + 2)]
+            metrics = (*PAIRED, EPISODE_DS)
+            lines += ["", "Paired difference against vanilla (same seed), mean [95 % Student-t interval over seeds; "
+                      "the last column over the (seed, scene) pairs of episodes]:",
+                      "", "| Row | seeds | " + " | ".join(_header(m) for m in metrics) + " |",
+                      "|" + "---|" * (len(metrics) + 2)]
             for entry in paired:
                 diff = entry["paired_vs_vanilla"]
                 seeds_used = next(iter(diff.values()))["seeds"] if diff else []
                 lines.append(f"| {entry['label']} | {len(seeds_used)} | "
-                             + " | ".join(_paired_cell(diff.get(m), _digits(m)) for m in PAIRED) + " |")
+                             + " | ".join(_paired_cell(diff.get(m), _digits(m)) for m in metrics) + " |")
         lines.append("")
     return "\n".join(lines)
 
 
 def verdict(table: dict) -> list[str]:
-    """One computed line per traffic mode and DynFlowDrive row: does the paired interval of the driving score and
-    of the at-fault collision rate exclude zero?"""
+    """One computed line per traffic mode and compared row: for each paired metric, whether its 95 % interval
+    excludes zero and in which direction, or that the row drove exactly as vanilla on every seed."""
     lines = []
     for traffic in TRAFFIC:
         for entry in table.get(traffic, {}).values():
             paired = entry.get("paired_vs_vanilla", {})
+            if not paired:
+                continue
+            if all(d["mean"] == 0 and d["ci95"] == [0.0, 0.0] for d in paired.values()):
+                lines.append(f"- {traffic} traffic, {entry['label']}: the same episodes as vanilla on every seed.")
+                continue
             parts = []
-            for metric, better in (("driving_score", "higher"), ("at_fault_collisions_per_km", "lower")):
-                diff = paired.get(metric)
-                if not diff or not diff["ci95"]:
+            for metric, diff in paired.items():
+                if not diff["ci95"]:
                     continue
                 low, high = diff["ci95"]
                 if low > 0 or high < 0:
-                    sign = "higher" if low > 0 else "lower"
-                    word = "better" if sign == better else "worse"
-                    parts.append(f"{_header(metric)} {sign} than vanilla ({word}; interval excludes 0)")
+                    word = "better" if (low > 0) == (BETTER[metric] > 0) else "worse"
+                    parts.append(f"{_header(metric)} {word} than vanilla ({diff['mean']:+.2f}, interval excludes 0)")
                 else:
-                    parts.append(f"{_header(metric)} not distinguishable from vanilla (interval contains 0)")
+                    parts.append(f"{_header(metric)} indistinguishable")
             if parts:
                 lines.append(f"- {traffic} traffic, {entry['label']}: " + "; ".join(parts) + ".")
     return lines
 
 
 def _header(metric: str) -> str:
+    if metric == EPISODE_DS:
+        return "DS by episode"
     return next(header for key, header, *_ in COLUMNS if key == metric)
 
 
 def _digits(metric: str) -> int:
-    return next(digits for key, _, digits, _ in COLUMNS if key == metric)
+    return 1 if metric == EPISODE_DS else next(digits for key, _, digits, _ in COLUMNS if key == metric)
 
 
 def copy_videos(out: Path, results: Path) -> list[str]:
@@ -291,6 +328,8 @@ def copy_videos(out: Path, results: Path) -> list[str]:
     names = []
     for gif in sorted(out.glob("reactive/*/**/videos/*.gif")):
         row = gif.parents[1].relative_to(out / "reactive").parts[0]
+        if row not in VIDEO_ROWS:
+            continue
         name = f"{row}-{gif.stem}.gif"
         atomic_write_bytes(results / "closed_loop" / name, gif.read_bytes())
         names.append(name)

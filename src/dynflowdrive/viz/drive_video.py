@@ -17,6 +17,7 @@ from dynflowdrive.viz.plotting import agent_handles, draw_boxes, draw_ego, draw_
 
 COMMANDS = {TURN_RIGHT: "right", TURN_LEFT: "left"}
 VIEW_HALF = 35.0  # metres around the ego
+GIF_COLOURS = 64
 
 
 def _frame(drivable: Sequence[shapely.Geometry], state: np.ndarray, frame, plan: np.ndarray, expert: np.ndarray,
@@ -84,8 +85,10 @@ def write_episode_gif(path: str | Path, drivable: Sequence[shapely.Geometry], ep
         title = (f"{episode.scene}  {label}  t = {k * 0.1:4.1f} s  v = {state[3]:4.1f} m/s  command "
                  f"{COMMANDS.get(shot['command'], 'straight')}  |  {status}")
         expert = episode.expert[k : k + 31]
-        images.append(Image.fromarray(_frame(drivable, state, episode.frames[k], shot["plan"], expert,
-                                             shot["camera"][front], title)))
+        rgb = Image.fromarray(_frame(drivable, state, episode.frames[k], shot["plan"], expert, shot["camera"][front],
+                                     title))
+        # a palette of its own per frame (octree keeps the few plan and agent colours), undithered: small files
+        images.append(rgb.quantize(colors=GIF_COLOURS, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE))
     buffer = io.BytesIO()
     images[0].save(buffer, format="GIF", save_all=True, append_images=images[1:], duration=500, loop=0,
                    optimize=True, comment=f"dynflowdrive {__version__}".encode())
