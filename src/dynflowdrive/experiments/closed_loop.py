@@ -259,7 +259,7 @@ def markdown(table: dict, seeds: int, scenes: int, seconds: float) -> str:
     """The tables of ``tabulate`` as Markdown."""
     lines = [f"Each cell: mean ± std over seeds ({seeds} paired seeds for trained rows, one run for the others), "
              f"{scenes} test scenes × {seconds:g} s per run. Driving score and its parts: docs/metrics.md "
-             "\"Driving in the loop\".", ""]
+             "\"Driving in the loop\"; what the rows show: results/README.md \"Closed loop\".", ""]
     for traffic in TRAFFIC:
         rows = table.get(traffic, {})
         lines += [f"## {traffic.capitalize()} traffic", "",
