@@ -300,3 +300,20 @@ def test_paired_seeds_give_variants_that_spare_the_planner_its_exact_weights(tmp
     # and the pairing is not vacuous: another seed moves the planner
     other = load_file(train(tiny("vanilla", *common, "seed=1"), tmp_path / "seed1", fake_data(8), verbose=False))
     assert not all(torch.equal(weights["vanilla"][k], other[k]) for k in other)
+
+
+def test_a_world_model_that_does_not_touch_the_planner_leaves_vanillas_weights_bit_for_bit(tmp_path):
+    # paired seeds (train/module.py): the same planner initialisation, data order and augmentation for every
+    # variant; the world model and its noise draw from generators of their own. Dyn-WM on the frozen latent
+    # grid, teacher-forced and with no selection criterion, sends the planner no gradient and leaves n* the
+    # L2-closest mode, so its planner must be vanilla's to the bit after the same steps.
+    # The paper's Dyn-WM (world latent from the scene queries) does send the planner gradients: its weights move.
+    runs = {"vanilla": ("vanilla", ()), "grid": ("dyn_wm", ("world_model.features=grid", "world_model.loss_modes=gt")),
+            "paper": ("dyn_wm", ())}
+    weights = {}
+    for key, (name, extra) in runs.items():
+        config = tiny(name, f"train.max_steps={STEPS}", *TWO_VIEWS, *extra)
+        weights[key] = load_file(str(train(config, tmp_path / key, fake_data(16, seed=1), verbose=False)))
+    assert weights["vanilla"].keys() == weights["grid"].keys() == weights["paper"].keys()
+    assert all(torch.equal(weights["vanilla"][k], weights["grid"][k]) for k in weights["vanilla"])
+    assert not all(torch.equal(weights["vanilla"][k], weights["paper"][k]) for k in weights["vanilla"])
