@@ -10,6 +10,7 @@ import pytest
 from dynflowdrive.cli import main
 from dynflowdrive.config import Config
 from dynflowdrive.data.synthetic.dataset import SyntheticDataset
+from dynflowdrive.errors import UserError
 from dynflowdrive.experiments import closed_loop
 from dynflowdrive.experiments.closed_loop import COLUMNS, closed_loop_suite, tabulate, verdict
 
@@ -85,6 +86,9 @@ def test_the_suite_drives_the_scripted_rows_names_the_missing_ones_and_resumes(t
     closed_loop_suite(dataset, Config(), tmp_path / "no_runs", None, out, results, seeds=2, seconds=3.0,
                       videos=1, progress=False)
     assert json.loads((results / "closed_loop.json").read_text())["rows"] == table["rows"]
+    with pytest.raises(UserError, match="summary.json: driven with .*'seconds': 3.0"):
+        closed_loop_suite(dataset, Config(), tmp_path / "no_runs", None, out, results, seeds=2, seconds=2.0,
+                          videos=1, progress=False)  # other episodes than the finished folders hold
 
 
 def test_closed_loop_refuses_a_missing_runs_folder_in_one_line(tiny_dataset, tmp_path, capsys):

@@ -147,7 +147,16 @@ def drive_row(row: DriveRow, seed: int | None, traffic: str, dataset: SyntheticD
                             progress)
         if driven is None:
             return None
-    return {**json.loads((folder / SUMMARY).read_text()), "episode_scores": episode_scores(folder)}
+    summary = json.loads((folder / SUMMARY).read_text())
+    count = len(dataset.scene_names) if scenes is None else min(scenes, len(dataset.scene_names))
+    expected = {"seconds": seconds, "episodes": count, "data": str(dataset.root.resolve()), "split": dataset.split}
+    data = summary.get("data") or {}
+    found = {"seconds": summary.get("seconds"), "episodes": summary.get("episodes"),
+             "data": str(Path(data.get("path", "")).resolve()), "split": data.get("split")}
+    if found != expected:
+        raise UserError(f"{folder / SUMMARY}: driven with {found}, this call asks for {expected}; choose another "
+                        "--out (a finished folder is read, never driven again)")
+    return {**summary, "episode_scores": episode_scores(folder)}
 
 
 def episode_scores(folder: Path) -> dict[str, float]:
