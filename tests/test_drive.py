@@ -13,7 +13,7 @@ from dynflowdrive.cli import main
 from dynflowdrive.config import Config, WorldConfig, config_from_dict
 from dynflowdrive.data.sample import PARKED, VEHICLE
 from dynflowdrive.data.synthetic.dataset import SyntheticDataset
-from dynflowdrive.data.synthetic.driving import AgentFrame, LogTraffic, ReactiveSimulator
+from dynflowdrive.data.synthetic.driving import AgentFrame, LogTraffic, ReactiveSimulator, kept_attempt
 from dynflowdrive.data.synthetic.generate import scene_simulator
 from dynflowdrive.data.synthetic.logs import LogMap
 from dynflowdrive.data.synthetic.world.raster import drivable_raster
@@ -211,6 +211,7 @@ def test_the_same_planner_scenes_and_world_give_the_same_episodes_bit_for_bit(ti
     planner = build_planner(config.model, config.data.num_future).eval()
     dataset = SyntheticDataset(root, "val", config.data)
     options = DriveOptions(seconds=3.0, traffic="reactive")
+    kept_attempt.cache_clear()  # the first drive searches the kept attempt, the second reads it from the cache
     first = drive(dataset, planner.plan, config, options, None, progress=False)
     second = drive(dataset, planner.plan, config, options, None, progress=False)
     assert first[0] == second[0]

@@ -15,6 +15,7 @@ Frames: world x, y, metres, radians; the ego pose is its rear axle (x, y, yaw).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
@@ -183,25 +184,42 @@ class ReactiveTraffic:
         self.simulator.step()
 
 
-def reactive_traffic(world: WorldConfig, seed: int, split: str, index: int, step: int,
-                     stored: Mapping[str, np.ndarray], where: str) -> ReactiveTraffic:
-    """Re-run scene ``index`` of ``split`` to ``step`` and hand its ego over.
+ParkedColours = tuple[tuple[int, tuple[int, int, int]], ...]  # (track, RGB) per parked car
 
-    The attempt that generation kept is found as generation found it (the first whose expert drives cleanly),
-    and the re-run must meet the stored log at ``step``.
 
-    Raises:
-        DatasetError: the re-run does not reproduce the stored log (a dataset of another version of the world).
+@functools.lru_cache(maxsize=256)
+def kept_attempt(world: WorldConfig, seed: int, split: str, index: int) -> tuple[int, ParkedColours] | None:
+    """The generation attempt of scene ``index`` that generation kept (the first whose expert drives cleanly) and
+    its parked cars' colours (the world draws them after its run), or None when no attempt drives cleanly.
+
+    Finding it re-runs whole scenes, the larger part of opening reactive traffic; it is cached per process, so
+    the rows of a suite pay it once per scene.
     """
     for attempt in range(MAX_ATTEMPTS):
         road_map, simulator = scene_simulator(world, seed, split, index, attempt)
         log = simulator.run(log_steps(world))
         if expert_violations(log, road_map) == (0, 0):
-            break
-    else:
+            columns = {track: j for j, track in enumerate(simulator.tracks)}
+            return attempt, tuple((track, tuple(int(c) for c in log.colours[columns[track]]))
+                                  for track, _ in simulator.parked)
+    return None
+
+
+def reactive_traffic(world: WorldConfig, seed: int, split: str, index: int, step: int,
+                     stored: Mapping[str, np.ndarray], where: str) -> ReactiveTraffic:
+    """Re-run scene ``index`` of ``split`` to ``step`` and hand its ego over.
+
+    The attempt that generation kept is found as generation found it (:func:`kept_attempt`), and the re-run must
+    meet the stored log at ``step``.
+
+    Raises:
+        DatasetError: the re-run does not reproduce the stored log (a dataset of another version of the world).
+    """
+    kept = kept_attempt(world, seed, split, index)
+    if kept is None:
         raise DatasetError(f"{where}: no attempt of this scene drives cleanly; the dataset is not this world's")
-    columns = {track: j for j, track in enumerate(simulator.tracks)}
-    parked = {track: log.colours[columns[track]] for track, _ in simulator.parked}
+    attempt, colours = kept
+    parked = {track: np.array(colour, dtype=np.uint8) for track, colour in colours}
     _, driven = scene_simulator(world, seed, split, index, attempt, ReactiveSimulator)
     driven.warm_up()
     for _ in range(step):
