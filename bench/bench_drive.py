@@ -1,6 +1,6 @@
 """Time driving in the loop: simulated seconds per wall second, log against reactive traffic, in one run.
 
-Usage: ``python bench/bench_drive.py --data DIR [--split test] [--scenes 20] [--seconds 20]
+Usage: ``PYTHONPATH=. python bench/bench_drive.py --data DIR [--split test] [--scenes 20] [--seconds 20]
 [--checkpoint CKPT]``. Drives constant velocity (no network: the loop's own cost) and, with ``--checkpoint``, a
 trained planner, in log and in reactive traffic, over the same scenes, and prints per row the wall time, the
 simulated seconds, their ratio, and the share of the wall time spent rendering, planning and stepping the
@@ -15,6 +15,9 @@ from collections import defaultdict
 from pathlib import Path
 from unittest.mock import patch
 
+import torch
+
+from common import machine
 from dynflowdrive.config import Config
 from dynflowdrive.data.synthetic.dataset import SyntheticDataset
 from dynflowdrive.evaluation import drive as loop
@@ -70,6 +73,7 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--checkpoint", type=Path, default=None)
     args = parser.parse_args()
+    print(machine(torch.device("cpu")))
     rows = [("constant_velocity", None)] + ([("model", args.checkpoint)] if args.checkpoint else [])
     ratios = []
     for planner_name, checkpoint in rows:

@@ -46,8 +46,6 @@ def constant_velocity(batch: Batch) -> Tensor:
     return out
 
 
-
-
 def planner_function(planner: str, checkpoint: str | Path | None, config: Config
                      ) -> tuple[Callable[[Batch], Tensor], str, Config]:
     """(planner function, its name, the config whose data source and data section compose its samples): the

@@ -30,7 +30,7 @@ from dynflowdrive.evaluation.drive import (
     drive,
 )
 from dynflowdrive.evaluation.evaluate import planner_function, write_metrics
-from dynflowdrive.experiments.reports import t_interval
+from dynflowdrive.experiments.reports import seed_difference, t_interval
 from dynflowdrive.io.files import atomic_write_bytes, atomic_write_text
 from dynflowdrive.io.outputs import claim_folder, output_lock
 from dynflowdrive.metrics import driving
@@ -142,11 +142,9 @@ def drive_row(row: DriveRow, seed: int | None, traffic: str, dataset: SyntheticD
               progress: bool) -> dict | None:
     """One row's summary, driven unless its folder is finished; None where its checkpoint does not exist."""
     folder = run_folder(out, traffic, row, seed)
-    if not (folder / SUMMARY).is_file():
-        driven = _drive_new(row, seed, traffic, dataset, config, runs, ego_mlp, folder, seconds, scenes, videos,
-                            progress)
-        if driven is None:
-            return None
+    if not (folder / SUMMARY).is_file() and not _drive_new(row, seed, traffic, dataset, config, runs, ego_mlp,
+                                                            folder, seconds, scenes, videos, progress):
+        return None
     summary = json.loads((folder / SUMMARY).read_text())
     count = len(dataset.scene_names) if scenes is None else min(scenes, len(dataset.scene_names))
     expected = {"seconds": seconds, "episodes": count, "data": str(dataset.root.resolve()), "split": dataset.split}
@@ -167,10 +165,11 @@ def episode_scores(folder: Path) -> dict[str, float]:
 
 def _drive_new(row: DriveRow, seed: int | None, traffic: str, dataset: SyntheticDataset, config: Config,
                runs: Path, ego_mlp: Path | None, folder: Path, seconds: float, scenes: int | None, videos: int,
-               progress: bool) -> dict | None:
+               progress: bool) -> bool:
+    """Drive one row into ``folder``; False (nothing written) where its checkpoint does not exist."""
     checkpoint = checkpoint_of(row, seed, runs, ego_mlp)
     if row.planner in ("model", "ego_mlp") and (checkpoint is None or not checkpoint.is_file()):
-        return None
+        return False
     planner, name, source = planner_function(row.planner, checkpoint, config)
     check_drivable(dataset, row.planner, checkpoint)
     record = videos > 0 and traffic == "reactive" and row.key in VIDEO_ROWS and seed in (None, 0)
@@ -183,9 +182,9 @@ def _drive_new(row: DriveRow, seed: int | None, traffic: str, dataset: Synthetic
     with output_lock(folder):
         if progress:
             print(f"{row.label}{'' if seed is None else f', seed {seed}'}: {traffic} traffic")
-        return write_drive(folder, dataset, planner, source, options, header, scenes,
-                           expert=row.planner == "expert", videos=videos if record else 0,
-                           label=f"{row.label}, {traffic}", progress=progress)
+        write_drive(folder, dataset, planner, source, options, header, scenes, expert=row.planner == "expert",
+                    videos=videos if record else 0, label=f"{row.label}, {traffic}", progress=progress)
+    return True
 
 
 def _stats(values: Sequence[float]) -> dict:
@@ -202,10 +201,9 @@ def paired_vs_base(summaries: dict[int, dict], base: dict[int, dict]) -> dict[st
     seeds = sorted(summaries.keys() & base.keys())
     out = {}
     for metric in PAIRED:
-        pairs = [(summaries[s][metric], base[s][metric]) for s in seeds]
-        differences = [a - b for a, b in pairs if a is not None and b is not None]
-        if differences:
-            out[metric] = {"mean": float(np.mean(differences)), "ci95": t_interval(differences), "seeds": seeds}
+        paired = seed_difference({s: v[metric] for s, v in summaries.items()}, {s: v[metric] for s, v in base.items()})
+        if paired is not None:
+            out[metric] = paired
     episodes = [summaries[s]["episode_scores"][scene] - base[s]["episode_scores"][scene] for s in seeds
                 if "episode_scores" in summaries[s] and "episode_scores" in base[s]
                 for scene in sorted(summaries[s]["episode_scores"].keys() & base[s]["episode_scores"].keys())]

@@ -43,17 +43,25 @@ def t_interval(differences: list[float]) -> list[float] | None:
     return [float(array.mean()) - half, float(array.mean()) + half]
 
 
+def seed_difference(ours: dict[int, float | None], theirs: dict[int, float | None]) -> dict | None:
+    """A value minus the base's (vanilla's) seed by seed, over the seeds where both have one: the mean
+    difference, its 95 % t interval (None with one seed) and those seeds (paired seeds, train/module.py);
+    None where no seed pairs."""
+    seeds = sorted(s for s in ours.keys() & theirs.keys() if ours[s] is not None and theirs[s] is not None)
+    if not seeds:
+        return None
+    differences = [ours[s] - theirs[s] for s in seeds]
+    return {"mean": float(np.mean(differences)), "ci95": t_interval(differences), "seeds": seeds}
+
+
 def paired_difference(runs: list[dict], base: list[dict]) -> dict[str, dict]:
-    """Per test metric, the variant minus the base (vanilla) seed by seed, over the seeds both have: the mean
-    difference, its 95 % t interval (None with one seed) and the seeds (paired seeds, train/module.py)."""
-    ours, theirs = {r["seed"]: r["test"] for r in runs}, {r["seed"]: r["test"] for r in base}
+    """Per test metric, :func:`seed_difference` of the variant's runs against the base's."""
     out = {}
     for metric in TEST_METRICS:
-        seeds = sorted(s for s in ours.keys() & theirs.keys() if metric in ours[s] and metric in theirs[s])
-        if seeds:
-            differences = [ours[s][metric] - theirs[s][metric] for s in seeds]
-            out[f"test_{metric}"] = {"mean": float(np.mean(differences)), "ci95": t_interval(differences),
-                                     "seeds": seeds}
+        paired = seed_difference({r["seed"]: r["test"].get(metric) for r in runs},
+                                 {r["seed"]: r["test"].get(metric) for r in base})
+        if paired is not None:
+            out[f"test_{metric}"] = paired
     return out
 
 
