@@ -66,3 +66,9 @@ def test_history_planner_needs_history_samples(tmp_path):
         load_config(_write(tmp_path, "model:\n  history: true\n"))
     config = load_config(_write(tmp_path, "model:\n  history: true\ndata:\n  history: true\n"))
     assert config.model.history and config.data.history
+
+
+def test_ego_prior_needs_ego_status():
+    with pytest.raises(ConfigError, match="model.ego_prior needs ego_status: true"):
+        load_config(None, ["model.ego_prior=true"])
+    assert load_config(None, ["model.ego_prior=true", "model.ego_status=true"]).model.ego_prior

@@ -8,7 +8,15 @@ import pytest
 import torch
 from torch import Tensor
 
-from dynflowdrive.losses import closest_mode, score_loss, total_loss, trajectory_distance, winner_l1, wrap_angle
+from dynflowdrive.losses import (
+    closest_mode,
+    score_loss,
+    score_regression,
+    total_loss,
+    trajectory_distance,
+    winner_l1,
+    wrap_angle,
+)
 
 
 def vanilla_loss(trajectories: Tensor, scores: Tensor, gt: Tensor, mask: Tensor,
@@ -91,6 +99,19 @@ def test_score_loss_is_cross_entropy_over_valid_samples():
     expected_first = math.log(1 + 3 * math.exp(-2))
     assert score_loss(sure, winner, valid=torch.tensor([True, False])).item() == pytest.approx(expected_first)
     assert score_loss(sure, winner, valid=torch.tensor([False, False])).item() == 0.0
+
+
+def test_score_regression_by_hand():
+    scores = torch.tensor([[-1.0, -3.0], [0.0, 0.0]], requires_grad=True)
+    criterion = torch.tensor([[1.0, 2.5], [9.0, 9.0]])
+    # sample 0: -score - C = 0 and 0.5 -> smooth L1 0 and 0.5 * 0.5^2; sample 1 is not valid
+    loss = score_regression(scores, criterion, torch.tensor([True, False]))
+    assert loss.item() == pytest.approx((0 + 0.125) / 2)
+    loss.backward()
+    torch.testing.assert_close(scores.grad, torch.tensor([[0.0, -0.25], [0.0, 0.0]]))  # of 0.5 (-s - C)^2 / 2
+    assert score_regression(scores, criterion, torch.tensor([False, False])).item() == 0.0
+    with pytest.raises(ValueError, match=r"criterion must be \(B, M\)"):
+        score_regression(scores, criterion[:, :1], torch.tensor([True, True]))
 
 
 def test_vanilla_loss_trains_only_the_closest_mode_and_targets_its_score():

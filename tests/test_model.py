@@ -159,6 +159,67 @@ def test_ego_status_only_in_the_variant():
         diamond(batch.images, batch.intrinsics, batch.extrinsics, batch.command)
 
 
+def test_ego_prior_moves_every_mode_of_a_command_and_starts_at_zero():
+    anchors = torch.randn(3, 2, 6, 3)
+    planner = Planner(small_config(ego_status=True, ego_prior=True, anchors="kmeans", anchors_path="unused"), 6,
+                      anchors).eval()
+    centred = anchors - anchors.mean(dim=1, keepdim=True)  # the prior carries the mean, the anchors the spread
+    torch.testing.assert_close(planner.decoder.anchors, centred)
+    torch.nn.init.zeros_(planner.decoder.trajectory_head[-1].weight)
+    torch.nn.init.zeros_(planner.decoder.trajectory_head[-1].bias)
+    batch = fake_batch()
+    # zero-initialised: whatever the ego status, the prior adds nothing yet
+    torch.testing.assert_close(planner.forward_batch(batch).all_trajectories, centred.expand(2, -1, -1, -1, -1))
+    shift = torch.zeros(3, 6, 3)
+    shift[1, :, 0] = torch.arange(1.0, 7.0)  # command left: x += 1..6 units of trajectory_scale (10 m)
+    with torch.no_grad():
+        planner.decoder.ego_prior[-1].bias.copy_(shift.flatten())
+    moved = planner.forward_batch(batch).all_trajectories - centred
+    torch.testing.assert_close(moved, (shift * torch.tensor([10.0, 10.0, 1.0]))[None, :, None].expand(2, -1, 2, -1, -1))
+
+
+def test_ego_prior_learns_what_the_ego_status_says_faster():
+    # scene queries carry nothing; the GT is the ego status' constant-velocity future. With the prior the
+    # decoder's error after 100 steps is under 0.7 of the error without it (both from the same seed; 0.48 measured)
+    from dynflowdrive.losses import closest_mode, winner_l1
+    from dynflowdrive.model.trajectory_decoder import TrajectoryDecoder
+
+    generator = torch.Generator().manual_seed(0)
+    status = torch.rand(256, 5, generator=generator) * torch.tensor([12.0, 1.0, 2.0, 1.0, 0.2])
+    times = torch.arange(1, 7) * 0.5
+    gt = torch.stack([status[:, :1] * times, status[:, 1:2] * times, torch.zeros(256, 6)], dim=-1)  # (B, 6, 3)
+    mask = torch.ones(256, 6, dtype=torch.bool)
+    errors = {}
+    for prior in (False, True):
+        torch.manual_seed(0)
+        decoder = TrajectoryDecoder(small_config(ego_status=True, ego_prior=prior), 6)
+        optimiser = torch.optim.AdamW(decoder.parameters(), lr=1e-3)
+        scene = torch.zeros(64, 4, 32)
+        for _ in range(100):
+            index = torch.randint(256, (64,), generator=generator)
+            trajectories = decoder(scene, status[index])[0][:, 2]  # command straight: (64, N, 6, 3)
+            loss = winner_l1(trajectories, gt[index], mask[index], closest_mode(trajectories, gt[index], mask[index]))
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+        errors[prior] = loss.item()
+    assert errors[True] < 0.7 * errors[False], errors
+
+
+def test_score_head_reads_its_trajectory_only_with_the_switch_and_does_not_move_it():
+    batch = fake_batch()
+    for reads in (False, True):
+        torch.manual_seed(0)
+        planner = Planner(small_config(score_reads_trajectory=reads), 6)
+        before = planner.forward_batch(batch).all_scores
+        with torch.no_grad():
+            planner.decoder.trajectory_head[-1].bias.add_(0.5)  # every mode moves by 5 m, 5 m, 0.5 rad
+        after = planner.forward_batch(batch)
+        assert torch.equal(before, after.all_scores) != reads
+        after.all_scores.sum().backward()  # L_score's gradient never reaches the trajectory head
+        assert all(p.grad is None or not p.grad.any() for p in planner.decoder.trajectory_head.parameters())
+
+
 def test_shape_errors_say_what_they_got():
     planner = Planner(small_config(), 6)
     batch = fake_batch()

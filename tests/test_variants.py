@@ -142,6 +142,29 @@ def test_world_model_gets_gradients_and_the_vae_none(name):
     assert {id(p) for p in module.world_model.parameters()} <= optimised
 
 
+@pytest.mark.parametrize("name", ["vanilla", "dynflowdrive_paper"])
+def test_score_target_criterion_regresses_each_modes_criterion(name):
+    from dynflowdrive.losses import score_regression, trajectory_distance
+    from dynflowdrive.train.world_terms import mode_criterion, selected_modes, world_terms
+
+    torch.manual_seed(0)
+    module = PlannerModule(tiny(name, "loss.score_target=criterion")).eval()
+    batch = fake_batch()
+    torch.manual_seed(1)
+    output, losses = module._losses(batch, stream="val")
+    torch.manual_seed(1)
+    terms = world_terms(module.world_model, module.world_features, module.config, batch, output,
+                        module.planner.encoder, generator=module.noise_generator("val", "cpu"))
+    criterion = mode_criterion(module.config, batch, output, terms)  # (B, M)
+    if name == "vanilla":  # the vanilla rule's criterion is each mode's ADE
+        torch.testing.assert_close(criterion, trajectory_distance(output.trajectories, batch.gt_trajectory,
+                                                                  batch.gt_trajectory_mask))
+    else:  # n* is the least criterion, the score head's target is every mode's criterion
+        assert torch.equal(selected_modes(module.config, batch, output, terms)[0], criterion.argmin(dim=1))
+    expected = score_regression(output.scores, criterion, batch.gt_trajectory_mask.any(dim=1))
+    torch.testing.assert_close(losses["score"], expected)
+
+
 def test_ms_only_world_model_does_not_train_the_planner():
     torch.manual_seed(0)
     module = PlannerModule(tiny("ms_only"))

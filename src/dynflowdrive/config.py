@@ -149,6 +149,9 @@ class ModelConfig:
     positional: Literal["sine", "rays"] = "sine"  # per-camera embedding + 2D sine, or ray directions
     max_views: int = 8  # rows of the per-camera embedding; V must not exceed it
     ego_status: bool = False  # the ◇ variant: ego status enters the trajectory queries
+    ego_prior: bool = False  # with ego_status: every command's modes sit on a trajectory an MLP reads from the
+    # ego status alone (as the ego-status MLP row does), so the queries learn only what the scene changes
+    score_reads_trajectory: bool = False  # the score head also reads its mode's refined trajectory (detached)
     ego_status_dim: int = 5  # E, see data.sample.EGO_STATUS_FIELDS
     history: bool = False  # the backbone also sees the change since prev_images (needs data.history: true)
     lidar: bool = False  # LiDAR BEV tokens beside the camera tokens (NavSim setting; data with world.lidar: true)
@@ -171,6 +174,7 @@ class ModelConfig:
         _at_least(self.max_views, 1, "max_views")
         _at_least(self.ego_status_dim, 1, "ego_status_dim")
         _at_least(self.lidar_channels, 1, "lidar_channels")
+        _check(self.ego_status or not self.ego_prior, "ego_prior", "needs ego_status: true (the prior reads it)")
 
 
 @dataclass(frozen=True)
@@ -178,9 +182,17 @@ class LossConfig:
     """Weights of the training objective (docs/design.md section 4); the vanilla planner uses the first."""
 
     score_weight: float = 0.5  # lambda_score
+    # what the score head learns: "winner", the cross-entropy against n* (the paper's eq. 14); "criterion",
+    # each mode's selection criterion C_n (the ADE for the vanilla rule) regressed as -score, so that the
+    # highest score is the mode with the least expected C_n rather than the one most often exactly n*
+    score_target: Literal["winner", "criterion"] = "winner"
+    # with score_target winner and a temperature > 0 the cross-entropy's target is soft: softmax(-(C_n - min C) / T)
+    # over each sample's modes (C_n in the criterion's units, metres of ADE for the vanilla rule); 0 is the hard n*
+    score_temperature: float = 0.0
 
     def __post_init__(self) -> None:
         _at_least(self.score_weight, 0.0, "score_weight")
+        _at_least(self.score_temperature, 0.0, "score_temperature")
 
 
 @dataclass(frozen=True)

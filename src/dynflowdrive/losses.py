@@ -84,21 +84,42 @@ def score_loss(scores: Tensor, winner: Tensor, valid: Tensor | None = None) -> T
 
     Args:
         scores: (B, M) logits.
-        winner: (B,) int64 target mode.
+        winner: (B,) int64 target mode, or (B, M) a target distribution over the modes (soft targets).
         valid: optional (B,) bool; samples without a valid GT step should not teach the score head.
     Returns:
         Scalar; 0 when no sample is valid.
     """
-    if scores.ndim != 2 or winner.shape != scores.shape[:1]:
-        raise ValueError(f"scores must be (B, M) and winner (B,), got {tuple(scores.shape)} and "
+    if scores.ndim != 2 or winner.shape not in (scores.shape[:1], scores.shape):
+        raise ValueError(f"scores must be (B, M) and winner (B,) or (B, M), got {tuple(scores.shape)} and "
                          f"{tuple(winner.shape)}")
-    per_sample = F.cross_entropy(scores.float(), winner, reduction="none")  # (B,)
+    target = winner if winner.ndim == 1 else winner.float()  # an index, or a probability per mode
+    per_sample = F.cross_entropy(scores.float(), target, reduction="none")  # (B,)
     if valid is None:
         return per_sample.mean()
     weight = valid.to(per_sample.dtype)
     return (per_sample * weight).sum() / weight.sum().clamp(min=1.0)
 
 
+def score_regression(scores: Tensor, criterion: Tensor, valid: Tensor) -> Tensor:
+    """L_score with ``loss.score_target: criterion``: the smooth-L1 error of -score against each mode's
+    criterion C_n (no gradient into C_n), averaged over the modes and the valid samples.
+
+    The highest score then marks the mode with the least expected criterion (for the vanilla rule, the least
+    expected ADE), where the cross-entropy marks the mode most often exactly the winner.
+
+    Args:
+        scores: (B, M) the score head's outputs.
+        criterion: (B, M) C_n of each mode (lower is better).
+        valid: (B,) bool; the other samples contribute nothing.
+    Returns:
+        Scalar; 0 when no sample is valid.
+    """
+    if scores.ndim != 2 or criterion.shape != scores.shape or valid.shape != scores.shape[:1]:
+        raise ValueError(f"scores and criterion must be (B, M) and valid (B,), got {tuple(scores.shape)}, "
+                         f"{tuple(criterion.shape)} and {tuple(valid.shape)}")
+    per_sample = F.smooth_l1_loss(-scores.float(), criterion.detach().float(), reduction="none").mean(dim=1)
+    per_sample = torch.where(valid, per_sample, torch.zeros_like(per_sample))
+    return per_sample.sum() / valid.sum().clamp(min=1).to(per_sample.dtype)
 
 
 def world_model_term(per_mode: Tensor, valid: Tensor, winner: Tensor | None = None) -> Tensor:

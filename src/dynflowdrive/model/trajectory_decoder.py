@@ -5,6 +5,12 @@ scene queries: Q_traj = CrossAttn(Q_traj, Q_scene). Two heads read them: the res
 T_hat = anchor + MLP_traj(Q_traj) and the score head c = MLP_s(Q_traj). The GT command then selects its
 N modes (:func:`select_command`).
 
+With ``model.ego_prior`` every command's modes sit on a prior trajectory P(ego status) read by an MLP from the
+ego status alone, T_hat = P + anchor + MLP_traj(Q_traj), so that what the ego-status MLP row learns in seconds
+the planner does not have to learn through the attention; the queries learn what the scene changes. P starts
+at zero (its last layer is zero-initialised), so the planner starts as the one without it; k-means anchors are
+centred per command first, so that P carries the mean motion and the anchors only the spread around it.
+
 Anchors are learned parameters or fixed k-means centres of training trajectories (``model/anchors.py``).
 Both are stored as ``anchor_units``: the anchor in units of (trajectory_scale m, trajectory_scale m, 1 rad),
 so that learned anchors move at the optimiser's step size in those units rather than in metres.
@@ -70,14 +76,23 @@ class TrajectoryDecoder(nn.Module):
         else:
             if tuple(anchors.shape) != shape:
                 raise ValueError(f"anchors must be (Nm, N, T, 3) = {shape}, got {tuple(anchors.shape)}")
-            self.register_buffer("anchor_units", anchors.float() / self.unit)
+            anchor_units = anchors.float() / self.unit
+            if config.ego_prior:  # the prior carries each command's mean motion, the anchors the spread around it
+                anchor_units = anchor_units - anchor_units.mean(dim=1, keepdim=True)
+            self.register_buffer("anchor_units", anchor_units)
         width, queries = config.width, NUM_COMMANDS * config.num_modes
         self.mode_embedding = nn.Parameter(torch.randn(queries, width) * 0.02)  # (Nm*N, D)
         self.anchor_encoder = mlp(num_future * 3, width, width)
         self.ego_encoder = mlp(config.ego_status_dim, width, width) if config.ego_status else None
+        self.ego_prior = mlp(config.ego_status_dim, width, NUM_COMMANDS * num_future * 3) if config.ego_prior else None
+        if self.ego_prior is not None:
+            nn.init.zeros_(self.ego_prior[-1].weight)
+            nn.init.zeros_(self.ego_prior[-1].bias)
         self.layers = attention_stack(config, config.decoder_layers)
         self.trajectory_head = mlp(width, width, num_future * 3)
         self.score_head = mlp(width, width, 1)
+        # with score_reads_trajectory the score head sees the pose sequence it scores, not only the query
+        self.score_trajectory = mlp(num_future * 3, width, width) if config.score_reads_trajectory else None
 
     @property
     def anchors(self) -> Tensor:
@@ -115,5 +130,12 @@ class TrajectoryDecoder(nn.Module):
         residual = self.trajectory_head(queries).float()  # (B, Nm*N, T*3)
         residual = residual.reshape(batch, num_commands, num_modes, num_future, 3)  # (B, Nm, N, T, 3)
         trajectories = self.anchors + residual * self.unit  # eq. 3: T_hat = T + MLP_traj(Q_traj)
-        scores = self.score_head(queries).float().reshape(batch, num_commands, num_modes)  # (B, Nm, N)
+        if self.ego_prior is not None:
+            prior = self.ego_prior(ego_status).float().reshape(batch, num_commands, 1, num_future, 3)
+            trajectories = trajectories + prior * self.unit  # every mode of a command on its prior P
+        score_input = queries
+        if self.score_trajectory is not None:  # the mode's poses in units, detached: L_score does not move them
+            units = (trajectories.detach() / self.unit).reshape(batch, num_commands * num_modes, num_future * 3)
+            score_input = queries + self.score_trajectory(units.to(queries.dtype))
+        scores = self.score_head(score_input).float().reshape(batch, num_commands, num_modes)  # (B, Nm, N)
         return trajectories, scores

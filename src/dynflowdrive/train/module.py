@@ -44,13 +44,20 @@ from torch.optim.lr_scheduler import LambdaLR
 
 from dynflowdrive.config import Config, config_to_dict
 from dynflowdrive.data.sample import Batch
-from dynflowdrive.losses import score_loss, total_loss, trajectory_distance, winner_l1, world_model_term
+from dynflowdrive.losses import (
+    score_loss,
+    score_regression,
+    total_loss,
+    trajectory_distance,
+    winner_l1,
+    world_model_term,
+)
 from dynflowdrive.model.planner import PlannerOutput, build_planner
 from dynflowdrive.model.world_features import build_world_features
 from dynflowdrive.model.world_models import world_model_of
 from dynflowdrive.train.faults import CHECKED_TERMS, NonFiniteLossError, non_finite_flags, non_finite_loss_message
 from dynflowdrive.train.schedule import adamw, warmup_cosine
-from dynflowdrive.train.world_terms import loss_terms, selected_modes, world_terms
+from dynflowdrive.train.world_terms import loss_terms, mode_criterion, selected_modes, world_terms
 
 # the world model's noise streams: the run's seed plus these, apart from the global RNG the planner draws from
 INIT_STREAM, TRAIN_NOISE_STREAM, VAL_NOISE_STREAM = 1_009, 7_919, 104_729
@@ -123,7 +130,15 @@ class PlannerModule(L.LightningModule):
         selected, closest = selected_modes(config, batch, output, terms)  # eq. 14
         trajectory_winner = closest if selection.trajectory_winner == "closest" else selected
         trajectory = winner_l1(output.trajectories, gt, mask, trajectory_winner)
-        score = score_loss(output.scores, selected, valid=mask.any(dim=1))
+        if config.loss.score_target == "criterion":
+            score = score_regression(output.scores, mode_criterion(config, batch, output, terms), mask.any(dim=1))
+        elif config.loss.score_temperature > 0:  # soft: modes near n* by the criterion share the target
+            criterion = mode_criterion(config, batch, output, terms)
+            target = torch.softmax(-(criterion - criterion.min(dim=1, keepdim=True).values)
+                                   / config.loss.score_temperature, dim=1)
+            score = score_loss(output.scores, target, valid=mask.any(dim=1))
+        else:
+            score = score_loss(output.scores, selected, valid=mask.any(dim=1))
         zero = trajectory.new_zeros(())
         reconstruction = flow = stability = change = zero
         if terms is not None:

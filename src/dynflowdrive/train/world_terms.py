@@ -154,20 +154,28 @@ def loss_terms(config: Config, batch: Batch, terms: WorldTerms, selected: Tensor
     return world_model_term(terms.reconstruction, valid, only), flow
 
 
+def mode_criterion(config: Config, batch: Batch, output: PlannerOutput, terms: WorldTerms | None) -> Tensor:
+    """C_n of every mode (B, M), without gradient: the selection criterion, or with ``selection.criterion:
+    none`` the ADE to the GT (the vanilla rule's)."""
+    selection = config.selection
+    gt, mask = batch.gt_trajectory, batch.gt_trajectory_mask
+    if selection.criterion == "none":
+        return trajectory_error(output.trajectories.detach(), gt, mask, "l2")
+    errors = trajectory_error(output.trajectories.detach(), gt, mask, selection.trajectory_metric)  # (B, M)
+    return selection_criterion(
+        selection.criterion, errors, None if terms is None else terms.reconstruction.detach(),
+        None if terms is None else terms.stability, batch.next_valid, traj_weight=selection.traj_weight,
+        rec_weight=selection.rec_weight, stability_weight=selection.stability_weight,
+        normalise=selection.normalise).detach()
+
+
 def selected_modes(config: Config, batch: Batch, output: PlannerOutput,
                    terms: WorldTerms | None) -> tuple[Tensor, Tensor]:
     """n* (the score head's target, eq. 14) and the L2-closest mode, (B,) each, without gradient.
 
     With ``selection.criterion: none`` n* is the L2-closest mode (the vanilla rule).
     """
-    selection = config.selection
-    gt, mask = batch.gt_trajectory, batch.gt_trajectory_mask
-    closest = closest_mode(output.trajectories, gt, mask)  # (B,)
-    if selection.criterion == "none":
+    closest = closest_mode(output.trajectories, batch.gt_trajectory, batch.gt_trajectory_mask)  # (B,)
+    if config.selection.criterion == "none":
         return closest, closest
-    errors = trajectory_error(output.trajectories.detach(), gt, mask, selection.trajectory_metric)  # (B, M)
-    criterion = selection_criterion(
-        selection.criterion, errors, None if terms is None else terms.reconstruction.detach(),
-        None if terms is None else terms.stability, batch.next_valid, traj_weight=selection.traj_weight,
-        rec_weight=selection.rec_weight, stability_weight=selection.stability_weight, normalise=selection.normalise)
-    return winner_mode(criterion), closest
+    return winner_mode(mode_criterion(config, batch, output, terms)), closest
