@@ -389,6 +389,8 @@ def _ensure_dataset(args: argparse.Namespace, root: Path) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand."""
+    from dynflowdrive.experiments.suites import SCALES  # the option list, defined once (light: config only)
+
     parser = Parser(prog="dynflowdrive", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"dynflowdrive {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks for errors")
@@ -583,9 +585,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "that reads the trajectory, one lever at a time (--scale long)")
     p.add_argument("--seeds", type=POSITIVE, default=3,
                    help="seeds 0..N-1 of every run (the paper suite's Tables 4 and 5 read at most 3)")
-    p.add_argument("--scale", default="default", choices=("small", "default", "main", "long"),
+    p.add_argument("--scale", default="default", choices=tuple(SCALES),
                    help="main: the default's budget with the main job's lighter world VAE; long: main's, 600 "
-                   "steps (1.2 epochs instead of 0.6)")
+                   "steps (1.2 epochs instead of 0.6); converged: main's, 3,000 steps with the ego-status prior "
+                   "(model.ego_prior), where five seeds agree to 0.01 m")
     p.add_argument("--data", type=Path, default=None, help="synthetic dataset (default: the config's data.path; "
                    "generated if missing)")
     p.add_argument("--out", type=Path, default=Path("results"), help="tables, figures and the runs")

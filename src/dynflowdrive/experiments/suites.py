@@ -38,6 +38,9 @@ SCALES["main"] = (*SCALES["default"], "vae.block_out_channels=[16,32]", "vae.nor
 # The budget past the planner's first epoch: 600 steps of 8 are 1.2 passes over the 4,000 train key frames
 # (the default's 300 are 0.6 of one), with the main job's VAE and latent cache
 SCALES["long"] = (*SCALES["main"], "train.max_steps=600")
+# The budget at which five seeds agree (test L2 std 0.009 m against 0.18 at 300 steps; results/README.md "A prior
+# from the ego status"): 3,000 steps (6 epochs) with every command's modes on the ego-status prior
+SCALES["converged"] = (*SCALES["main"], "model.ego_prior=true", "train.max_steps=3000")
 # The world-model switches of the recommended reading (configs/dynflowdrive.yaml against dynflowdrive_paper.yaml)
 RECOMMENDED = ("world_model.features=grid", "world_model.loss_modes=gt")
 DEFAULT_REGULARISER = PdmConfig().velocity_regulariser
