@@ -366,6 +366,10 @@ def test_stale_staging_of_a_killed_generate_is_cleaned_by_the_next_run(tmp_path)
     assert not list(tmp_path.glob(".data.*")) and (out / "manifest.json").is_file()
 
 
+def _default_interrupt() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _wait_for_a_scene(folder: Path, process: subprocess.Popen, timeout: float = 120.0) -> None:
     """Until a worker has written a scene into the staging folder (so the pool and its workers are up)."""
     deadline = time.monotonic() + timeout
@@ -386,8 +390,12 @@ def test_ctrl_c_during_generate_is_one_line_and_leaves_nothing(tmp_path):
     # parallel tests); the interrupt ends the job long before they are done
     command = [sys.executable, "-m", "dynflowdrive.cli", "generate", "--out", str(out), "--quiet", "--workers", "2",
                "--train-scenes", "40", *config]
+    # SIGINT at its default in the child, as in a terminal's foreground command: an ignored signal stays ignored
+    # across exec, so a worker process that an earlier test left ignoring it would hand that on. (The test
+    # failed twice in one day's full runs under load with exit 0, the Ctrl-C unseen; whether this was the
+    # cause is not known: a SIGINT-ignoring pytest did not reproduce it.)
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                               start_new_session=True)
+                               start_new_session=True, preexec_fn=_default_interrupt)
     _wait_for_a_scene(tmp_path, process)
     os.killpg(process.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the parent and both workers get it
     _, err = process.communicate(timeout=60)
