@@ -130,15 +130,16 @@ class PlannerModule(L.LightningModule):
         selected, closest = selected_modes(config, batch, output, terms)  # eq. 14
         trajectory_winner = closest if selection.trajectory_winner == "closest" else selected
         trajectory = winner_l1(output.trajectories, gt, mask, trajectory_winner)
-        if config.loss.score_target == "criterion":
-            score = score_regression(output.scores, mode_criterion(config, batch, output, terms), mask.any(dim=1))
-        elif config.loss.score_temperature > 0:  # soft: modes near n* by the criterion share the target
-            criterion = mode_criterion(config, batch, output, terms)
-            target = torch.softmax(-(criterion - criterion.min(dim=1, keepdim=True).values)
-                                   / config.loss.score_temperature, dim=1)
-            score = score_loss(output.scores, target, valid=mask.any(dim=1))
-        else:
+        target, temperature = config.loss.score_target, config.loss.score_temperature
+        if target == "winner" and temperature == 0:  # the paper's: the cross-entropy against n*
             score = score_loss(output.scores, selected, valid=mask.any(dim=1))
+        else:  # every mode's criterion, regressed or as a soft target in which modes near n* share
+            criterion = mode_criterion(config, batch, output, terms)
+            if target == "criterion":
+                score = score_regression(output.scores, criterion, mask.any(dim=1))
+            else:
+                soft = torch.softmax(-(criterion - criterion.min(dim=1, keepdim=True).values) / temperature, dim=1)
+                score = score_loss(output.scores, soft, valid=mask.any(dim=1))
         zero = trajectory.new_zeros(())
         reconstruction = flow = stability = change = zero
         if terms is not None:
