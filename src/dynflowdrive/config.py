@@ -189,10 +189,15 @@ class LossConfig:
     # with score_target winner and a temperature > 0 the cross-entropy's target is soft: softmax(-(C_n - min C) / T)
     # over each sample's modes (C_n in the criterion's units, metres of ADE for the vanilla rule); 0 is the hard n*
     score_temperature: float = 0.0
+    # > 0: a training-only head reads the pooled scene queries and the command and predicts the route ahead
+    # (data.route_points, L1 in metres) with this weight, so that the scene queries carry the road's geometry;
+    # the exported planner does not hold it (docs/design.md 4)
+    route_weight: float = 0.0
 
     def __post_init__(self) -> None:
         _at_least(self.score_weight, 0.0, "score_weight")
         _at_least(self.score_temperature, 0.0, "score_temperature")
+        _at_least(self.route_weight, 0.0, "route_weight")
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,8 @@ The math is in ``losses.py`` and ``selection.py``. One training step (docs/desig
    L2-closest mode with ``selection.criterion: none`` (the vanilla rule);
 5. L = L_traj + lambda_score L_score + lambda_rec L_rec + lambda_flow L_flow, L_rec and L_flow masked by
    ``batch.next_valid`` and averaged over modes (or n* only, ``world_model.loss_modes: winner``).
+   With ``loss.route_weight`` > 0, a training-only head adds route_weight · L1 of the route ahead predicted from
+   the scene queries (``model/route_head.py``).
 
 A NaN or inf in any loss term stops training at that step, before the optimiser steps on it
 (``train/faults.py``). Under DDP the logged values are averaged over the processes, so the curves are those
@@ -53,6 +55,7 @@ from dynflowdrive.losses import (
     world_model_term,
 )
 from dynflowdrive.model.planner import PlannerOutput, build_planner
+from dynflowdrive.model.route_head import RouteHead, route_l1
 from dynflowdrive.model.world_features import build_world_features
 from dynflowdrive.model.world_models import world_model_of
 from dynflowdrive.train.faults import CHECKED_TERMS, NonFiniteLossError, non_finite_flags, non_finite_loss_message
@@ -84,6 +87,9 @@ class PlannerModule(L.LightningModule):
                 self.world_features = build_world_features(world, config.vae, model.width, model.max_views,
                                                            config.seed)
             self.world_model = world_model_of(config)
+            self.route_head = None  # training only, like the world model: the checkpoint's planner never holds it
+            if config.loss.route_weight > 0:
+                self.route_head = RouteHead(model.width, config.data.route_points, scale=model.trajectory_scale)
         self._noise: dict[str, torch.Generator] = {}  # "train" / "val" -> the world model's noise generator
         self._noise_state: Tensor | None = None  # a resumed training generator's state, until its first use
 
@@ -148,11 +154,15 @@ class PlannerModule(L.LightningModule):
             if terms.stability is not None:
                 flow = zero if flow_term is None else flow_term
                 stability = world_model_term(terms.stability, valid)
+        route = zero
+        if self.route_head is not None:
+            route = route_l1(self.route_head(output.scene, batch.command), batch.route)
         loss = total_loss(trajectory, score, reconstruction, flow, config.loss.score_weight,
                           config.world_model.rec_weight, config.world_model.flow_weight)
+        loss = loss + config.loss.route_weight * route
         return output, {"loss": loss, "trajectory": trajectory, "score": score, "rec": reconstruction,
-                        "flow": flow, "stability": stability, "latent_change": change, "selected": selected,
-                        "closest": closest}
+                        "flow": flow, "stability": stability, "latent_change": change, "route": route,
+                        "selected": selected, "closest": closest}
 
     @property
     def _distributed(self) -> bool:
@@ -163,6 +173,8 @@ class PlannerModule(L.LightningModule):
         if self.world_model is not None:
             names += ["rec", "flow", "stability"] if self.config.world_model.kind == "flow" else ["rec"]
             names.append("latent_change")
+        if self.route_head is not None:
+            names.append("route")
         sync = self._distributed  # the mean over processes: the global batch's value
         for name in names:
             self.log(f"{prefix}/{name}", losses[name], batch_size=batch_size, prog_bar=name == "loss", sync_dist=sync)
@@ -205,7 +217,8 @@ class PlannerModule(L.LightningModule):
         reaches the planner would still change it (paired seeds)."""
         if not gradient_clip_val:
             return
-        world = [p for part in (self.world_features, self.world_model) if part is not None for p in part.parameters()]
+        parts = (self.world_features, self.world_model, self.route_head)
+        world = [p for part in parts if part is not None for p in part.parameters()]
         for parameters in (list(self.planner.parameters()), world):
             grads = [p for p in parameters if p.grad is not None]
             if grads:
