@@ -85,3 +85,44 @@ def test_a_few_steps_on_the_route_term_alone_fit_the_route():
         loss.backward()
         optimiser.step()
     assert loss.item() < 0.3 * first
+
+
+@pytest.mark.parametrize("overrides, field", [
+    (("model.ego_status=false", "model.route_input=4", "loss.route_weight=1"), "route_input"),
+    (("model.ego_status=true", "model.route_input=4"), "loss.route_weight"),
+    (("model.ego_status=true", "model.route_input=5", "loss.route_weight=1"), "model.route_input"),
+])
+def test_route_input_misconfigured_is_a_one_line_error_naming_the_field(overrides, field):
+    from dynflowdrive.config import ConfigError
+
+    with pytest.raises(ConfigError, match=field) as error:
+        tiny("vanilla", *ROUTE, *overrides)
+    assert "\n" not in str(error.value)
+
+
+def test_route_input_the_planner_reads_the_route_it_predicts_and_its_checkpoint_keeps_the_head(tmp_path):
+    from dynflowdrive.train.checkpoint import load_planner
+    from tests.fakes import predict
+    from tests.test_variants import fake_data
+
+    torch.manual_seed(0)
+    module = PlannerModule(tiny("vanilla", *ROUTE, "model.route_input=3", "loss.route_weight=0.5",
+                                "model.ego_status=true", "model.ego_prior=true")).eval()
+    assert module.route_head is None  # the planner's own head learns the route
+    batch = fake_batch()
+    output, losses = module._losses(batch, stream="val")
+    assert output.route.shape == (4, 3, 2)
+    torch.testing.assert_close(losses["route"], route_l1(output.route, batch.route[:, :3]))
+    # the decoder reads the predicted route: moving it moves the plan
+    with torch.no_grad():
+        module.planner.route_head.net[-1].bias.add_(1.0)
+        moved = module.planner.forward_batch(batch)
+        module.planner.route_head.net[-1].bias.sub_(1.0)
+    assert not torch.allclose(moved.trajectories, output.trajectories)
+    path = save_checkpoint(tmp_path / "export", module.planner, module.config)
+    planner, _ = load_planner(path)
+    assert planner.route_head is not None
+    samples = fake_data(4, seed=3)
+    exported, original = predict(planner, samples), predict(module.planner, samples)
+    for key in original:
+        assert (exported[key] == original[key]).all(), key

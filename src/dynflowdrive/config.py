@@ -152,6 +152,10 @@ class ModelConfig:
     ego_prior: bool = False  # with ego_status: every command's modes sit on a trajectory an MLP reads from the
     # ego status alone (as the ego-status MLP row does), so the queries learn only what the scene changes
     score_reads_trajectory: bool = False  # the score head also reads its mode's refined trajectory (detached)
+    # > 0 (with ego_status): the planner predicts the route's first P points from its scene queries and the command
+    # (model/route_head.py, trained by loss.route_weight) and reads them beside the ego status: the road ahead as
+    # an explicit input, as a map-reading planner would
+    route_input: int = 0
     ego_status_dim: int = 5  # E, see data.sample.EGO_STATUS_FIELDS
     history: bool = False  # the backbone also sees the change since prev_images (needs data.history: true)
     lidar: bool = False  # LiDAR BEV tokens beside the camera tokens (NavSim setting; data with world.lidar: true)
@@ -175,6 +179,9 @@ class ModelConfig:
         _at_least(self.ego_status_dim, 1, "ego_status_dim")
         _at_least(self.lidar_channels, 1, "lidar_channels")
         _check(self.ego_status or not self.ego_prior, "ego_prior", "needs ego_status: true (the prior reads it)")
+        _at_least(self.route_input, 0, "route_input")
+        _check(self.ego_status or not self.route_input, "route_input",
+               "needs ego_status: true (the route is read beside it)")
 
 
 @dataclass(frozen=True)
@@ -469,6 +476,11 @@ class Config:
                "or model.lidar and model.history false")
         _check(not (self.model.lidar and self.data_source == "synthetic" and not self.world.lidar), "model.lidar",
                "needs world.lidar: true (the synthetic world writes lidar_bev only then), got world.lidar false")
+        route_input = self.model.route_input
+        _check(not route_input or self.loss.route_weight > 0, "loss.route_weight",
+               f"must be > 0 with model.route_input {route_input} (the route head learns the route from it), got 0")
+        _check(route_input <= self.data.route_points, "model.route_input",
+               f"must be <= data.route_points={self.data.route_points} (the points it learns), got {route_input}")
 
 
 # --------------------------------------------------------------------------------------------------

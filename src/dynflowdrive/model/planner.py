@@ -20,6 +20,7 @@ from dynflowdrive.config import ModelConfig
 from dynflowdrive.data.sample import Batch
 from dynflowdrive.errors import UserError
 from dynflowdrive.model.anchors import anchor_tensor
+from dynflowdrive.model.route_head import RouteHead
 from dynflowdrive.model.scene_encoder import SceneEncoder
 from dynflowdrive.model.trajectory_decoder import NUM_COMMANDS, TrajectoryDecoder, select_command
 
@@ -34,6 +35,7 @@ class PlannerOutput:
         all_trajectories: (B, Nm, N, T, 3) every command's modes.
         all_scores: (B, Nm, N).
         scene: (B, Ns, D) scene queries, the latent the world models read.
+        route: (B, P, 2) the route ahead the planner predicted and read (``model.route_input``), else None.
     """
 
     trajectories: Tensor
@@ -41,6 +43,7 @@ class PlannerOutput:
     all_trajectories: Tensor
     all_scores: Tensor
     scene: Tensor
+    route: Tensor | None = None
 
     @property
     def best_mode(self) -> Tensor:
@@ -69,6 +72,9 @@ class Planner(nn.Module):
         self.num_future = num_future
         self.encoder = SceneEncoder(config)
         self.decoder = TrajectoryDecoder(config, num_future, anchors)
+        self.route_head = None  # with model.route_input: the route ahead, read by the decoder beside the ego status
+        if config.route_input:
+            self.route_head = RouteHead(config.width, config.route_input, scale=config.trajectory_scale)
 
     def forward(self, images: Tensor, intrinsics: Tensor, extrinsics: Tensor, command: Tensor,
                 ego_status: Tensor | None = None, prev_images: Tensor | None = None,
@@ -89,6 +95,10 @@ class Planner(nn.Module):
         if command.shape != images.shape[:1]:
             raise ValueError(f"command must be (B,) with B={images.shape[0]}, got {tuple(command.shape)}")
         scene = self.encoder(images, intrinsics, extrinsics, prev_images, lidar_bev)  # (B, Ns, D)
+        route = None
+        if self.route_head is not None and ego_status is not None:
+            route = self.route_head(scene, command)  # (B, P, 2) metres
+            ego_status = torch.cat([ego_status, route.flatten(1) / self.config.trajectory_scale], dim=1)
         all_trajectories, all_scores = self.decoder(scene, ego_status)  # (B, Nm, N, T, 3), (B, Nm, N)
         return PlannerOutput(
             trajectories=select_command(all_trajectories, command),
@@ -96,6 +106,7 @@ class Planner(nn.Module):
             all_trajectories=all_trajectories,
             all_scores=all_scores,
             scene=scene,
+            route=route,
         )
 
     def forward_batch(self, batch: Batch) -> PlannerOutput:

@@ -15,6 +15,9 @@ Anchors are learned parameters or fixed k-means centres of training trajectories
 Both are stored as ``anchor_units``: the anchor in units of (trajectory_scale m, trajectory_scale m, 1 rad),
 so that learned anchors move at the optimiser's step size in those units rather than in metres.
 
+With ``model.route_input`` the planner appends its predicted route to the ego status, so the ego encoder and the
+prior read both.
+
 Dimensions: B batch, Nm commands, N modes, T waypoints, Ns scene queries, D width, E ego-status values.
 Trajectories are (x, y, yaw) poses in the ego frame at t (x forward, y left), metres and radians.
 """
@@ -83,8 +86,9 @@ class TrajectoryDecoder(nn.Module):
         width, queries = config.width, NUM_COMMANDS * config.num_modes
         self.mode_embedding = nn.Parameter(torch.randn(queries, width) * 0.02)  # (Nm*N, D)
         self.anchor_encoder = mlp(num_future * 3, width, width)
-        self.ego_encoder = mlp(config.ego_status_dim, width, width) if config.ego_status else None
-        self.ego_prior = mlp(config.ego_status_dim, width, NUM_COMMANDS * num_future * 3) if config.ego_prior else None
+        ego_inputs = config.ego_status_dim + 2 * config.route_input  # the ego status (and the predicted route)
+        self.ego_encoder = mlp(ego_inputs, width, width) if config.ego_status else None
+        self.ego_prior = mlp(ego_inputs, width, NUM_COMMANDS * num_future * 3) if config.ego_prior else None
         if self.ego_prior is not None:
             nn.init.zeros_(self.ego_prior[-1].weight)
             nn.init.zeros_(self.ego_prior[-1].bias)

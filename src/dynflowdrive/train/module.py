@@ -88,7 +88,7 @@ class PlannerModule(L.LightningModule):
                                                            config.seed)
             self.world_model = world_model_of(config)
             self.route_head = None  # training only, like the world model: the checkpoint's planner never holds it
-            if config.loss.route_weight > 0:
+            if config.loss.route_weight > 0 and not model.route_input:  # else the planner's own head learns it
                 self.route_head = RouteHead(model.width, config.data.route_points, scale=model.trajectory_scale)
         self._noise: dict[str, torch.Generator] = {}  # "train" / "val" -> the world model's noise generator
         self._noise_state: Tensor | None = None  # a resumed training generator's state, until its first use
@@ -157,6 +157,8 @@ class PlannerModule(L.LightningModule):
         route = zero
         if self.route_head is not None:
             route = route_l1(self.route_head(output.scene, batch.command), batch.route)
+        elif output.route is not None:  # model.route_input: the route the planner read, against the first P points
+            route = route_l1(output.route, batch.route[:, : output.route.shape[1]])
         loss = total_loss(trajectory, score, reconstruction, flow, config.loss.score_weight,
                           config.world_model.rec_weight, config.world_model.flow_weight)
         loss = loss + config.loss.route_weight * route
@@ -173,7 +175,7 @@ class PlannerModule(L.LightningModule):
         if self.world_model is not None:
             names += ["rec", "flow", "stability"] if self.config.world_model.kind == "flow" else ["rec"]
             names.append("latent_change")
-        if self.route_head is not None:
+        if self.config.loss.route_weight > 0:
             names.append("route")
         sync = self._distributed  # the mean over processes: the global batch's value
         for name in names:
