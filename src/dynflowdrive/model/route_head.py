@@ -1,9 +1,11 @@
-"""A training-only auxiliary head: the route ahead from the scene queries (docs/design.md section 4).
+"""The route ahead from the scene queries (docs/design.md sections 3.2 and 4).
 
 The planner's scene queries are trained only through the trajectory and score losses; this head asks them to
 carry the road's geometry too, which the cameras show (lane markings, kerbs, junction arms). It reads the
 scene queries' mean and the command (which names the branch at a junction) and predicts the route
-centreline's P points, 2 m apart, in the ego frame. The exported planner does not hold it.
+centreline's P points, 2 m apart, in the ego frame. With ``loss.route_weight`` alone it is a training-only
+auxiliary head of the module, which the exported planner does not hold; with ``model.route_input`` it is the
+planner's own, its route read beside the ego status, and the checkpoint keeps it.
 
 Dimensions: B batch, Ns scene queries, D width, P route points.
 """

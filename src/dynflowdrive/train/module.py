@@ -155,10 +155,11 @@ class PlannerModule(L.LightningModule):
                 flow = zero if flow_term is None else flow_term
                 stability = world_model_term(terms.stability, valid)
         route = zero
-        if self.route_head is not None:
-            route = route_l1(self.route_head(output.scene, batch.command), batch.route)
-        elif output.route is not None:  # model.route_input: the route the planner read, against the first P points
-            route = route_l1(output.route, batch.route[:, : output.route.shape[1]])
+        predicted = output.route  # model.route_input: the route the planner read; else the training-only head's
+        if predicted is None and self.route_head is not None:
+            predicted = self.route_head(output.scene, batch.command)
+        if predicted is not None:  # against the route's first P points
+            route = route_l1(predicted, batch.route[:, : predicted.shape[1]])
         loss = total_loss(trajectory, score, reconstruction, flow, config.loss.score_weight,
                           config.world_model.rec_weight, config.world_model.flow_weight)
         loss = loss + config.loss.route_weight * route
