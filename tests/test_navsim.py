@@ -270,9 +270,10 @@ def test_navsim_inputs_become_the_features_of_the_same_sample(samples):
         navsim_data.features_from_agent_input(empty, settings)
 
 
-def test_targets_and_the_loss_equal_our_training_module(samples):
+@pytest.mark.parametrize("refine", [False, True])
+def test_targets_and_the_loss_equal_our_training_module(samples, refine):
     torch.manual_seed(0)
-    config = small_config()
+    config = small_config(*(["model.refine=true"] if refine else []))
     agent = navsim_agent.AgentCore(config, training=True)
     settings = agent.settings
     future = types.SimpleNamespace(poses=samples[0].gt_trajectory)
@@ -288,6 +289,8 @@ def test_targets_and_the_loss_equal_our_training_module(samples):
     torch.testing.assert_close(loss, expected, rtol=1e-6, atol=1e-6)
     loss.backward()
     assert agent.planner.encoder.lidar.projection.weight.grad.abs().sum() > 0
+    if refine:  # the devkit's loss trains the second stage too
+        assert agent.planner.refine_head.net[-1].weight.grad.abs().sum() > 0  # its first layer waits on the zero last
     optimiser = agent.get_optimizers()
     assert isinstance(optimiser, torch.optim.AdamW) and optimiser.defaults["lr"] == 1e-4
     assert optimiser.defaults["weight_decay"] == 0.0  # Adam 1e-4

@@ -31,6 +31,7 @@ from dynflowdrive.train.world_terms import world_terms
 from dynflowdrive.viz.figures import (
     CHOSEN_COLOUR,
     GT_COLOUR,
+    bev_figure,
     front_view,
     ground_polyline,
     pca_2d,
@@ -269,3 +270,14 @@ def test_vanilla_planner_on_fake_samples_projects_the_gt_into_the_camera(tmp_pat
         assert_not_blank(png)
     # the GT runs 2.5 m to 27 m ahead on the ground: in front of the 90-degree front camera
     assert colour_pixels(tmp_path / "out" / "000_sample00000_camera.png", GT_COLOUR) > 50
+
+
+def test_the_bev_picture_draws_the_refined_plan_where_no_mode_lies(tmp_path):
+    sample = CueDataset(1, seed=3, views=2, height=32, width=56)[0]
+    modes = np.stack([sample.gt_trajectory + [0.0, dy, 0.0] for dy in (-4.0, 0.0, 4.0)])  # (3, T, 3)
+    probabilities, cell = np.array([0.2, 0.5, 0.3]), load_config("configs/vanilla.yaml").data.drivable_resolution
+    plain = bev_figure(sample, modes, probabilities, 0, cell, [], "s", tmp_path / "plain.png")
+    refined = bev_figure(sample, modes, probabilities, 0, cell, [], "s", tmp_path / "refined.png",
+                         refined=modes[2] + [0.0, 3.0, 0.0])
+    # the plan is drawn (dashed, in the chosen mode's colour) where no mode lies
+    assert colour_pixels(refined, CHOSEN_COLOUR) > colour_pixels(plain, CHOSEN_COLOUR) + 50

@@ -156,6 +156,10 @@ class ModelConfig:
     # (model/route_head.py, trained by loss.route_weight) and reads them beside the ego status: the road ahead as
     # an explicit input, as a map-reading planner would
     route_input: int = 0
+    # a second stage: a head reads the highest-scoring mode's query and poses (both detached) and adds a residual
+    # to its poses, trained by L1 to the GT on that mode only; the plan is the refined mode. The choice among
+    # the modes still decides which mode is refined, so the selection keeps its effect on the plan
+    refine: bool = False
     ego_status_dim: int = 5  # E, see data.sample.EGO_STATUS_FIELDS
     history: bool = False  # the backbone also sees the change since prev_images (needs data.history: true)
     lidar: bool = False  # LiDAR BEV tokens beside the camera tokens (NavSim setting; data with world.lidar: true)
@@ -229,6 +233,10 @@ class TrainConfig:
     num_nodes: int = 1
     strategy: Literal["auto", "ddp", "ddp_find_unused_parameters_true"] = "auto"  # Lightning's; auto is DDP
     # when devices * num_nodes > 1
+    # with model.refine: once the steps are done, the refine head is fitted this many epochs more on the frozen
+    # planner's train split (train/refine_stage.py); its loss moves that head alone, so it can go on where the
+    # steps left it. 0: the head keeps what it learned during the steps
+    refine_epochs: int = 30
 
     @property
     def world_size(self) -> int:
@@ -246,6 +254,7 @@ class TrainConfig:
         _at_least(self.grad_clip, 0.0, "grad_clip")
         _at_least(self.log_every, 1, "log_every")
         _at_least(self.val_every, 1, "val_every")
+        _at_least(self.refine_epochs, 0, "refine_epochs")
         _at_least(self.resume_every, 0, "resume_every")
         _at_least(self.devices, 1, "devices")
         _at_least(self.num_nodes, 1, "num_nodes")

@@ -181,7 +181,8 @@ class AgentCore(nn.Module):
 
         Returns:
             trajectory (B, 8, 3) on the features' device; trajectories (B, N, 8, 3), scores (B, N),
-            all_trajectories (B, Nm, N, 8, 3), all_scores (B, Nm, N), scene (B, Ns, D).
+            all_trajectories (B, Nm, N, 8, 3), all_scores (B, Nm, N), scene (B, Ns, D); with ``model.refine``
+            also refined (B, 8, 3), the chosen mode refined (the plan).
         """
         model = self.config.model
         device = next(self.planner.parameters()).device
@@ -189,9 +190,13 @@ class AgentCore(nn.Module):
         output = self.planner(inputs["images"], inputs["intrinsics"], inputs["extrinsics"], inputs["command"],
                               ego_status=inputs["ego_status"] if model.ego_status else None,
                               prev_images=inputs.get("prev_images"), lidar_bev=inputs.get("lidar_bev"))
-        return {"trajectory": output.best_trajectory.to(features["images"].device),
-                "trajectories": output.trajectories, "scores": output.scores,
-                "all_trajectories": output.all_trajectories, "all_scores": output.all_scores, "scene": output.scene}
+        predictions = {"trajectory": output.best_trajectory.to(features["images"].device),
+                       "trajectories": output.trajectories, "scores": output.scores,
+                       "all_trajectories": output.all_trajectories, "all_scores": output.all_scores,
+                       "scene": output.scene}
+        if output.refined is not None:
+            predictions["refined"] = output.refined
+        return predictions
 
     def compute_loss(self, features: dict[str, Tensor], targets: dict[str, Tensor],
                      predictions: dict[str, Tensor]) -> Tensor:
@@ -199,7 +204,7 @@ class AgentCore(nn.Module):
         if self.module is None:
             raise ValueError("the agent was built with training=False: it has no loss")
         output = PlannerOutput(predictions["trajectories"], predictions["scores"], predictions["all_trajectories"],
-                               predictions["all_scores"], predictions["scene"])
+                               predictions["all_scores"], predictions["scene"], refined=predictions.get("refined"))
         return self.module._losses(batch_from_features(features, targets), output)[1]["loss"]
 
     def get_optimizers(self) -> torch.optim.Optimizer:

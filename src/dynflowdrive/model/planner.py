@@ -22,7 +22,7 @@ from dynflowdrive.errors import UserError
 from dynflowdrive.model.anchors import anchor_tensor
 from dynflowdrive.model.route_head import RouteHead
 from dynflowdrive.model.scene_encoder import SceneEncoder
-from dynflowdrive.model.trajectory_decoder import NUM_COMMANDS, TrajectoryDecoder, select_command
+from dynflowdrive.model.trajectory_decoder import NUM_COMMANDS, RefineHead, TrajectoryDecoder, select_command
 
 
 @dataclass
@@ -36,6 +36,8 @@ class PlannerOutput:
         all_scores: (B, Nm, N).
         scene: (B, Ns, D) scene queries, the latent the world models read.
         route: (B, P, 2) the route ahead the planner predicted and read (``model.route_input``), else None.
+        refined: (B, T, 3) the highest-scoring mode after the second stage (``model.refine``), else None.
+        refine_inputs: what that stage read (``RefineHead.inputs``: features (B, D + 3T), base poses (B, T, 3)).
     """
 
     trajectories: Tensor
@@ -44,6 +46,8 @@ class PlannerOutput:
     all_scores: Tensor
     scene: Tensor
     route: Tensor | None = None
+    refined: Tensor | None = None
+    refine_inputs: tuple[Tensor, Tensor] | None = None
 
     @property
     def best_mode(self) -> Tensor:
@@ -52,7 +56,9 @@ class PlannerOutput:
 
     @property
     def best_trajectory(self) -> Tensor:
-        """(B, T, 3) the planned trajectory: the command's highest-scoring mode."""
+        """(B, T, 3) the planned trajectory: the command's highest-scoring mode (refined with ``model.refine``)."""
+        if self.refined is not None:
+            return self.refined
         return self.trajectories[torch.arange(len(self.scores), device=self.scores.device), self.best_mode]
 
 
@@ -75,6 +81,8 @@ class Planner(nn.Module):
         self.route_head = None  # with model.route_input: the route ahead, read by the decoder beside the ego status
         if config.route_input:
             self.route_head = RouteHead(config.width, config.route_input, scale=config.trajectory_scale)
+        # built last, so that every other part starts as without it
+        self.refine_head = RefineHead(config.width, num_future, config.trajectory_scale) if config.refine else None
 
     def forward(self, images: Tensor, intrinsics: Tensor, extrinsics: Tensor, command: Tensor,
                 ego_status: Tensor | None = None, prev_images: Tensor | None = None,
@@ -99,14 +107,22 @@ class Planner(nn.Module):
         if self.route_head is not None and ego_status is not None:
             route = self.route_head(scene, command)  # (B, P, 2) metres
             ego_status = torch.cat([ego_status, route.flatten(1) / self.config.trajectory_scale], dim=1)
-        all_trajectories, all_scores = self.decoder(scene, ego_status)  # (B, Nm, N, T, 3), (B, Nm, N)
+        all_trajectories, all_scores, queries = self.decoder(scene, ego_status)  # (B, Nm, N, T, 3), (B, Nm, N), ...
+        trajectories, scores = select_command(all_trajectories, command), select_command(all_scores, command)
+        refined = refine_inputs = None
+        if self.refine_head is not None:
+            command_queries = select_command(queries, command)  # (B, N, D)
+            refine_inputs = self.refine_head.inputs(command_queries, trajectories, scores.argmax(dim=1))
+            refined = self.refine_head.refine(*refine_inputs)
         return PlannerOutput(
-            trajectories=select_command(all_trajectories, command),
-            scores=select_command(all_scores, command),
+            trajectories=trajectories,
+            scores=scores,
             all_trajectories=all_trajectories,
             all_scores=all_scores,
             scene=scene,
             route=route,
+            refined=refined,
+            refine_inputs=refine_inputs,
         )
 
     def forward_batch(self, batch: Batch) -> PlannerOutput:

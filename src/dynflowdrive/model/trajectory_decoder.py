@@ -111,7 +111,7 @@ class TrajectoryDecoder(nn.Module):
             queries = queries + self.ego_encoder(ego_status)[:, None, :]  # (B, 1, D) to every query
         return queries
 
-    def forward(self, scene: Tensor, ego_status: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def forward(self, scene: Tensor, ego_status: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """Trajectories and scores of every command's modes.
 
         Args:
@@ -120,6 +120,7 @@ class TrajectoryDecoder(nn.Module):
         Returns:
             trajectories: (B, Nm, N, T, 3) refined poses, metres / radians.
             scores: (B, Nm, N) logits.
+            queries: (B, Nm, N, D) the trajectory queries the heads read.
         """
         if scene.ndim != 3:
             raise ValueError(f"scene must be (B, Ns, D), got {tuple(scene.shape)}")
@@ -142,4 +143,36 @@ class TrajectoryDecoder(nn.Module):
             units = (trajectories.detach() / self.unit).reshape(batch, num_commands * num_modes, num_future * 3)
             score_input = queries + self.score_trajectory(units.to(queries.dtype))
         scores = self.score_head(score_input).float().reshape(batch, num_commands, num_modes)  # (B, Nm, N)
-        return trajectories, scores
+        return trajectories, scores, queries.reshape(batch, num_commands, num_modes, -1)
+
+
+class RefineHead(nn.Module):
+    """``model.refine``: the chosen mode's query and poses -> a residual to its poses (docs/design.md 3.2).
+
+    Both inputs are detached, so its loss (L1 to the GT on the chosen mode) trains this head alone: the modes and
+    the scores learn as without it. Its last layer starts at zero, so the plan starts as the chosen mode.
+    """
+
+    def __init__(self, width: int, num_future: int, scale: float) -> None:
+        """Args: width: D; num_future: T; scale: trajectory_scale, metres per unit of x and y."""
+        super().__init__()
+        self.register_buffer("unit", torch.tensor([scale, scale, 1.0]), persistent=False)  # (3,)
+        self.net = mlp(width + num_future * 3, width, num_future * 3)
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def inputs(self, queries: Tensor, trajectories: Tensor, chosen: Tensor) -> tuple[Tensor, Tensor]:
+        """What the head reads, detached. Args: queries (B, N, D); trajectories (B, N, T, 3); chosen (B,) int64
+        mode. Returns: features (B, D + 3T), the chosen mode's query and poses in units; base (B, T, 3) its poses."""
+        rows = torch.arange(len(chosen), device=chosen.device)
+        base = trajectories[rows, chosen].detach()  # (B, T, 3)
+        features = torch.cat([queries[rows, chosen].detach(), (base / self.unit).flatten(1).to(queries.dtype)], dim=1)
+        return features, base
+
+    def refine(self, features: Tensor, base: Tensor) -> Tensor:
+        """The refined poses (B, T, 3) from :meth:`inputs`' features and base."""
+        return base + self.net(features).float().reshape(base.shape) * self.unit
+
+    def forward(self, queries: Tensor, trajectories: Tensor, chosen: Tensor) -> Tensor:
+        """Args: queries (B, N, D); trajectories (B, N, T, 3); chosen (B,) int64 mode. Returns: (B, T, 3) poses."""
+        return self.refine(*self.inputs(queries, trajectories, chosen))

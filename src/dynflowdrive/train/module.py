@@ -163,9 +163,13 @@ class PlannerModule(L.LightningModule):
         loss = total_loss(trajectory, score, reconstruction, flow, config.loss.score_weight,
                           config.world_model.rec_weight, config.world_model.flow_weight)
         loss = loss + config.loss.route_weight * route
+        refine = zero
+        if output.refined is not None:  # model.refine: L1 of the refined plan; it trains the refine head alone
+            refine = winner_l1(output.refined[:, None], gt, mask, torch.zeros_like(closest))
+            loss = loss + refine
         return output, {"loss": loss, "trajectory": trajectory, "score": score, "rec": reconstruction,
                         "flow": flow, "stability": stability, "latent_change": change, "route": route,
-                        "selected": selected, "closest": closest}
+                        "refine": refine, "selected": selected, "closest": closest}
 
     @property
     def _distributed(self) -> bool:
@@ -178,6 +182,8 @@ class PlannerModule(L.LightningModule):
             names.append("latent_change")
         if self.config.loss.route_weight > 0:
             names.append("route")
+        if self.config.model.refine:
+            names.append("refine")
         sync = self._distributed  # the mean over processes: the global batch's value
         for name in names:
             self.log(f"{prefix}/{name}", losses[name], batch_size=batch_size, prog_bar=name == "loss", sync_dist=sync)
@@ -207,8 +213,9 @@ class PlannerModule(L.LightningModule):
         """Validation losses and L2 (mean over valid steps, metres) of the plan and of the closest mode."""
         output, losses = self._losses(batch, stream="val")
         self._log_terms("val", losses, len(batch))
-        distances = trajectory_distance(output.trajectories, batch.gt_trajectory, batch.gt_trajectory_mask)  # (B, N)
-        plan = distances.gather(1, output.best_mode[:, None])[:, 0]  # (B,)
+        gt, mask = batch.gt_trajectory, batch.gt_trajectory_mask
+        distances = trajectory_distance(output.trajectories, gt, mask)  # (B, N)
+        plan = trajectory_distance(output.best_trajectory[:, None], gt, mask)[:, 0]  # (B,), refined or not
         metrics = {"val/l2": plan.mean(), "val/min_l2": distances.min(dim=1).values.mean(),
                    "val/score_accuracy": (output.best_mode == losses["selected"]).float().mean()}
         self.log_dict(metrics, batch_size=len(batch), prog_bar=False, sync_dist=self._distributed)  # weighted mean

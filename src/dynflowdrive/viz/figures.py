@@ -151,8 +151,9 @@ def _softmax(scores: np.ndarray) -> np.ndarray:
 
 
 def bev_figure(sample: Sample, trajectories: np.ndarray, probabilities: np.ndarray, chosen: int, cell_size: float,
-               lanes: list[np.ndarray], label: str, path: Path) -> Path:
-    """The BEV picture of one sample and its command's modes (trajectories (M, T, 3), probabilities (M,))."""
+               lanes: list[np.ndarray], label: str, path: Path, refined: np.ndarray | None = None) -> Path:
+    """The BEV picture of one sample and its command's modes (trajectories (M, T, 3), probabilities (M,)); with
+    ``model.refine`` also the plan, the chosen mode refined (``refined`` (T, 3))."""
     from matplotlib import colormaps, patheffects
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import Normalize
@@ -178,22 +179,27 @@ def bev_figure(sample: Sample, trajectories: np.ndarray, probabilities: np.ndarr
     line = plotting.draw_path(ax, np.r_[origin, trajectories[chosen, :, :2]], "-", color=CHOSEN_COLOUR, lw=2.6,
                               label=f"chosen (mode {chosen}, p={probabilities[chosen]:.2f})", zorder=7)
     line.set_path_effects([patheffects.withStroke(linewidth=4.2, foreground="white")])
+    plan = trajectories[chosen] if refined is None else refined
+    if refined is not None:
+        plotting.draw_path(ax, np.r_[origin, refined[:, :2]], "--", color=CHOSEN_COLOUR, lw=1.8,
+                           label="plan (the chosen mode refined)", zorder=8)
     plotting.draw_ego(ax)
     reach = np.abs(np.r_[trajectories[..., :2].reshape(-1, 2), gt[:, :2]]).max(initial=0.0) + 3.0
     plotting.set_bev_axes(ax, max(half, float(reach)))
-    labelled = [line for line in ax.get_lines() if not line.get_label().startswith("_")]  # route, GT, chosen
+    labelled = [line for line in ax.get_lines() if not line.get_label().startswith("_")]  # route, GT, chosen, plan
     ax.legend(handles=plotting.agent_handles() + labelled, loc="lower left", fontsize=7)
     colour_bar = fig.colorbar(ScalarMappable(norm, cmap), ax=ax, shrink=0.9)
     colour_bar.set_label("score (softmax over the command's modes)")
-    l2 = float(np.linalg.norm(trajectories[chosen, sample.gt_trajectory_mask, :2] - gt[:, :2], axis=1).mean()
-               if len(gt) else 0.0)
+    l2 = float(np.linalg.norm(plan[sample.gt_trajectory_mask, :2] - gt[:, :2], axis=1).mean() if len(gt) else 0.0)
     ax.set_title(f"{label}  command {COMMAND_NAMES[sample.command]}, "
-                 f"{sample.ego_status[0]:.1f} m/s, L2 of the chosen mode {l2:.2f} m", fontsize=9)
+                 f"{sample.ego_status[0]:.1f} m/s, L2 of the {'chosen mode' if refined is None else 'plan'} "
+                 f"{l2:.2f} m", fontsize=9)
     return plotting.save_png(fig, path)
 
 
 def camera_figure(sample: Sample, chosen: np.ndarray, label: str, path: Path) -> Path:
-    """The front camera with the chosen trajectory (T, 3) and the GT on the ground projected into it."""
+    """The front camera with the plan (T, 3; the chosen mode, refined with ``model.refine``) and the GT on the
+    ground projected into it."""
     view = front_view(sample.extrinsics)
     image = sample.images[view].transpose(1, 2, 0)  # (H, W, 3)
     height, width = image.shape[:2]
@@ -354,9 +360,10 @@ def visualize(planner: Planner, config: Config, dataset: Dataset, out: str | Pat
         probabilities, chosen = _softmax(scores), int(output.best_mode[0])
         name = _name(rank, sample, index)
         label = str(sample.meta.get("token", f"sample {index}"))
+        refined = None if output.refined is None else output.refined[0].numpy()
         images = [bev_figure(sample, trajectories, probabilities, chosen, config.data.drivable_resolution,
-                             scene_lanes(dataset, index), label, out / f"{name}_bev.png"),
-                  camera_figure(sample, trajectories[chosen], label, out / f"{name}_camera.png")]
+                             scene_lanes(dataset, index), label, out / f"{name}_bev.png", refined),
+                  camera_figure(sample, output.best_trajectory[0].numpy(), label, out / f"{name}_camera.png")]
         if flow is not None:
             modes = flow.modes(batch, output, planner)
             measure_batch(flow, planner, batch, health, times, output)

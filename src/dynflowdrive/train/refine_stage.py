@@ -1,0 +1,80 @@
+"""The second stage's own fit (``model.refine``, ``train.refine_epochs``; docs/design.md 3.2).
+
+During the steps the refine head sees each sample a few times, on features that keep moving. Its inputs are
+detached, so once the planner is trained the head can be fitted further on the frozen planner's train split,
+on exactly the features it reads at inference: one pass of the planner over the split, then
+``train.refine_epochs`` epochs of the head alone (AdamW at REFINE_LR, batches of REFINE_BATCH, a generator of
+its own seeded by ``seed``). The planner's other tensors do not change.
+
+Dimensions: S train samples, T waypoints, F = D + 3T the head's input width.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from dynflowdrive.config import Config
+from dynflowdrive.data.loader import make_loader
+from dynflowdrive.losses import winner_l1
+from dynflowdrive.model.planner import Planner
+
+REFINE_LR = 1e-3
+REFINE_BATCH = 64
+SEED_OFFSET = 7919  # the stage's generator differs from the data order's, which config.seed also seeds
+
+
+def refine_inputs(planner: Planner, dataset, config: Config, progress: bool = False) -> dict[str, Tensor]:
+    """What the refine head reads on every sample of ``dataset``, in order: features (S, F), base (S, T, 3),
+    gt (S, T, 3), mask (S, T). The planner runs in eval mode on its device; it is left in the mode it had."""
+    device = next(planner.parameters()).device
+    loader = make_loader(dataset, REFINE_BATCH, shuffle=False, workers=config.data.workers)
+    columns: dict[str, list[Tensor]] = {"features": [], "base": [], "gt": [], "mask": []}
+    training = planner.training
+    planner.eval()
+    try:
+        with torch.no_grad():
+            for batch in tqdm(loader, desc="refine stage: reading the planner", unit="batch", disable=not progress):
+                output = planner.forward_batch(batch.to(device))
+                features, base = output.refine_inputs
+                for key, value in (("features", features), ("base", base), ("gt", batch.gt_trajectory),
+                                   ("mask", batch.gt_trajectory_mask)):
+                    columns[key].append(value.float().cpu() if key != "mask" else value.cpu())
+    finally:
+        planner.train(training)
+    return {key: torch.cat(values) for key, values in columns.items()}
+
+
+def fit_refine_head(planner: Planner, dataset, config: Config, progress: bool = False) -> list[float]:
+    """Fit ``planner.refine_head`` for ``config.train.refine_epochs`` epochs on ``dataset`` (the train split).
+
+    Returns:
+        The mean L1 of the refined plan (metres / radians, as L_traj) over each epoch's batches.
+    Raises:
+        ValueError: when the planner has no refine head (``model.refine`` is false).
+    """
+    head = planner.refine_head
+    if head is None:
+        raise ValueError("the planner has no refine head: model.refine is false")
+    data = refine_inputs(planner, dataset, config, progress)
+    device = next(head.parameters()).device
+    generator = torch.Generator().manual_seed(config.seed + SEED_OFFSET)
+    optimiser = torch.optim.AdamW(head.parameters(), lr=REFINE_LR, weight_decay=config.train.weight_decay)
+    first = torch.zeros(REFINE_BATCH, dtype=torch.long, device=device)  # winner_l1's one mode
+    history = []
+    training = head.training
+    head.train()
+    for _ in tqdm(range(config.train.refine_epochs), desc="refine stage: fitting", unit="epoch",
+                  disable=not progress):
+        losses = []
+        for index in torch.randperm(len(data["gt"]), generator=generator).split(REFINE_BATCH):
+            features, base, gt, mask = (data[key][index].to(device) for key in ("features", "base", "gt", "mask"))
+            loss = winner_l1(head.refine(features, base)[:, None], gt, mask, first[: len(index)])
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            losses.append(loss.item())
+        history.append(sum(losses) / len(losses))
+    head.train(training)
+    return history

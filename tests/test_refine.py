@@ -1,0 +1,143 @@
+"""The second stage (model.refine): what it reads, what its loss moves, and what the checkpoint keeps."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from dynflowdrive.losses import trajectory_distance, winner_l1
+from dynflowdrive.model.trajectory_decoder import RefineHead
+from dynflowdrive.train.checkpoint import save_checkpoint
+from dynflowdrive.train.module import PlannerModule
+from tests.test_variants import fake_batch, tiny
+
+
+def test_the_plan_starts_as_the_highest_scoring_mode_and_every_other_part_as_without_the_stage():
+    batch = fake_batch()
+    torch.manual_seed(0)
+    module = PlannerModule(tiny("vanilla", "model.refine=true")).eval()
+    torch.manual_seed(0)
+    plain = PlannerModule(tiny("vanilla")).eval()
+    state = module.planner.state_dict()
+    for name, tensor in plain.planner.state_dict().items():
+        assert torch.equal(state[name], tensor), name  # built last: the planner starts as the one without it
+    assert {name for name in state if name not in plain.planner.state_dict()} == {
+        "refine_head.net.0.weight", "refine_head.net.0.bias", "refine_head.net.2.weight", "refine_head.net.2.bias"}
+    with torch.no_grad():
+        output, reference = module.planner.forward_batch(batch), plain.planner.forward_batch(batch)
+    assert reference.refined is None and output.refined is not None
+    rows = torch.arange(len(batch.command))
+    torch.testing.assert_close(output.best_trajectory, output.trajectories[rows, output.best_mode])
+    torch.testing.assert_close(output.best_trajectory, reference.best_trajectory)
+
+
+def test_the_refine_term_is_the_plans_l1_and_its_gradient_reaches_the_refine_head_alone():
+    batch = fake_batch()
+    torch.manual_seed(0)
+    module = PlannerModule(tiny("vanilla", "model.refine=true")).eval()
+    with torch.no_grad():  # a non-zero residual, so that the plan differs from the mode
+        module.planner.refine_head.net[-1].bias.add_(0.3)
+    output, losses = module._losses(batch, stream="val")
+    gt, mask = batch.gt_trajectory, batch.gt_trajectory_mask
+    expected = winner_l1(output.refined[:, None], gt, mask, torch.zeros(len(gt), dtype=torch.long))
+    torch.testing.assert_close(losses["refine"], expected)
+    rows = torch.arange(len(gt))
+    assert not torch.allclose(output.refined, output.trajectories[rows, output.best_mode])
+    torch.manual_seed(0)
+    plain = PlannerModule(tiny("vanilla")).eval()
+    _, plain_losses = plain._losses(batch, stream="val")
+    torch.testing.assert_close(losses["loss"], plain_losses["loss"] + expected)  # weight 1, nothing else changes
+    module.zero_grad()
+    losses["refine"].backward()
+    head = [p.grad for p in module.planner.refine_head.parameters()]
+    assert all(g is not None for g in head) and any(g.abs().sum() > 0 for g in head)
+    others = [p for name, p in module.planner.named_parameters() if not name.startswith("refine_head.")]
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in others)
+
+
+def test_the_head_refines_the_mode_it_is_given_and_learns_a_known_offset():
+    # the GT is the chosen mode moved 1 m forward and 0.5 m left: a few hundred steps learn that offset
+    torch.manual_seed(0)
+    head = RefineHead(width=8, num_future=6, scale=10.0)
+    queries, trajectories = torch.randn(64, 3, 8), torch.randn(64, 3, 6, 3) * 5
+    chosen = torch.randint(3, (64,))
+    rows = torch.arange(64)
+    gt = trajectories[rows, chosen] + torch.tensor([1.0, 0.5, 0.0])
+    mask = torch.ones(64, 6, dtype=torch.bool)
+    other = (chosen + 1) % 3
+    for modes in (chosen, other):  # at zero residual, the plan is exactly the mode it is given
+        torch.testing.assert_close(head(queries, trajectories, modes), trajectories[rows, modes])
+    optimiser = torch.optim.Adam(head.parameters(), lr=3e-3)
+    for _ in range(300):
+        loss = winner_l1(head(queries, trajectories, chosen)[:, None], gt, mask, torch.zeros(64, dtype=torch.long))
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    error = trajectory_distance(head(queries, trajectories, chosen)[:, None], gt, mask)[:, 0]
+    assert error.mean() < 0.15  # from 1.12 m (the offset's length) before training
+
+
+def test_the_checkpoint_keeps_the_refine_head_and_the_exported_planner_plans_the_same(tmp_path):
+    from dynflowdrive.train.checkpoint import load_planner
+    from tests.fakes import predict
+    from tests.test_variants import fake_data
+
+    torch.manual_seed(0)
+    module = PlannerModule(tiny("vanilla", "model.refine=true")).eval()
+    with torch.no_grad():
+        module.planner.refine_head.net[-1].bias.add_(0.2)
+    planner, _ = load_planner(save_checkpoint(tmp_path / "export", module.planner, module.config))
+    assert planner.refine_head is not None
+    samples = fake_data(4, seed=3)
+    exported, original = predict(planner, samples), predict(module.planner, samples)
+    for key in original:
+        assert (exported[key] == original[key]).all(), key
+
+
+def test_the_stage_fits_the_head_alone_deterministically_and_lowers_the_plans_l1():
+    from dynflowdrive.train.refine_stage import fit_refine_head, refine_inputs
+    from tests.test_variants import fake_data
+
+    data = fake_data(32, seed=5)
+    torch.manual_seed(0)
+    module = PlannerModule(tiny("vanilla", "model.refine=true", "train.refine_epochs=40"))
+    before = {name: tensor.clone() for name, tensor in module.planner.state_dict().items()}
+    inputs = refine_inputs(module.planner, data, module.config)
+    assert inputs["features"].shape == (32, 32 + 6 * 3) and inputs["base"].shape == (32, 6, 3)
+    history = fit_refine_head(module.planner, data, module.config)
+    assert len(history) == 40 and history[-1] < 0.5 * history[0]
+    after = module.planner.state_dict()
+    moved = {name for name in after if not torch.equal(after[name], before[name])}
+    assert moved and all(name.startswith("refine_head.") for name in moved)
+    again = PlannerModule(tiny("vanilla", "model.refine=true", "train.refine_epochs=40"))
+    again.planner.load_state_dict(before)
+    assert fit_refine_head(again.planner, data, again.config) == history  # its own seeded generator
+    for name, tensor in again.planner.state_dict().items():
+        assert torch.equal(tensor, after[name]), name
+
+
+def test_training_runs_the_stage_before_the_final_checkpoint_and_only_with_the_switch(tmp_path):
+    from safetensors.torch import load_file
+
+    from dynflowdrive.train.checkpoint import read_checkpoint
+    from dynflowdrive.train.loop import train
+    from dynflowdrive.train.refine_stage import fit_refine_head
+    from tests.test_variants import fake_data
+
+    data = fake_data(16, seed=4)
+    runs = {}
+    for epochs in (0, 3):
+        config = tiny("vanilla", "model.refine=true", f"train.refine_epochs={epochs}", "train.max_steps=4")
+        runs[epochs] = load_file(str(train(config, tmp_path / f"e{epochs}", data, verbose=False)))
+    refined = {name for name in runs[0] if not torch.equal(runs[0][name], runs[3][name])}
+    assert refined and all(name.startswith("refine_head.") for name in refined)  # the steps are the same
+    _, record = read_checkpoint(tmp_path / "e3" / "checkpoints" / "last")
+    assert "train/refine_stage" in record["metrics"]
+    # the stage is fit_refine_head on the trained planner: the same head from the 0-epoch run's weights
+    module = PlannerModule(config)
+    module.planner.load_state_dict(runs[0])
+    fit_refine_head(module.planner, data, config)
+    for name, tensor in module.planner.state_dict().items():
+        assert torch.equal(tensor, runs[3][name]), name
+    with pytest.raises(ValueError, match="model.refine is false"):
+        fit_refine_head(PlannerModule(tiny("vanilla")).planner, data, config)
