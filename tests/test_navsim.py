@@ -28,6 +28,7 @@ from dynflowdrive.data.synthetic.dataset import SyntheticDataset
 from dynflowdrive.data.synthetic.generate import generate_dataset
 from dynflowdrive.data.synthetic.lidar import bev_histogram
 from dynflowdrive.data.synthetic.logs import SyntheticLogs
+from dynflowdrive.errors import UserError
 from dynflowdrive.evaluation import navsim_agent
 from dynflowdrive.evaluation.evaluate import evaluate_open_loop, expert, pdm_logs
 from dynflowdrive.metrics import pdm
@@ -270,10 +271,9 @@ def test_navsim_inputs_become_the_features_of_the_same_sample(samples):
         navsim_data.features_from_agent_input(empty, settings)
 
 
-@pytest.mark.parametrize("refine", [False, True])
-def test_targets_and_the_loss_equal_our_training_module(samples, refine):
+def test_targets_and_the_loss_equal_our_training_module(samples):
     torch.manual_seed(0)
-    config = small_config(*(["model.refine=true"] if refine else []))
+    config = small_config()
     agent = navsim_agent.AgentCore(config, training=True)
     settings = agent.settings
     future = types.SimpleNamespace(poses=samples[0].gt_trajectory)
@@ -289,11 +289,14 @@ def test_targets_and_the_loss_equal_our_training_module(samples, refine):
     torch.testing.assert_close(loss, expected, rtol=1e-6, atol=1e-6)
     loss.backward()
     assert agent.planner.encoder.lidar.projection.weight.grad.abs().sum() > 0
-    if refine:  # the devkit's loss trains the second stage too
-        assert agent.planner.refine_head.net[-1].weight.grad.abs().sum() > 0  # its first layer waits on the zero last
     optimiser = agent.get_optimizers()
     assert isinstance(optimiser, torch.optim.AdamW) and optimiser.defaults["lr"] == 1e-4
     assert optimiser.defaults["weight_decay"] == 0.0  # Adam 1e-4
+
+
+def test_training_with_the_refine_stage_is_refused_since_the_devkit_does_not_run_it():
+    with pytest.raises(UserError, match="model.refine.*devkit"):
+        navsim_agent.AgentCore(small_config("model.refine=true"), training=True)
 
 
 def test_dynflowdrive_agent_trains_with_its_world_model(samples):

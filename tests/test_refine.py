@@ -31,34 +31,27 @@ def test_the_plan_starts_as_the_highest_scoring_mode_and_every_other_part_as_wit
     torch.testing.assert_close(output.best_trajectory, reference.best_trajectory)
 
 
-def test_the_refine_term_is_the_plans_l1_and_its_gradient_reaches_the_refine_head_alone():
+def test_no_loss_reaches_the_head_during_the_steps_and_the_optimiser_leaves_it_out():
     batch = fake_batch()
     torch.manual_seed(0)
     module = PlannerModule(tiny("vanilla", "model.refine=true")).eval()
-    with torch.no_grad():  # a non-zero residual, so that the plan differs from the mode
-        module.planner.refine_head.net[-1].bias.add_(0.3)
-    output, losses = module._losses(batch, stream="val")
-    gt, mask = batch.gt_trajectory, batch.gt_trajectory_mask
-    expected = winner_l1(output.refined[:, None], gt, mask, torch.zeros(len(gt), dtype=torch.long))
-    torch.testing.assert_close(losses["refine"], expected)
-    rows = torch.arange(len(gt))
-    assert not torch.allclose(output.refined, output.trajectories[rows, output.best_mode])
     torch.manual_seed(0)
     plain = PlannerModule(tiny("vanilla")).eval()
+    output, losses = module._losses(batch, stream="val")
     _, plain_losses = plain._losses(batch, stream="val")
-    torch.testing.assert_close(losses["loss"], plain_losses["loss"] + expected)  # weight 1, nothing else changes
-    module.zero_grad()
-    losses["refine"].backward()
-    head = [p.grad for p in module.planner.refine_head.parameters()]
-    assert all(g is not None for g in head) and any(g.abs().sum() > 0 for g in head)
-    others = [p for name, p in module.planner.named_parameters() if not name.startswith("refine_head.")]
-    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in others)
+    torch.testing.assert_close(losses["loss"], plain_losses["loss"])  # no term of its own
+    assert output.refined is not None and not output.refined.requires_grad
+    assert not any(p.requires_grad for p in module.planner.refine_head.parameters())
+    from dynflowdrive.train.schedule import adamw
+
+    optimised = {id(p) for group in adamw(module.parameters(), 1e-3, 0.0).param_groups for p in group["params"]}
+    assert not any(id(p) in optimised for p in module.planner.refine_head.parameters())
 
 
 def test_the_head_refines_the_mode_it_is_given_and_learns_a_known_offset():
     # the GT is the chosen mode moved 1 m forward and 0.5 m left: a few hundred steps learn that offset
     torch.manual_seed(0)
-    head = RefineHead(width=8, num_future=6, scale=10.0)
+    head = RefineHead(width=8, num_future=6, scale=10.0).requires_grad_(True)  # as the refine stage does
     queries, trajectories = torch.randn(64, 3, 8), torch.randn(64, 3, 6, 3) * 5
     chosen = torch.randint(3, (64,))
     rows = torch.arange(64)
@@ -116,7 +109,7 @@ def test_the_stage_fits_the_head_alone_deterministically_and_lowers_the_plans_l1
         assert torch.equal(tensor, after[name]), name
 
 
-def test_training_runs_the_stage_before_the_final_checkpoint_and_only_with_the_switch(tmp_path):
+def test_training_runs_the_stage_after_steps_identical_to_the_planner_without_it(tmp_path):
     from safetensors.torch import load_file
 
     from dynflowdrive.train.checkpoint import read_checkpoint
@@ -125,19 +118,29 @@ def test_training_runs_the_stage_before_the_final_checkpoint_and_only_with_the_s
     from tests.test_variants import fake_data
 
     data = fake_data(16, seed=4)
-    runs = {}
-    for epochs in (0, 3):
-        config = tiny("vanilla", "model.refine=true", f"train.refine_epochs={epochs}", "train.max_steps=4")
-        runs[epochs] = load_file(str(train(config, tmp_path / f"e{epochs}", data, verbose=False)))
-    refined = {name for name in runs[0] if not torch.equal(runs[0][name], runs[3][name])}
-    assert refined and all(name.startswith("refine_head.") for name in refined)  # the steps are the same
-    _, record = read_checkpoint(tmp_path / "e3" / "checkpoints" / "last")
+    plain_config = tiny("vanilla", "train.max_steps=4")
+    config = tiny("vanilla", "model.refine=true", "train.refine_epochs=3", "train.max_steps=4")
+    plain = load_file(str(train(plain_config, tmp_path / "plain", data, verbose=False)))
+    refined = load_file(str(train(config, tmp_path / "refined", data, verbose=False)))
+    for name, tensor in plain.items():  # the steps are the same, bit for bit
+        assert torch.equal(tensor, refined[name]), name
+    assert refined["refine_head.net.2.weight"].abs().sum() > 0  # fitted after them
+    _, record = read_checkpoint(tmp_path / "refined" / "checkpoints" / "last")
     assert "train/refine_stage" in record["metrics"]
-    # the stage is fit_refine_head on the trained planner: the same head from the 0-epoch run's weights
+    # the stage is fit_refine_head on the trained planner, whose head training initialised from config.seed
+    torch.manual_seed(config.seed)
     module = PlannerModule(config)
-    module.planner.load_state_dict(runs[0])
+    module.planner.load_state_dict({**module.planner.state_dict(), **plain}, strict=True)
     fit_refine_head(module.planner, data, config)
     for name, tensor in module.planner.state_dict().items():
-        assert torch.equal(tensor, runs[3][name]), name
+        assert torch.equal(tensor, refined[name]), name
     with pytest.raises(ValueError, match="model.refine is false"):
-        fit_refine_head(PlannerModule(tiny("vanilla")).planner, data, config)
+        fit_refine_head(PlannerModule(plain_config).planner, data, config)
+
+
+def test_refine_without_stage_epochs_is_a_one_line_error_naming_the_field():
+    from dynflowdrive.config import ConfigError
+
+    with pytest.raises(ConfigError, match="train.refine_epochs") as error:
+        tiny("vanilla", "model.refine=true", "train.refine_epochs=0")
+    assert "\n" not in str(error.value)

@@ -156,9 +156,9 @@ class ModelConfig:
     # (model/route_head.py, trained by loss.route_weight) and reads them beside the ego status: the road ahead as
     # an explicit input, as a map-reading planner would
     route_input: int = 0
-    # a second stage: a head reads the highest-scoring mode's query and poses (both detached) and adds a residual
-    # to its poses, trained by L1 to the GT on that mode only; the plan is the refined mode. The choice among
-    # the modes still decides which mode is refined, so the selection keeps its effect on the plan
+    # a second stage: a head reads the highest-scoring mode's query and poses and adds a residual to its poses;
+    # the plan is the refined mode. It is fitted after the steps (train.refine_epochs) by the L1 of the plan, on
+    # the frozen planner. The choice among the modes still decides which mode is refined
     refine: bool = False
     ego_status_dim: int = 5  # E, see data.sample.EGO_STATUS_FIELDS
     history: bool = False  # the backbone also sees the change since prev_images (needs data.history: true)
@@ -233,9 +233,8 @@ class TrainConfig:
     num_nodes: int = 1
     strategy: Literal["auto", "ddp", "ddp_find_unused_parameters_true"] = "auto"  # Lightning's; auto is DDP
     # when devices * num_nodes > 1
-    # with model.refine: once the steps are done, the refine head is fitted this many epochs more on the frozen
-    # planner's train split (train/refine_stage.py); its loss moves that head alone, so it can go on where the
-    # steps left it. 0: the head keeps what it learned during the steps
+    # with model.refine: once the steps are done, the refine head (frozen until then) is fitted this many epochs
+    # on the frozen planner's train split (train/refine_stage.py); 30 chosen on val (results/README.md)
     refine_epochs: int = 30
 
     @property
@@ -485,6 +484,8 @@ class Config:
                "or model.lidar and model.history false")
         _check(not (self.model.lidar and self.data_source == "synthetic" and not self.world.lidar), "model.lidar",
                "needs world.lidar: true (the synthetic world writes lidar_bev only then), got world.lidar false")
+        _check(not self.model.refine or self.train.refine_epochs >= 1, "train.refine_epochs",
+               f"must be >= 1 with model.refine (the refine stage alone fits the head), got {self.train.refine_epochs}")
         route_input = self.model.route_input
         _check(not route_input or self.loss.route_weight > 0, "loss.route_weight",
                f"must be > 0 with model.route_input {route_input} (the route head learns the route from it), got 0")

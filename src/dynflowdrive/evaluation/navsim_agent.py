@@ -40,6 +40,7 @@ from dynflowdrive.data.navsim import (
     features_from_agent_input,
     targets_from_scene,
 )
+from dynflowdrive.errors import UserError
 from dynflowdrive.model.planner import Planner, PlannerOutput, build_planner
 from dynflowdrive.train.schedule import adamw
 
@@ -105,6 +106,10 @@ class AgentCore(nn.Module):
         self.settings = agent_settings(self.config, training and self.config.world_model.kind != "none",
                                        current_frame)
         self.module = None
+        if training and self.config.model.refine:
+            raise UserError("model.refine: the refine head is fitted by `dynflowdrive train` after its steps "
+                            "(train.refine_epochs), which the NavSim devkit's trainer does not run; train with "
+                            "model.refine: false here")
         if training:
             from dynflowdrive.train.module import PlannerModule
 
@@ -181,8 +186,8 @@ class AgentCore(nn.Module):
 
         Returns:
             trajectory (B, 8, 3) on the features' device; trajectories (B, N, 8, 3), scores (B, N),
-            all_trajectories (B, Nm, N, 8, 3), all_scores (B, Nm, N), scene (B, Ns, D); with ``model.refine``
-            also refined (B, 8, 3), the chosen mode refined (the plan).
+            all_trajectories (B, Nm, N, 8, 3), all_scores (B, Nm, N), scene (B, Ns, D). With ``model.refine``
+            the trajectory is the chosen mode refined.
         """
         model = self.config.model
         device = next(self.planner.parameters()).device
@@ -190,13 +195,9 @@ class AgentCore(nn.Module):
         output = self.planner(inputs["images"], inputs["intrinsics"], inputs["extrinsics"], inputs["command"],
                               ego_status=inputs["ego_status"] if model.ego_status else None,
                               prev_images=inputs.get("prev_images"), lidar_bev=inputs.get("lidar_bev"))
-        predictions = {"trajectory": output.best_trajectory.to(features["images"].device),
-                       "trajectories": output.trajectories, "scores": output.scores,
-                       "all_trajectories": output.all_trajectories, "all_scores": output.all_scores,
-                       "scene": output.scene}
-        if output.refined is not None:
-            predictions["refined"] = output.refined
-        return predictions
+        return {"trajectory": output.best_trajectory.to(features["images"].device),
+                "trajectories": output.trajectories, "scores": output.scores,
+                "all_trajectories": output.all_trajectories, "all_scores": output.all_scores, "scene": output.scene}
 
     def compute_loss(self, features: dict[str, Tensor], targets: dict[str, Tensor],
                      predictions: dict[str, Tensor]) -> Tensor:
@@ -204,7 +205,7 @@ class AgentCore(nn.Module):
         if self.module is None:
             raise ValueError("the agent was built with training=False: it has no loss")
         output = PlannerOutput(predictions["trajectories"], predictions["scores"], predictions["all_trajectories"],
-                               predictions["all_scores"], predictions["scene"], refined=predictions.get("refined"))
+                               predictions["all_scores"], predictions["scene"])
         return self.module._losses(batch_from_features(features, targets), output)[1]["loss"]
 
     def get_optimizers(self) -> torch.optim.Optimizer:

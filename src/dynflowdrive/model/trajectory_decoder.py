@@ -149,8 +149,10 @@ class TrajectoryDecoder(nn.Module):
 class RefineHead(nn.Module):
     """``model.refine``: the chosen mode's query and poses -> a residual to its poses (docs/design.md 3.2).
 
-    Both inputs are detached, so its loss (L1 to the GT on the chosen mode) trains this head alone: the modes and
-    the scores learn as without it. Its last layer starts at zero, so the plan starts as the chosen mode.
+    Its parameters are frozen while the planner trains (no loss reaches them; the optimiser and DDP leave them
+    out), so the planner's steps are those of the planner without it. ``train/refine_stage.py`` then fits it
+    on the frozen planner, on the features it reads, detached. Its last layer starts at zero: an unfitted head
+    plans the chosen mode.
     """
 
     def __init__(self, width: int, num_future: int, scale: float) -> None:
@@ -160,6 +162,7 @@ class RefineHead(nn.Module):
         self.net = mlp(width + num_future * 3, width, num_future * 3)
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
+        self.requires_grad_(False)  # the refine stage alone fits it
 
     def inputs(self, queries: Tensor, trajectories: Tensor, chosen: Tensor) -> tuple[Tensor, Tensor]:
         """What the head reads, detached. Args: queries (B, N, D); trajectories (B, N, T, 3); chosen (B,) int64

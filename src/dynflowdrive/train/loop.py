@@ -183,9 +183,10 @@ def check_grid_views(config: Config, views: int) -> None:
 
 class RefineStage(L.Callback):
     """``model.refine``: at the end of training, before the final checkpoint is written, fit the refine head
-    ``train.refine_epochs`` epochs more on the frozen planner's train split (``train/refine_stage.py``). Every
+    ``train.refine_epochs`` epochs on the frozen planner's train split (``train/refine_stage.py``). Every
     process fits the same head from the same data and seed; rank 0 writes it. Its last epoch's L1 is logged as
-    ``train/refine_stage`` and so lands in the checkpoint's metrics."""
+    ``train/refine_stage`` and so lands in the checkpoint's metrics. ``last`` holds the fitted head; ``best``,
+    written during the steps, holds the unfitted one (it plans the chosen mode as it is)."""
 
     def __init__(self, data_train: Dataset, config: Config, verbose: bool) -> None:
         self.data_train, self.config, self.verbose = data_train, config, verbose
@@ -218,7 +219,7 @@ def _fit(config: Config, out_dir: Path, data_train: Dataset, data_val: Dataset |
     val_loader = None if data_val is None else make_loader(
         data_val, local_batch, shuffle=False, workers=workers, sampler=EpochSampler(len(data_val), False, pad=False))
     checkpoints = SafetensorsCheckpoint(out_dir / "checkpoints", config, input_spec(first))
-    stages = [RefineStage(data_train, config, verbose)] if config.model.refine and config.train.refine_epochs else []
+    stages = [RefineStage(data_train, config, verbose)] if config.model.refine else []
     csv_rows = None if restored is None else read_csv_rows(out_dir / "csv" / "metrics.csv", restored["global_step"])
     state = ResumeState(resume_path, train_config.resume_every, sampler, train_config.batch_size, csv_rows)
     extra = [TQDMProgressBar(refresh_rate=config.train.log_every)] if verbose else []

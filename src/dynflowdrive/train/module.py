@@ -163,13 +163,9 @@ class PlannerModule(L.LightningModule):
         loss = total_loss(trajectory, score, reconstruction, flow, config.loss.score_weight,
                           config.world_model.rec_weight, config.world_model.flow_weight)
         loss = loss + config.loss.route_weight * route
-        refine = zero
-        if output.refined is not None:  # model.refine: L1 of the refined plan; it trains the refine head alone
-            refine = winner_l1(output.refined[:, None], gt, mask, torch.zeros_like(closest))
-            loss = loss + refine
         return output, {"loss": loss, "trajectory": trajectory, "score": score, "rec": reconstruction,
                         "flow": flow, "stability": stability, "latent_change": change, "route": route,
-                        "refine": refine, "selected": selected, "closest": closest}
+                        "selected": selected, "closest": closest}
 
     @property
     def _distributed(self) -> bool:
@@ -182,8 +178,6 @@ class PlannerModule(L.LightningModule):
             names.append("latent_change")
         if self.config.loss.route_weight > 0:
             names.append("route")
-        if self.config.model.refine:
-            names.append("refine")
         sync = self._distributed  # the mean over processes: the global batch's value
         for name in names:
             self.log(f"{prefix}/{name}", losses[name], batch_size=batch_size, prog_bar=name == "loss", sync_dist=sync)

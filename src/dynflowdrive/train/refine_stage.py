@@ -1,10 +1,11 @@
-"""The second stage's own fit (``model.refine``, ``train.refine_epochs``; docs/design.md 3.2).
+"""The second stage's fit (``model.refine``, ``train.refine_epochs``; docs/design.md 3.2).
 
-During the steps the refine head sees each sample a few times, on features that keep moving. Its inputs are
-detached, so once the planner is trained the head can be fitted further on the frozen planner's train split,
-on exactly the features it reads at inference: one pass of the planner over the split, then
-``train.refine_epochs`` epochs of the head alone (AdamW at REFINE_LR, batches of REFINE_BATCH, a generator of
-its own seeded by ``seed``). The planner's other tensors do not change.
+The refine head is frozen while the planner trains, so the planner learns exactly as without it. Once the
+steps are done the head is fitted on the frozen planner's train split, on exactly the features it reads at
+inference: one pass of the planner over the split, then ``train.refine_epochs`` epochs of the head alone
+(AdamW at REFINE_LR, batches of REFINE_BATCH, a generator of its own seeded by ``seed``). Fitting it during
+the steps instead, on features that keep moving, was measured worse (results/README.md, "Select, then
+refine"). The planner's other tensors do not change.
 
 Dimensions: S train samples, T waypoints, F = D + 3T the head's input width.
 """
@@ -60,11 +61,11 @@ def fit_refine_head(planner: Planner, dataset, config: Config, progress: bool = 
     data = refine_inputs(planner, dataset, config, progress)
     device = next(head.parameters()).device
     generator = torch.Generator().manual_seed(config.seed + SEED_OFFSET)
+    training = head.training
+    head.train().requires_grad_(True)
     optimiser = torch.optim.AdamW(head.parameters(), lr=REFINE_LR, weight_decay=config.train.weight_decay)
     first = torch.zeros(REFINE_BATCH, dtype=torch.long, device=device)  # winner_l1's one mode
     history = []
-    training = head.training
-    head.train()
     for _ in tqdm(range(config.train.refine_epochs), desc="refine stage: fitting", unit="epoch",
                   disable=not progress):
         losses = []
@@ -76,5 +77,5 @@ def fit_refine_head(planner: Planner, dataset, config: Config, progress: bool = 
             optimiser.step()
             losses.append(loss.item())
         history.append(sum(losses) / len(losses))
-    head.train(training)
+    head.train(training).requires_grad_(False)
     return history
