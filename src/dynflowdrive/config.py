@@ -234,8 +234,8 @@ class TrainConfig:
     strategy: Literal["auto", "ddp", "ddp_find_unused_parameters_true"] = "auto"  # Lightning's; auto is DDP
     # when devices * num_nodes > 1
     # with model.refine: once the steps are done, the refine head (frozen until then) is fitted this many epochs
-    # on the frozen planner's train split (train/refine_stage.py); 30 chosen on val (results/README.md)
-    refine_epochs: int = 30
+    # on the frozen planner's train split (train/refine_stage.py); 60 chosen on val (results/README.md)
+    refine_epochs: int = 60
 
     @property
     def world_size(self) -> int:
