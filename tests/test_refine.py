@@ -12,12 +12,17 @@ from dynflowdrive.train.module import PlannerModule
 from tests.test_variants import fake_batch, tiny
 
 
-def test_the_plan_starts_as_the_highest_scoring_mode_and_every_other_part_as_without_the_stage():
-    batch = fake_batch()
+def refine_and_plain() -> tuple[PlannerModule, PlannerModule]:
+    """Vanilla modules with and without model.refine from the same seed, in eval mode."""
     torch.manual_seed(0)
     module = PlannerModule(tiny("vanilla", "model.refine=true")).eval()
     torch.manual_seed(0)
-    plain = PlannerModule(tiny("vanilla")).eval()
+    return module, PlannerModule(tiny("vanilla")).eval()
+
+
+def test_the_plan_starts_as_the_highest_scoring_mode_and_every_other_part_as_without_the_stage():
+    batch = fake_batch()
+    module, plain = refine_and_plain()
     state = module.planner.state_dict()
     for name, tensor in plain.planner.state_dict().items():
         assert torch.equal(state[name], tensor), name  # built last: the planner starts as the one without it
@@ -33,10 +38,7 @@ def test_the_plan_starts_as_the_highest_scoring_mode_and_every_other_part_as_wit
 
 def test_no_loss_reaches_the_head_during_the_steps_and_the_optimiser_leaves_it_out():
     batch = fake_batch()
-    torch.manual_seed(0)
-    module = PlannerModule(tiny("vanilla", "model.refine=true")).eval()
-    torch.manual_seed(0)
-    plain = PlannerModule(tiny("vanilla")).eval()
+    module, plain = refine_and_plain()
     output, losses = module._losses(batch, stream="val")
     _, plain_losses = plain._losses(batch, stream="val")
     torch.testing.assert_close(losses["loss"], plain_losses["loss"])  # no term of its own
