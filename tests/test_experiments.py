@@ -6,6 +6,7 @@ import dataclasses
 import json
 
 import pytest
+import torch
 
 from dynflowdrive.cli import main
 from dynflowdrive.config import WorldConfig, load_config
@@ -339,3 +340,25 @@ def test_pdm_subscores_are_summarised_per_row_and_tabulated():
     text = reports.markdown_tables((table,), {"t": rows})
     assert "| variant | PDMS | NC | DAC | TTC | EP | C |" in text
     assert "| Vanilla | 80.5 ± 0.7 | 97.0 ± 1.4 | 90.0 ± 0.0 | 85.0 ± 0.0 | 70.0 ± 0.0 | 100.0 ± 0.0 |" in text
+
+
+def test_the_trunk_scale_trains_its_donor_once_and_every_run_takes_over_its_frozen_trunk(world, tmp_path,
+                                                                                          monkeypatch):
+    from safetensors.torch import load_file
+
+    monkeypatch.setitem(suites.SCALES, "tiny_trunk", (*suites.SCALES["small"], "train.max_steps=2",
+                                                      "model.refine=true", "train.refine_epochs=1"))
+    monkeypatch.setitem(runs.TRUNK_SCALES, "tiny_trunk", ("small", 0))
+    assert runs.trunk_overrides("small", world, tmp_path, progress=False) == ()
+    overrides = runs.trunk_overrides("tiny_trunk", world, tmp_path, progress=False)
+    donor = tmp_path / "trunk" / "seed0" / "checkpoints" / "last.safetensors"
+    assert overrides == (f"model.trunk={donor}", f"model.trunk_cache_dir={tmp_path / 'trunk_cache'}")
+    record = runs.run_one(suites.VARIANTS["vanilla"], 1, "tiny_trunk", world, tmp_path / "run", pdm=False,
+                          extra=overrides)
+    trained, given = load_file(record["checkpoint"]), load_file(str(donor))
+    trunk = [name for name in given if name.startswith(("encoder.backbone.", "encoder.projection."))]
+    assert trunk and all(torch.equal(trained[name], given[name]) for name in trunk)
+    assert not torch.equal(trained["encoder.scene_queries"], given["encoder.scene_queries"])
+    assert "refine_head.net.0.weight" in trained
+    monkeypatch.setattr("dynflowdrive.train.loop.train", lambda *a, **k: pytest.fail("the donor was trained again"))
+    assert runs.trunk_overrides("tiny_trunk", world, tmp_path, progress=False) == overrides

@@ -164,6 +164,13 @@ class ModelConfig:
     history: bool = False  # the backbone also sees the change since prev_images (needs data.history: true)
     lidar: bool = False  # LiDAR BEV tokens beside the camera tokens (NavSim setting; data with world.lidar: true)
     lidar_channels: int = 1  # C of the lidar_bev raster
+    # a planner checkpoint (its .safetensors) whose backbone and 1x1 projection the planner takes over frozen: its
+    # features are then computed once per sample and read from a cache (model/trunk_store.py), so a step trains
+    # only the attention and the heads; "" trains the trunk. The exported planner holds the trunk and reads images
+    trunk: str = ""
+    # with trunk: the folder where the features of each split stay, shared by every run with that trunk and data;
+    # "" computes them in memory at the start of each run
+    trunk_cache_dir: str = ""
 
     def __post_init__(self) -> None:
         _at_least(self.width, 8, "width")
@@ -186,6 +193,8 @@ class ModelConfig:
         _at_least(self.route_input, 0, "route_input")
         _check(self.ego_status or not self.route_input, "route_input",
                "needs ego_status: true (the route is read beside it)")
+        _check(bool(self.trunk) or not self.trunk_cache_dir, "trunk_cache_dir",
+               f"needs model.trunk (the checkpoint whose features it keeps), got {self.trunk_cache_dir!r}")
 
 
 @dataclass(frozen=True)

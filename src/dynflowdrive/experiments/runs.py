@@ -18,6 +18,7 @@ from dynflowdrive.experiments.suites import (
     HEALTH_SAMPLES,
     HEALTH_SUITES,
     SUITES,
+    TRUNK_SCALES,
     VARIANTS,
     Variant,
     run_config,
@@ -229,6 +230,22 @@ def run_lock(folder: Path):
     yield False
 
 
+def trunk_overrides(scale: str, data_root: Path, out: Path, progress: bool) -> tuple[str, ...]:
+    """For a scale of TRUNK_SCALES: train (or read) the suite's trunk donor in ``out/trunk`` and return the
+    overrides that give every run its frozen trunk and the suite's feature cache; () for any other scale."""
+    if scale not in TRUNK_SCALES:
+        return ()
+    donor_scale, donor_seed = TRUNK_SCALES[scale]
+    folder = out / "trunk" / f"seed{donor_seed}"
+    with run_lock(folder) as mine:
+        if not mine:
+            raise UserError(f"{folder}: another `ablate` process trains the suite's trunk; rerun when it is done")
+        if progress and not (folder / "metrics.json").is_file():
+            print(f"training the suite's trunk (vanilla, scale {donor_scale}, seed {donor_seed}) in {folder}")
+        record = run_one(VARIANTS["vanilla"], donor_seed, donor_scale, data_root, folder, pdm=False)
+    return f"model.trunk={record['checkpoint']}", f"model.trunk_cache_dir={out / 'trunk_cache'}"
+
+
 def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str | Path, pdm: bool = True,
            progress: bool = True, extra: tuple[str, ...] = (), train: bool = True) -> Path:
     """Run (or resume) every run of a suite and write its tables; returns ``out/tables.md``.
@@ -240,6 +257,7 @@ def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str |
     if suite not in SUITES:
         raise UserError(f"unknown suite {suite!r}; valid: {', '.join(SUITES)}")
     tables, out, data_root = SUITES[suite], Path(out), Path(data_root)
+    extra = (*extra, *trunk_overrides(scale, data_root, out, progress))
     # seed 0 of everything first, then the other seeds of the first (headline) table, then the rest: an
     # interrupted suite has every row, and seed noise where it matters most
     keys, headline, counts = suite_variants(tables), suite_variants(tables[:1]), variant_seeds(tables, seeds)

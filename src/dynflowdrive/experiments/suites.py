@@ -41,6 +41,9 @@ SCALES["long"] = (*SCALES["main"], "train.max_steps=600")
 # The budget at which five seeds agree (test L2 std 0.009 m against 0.18 at 300 steps; results/README.md "A prior
 # from the ego status"): 3,000 steps (6 epochs) with every command's modes on the ego-status prior
 SCALES["converged"] = (*SCALES["main"], "model.ego_prior=true", "train.max_steps=3000")
+# The planner that reads the route it predicts (results/README.md "Reading the road ahead"), at the converged budget
+ROUTE = ("model.route_input=10", "loss.route_weight=0.3", "data.route_points=10")
+SCALES["route"] = (*SCALES["converged"], *ROUTE)
 # The world-model switches of the recommended reading (configs/dynflowdrive.yaml against dynflowdrive_paper.yaml)
 RECOMMENDED = ("world_model.features=grid", "world_model.loss_modes=gt")
 DEFAULT_REGULARISER = PdmConfig().velocity_regulariser
@@ -56,6 +59,12 @@ LIVE = (*CONV_FIELD, "world_model.zero_time_share=0.5")
 # 2.4x (bench/RESULTS.md); the "cost" suite measures what it does to accuracy
 LEAN_WORLD_MODEL = ("world_model.width=64", "world_model.feedforward=128", "world_model.layers=1",
                     "world_model.latent_pool=4")
+# The suite's budget (results/README.md "A frozen trunk"): every run takes over the perception trunk of one run
+# at scale "route" (trained once per suite folder, TRUNK_SCALES), frozen, its features computed once per sample;
+# it trains the attention layers and the heads for 2,000 steps at lr 1e-3 (chosen on val), then the refine
+# stage, with the lean world model (a step of 1.8x vanilla's instead of 4.6x with a frozen trunk)
+SCALES["trunk"] = (*SCALES["route"], *LEAN_WORLD_MODEL, "model.refine=true", "train.lr=1e-3", "train.max_steps=2000")
+TRUNK_SCALES = {"trunk": ("route", 0)}  # scale -> (the donor run's scale, its seed)
 
 
 @dataclass(frozen=True)

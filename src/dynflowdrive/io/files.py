@@ -33,6 +33,16 @@ def sha256(path: Path) -> str:
         return hashlib.file_digest(handle, "sha256").hexdigest()
 
 
+def module_digest(module: torch.nn.Module) -> str:
+    """Hex SHA-256 over a module's state (names, shapes and values): the key of what a frozen module computes."""
+    digest = hashlib.sha256()
+    for name, tensor in sorted(module.state_dict().items()):
+        digest.update(name.encode())
+        digest.update(str(tuple(tensor.shape)).encode())
+        digest.update(tensor.detach().float().cpu().numpy().tobytes())
+    return digest.hexdigest()
+
+
 def read_json(path: Path) -> Any:
     """A JSON file's document, decoded with the cyclic garbage collector paused.
 

@@ -21,7 +21,7 @@ from safetensors import safe_open
 from safetensors.torch import save
 from tqdm import tqdm
 
-from dynflowdrive.io.files import atomic_write_bytes
+from dynflowdrive.io.files import atomic_write_bytes, module_digest
 from dynflowdrive.model.world_features import COUNTERFACTUAL_SUFFIX, NEXT_SUFFIX, FrozenVaeLatents, encode_views
 
 FORMAT = 1
@@ -29,12 +29,7 @@ FORMAT = 1
 
 def vae_digest(features: FrozenVaeLatents) -> str:
     """sha256 over the VAE's weights (names, shapes and values): one file per distinct VAE."""
-    digest = hashlib.sha256()
-    for name, tensor in sorted(features.vae.state_dict().items()):
-        digest.update(name.encode())
-        digest.update(str(tuple(tensor.shape)).encode())
-        digest.update(tensor.detach().float().cpu().numpy().tobytes())
-    return digest.hexdigest()
+    return module_digest(features.vae)
 
 
 def store_path(cache_dir: str | Path, features: FrozenVaeLatents, dataset) -> Path:

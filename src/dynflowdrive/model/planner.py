@@ -86,7 +86,7 @@ class Planner(nn.Module):
 
     def forward(self, images: Tensor, intrinsics: Tensor, extrinsics: Tensor, command: Tensor,
                 ego_status: Tensor | None = None, prev_images: Tensor | None = None,
-                lidar_bev: Tensor | None = None) -> PlannerOutput:
+                lidar_bev: Tensor | None = None, trunk_features: Tensor | None = None) -> PlannerOutput:
         """Plan from the current frame.
 
         Args:
@@ -97,12 +97,14 @@ class Planner(nn.Module):
             ego_status: (B, E), given exactly when model.ego_status is true.
             prev_images: (B, V, 3, H, W) uint8 cameras one key frame before t, exactly when model.history.
             lidar_bev: (B, C, Hb, Wb) LiDAR raster at t, exactly when model.lidar.
+            trunk_features: (B, V, D, h, w) the frozen trunk's features of ``images`` (``model.trunk``'s cache),
+                or None to compute them from the images.
         Returns:
             The command's and every command's trajectories and scores.
         """
         if command.shape != images.shape[:1]:
             raise ValueError(f"command must be (B,) with B={images.shape[0]}, got {tuple(command.shape)}")
-        scene = self.encoder(images, intrinsics, extrinsics, prev_images, lidar_bev)  # (B, Ns, D)
+        scene = self.encoder(images, intrinsics, extrinsics, prev_images, lidar_bev, trunk_features)  # (B, Ns, D)
         route = None
         if self.route_head is not None and ego_status is not None:
             route = self.route_head(scene, command)  # (B, P, 2) metres
@@ -126,14 +128,18 @@ class Planner(nn.Module):
         )
 
     def forward_batch(self, batch: Batch) -> PlannerOutput:
-        """:meth:`forward` on the inputs of a Batch; ego status, past frames, LiDAR only when the model uses them."""
+        """:meth:`forward` on the inputs of a Batch; ego status, past frames, LiDAR only when the model uses them,
+        and the trunk's features from the encoder's cache when it holds every sample of the batch."""
         ego_status = batch.ego_status if self.config.ego_status else None
+        trunk_features = self.encoder.cached_trunk([meta.get("token", "") for meta in batch.meta])
+        if trunk_features is not None:
+            trunk_features = trunk_features.to(batch.images.device, non_blocking=True)
         prev_images = _input(batch, "prev_images", self.config.history, "model.history",
                              "load the data with data.history: true")
         lidar_bev = _input(batch, "lidar_bev", self.config.lidar, "model.lidar",
                            "use data generated with world.lidar: true")
         return self(batch.images, batch.intrinsics, batch.extrinsics, batch.command, ego_status, prev_images,
-                    lidar_bev)
+                    lidar_bev, trunk_features)
 
     def plan(self, batch: Batch) -> Tensor:
         """The planned trajectories (B, T, 3) of a Batch on the planner's device (``evaluate.PlannerFn``)."""

@@ -134,6 +134,19 @@ def prepare_world_latents(module: PlannerModule, config: Config, data_train: Dat
                                 progress=verbose)
 
 
+def prepare_trunk(module: PlannerModule, config: Config, datasets: Sequence[Dataset | None], verbose: bool) -> None:
+    """With ``model.trunk``, fill the scene encoder's cache with the frozen trunk's features of every sample of
+    ``datasets`` (read from ``model.trunk_cache_dir`` when an earlier run wrote them; model/trunk_store.py)."""
+    if not config.model.trunk:
+        return
+    from dynflowdrive.model.trunk_store import prepare_trunk_features
+
+    for dataset in datasets:
+        if dataset is not None:
+            prepare_trunk_features(module.planner.encoder, dataset, config.model.trunk_cache_dir,
+                                   config.data.workers, progress=verbose)
+
+
 def train(config: Config, out_dir: str | Path, data_train: Dataset, data_val: Dataset | None = None, *,
           verbose: bool = True, callbacks: Sequence[L.Callback] = (), resume: bool = False,
           overwrite: bool = False) -> Path:
@@ -212,6 +225,7 @@ def _fit(config: Config, out_dir: Path, data_train: Dataset, data_val: Dataset |
     L.seed_everything(config.seed, workers=True, verbose=False)
     module = PlannerModule(config)
     prepare_world_latents(module, config, data_train, verbose)
+    prepare_trunk(module, config, (data_train, data_val), verbose)
     local_batch = train_config.batch_size // train_config.world_size
     sampler = EpochSampler(len(data_train), shuffle=True, seed=config.seed)
     train_loader = make_loader(data_train, local_batch, shuffle=True, workers=workers, seed=config.seed,

@@ -80,6 +80,11 @@ class PlannerModule(L.LightningModule):
         self.save_hyperparameters(config_to_dict(config))  # plain containers only
         model, world = config.model, config.world_model
         self.planner = build_planner(model, config.data.num_future)
+        if model.trunk:  # after the planner's own initialisation, so that its other parts start as without it
+            from dynflowdrive.model.trunk_store import load_trunk
+            from dynflowdrive.train.checkpoint import read_checkpoint
+
+            load_trunk(self.planner.encoder, read_checkpoint(model.trunk)[0], model.trunk)
         self.world_features = None
         with torch.random.fork_rng(devices=[]):  # the world's parts initialise apart from the planner's stream
             torch.manual_seed(config.seed + INIT_STREAM)
