@@ -15,7 +15,8 @@ the forward, backward, optimiser); with ``--flops`` the floating-point operation
 table of the last variant. The step-time ratio of the last variant to the first is printed last.
 
 A variant is a config name, optionally with overrides of its own after ``+`` signs
-(``dynflowdrive+world_model.features=grid``).
+(``dynflowdrive+world_model.features=grid``). With ``model.trunk`` (a frozen trunk) the batch's trunk features
+are cached first, as a training run does for its split.
 
 Usage: PYTHONPATH=. python bench/bench_train_step.py [--steps 10] [--variants vanilla dynflowdrive]
        [--no-cache] [--batch 8] [--data DIR] [--set KEY=VALUE ...] [--flops] [--profile]
@@ -35,7 +36,7 @@ from unittest import mock
 import torch
 
 import dynflowdrive.train.world_terms as module_namespace
-from common import CACHED, build_module, fill_counterfactuals, machine, make_batch, synchronizer
+from common import CACHED, build_module, fill_counterfactuals, fill_trunk, machine, make_batch, synchronizer
 from dynflowdrive.model.flow_world_model import FlowRollout
 from dynflowdrive.train.module import PlannerModule
 from dynflowdrive.train.schedule import adamw
@@ -188,6 +189,7 @@ def main() -> None:
             module.planner.encoder.backbone.to(memory_format=torch.channels_last)
         batch = make_batch(args.batch, args.data, args.views, args.height, args.width, module.config.data)
         fill_counterfactuals(module, batch)
+        fill_trunk(module, batch)
         optimizer = adamw(module.parameters(), module.config.train.lr, module.config.train.weight_decay,
                           fused=not args.bf16)  # as training: fused at full precision only
         runs[name] = (module, optimizer, batch.to(device), [])

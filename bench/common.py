@@ -64,6 +64,19 @@ def build_module(variant: str, overrides: list[str], device: torch.device, seed:
     return PlannerModule(config).train().to(device)
 
 
+def fill_trunk(module: PlannerModule, batch: Batch) -> None:
+    """With ``model.trunk``, put the frozen trunk's features of ``batch`` in the scene encoder's cache, as a training
+    run's start does for its whole split (model/trunk_store.py); samples without a token get one."""
+    if not module.config.model.trunk:
+        return
+    encoder = module.planner.encoder
+    with torch.no_grad():
+        features = encoder.trunk(batch.images, batch.prev_images if encoder.history else None)
+    for i, meta in enumerate(batch.meta):
+        meta.setdefault("token", f"bench-{i}")
+        encoder.feature_cache[meta["token"]] = features[i]
+
+
 def fill_counterfactuals(module: PlannerModule, batch: Batch) -> None:
     """With ``world_model.counterfactuals``, give every sample of ``batch`` stand-in counterfactual futures (its
     next frame's latents once per alternative, the family's trajectories from its speed): the compute of the
