@@ -588,7 +588,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale", default="default", choices=tuple(SCALES),
                    help="main: the default's budget with the main job's lighter world VAE; long: main's, 600 "
                    "steps (1.2 epochs instead of 0.6); converged: main's, 3,000 steps with the ego-status prior "
-                   "(model.ego_prior), where five seeds agree to 0.01 m")
+                   "(model.ego_prior), where five seeds agree to 0.01 m; route: converged with the planner reading "
+                   "the route it predicts (model.route_input); trunk: the suite's budget, every run on the frozen "
+                   "trunk of one route run (trained first into OUT/trunk), 2,000 steps, the refine stage and the "
+                   "lean world model")
     p.add_argument("--data", type=Path, default=None, help="synthetic dataset (default: the config's data.path; "
                    "generated if missing)")
     p.add_argument("--out", type=Path, default=Path("results"), help="tables, figures and the runs")
