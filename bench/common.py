@@ -69,12 +69,11 @@ def fill_trunk(module: PlannerModule, batch: Batch) -> None:
     run's start does for its whole split (model/trunk_store.py); samples without a token get one."""
     if not module.config.model.trunk:
         return
-    encoder = module.planner.encoder
-    with torch.no_grad():
-        features = encoder.trunk(batch.images, batch.prev_images if encoder.history else None)
+    from dynflowdrive.model.trunk_store import batch_features
+
     for i, meta in enumerate(batch.meta):
         meta.setdefault("token", f"bench-{i}")
-        encoder.feature_cache[meta["token"]] = features[i]
+    module.planner.encoder.feature_cache.update(batch_features(module.planner.encoder, batch))
 
 
 def fill_counterfactuals(module: PlannerModule, batch: Batch) -> None:

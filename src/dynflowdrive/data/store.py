@@ -108,6 +108,13 @@ def check_files(root: Path, manifest: dict, names: list[str] | None = None, chec
             raise DatasetError(f"{path}: checksum mismatch, the file is corrupted")
 
 
+def split_files(dataset, suffixes: tuple[str, ...]) -> bytes:
+    """The manifest records of the split's files ending in ``suffixes``, as canonical JSON (for a cache key)."""
+    files = {name: record for name, record in dataset.manifest["files"].items()
+             if name.startswith(f"{dataset.split}/") and name.endswith(suffixes)}
+    return json.dumps(files, sort_keys=True).encode()
+
+
 class LazyScenes:
     """Mixin for datasets stored one folder per scene: each process opens (and, unless ``verify`` is
     "none", checksums) a scene the first time it touches it. Subclasses set ``root``, ``manifest``,

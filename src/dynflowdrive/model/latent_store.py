@@ -12,7 +12,6 @@ Dimensions: K key frames of a scene, V views, C latent channels, h x w latent ce
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +20,7 @@ from safetensors import safe_open
 from safetensors.torch import save
 from tqdm import tqdm
 
+from dynflowdrive.data.store import split_files
 from dynflowdrive.io.files import atomic_write_bytes, module_digest
 from dynflowdrive.model.world_features import COUNTERFACTUAL_SUFFIX, NEXT_SUFFIX, FrozenVaeLatents, encode_views
 
@@ -48,13 +48,6 @@ def encode_frames(features: FrozenVaeLatents, images: torch.Tensor, batch_size: 
     parts = [encode_views(features.vae, images[start:start + batch_size], features.config.latent_pool)
              for start in range(0, len(images), batch_size)]
     return torch.cat(parts).to(torch.float16)
-
-
-def split_files(dataset, suffixes: tuple[str, ...]) -> bytes:
-    """The manifest records of the split's files ending in ``suffixes``, as canonical JSON (for a cache key)."""
-    files = {name: record for name, record in dataset.manifest["files"].items()
-             if name.startswith(f"{dataset.split}/") and name.endswith(suffixes)}
-    return json.dumps(files, sort_keys=True).encode()
 
 
 def encode_dataset(features: FrozenVaeLatents, dataset, batch_size: int = 16,

@@ -14,13 +14,13 @@ Dimensions: N samples, V views, D width, h x w feature cells.
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 
 import torch
 from safetensors import safe_open
 from tqdm import tqdm
 
+from dynflowdrive.data.store import split_files
 from dynflowdrive.errors import UserError
 from dynflowdrive.io.files import module_digest, write_safetensors
 from dynflowdrive.model.scene_encoder import SceneEncoder
@@ -56,22 +56,25 @@ def trunk_digest(encoder: SceneEncoder) -> str:
 def store_path(cache_dir: str | Path, encoder: SceneEncoder, dataset) -> Path | None:
     """Where the trunk features of ``dataset`` live, or None for a dataset without a manifest to key them by.
 
-    The name hashes the trunk and the split's files (their checksums in the manifest) with the data options
-    that shape a sample's images.
+    The name hashes what they depend on: the trunk (with whether it reads the past frame) and the split's
+    image files (their checksums in the manifest).
     """
-    manifest = getattr(dataset, "manifest", None)
-    if manifest is None or not hasattr(dataset, "split"):
+    if getattr(dataset, "manifest", None) is None or not hasattr(dataset, "split"):
         return None
-    files = {name: record for name, record in manifest["files"].items() if name.startswith(f"{dataset.split}/")}
-    text = f"{trunk_digest(encoder)}|{dataset.split}|{json.dumps(files, sort_keys=True)}|"
-    data = getattr(dataset, "data", None)
-    if data is not None:
-        text += f"{data.delta}|{data.history}|"
-    key = hashlib.sha256(text.encode()).hexdigest()[:20]
+    key = hashlib.sha256(f"{trunk_digest(encoder)}|{dataset.split}|".encode()
+                         + split_files(dataset, ("/images.npy",))).hexdigest()[:20]
     return Path(cache_dir) / f"trunk-{dataset.split}-{key}.safetensors"
 
 
-@torch.no_grad()
+def batch_features(encoder: SceneEncoder, batch) -> dict[str, torch.Tensor]:
+    """The trunk's features (V, D, h, w) of every sample of ``batch``, by sample token."""
+    if any("token" not in meta for meta in batch.meta):
+        raise UserError("model.trunk: the samples carry no token to cache their features by")
+    with torch.no_grad():
+        features = encoder.trunk(batch.images, batch.prev_images if encoder.history else None)
+    return {meta["token"]: value.contiguous() for meta, value in zip(batch.meta, features, strict=True)}
+
+
 def encode_dataset(encoder: SceneEncoder, dataset, workers: int = 0, batch_size: int = 16,
                    progress: bool = True) -> dict[str, torch.Tensor]:
     """The trunk's features (V, D, h, w) float32 of every sample of ``dataset``, by sample token."""
@@ -84,11 +87,7 @@ def encode_dataset(encoder: SceneEncoder, dataset, workers: int = 0, batch_size:
     split = getattr(dataset, "split", "data")
     try:
         for batch in tqdm(loader, desc=f"trunk features ({split})", unit="batch", disable=not progress):
-            features = encoder.trunk(batch.images, batch.prev_images if encoder.history else None)
-            for meta, value in zip(batch.meta, features, strict=True):
-                if "token" not in meta:
-                    raise UserError(f"model.trunk: the samples of {split} carry no token to cache features by")
-                out[meta["token"]] = value.contiguous()
+            out.update(batch_features(encoder, batch))
     finally:
         encoder.train(was_training)
     return out
