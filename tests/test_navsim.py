@@ -27,10 +27,10 @@ from dynflowdrive.data.synthetic import logs
 from dynflowdrive.data.synthetic.dataset import SyntheticDataset
 from dynflowdrive.data.synthetic.generate import generate_dataset
 from dynflowdrive.data.synthetic.lidar import bev_histogram
-from dynflowdrive.data.synthetic.logs import SyntheticLogs
+from dynflowdrive.data.synthetic.logs import SyntheticLogs, pdm_logs
 from dynflowdrive.errors import UserError
 from dynflowdrive.evaluation import navsim_agent
-from dynflowdrive.evaluation.evaluate import evaluate_open_loop, expert, pdm_logs
+from dynflowdrive.evaluation.evaluate import evaluate_open_loop, expert
 from dynflowdrive.metrics import pdm
 from dynflowdrive.metrics.closed_loop import extend_to_pdm_horizon
 from dynflowdrive.model.anchors import compute_anchors
@@ -294,9 +294,10 @@ def test_targets_and_the_loss_equal_our_training_module(samples):
     assert optimiser.defaults["weight_decay"] == 0.0  # Adam 1e-4
 
 
-def test_training_with_the_refine_stage_is_refused_since_the_devkit_does_not_run_it():
-    with pytest.raises(UserError, match="model.refine.*devkit"):
-        navsim_agent.AgentCore(small_config("model.refine=true"), training=True)
+@pytest.mark.parametrize("switch", ["refine", "pdm_head"])
+def test_training_with_a_stage_after_the_steps_is_refused_since_the_devkit_does_not_run_it(switch):
+    with pytest.raises(UserError, match=f"model.{switch}.*devkit"):
+        navsim_agent.AgentCore(small_config(f"model.{switch}=true"), training=True)
 
 
 def test_dynflowdrive_agent_trains_with_its_world_model(samples):

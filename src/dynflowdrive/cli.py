@@ -109,8 +109,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     """Open-loop metrics and the PDM score of a planner (or a reference row) on a dataset split."""
     from dynflowdrive.data.loader import make_loader
     from dynflowdrive.data.sources import open_split
+    from dynflowdrive.data.synthetic.logs import pdm_logs
     from dynflowdrive.evaluation.distributed import evaluate_distributed, launched_world_size
-    from dynflowdrive.evaluation.evaluate import evaluate_open_loop, pdm_logs, write_metrics
+    from dynflowdrive.evaluation.evaluate import evaluate_open_loop, write_metrics
     from dynflowdrive.io.outputs import check_file_output
     from dynflowdrive.metrics import format_metrics_table
     from dynflowdrive.metrics.closed_loop import format_pdm_table

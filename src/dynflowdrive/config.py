@@ -160,6 +160,14 @@ class ModelConfig:
     # the plan is the refined mode. It is fitted after the steps (train.refine_epochs) by the L1 of the plan, on
     # the frozen planner. The choice among the modes still decides which mode is refined
     refine: bool = False
+    # a head that predicts the PDM score of each of the command's modes from its query and poses; the plan is the
+    # mode with the largest log softmax(score) + pdm_weight * log(predicted PDMS) (refined with model.refine). It is
+    # fitted after the steps (train.pdm_epochs), before the refine stage, on the frozen planner's train-split modes
+    # scored by the PDM simulator, so it needs the synthetic world's scene logs (docs/design.md 3.2)
+    pdm_head: bool = False
+    # 8 and 16 were measured on val (results/README.md "A choice that reads the PDM score"); with model.refine
+    # neither raised the refined plan's val PDMS
+    pdm_weight: float = 8.0
     ego_status_dim: int = 5  # E, see data.sample.EGO_STATUS_FIELDS
     history: bool = False  # the backbone also sees the change since prev_images (needs data.history: true)
     lidar: bool = False  # LiDAR BEV tokens beside the camera tokens (NavSim setting; data with world.lidar: true)
@@ -191,6 +199,7 @@ class ModelConfig:
         _at_least(self.lidar_channels, 1, "lidar_channels")
         _check(self.ego_status or not self.ego_prior, "ego_prior", "needs ego_status: true (the prior reads it)")
         _at_least(self.route_input, 0, "route_input")
+        _at_least(self.pdm_weight, 0.0, "pdm_weight")
         _check(self.ego_status or not self.route_input, "route_input",
                "needs ego_status: true (the route is read beside it)")
         _check(bool(self.trunk) or not self.trunk_cache_dir, "trunk_cache_dir",
@@ -245,6 +254,9 @@ class TrainConfig:
     # with model.refine: once the steps are done, the refine head (frozen until then) is fitted this many epochs
     # on the frozen planner's train split (train/refine_stage.py); 60 chosen on val (results/README.md)
     refine_epochs: int = 60
+    # with model.pdm_head: its fit after the steps, on every pdm_stride-th train key frame (train/pdm_stage.py)
+    pdm_epochs: int = 60
+    pdm_stride: int = 2
 
     @property
     def world_size(self) -> int:
@@ -263,6 +275,8 @@ class TrainConfig:
         _at_least(self.log_every, 1, "log_every")
         _at_least(self.val_every, 1, "val_every")
         _at_least(self.refine_epochs, 0, "refine_epochs")
+        _at_least(self.pdm_epochs, 0, "pdm_epochs")
+        _at_least(self.pdm_stride, 1, "pdm_stride")
         _at_least(self.resume_every, 0, "resume_every")
         _at_least(self.devices, 1, "devices")
         _at_least(self.num_nodes, 1, "num_nodes")
@@ -495,6 +509,10 @@ class Config:
                "needs world.lidar: true (the synthetic world writes lidar_bev only then), got world.lidar false")
         _check(not self.model.refine or self.train.refine_epochs >= 1, "train.refine_epochs",
                f"must be >= 1 with model.refine (the refine stage alone fits the head), got {self.train.refine_epochs}")
+        _check(not self.model.pdm_head or self.train.pdm_epochs >= 1, "train.pdm_epochs",
+               f"must be >= 1 with model.pdm_head (its stage alone fits the head), got {self.train.pdm_epochs}")
+        _check(not self.model.pdm_head or self.data_source == "synthetic", "model.pdm_head",
+               f"needs the PDM scenes of the train split (data_source synthetic), got data_source {self.data_source}")
         route_input = self.model.route_input
         _check(not route_input or self.loss.route_weight > 0, "loss.route_weight",
                f"must be > 0 with model.route_input {route_input} (the route head learns the route from it), got 0")

@@ -24,7 +24,6 @@ from dynflowdrive.errors import UserError
 from dynflowdrive.io.files import atomic_write_bytes, atomic_write_text
 from dynflowdrive.metrics import OpenLoopAccumulator
 from dynflowdrive.metrics.closed_loop import ClosedLoopAccumulator
-from dynflowdrive.metrics.pdm_sim import VelocityRegulariser
 
 PlannerFn = Callable[[Batch], Tensor]
 OPEN_LOOP_STEPS = 6  # the nuScenes-style metrics score 3 s at 0.5 s
@@ -71,21 +70,6 @@ def scored_agents(batch: Batch) -> Tensor:
     x, y = batch.agent_boxes[..., 0], batch.agent_boxes[..., 1]
     window = (x.abs() < VAD_WINDOW[0]) & (y.abs() < VAD_WINDOW[1]) & batch.agent_mask
     return batch.agent_future_mask[:, :OPEN_LOOP_STEPS] & window[:, None, :]
-
-
-def pdm_logs(dataset, regulariser: VelocityRegulariser = "navsim") -> tuple[SyntheticLogs | None, str]:
-    """The PDM scenes of a dataset when it carries what the score needs, and a note saying so or why not.
-
-    Args:
-        dataset: a SyntheticDataset (scene logs and maps on disk) or any other source of Samples.
-        regulariser: ``pdm.velocity_regulariser``, the LQR velocity fit's penalty (NavSim's by default).
-    """
-    from dynflowdrive.data.synthetic.dataset import SyntheticDataset
-
-    if isinstance(dataset, SyntheticDataset):
-        return SyntheticLogs(dataset.root, regulariser), "NavSim v1.1 PDM score on the stored scene logs and maps"
-    return None, (f"PDM score skipped: {type(dataset).__name__} carries no 10 Hz scene logs and maps "
-                  "(only the synthetic world does)")
 
 
 def evaluate_open_loop(batches, predict: PlannerFn, progress: bool = True,

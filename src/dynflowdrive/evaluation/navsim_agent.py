@@ -106,10 +106,12 @@ class AgentCore(nn.Module):
         self.settings = agent_settings(self.config, training and self.config.world_model.kind != "none",
                                        current_frame)
         self.module = None
-        if training and self.config.model.refine:
-            raise UserError("model.refine: the refine head is fitted by `dynflowdrive train` after its steps "
-                            "(train.refine_epochs), which the NavSim devkit's trainer does not run; train with "
-                            "model.refine: false here")
+        for switch, head, epochs in (("refine", "the refine head", "refine_epochs"),
+                                     ("pdm_head", "the PDM head", "pdm_epochs")):
+            if training and getattr(self.config.model, switch):
+                raise UserError(f"model.{switch}: {head} is fitted by `dynflowdrive train` after its steps "
+                                f"(train.{epochs}), which the NavSim devkit's trainer does not run; train with "
+                                f"model.{switch}: false here")
         if training:
             from dynflowdrive.train.module import PlannerModule
 

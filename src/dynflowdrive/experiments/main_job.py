@@ -35,6 +35,7 @@ def reference_rows(data_root: Path, config: Config, pdm: bool) -> dict[str, dict
     """Expert and constant velocity on val and test, scored by the same code as the planners."""
     from dynflowdrive.data.loader import make_loader
     from dynflowdrive.data.sources import open_split
+    from dynflowdrive.data.synthetic.logs import pdm_logs
     from dynflowdrive.evaluation import evaluate
 
     rows = {}
@@ -42,7 +43,7 @@ def reference_rows(data_root: Path, config: Config, pdm: bool) -> dict[str, dict
         row = {}
         for split in ("val", "test"):
             dataset = open_split(config, split, data_root)
-            logs = evaluate.pdm_logs(dataset, config.pdm.velocity_regulariser)[0] if pdm and split == "test" else None
+            logs = pdm_logs(dataset, config.pdm.velocity_regulariser)[0] if pdm and split == "test" else None
             metrics = evaluate.evaluate_open_loop(make_loader(dataset, 32, shuffle=False, workers=0),
                                                   getattr(evaluate, name), progress=False, closed_loop=logs)
             vad = metrics["open_loop"]["vad"]

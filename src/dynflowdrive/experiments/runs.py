@@ -107,7 +107,8 @@ def evaluate_run(weights: Path, data_root: Path, split: str, pdm: bool,
     """
     from dynflowdrive.data.loader import make_loader
     from dynflowdrive.data.sources import open_split
-    from dynflowdrive.evaluation.evaluate import evaluate_open_loop, pdm_logs
+    from dynflowdrive.data.synthetic.logs import pdm_logs
+    from dynflowdrive.evaluation.evaluate import evaluate_open_loop
     from dynflowdrive.train.checkpoint import load_planner
 
     planner, config = load_planner(weights)

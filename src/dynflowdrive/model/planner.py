@@ -22,7 +22,7 @@ from dynflowdrive.errors import UserError
 from dynflowdrive.model.anchors import anchor_tensor
 from dynflowdrive.model.route_head import RouteHead
 from dynflowdrive.model.scene_encoder import SceneEncoder
-from dynflowdrive.model.trajectory_decoder import NUM_COMMANDS, RefineHead, TrajectoryDecoder, select_command
+from dynflowdrive.model.trajectory_decoder import NUM_COMMANDS, PdmHead, RefineHead, TrajectoryDecoder, select_command
 
 
 @dataclass
@@ -36,8 +36,10 @@ class PlannerOutput:
         all_scores: (B, Nm, N).
         scene: (B, Ns, D) scene queries, the latent the world models read.
         route: (B, P, 2) the route ahead the planner predicted and read (``model.route_input``), else None.
-        refined: (B, T, 3) the highest-scoring mode after the second stage (``model.refine``), else None.
+        refined: (B, T, 3) the chosen mode after the second stage (``model.refine``), else None.
         refine_inputs: what that stage read (``RefineHead.inputs``: features (B, D + 3T), base poses (B, T, 3)).
+        chosen: (B,) the mode the PDM head chose (``model.pdm_head``), else None: the highest-scoring one.
+        pdm_inputs: (B, N, D + 3T) what the PDM head read of every mode (``PdmHead.inputs``), else None.
     """
 
     trajectories: Tensor
@@ -48,15 +50,17 @@ class PlannerOutput:
     route: Tensor | None = None
     refined: Tensor | None = None
     refine_inputs: tuple[Tensor, Tensor] | None = None
+    chosen: Tensor | None = None
+    pdm_inputs: Tensor | None = None
 
     @property
     def best_mode(self) -> Tensor:
-        """(B,) index of the highest-scoring mode of the command."""
-        return self.scores.argmax(dim=1)
+        """(B,) index of the planned mode of the command: the highest-scoring one, or the PDM head's choice."""
+        return self.scores.argmax(dim=1) if self.chosen is None else self.chosen
 
     @property
     def best_trajectory(self) -> Tensor:
-        """(B, T, 3) the planned trajectory: the command's highest-scoring mode (refined with ``model.refine``)."""
+        """(B, T, 3) the planned trajectory: the command's planned mode (refined with ``model.refine``)."""
         if self.refined is not None:
             return self.refined
         return self.trajectories[torch.arange(len(self.scores), device=self.scores.device), self.best_mode]
@@ -83,6 +87,9 @@ class Planner(nn.Module):
             self.route_head = RouteHead(config.width, config.route_input, scale=config.trajectory_scale)
         # built last, so that every other part starts as without it
         self.refine_head = RefineHead(config.width, num_future, config.trajectory_scale) if config.refine else None
+        self.pdm_head = None
+        if config.pdm_head:
+            self.pdm_head = PdmHead(config.width, num_future, config.trajectory_scale, config.pdm_weight)
 
     def forward(self, images: Tensor, intrinsics: Tensor, extrinsics: Tensor, command: Tensor,
                 ego_status: Tensor | None = None, prev_images: Tensor | None = None,
@@ -111,10 +118,14 @@ class Planner(nn.Module):
             ego_status = torch.cat([ego_status, route.flatten(1) / self.config.trajectory_scale], dim=1)
         all_trajectories, all_scores, queries = self.decoder(scene, ego_status)  # (B, Nm, N, T, 3), (B, Nm, N), ...
         trajectories, scores = select_command(all_trajectories, command), select_command(all_scores, command)
-        refined = refine_inputs = None
+        refined = refine_inputs = chosen = pdm_inputs = None
+        command_queries = select_command(queries, command)  # (B, N, D)
+        if self.pdm_head is not None:
+            pdm_inputs = self.pdm_head.inputs(command_queries, trajectories)
+            chosen = self.pdm_head.choose(scores, pdm_inputs)
         if self.refine_head is not None:
-            command_queries = select_command(queries, command)  # (B, N, D)
-            refine_inputs = self.refine_head.inputs(command_queries, trajectories, scores.argmax(dim=1))
+            mode = scores.argmax(dim=1) if chosen is None else chosen
+            refine_inputs = self.refine_head.inputs(command_queries, trajectories, mode)
             refined = self.refine_head.refine(*refine_inputs)
         return PlannerOutput(
             trajectories=trajectories,
@@ -125,6 +136,8 @@ class Planner(nn.Module):
             route=route,
             refined=refined,
             refine_inputs=refine_inputs,
+            chosen=chosen,
+            pdm_inputs=pdm_inputs,
         )
 
     def forward_batch(self, batch: Batch) -> PlannerOutput:

@@ -146,6 +146,15 @@ class TrajectoryDecoder(nn.Module):
         return trajectories, scores, queries.reshape(batch, num_commands, num_modes, -1)
 
 
+def mode_features(queries: Tensor, trajectories: Tensor, unit: Tensor) -> Tensor:
+    """What the second-stage heads read of a mode, detached: its query and its poses in units of ``unit`` (3,).
+
+    Args: queries (..., D); trajectories (..., T, 3). Returns: (..., D + 3T).
+    """
+    poses = (trajectories.detach() / unit).flatten(-2).to(queries.dtype)
+    return torch.cat([queries.detach(), poses], dim=-1)
+
+
 class RefineHead(nn.Module):
     """``model.refine``: the chosen mode's query and poses -> a residual to its poses (docs/design.md 3.2).
 
@@ -168,9 +177,8 @@ class RefineHead(nn.Module):
         """What the head reads, detached. Args: queries (B, N, D); trajectories (B, N, T, 3); chosen (B,) int64
         mode. Returns: features (B, D + 3T), the chosen mode's query and poses in units; base (B, T, 3) its poses."""
         rows = torch.arange(len(chosen), device=chosen.device)
-        base = trajectories[rows, chosen].detach()  # (B, T, 3)
-        features = torch.cat([queries[rows, chosen].detach(), (base / self.unit).flatten(1).to(queries.dtype)], dim=1)
-        return features, base
+        base = trajectories[rows, chosen]  # (B, T, 3)
+        return mode_features(queries[rows, chosen], base, self.unit), base.detach()
 
     def refine(self, features: Tensor, base: Tensor) -> Tensor:
         """The refined poses (B, T, 3) from :meth:`inputs`' features and base."""
@@ -179,3 +187,37 @@ class RefineHead(nn.Module):
     def forward(self, queries: Tensor, trajectories: Tensor, chosen: Tensor) -> Tensor:
         """Args: queries (B, N, D); trajectories (B, N, T, 3); chosen (B,) int64 mode. Returns: (B, T, 3) poses."""
         return self.refine(*self.inputs(queries, trajectories, chosen))
+
+
+class PdmHead(nn.Module):
+    """``model.pdm_head``: each mode's query and poses -> the logit of the PDM score it would get (docs/design.md 3.2).
+
+    The plan is the mode with the largest ``log softmax(score) + weight * log sigmoid(logit)``: the score head's
+    belief that the mode is the closest to the expert, tilted toward modes the simulator would score well. Like
+    :class:`RefineHead` it is frozen while the planner trains (``train/pdm_stage.py`` fits it after the steps),
+    and its last layer starts at zero: an unfitted head predicts the same score for every mode, so the choice is
+    the score head's.
+    """
+
+    def __init__(self, width: int, num_future: int, scale: float, weight: float) -> None:
+        """Args: width: D; num_future: T; scale: trajectory_scale, metres per unit of x and y; weight: pdm_weight."""
+        super().__init__()
+        self.register_buffer("unit", torch.tensor([scale, scale, 1.0]), persistent=False)  # (3,)
+        self.weight = weight
+        self.net = mlp(width + num_future * 3, width, 1)
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+        self.requires_grad_(False)  # the PDM stage alone fits it
+
+    def inputs(self, queries: Tensor, trajectories: Tensor) -> Tensor:
+        """Args: queries (B, N, D); trajectories (B, N, T, 3). Returns: (B, N, D + 3T) every mode's features."""
+        return mode_features(queries, trajectories, self.unit)
+
+    def logits(self, features: Tensor) -> Tensor:
+        """(B, N) the logit of each mode's predicted PDMS (in [0, 1] after a sigmoid) from :meth:`inputs`."""
+        return self.net(features).float()[..., 0]
+
+    def choose(self, scores: Tensor, features: Tensor) -> Tensor:
+        """(B,) int64 the chosen mode of each sample, from the score logits (B, N) and :meth:`inputs`' features."""
+        tilt = self.weight * nn.functional.logsigmoid(self.logits(features))
+        return (torch.log_softmax(scores.float(), dim=1) + tilt).argmax(dim=1)

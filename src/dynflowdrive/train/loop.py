@@ -194,6 +194,23 @@ def check_grid_views(config: Config, views: int) -> None:
                         "(and world.num_cameras) to the data's rig")
 
 
+class PdmStage(L.Callback):
+    """``model.pdm_head``: at the end of training, before the refine stage and the final checkpoint, fit the PDM
+    head ``train.pdm_epochs`` epochs on the frozen planner's train-split modes and their PDM scores
+    (``train/pdm_stage.py``). Every process fits the same head; rank 0 writes it. Its last epoch's loss is
+    logged as ``train/pdm_stage``."""
+
+    def __init__(self, data_train: Dataset, config: Config, verbose: bool) -> None:
+        self.data_train, self.config, self.verbose = data_train, config, verbose
+
+    def on_train_end(self, trainer: L.Trainer, module: PlannerModule) -> None:
+        """Fit the head, in place, on the planner's device."""
+        from dynflowdrive.train.pdm_stage import fit_pdm_head
+
+        history = fit_pdm_head(module.planner, self.data_train, self.config, progress=self.verbose)
+        trainer.callback_metrics["train/pdm_stage"] = torch.tensor(history[-1])
+
+
 class RefineStage(L.Callback):
     """``model.refine``: at the end of training, before the final checkpoint is written, fit the refine head
     ``train.refine_epochs`` epochs on the frozen planner's train split (``train/refine_stage.py``). Every
@@ -233,7 +250,8 @@ def _fit(config: Config, out_dir: Path, data_train: Dataset, data_val: Dataset |
     val_loader = None if data_val is None else make_loader(
         data_val, local_batch, shuffle=False, workers=workers, sampler=EpochSampler(len(data_val), False, pad=False))
     checkpoints = SafetensorsCheckpoint(out_dir / "checkpoints", config, input_spec(first))
-    stages = [RefineStage(data_train, config, verbose)] if config.model.refine else []
+    stages = [*([PdmStage(data_train, config, verbose)] if config.model.pdm_head else []),  # it picks the mode
+              *([RefineStage(data_train, config, verbose)] if config.model.refine else [])]  # the refine head refines
     csv_rows = None if restored is None else read_csv_rows(out_dir / "csv" / "metrics.csv", restored["global_step"])
     state = ResumeState(resume_path, train_config.resume_every, sampler, train_config.batch_size, csv_rows)
     extra = [TQDMProgressBar(refresh_rate=config.train.log_every)] if verbose else []
@@ -252,7 +270,7 @@ def _fit(config: Config, out_dir: Path, data_train: Dataset, data_val: Dataset |
         gradient_clip_algorithm="norm",
         logger=[TensorBoardLogger(out_dir, name="tensorboard", version=""),
                 CSVLogger(out_dir, name="csv", version="")],
-        # the refine stage before the final write; state writes after last / best at epoch ends
+        # the PDM and refine stages before the final write; state writes after last / best at epoch ends
         callbacks=[*stages, checkpoints, state, *extra, *callbacks],
         enable_checkpointing=False,  # Lightning's checkpoints are pickles; ours are safetensors
         enable_progress_bar=verbose,

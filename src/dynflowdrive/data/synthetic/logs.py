@@ -69,6 +69,21 @@ class SyntheticLogs:
         return scene, self._references[key]
 
 
+def pdm_logs(dataset, regulariser: sim.VelocityRegulariser = "navsim") -> tuple[SyntheticLogs | None, str]:
+    """The PDM scenes of a dataset when it carries what the score needs, and a note saying so or why not.
+
+    Args:
+        dataset: a SyntheticDataset (scene logs and maps on disk) or any other source of Samples.
+        regulariser: ``pdm.velocity_regulariser``, the LQR velocity fit's penalty (NavSim's by default).
+    """
+    from dynflowdrive.data.synthetic.dataset import SyntheticDataset
+
+    if isinstance(dataset, SyntheticDataset):
+        return SyntheticLogs(dataset.root, regulariser), "NavSim v1.1 PDM score on the stored scene logs and maps"
+    return None, (f"PDM score skipped: {type(dataset).__name__} carries no 10 Hz scene logs and maps "
+                  "(only the synthetic world does)")
+
+
 # ---------------------------------------------------------------------------------------- our logs
 def _polygon(points: Sequence) -> shapely.Geometry:
     polygon = shapely.Polygon(np.asarray(points, dtype=np.float64))

@@ -1,0 +1,95 @@
+"""The PDM head's fit (``model.pdm_head``, ``train.pdm_epochs``, ``train.pdm_stride``; docs/design.md 3.2).
+
+Like the refine head, the PDM head is frozen while the planner trains and fitted once the steps are done, on
+the frozen planner: one pass over every ``train.pdm_stride``-th train key frame reads what the head reads of
+each of the command's modes, and the PDM simulator scores every mode on the key frame's logged scene (the
+synthetic world's logs, ``data.synthetic.logs``; a planner never sees them). The head then learns each mode's
+score by binary cross-entropy for ``train.pdm_epochs`` epochs (AdamW at PDM_LR, batches of PDM_BATCH, a
+generator of its own seeded by ``seed``). It runs before the refine stage, which then refines the mode the head
+chooses. The planner's other tensors do not change.
+
+Dimensions: S scored key frames, N modes, F = D + 3T the head's input width.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+from torch.utils.data import Subset
+from tqdm.auto import tqdm
+
+from dynflowdrive.config import Config
+from dynflowdrive.data.loader import make_loader
+from dynflowdrive.data.synthetic.logs import pdm_logs
+from dynflowdrive.errors import UserError
+from dynflowdrive.metrics import pdm
+from dynflowdrive.metrics.closed_loop import extend_to_pdm_horizon
+from dynflowdrive.model.planner import Planner
+
+PDM_LR = 1e-3
+PDM_BATCH = 64
+SEED_OFFSET = 104729  # the stage's generator differs from the data order's and the refine stage's
+
+
+def pdm_targets(planner: Planner, dataset, config: Config, progress: bool = False) -> dict[str, Tensor]:
+    """Every ``train.pdm_stride``-th sample of ``dataset``: features (S, N, F), what the PDM head reads of each
+    mode, and pdms (S, N), each mode's PDM score in [0, 1] (NavSim v1.1, ``config.pdm.velocity_regulariser``).
+    The planner runs in eval mode on its device; it is left in the mode it had.
+
+    Raises:
+        UserError: when ``dataset`` carries no PDM scenes (only the stored synthetic world does).
+    """
+    logs, note = pdm_logs(dataset, config.pdm.velocity_regulariser)
+    if logs is None:
+        raise UserError(f"model.pdm_head is fitted on the PDM scores of the train split's modes: {note}")
+    device = next(planner.parameters()).device
+    subset = Subset(dataset, range(0, len(dataset), config.train.pdm_stride))
+    loader = make_loader(subset, PDM_BATCH, shuffle=False, workers=config.data.workers)
+    features, scores = [], []
+    training = planner.training
+    planner.eval()
+    try:
+        with torch.no_grad():
+            for batch in tqdm(loader, desc="PDM stage: scoring the modes", unit="batch", disable=not progress):
+                output = planner.forward_batch(batch.to(device))
+                features.append(output.pdm_inputs.float().cpu())
+                for modes, meta in zip(output.trajectories.double().cpu().numpy(), batch.meta, strict=True):
+                    scene, reference = logs.scene_and_reference(meta)
+                    plans = extend_to_pdm_horizon(modes)  # (N, 8, 3): each mode alone, as a plan is scored
+                    scores.append(torch.from_numpy(pdm.score_trajectories(scene, plans, reference,
+                                                                          logs.regulariser).pdms))
+    finally:
+        planner.train(training)
+    return {"features": torch.cat(features), "pdms": torch.stack(scores).float()}
+
+
+def fit_pdm_head(planner: Planner, dataset, config: Config, progress: bool = False) -> list[float]:
+    """Fit ``planner.pdm_head`` for ``config.train.pdm_epochs`` epochs on ``dataset`` (the train split).
+
+    Returns:
+        The mean binary cross-entropy of the predicted PDM scores over each epoch's batches.
+    Raises:
+        ValueError: when the planner has no PDM head (``model.pdm_head`` is false).
+    """
+    head = planner.pdm_head
+    if head is None:
+        raise ValueError("the planner has no PDM head: model.pdm_head is false")
+    data = pdm_targets(planner, dataset, config, progress)
+    device = next(head.parameters()).device
+    generator = torch.Generator().manual_seed(config.seed + SEED_OFFSET)
+    training = head.training
+    head.train().requires_grad_(True)
+    optimiser = torch.optim.AdamW(head.parameters(), lr=PDM_LR, weight_decay=config.train.weight_decay)
+    history = []
+    for _ in tqdm(range(config.train.pdm_epochs), desc="PDM stage: fitting", unit="epoch", disable=not progress):
+        losses = []
+        for index in torch.randperm(len(data["pdms"]), generator=generator).split(PDM_BATCH):
+            features, target = data["features"][index].to(device), data["pdms"][index].to(device)
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(head.logits(features), target)
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            losses.append(loss.item())
+        history.append(sum(losses) / len(losses))
+    head.train(training).requires_grad_(False)
+    return history
