@@ -333,12 +333,17 @@ def test_pdm_subscores_are_summarised_per_row_and_tabulated():
         run["test"].update(pdms=80.0 + seed, pdm_subscores={"nc": nc, "dac": 90.0, "ttc": 85.0, "ep": 70.0, "c": 100.0})
         return run
 
-    table = Table("t", "t", (("Vanilla", "vanilla"),))
-    rows = summarise((table,), {"vanilla": [scored(0, 96.0), scored(1, 98.0)]})["t"]
+    table = Table("t", "t", (("Vanilla", "vanilla"), ("DFD", "dynflowdrive")))
+    dfd = [scored(0, 96.0), scored(1, 98.0)]
+    for run, pdms in zip(dfd, (82.0, 80.0), strict=True):
+        run["test"]["pdms"] = pdms
+    rows = summarise((table,), {"vanilla": [scored(0, 96.0), scored(1, 98.0)], "dynflowdrive": dfd})["t"]
     assert rows[0]["test_pdm_subscores"]["nc"] == pytest.approx((97.0, 2 ** 0.5))
     assert rows[0]["per_seed"][1]["test_pdm_subscores"]["nc"] == 98.0
     text = reports.markdown_tables((table,), {"t": rows})
     assert "| variant | PDMS | NC | DAC | TTC | EP | C |" in text
+    # the paired PDMS column: seeds 0 and 1 give +2 and -1 against vanilla's 80 and 81
+    assert "| +0.00 [+0.00, +0.00] (2) | +0.5 [-18.6, +19.6] (2) | — |" in text
     assert "| Vanilla | 80.5 ± 0.7 | 97.0 ± 1.4 | 90.0 ± 0.0 | 85.0 ± 0.0 | 70.0 ± 0.0 | 100.0 ± 0.0 |" in text
 
 

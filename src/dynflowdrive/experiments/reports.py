@@ -141,15 +141,16 @@ def markdown_tables(tables: tuple[Table, ...], summary: dict[str, list[dict]]) -
     for table in tables:
         lines += [f"### {table.title}", "",
                   "| variant | test L2 avg (m) | test CR avg (%) | test PDMS | val L2 avg (m) | seeds | "
-                  "test L2 − vanilla, paired (m) | test CR − vanilla, paired (%) | paper, nuScenes: L2 / CR |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+                  "test L2 − vanilla, paired (m) | test CR − vanilla, paired (%) | test PDMS − vanilla, paired | "
+                  "paper, nuScenes: L2 / CR |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for row in summary.get(table.name, []):
             paper = "—" if row["paper"] is None else f"{row['paper'][0]:.2f} / {row['paper'][1]:.2f}"
             label = row["label"] + (f" ({row['source']})" if row["key"] == RETUNED else "")
             lines.append(f"| {label} | {_cell(row.get('test_l2_avg'), 3)} | {_cell(row.get('test_collision_avg'), 2)}"
                          f" | {_cell(row.get('test_pdms'), 1)} | {_cell(row.get('val_l2_avg'), 3)} | {row['seeds']} "
                          f"| {_paired_cell(row, 'test_l2_avg', 3)} | {_paired_cell(row, 'test_collision_avg', 2)} "
-                         f"| {paper} |")
+                         f"| {_paired_cell(row, 'test_pdms', 1)} | {paper} |")
         lines.append("")
         lines += _subscore_lines(summary.get(table.name, []))
     lines.append("Paired columns: the variant minus vanilla seed by seed (the same seed gives both the same planner "
