@@ -25,6 +25,7 @@ from dynflowdrive.errors import UserError
 from dynflowdrive.metrics import pdm
 from dynflowdrive.metrics.closed_loop import extend_to_pdm_horizon
 from dynflowdrive.model.planner import Planner
+from dynflowdrive.train.refine_stage import fit_frozen_head
 
 PDM_LR = 1e-3
 PDM_BATCH = 64
@@ -76,20 +77,10 @@ def fit_pdm_head(planner: Planner, dataset, config: Config, progress: bool = Fal
         raise ValueError("the planner has no PDM head: model.pdm_head is false")
     data = pdm_targets(planner, dataset, config, progress)
     device = next(head.parameters()).device
-    generator = torch.Generator().manual_seed(config.seed + SEED_OFFSET)
-    training = head.training
-    head.train().requires_grad_(True)
-    optimiser = torch.optim.AdamW(head.parameters(), lr=PDM_LR, weight_decay=config.train.weight_decay)
-    history = []
-    for _ in tqdm(range(config.train.pdm_epochs), desc="PDM stage: fitting", unit="epoch", disable=not progress):
-        losses = []
-        for index in torch.randperm(len(data["pdms"]), generator=generator).split(PDM_BATCH):
-            features, target = data["features"][index].to(device), data["pdms"][index].to(device)
-            loss = torch.nn.functional.binary_cross_entropy_with_logits(head.logits(features), target)
-            optimiser.zero_grad()
-            loss.backward()
-            optimiser.step()
-            losses.append(loss.item())
-        history.append(sum(losses) / len(losses))
-    head.train(training).requires_grad_(False)
-    return history
+
+    def batch_loss(index: Tensor) -> Tensor:
+        features, target = data["features"][index].to(device), data["pdms"][index].to(device)
+        return torch.nn.functional.binary_cross_entropy_with_logits(head.logits(features), target)
+
+    return fit_frozen_head(head, len(data["pdms"]), batch_loss, config.train.pdm_epochs, PDM_LR, PDM_BATCH,
+                           config.seed + SEED_OFFSET, config.train.weight_decay, "PDM stage: fitting", progress)

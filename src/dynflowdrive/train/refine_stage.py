@@ -12,8 +12,10 @@ Dimensions: S train samples, T waypoints, F = D + 3T the head's input width.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from dynflowdrive.config import Config
@@ -60,18 +62,34 @@ def fit_refine_head(planner: Planner, dataset, config: Config, progress: bool = 
         raise ValueError("the planner has no refine head: model.refine is false")
     data = refine_inputs(planner, dataset, config, progress)
     device = next(head.parameters()).device
-    generator = torch.Generator().manual_seed(config.seed + SEED_OFFSET)
+
+    def batch_loss(index: Tensor) -> Tensor:
+        features, base, gt, mask = (data[key][index].to(device) for key in ("features", "base", "gt", "mask"))
+        first = torch.zeros(len(index), dtype=torch.long, device=device)  # winner_l1's one mode
+        return winner_l1(head.refine(features, base)[:, None], gt, mask, first)
+
+    return fit_frozen_head(head, len(data["gt"]), batch_loss, config.train.refine_epochs, REFINE_LR, REFINE_BATCH,
+                           config.seed + SEED_OFFSET, config.train.weight_decay, "refine stage: fitting", progress)
+
+
+def fit_frozen_head(head: nn.Module, size: int, batch_loss: Callable[[Tensor], Tensor], epochs: int, lr: float,
+                    batch: int, seed: int, weight_decay: float, desc: str, progress: bool) -> list[float]:
+    """Fit a head that is frozen during the steps, alone, after them: ``epochs`` passes over ``size`` samples in
+    batches of ``batch`` drawn by a generator seeded by ``seed``, AdamW at ``lr``; ``batch_loss(index)`` is the
+    loss of the samples ``index``. The head is left frozen, in the mode it had.
+
+    Returns:
+        The mean loss over each epoch's batches.
+    """
+    generator = torch.Generator().manual_seed(seed)
     training = head.training
     head.train().requires_grad_(True)
-    optimiser = torch.optim.AdamW(head.parameters(), lr=REFINE_LR, weight_decay=config.train.weight_decay)
-    first = torch.zeros(REFINE_BATCH, dtype=torch.long, device=device)  # winner_l1's one mode
+    optimiser = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=weight_decay)
     history = []
-    for _ in tqdm(range(config.train.refine_epochs), desc="refine stage: fitting", unit="epoch",
-                  disable=not progress):
+    for _ in tqdm(range(epochs), desc=desc, unit="epoch", disable=not progress):
         losses = []
-        for index in torch.randperm(len(data["gt"]), generator=generator).split(REFINE_BATCH):
-            features, base, gt, mask = (data[key][index].to(device) for key in ("features", "base", "gt", "mask"))
-            loss = winner_l1(head.refine(features, base)[:, None], gt, mask, first[: len(index)])
+        for index in torch.randperm(size, generator=generator).split(batch):
+            loss = batch_loss(index)
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
