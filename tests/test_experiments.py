@@ -367,3 +367,14 @@ def test_the_trunk_scale_trains_its_donor_once_and_every_run_takes_over_its_froz
     assert "refine_head.net.0.weight" in trained
     monkeypatch.setattr("dynflowdrive.train.loop.train", lambda *a, **k: pytest.fail("the donor was trained again"))
     assert runs.trunk_overrides("tiny_trunk", world, tmp_path, progress=False) == overrides
+
+
+def test_the_bar_chart_adds_a_pdms_panel_when_every_row_has_it(tmp_path):
+    from PIL import Image
+
+    table = Table("t", "t", (("Vanilla", "vanilla"), ("DFD", "dynflowdrive")))
+    plain = summarise((table,), {"vanilla": [record(0.5, 0.5)], "dynflowdrive": [record(0.4, 0.4)]})["t"]
+    scored = [dict(row, test_pdms=(80.0, 0.0)) for row in plain]
+    widths = [Image.open(reports.bar_chart(table, rows, tmp_path / f"{name}.png")).size[0]
+              for name, rows in (("plain", plain), ("scored", scored), ("mixed", [scored[0], plain[1]]))]
+    assert widths[1] > widths[0] == widths[2]  # a third panel only when every row is scored

@@ -193,15 +193,18 @@ def ordering_verdict(summary: dict[str, list[dict]]) -> str:
 
 
 def bar_chart(table: Table, rows: list[dict], path: Path) -> Path:
-    """Test L2 and CR (mean ± std over seeds) per row of one table, as a PNG."""
+    """Test L2, CR and, when every row has it, PDMS (mean ± std over seeds) per row of one table, as a PNG."""
     from matplotlib.figure import Figure
 
     from dynflowdrive.viz.plotting import save_png
 
-    fig = Figure(figsize=(3.0 + 1.1 * len(rows), 3.6), layout="constrained")
+    panels = [("test_l2_avg", "L2 avg (m)"), ("test_collision_avg", "CR avg (%)")]
+    if all(row.get("test_pdms") is not None for row in rows):
+        panels.append(("test_pdms", "PDMS"))
+    fig = Figure(figsize=(1.5 * len(panels) + 0.55 * len(panels) * len(rows), 3.6), layout="constrained")
     labels = [row["label"].split(" (")[0] for row in rows]
-    for i, (metric, unit) in enumerate((("test_l2_avg", "L2 avg (m)"), ("test_collision_avg", "CR avg (%)"))):
-        ax = fig.add_subplot(1, 2, i + 1)
+    for i, (metric, unit) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), i + 1)
         means = [row[metric][0] for row in rows]
         stds = [row[metric][1] for row in rows]
         ax.bar(range(len(rows)), means, yerr=stds, capsize=3, color=["#8c8c8c"] + ["#3b75af"] * (len(rows) - 1))
