@@ -56,7 +56,9 @@ def pdm_targets(planner: Planner, dataset, config: Config, progress: bool = Fals
                 features.append(output.pdm_inputs.float().cpu())
                 for modes, meta in zip(output.trajectories.double().cpu().numpy(), batch.meta, strict=True):
                     scene, reference = logs.scene_and_reference(meta)
-                    plans = extend_to_pdm_horizon(modes)  # (N, 8, 3): each mode alone, as a plan is scored
+                    # (N, 8, 3) in one call: each mode's EP is against the reference alone, so each gets the
+                    # score it would get as the plan (tests/test_pdm_head.py)
+                    plans = extend_to_pdm_horizon(modes)
                     scores.append(torch.from_numpy(pdm.score_trajectories(scene, plans, reference,
                                                                           logs.regulariser).pdms))
     finally:
