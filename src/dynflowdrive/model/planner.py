@@ -119,7 +119,8 @@ class Planner(nn.Module):
         all_trajectories, all_scores, queries = self.decoder(scene, ego_status)  # (B, Nm, N, T, 3), (B, Nm, N), ...
         trajectories, scores = select_command(all_trajectories, command), select_command(all_scores, command)
         refined = refine_inputs = chosen = pdm_inputs = None
-        command_queries = select_command(queries, command)  # (B, N, D)
+        if self.pdm_head is not None or self.refine_head is not None:
+            command_queries = select_command(queries, command)  # (B, N, D)
         if self.pdm_head is not None:
             pdm_inputs = self.pdm_head.inputs(command_queries, trajectories)
             chosen = self.pdm_head.choose(scores, pdm_inputs)

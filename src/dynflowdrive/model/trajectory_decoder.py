@@ -155,7 +155,22 @@ def mode_features(queries: Tensor, trajectories: Tensor, unit: Tensor) -> Tensor
     return torch.cat([queries.detach(), poses], dim=-1)
 
 
-class RefineHead(nn.Module):
+class SecondStageHead(nn.Module):
+    """A head fitted after the steps on the frozen planner (:class:`RefineHead`, :class:`PdmHead`): a two-layer
+    MLP on a mode's query and poses (:func:`mode_features`) whose last layer starts at zero, frozen while the
+    planner trains (no loss reaches it; the optimiser and DDP leave it out)."""
+
+    def __init__(self, width: int, num_future: int, scale: float, outputs: int) -> None:
+        """Args: width: D; num_future: T; scale: trajectory_scale, metres per unit of x and y; outputs: its width."""
+        super().__init__()
+        self.register_buffer("unit", torch.tensor([scale, scale, 1.0]), persistent=False)  # (3,)
+        self.net = mlp(width + num_future * 3, width, outputs)
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+        self.requires_grad_(False)  # its stage alone fits it
+
+
+class RefineHead(SecondStageHead):
     """``model.refine``: the chosen mode's query and poses -> a residual to its poses (docs/design.md 3.2).
 
     Its parameters are frozen while the planner trains (no loss reaches them; the optimiser and DDP leave them
@@ -166,12 +181,7 @@ class RefineHead(nn.Module):
 
     def __init__(self, width: int, num_future: int, scale: float) -> None:
         """Args: width: D; num_future: T; scale: trajectory_scale, metres per unit of x and y."""
-        super().__init__()
-        self.register_buffer("unit", torch.tensor([scale, scale, 1.0]), persistent=False)  # (3,)
-        self.net = mlp(width + num_future * 3, width, num_future * 3)
-        nn.init.zeros_(self.net[-1].weight)
-        nn.init.zeros_(self.net[-1].bias)
-        self.requires_grad_(False)  # the refine stage alone fits it
+        super().__init__(width, num_future, scale, num_future * 3)
 
     def inputs(self, queries: Tensor, trajectories: Tensor, chosen: Tensor) -> tuple[Tensor, Tensor]:
         """What the head reads, detached. Args: queries (B, N, D); trajectories (B, N, T, 3); chosen (B,) int64
@@ -189,7 +199,7 @@ class RefineHead(nn.Module):
         return self.refine(*self.inputs(queries, trajectories, chosen))
 
 
-class PdmHead(nn.Module):
+class PdmHead(SecondStageHead):
     """``model.pdm_head``: each mode's query and poses -> the logit of the PDM score it would get (docs/design.md 3.2).
 
     The plan is the mode with the largest ``log softmax(score) + weight * log sigmoid(logit)``: the score head's
@@ -201,13 +211,8 @@ class PdmHead(nn.Module):
 
     def __init__(self, width: int, num_future: int, scale: float, weight: float) -> None:
         """Args: width: D; num_future: T; scale: trajectory_scale, metres per unit of x and y; weight: pdm_weight."""
-        super().__init__()
-        self.register_buffer("unit", torch.tensor([scale, scale, 1.0]), persistent=False)  # (3,)
+        super().__init__(width, num_future, scale, 1)
         self.weight = weight
-        self.net = mlp(width + num_future * 3, width, 1)
-        nn.init.zeros_(self.net[-1].weight)
-        nn.init.zeros_(self.net[-1].bias)
-        self.requires_grad_(False)  # the PDM stage alone fits it
 
     def inputs(self, queries: Tensor, trajectories: Tensor) -> Tensor:
         """Args: queries (B, N, D); trajectories (B, N, T, 3). Returns: (B, N, D + 3T) every mode's features."""

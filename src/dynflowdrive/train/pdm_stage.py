@@ -16,16 +16,14 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 from torch.utils.data import Subset
-from tqdm.auto import tqdm
 
 from dynflowdrive.config import Config
-from dynflowdrive.data.loader import make_loader
 from dynflowdrive.data.synthetic.logs import pdm_logs
 from dynflowdrive.errors import UserError
 from dynflowdrive.metrics import pdm
 from dynflowdrive.metrics.closed_loop import extend_to_pdm_horizon
 from dynflowdrive.model.planner import Planner
-from dynflowdrive.train.refine_stage import fit_frozen_head
+from dynflowdrive.train.refine_stage import fit_frozen_head, frozen_outputs
 
 PDM_LR = 1e-3
 PDM_BATCH = 64
@@ -43,26 +41,17 @@ def pdm_targets(planner: Planner, dataset, config: Config, progress: bool = Fals
     logs, note = pdm_logs(dataset, config.pdm.velocity_regulariser)
     if logs is None:
         raise UserError(f"model.pdm_head is fitted on the PDM scores of the train split's modes: {note}")
-    device = next(planner.parameters()).device
     subset = Subset(dataset, range(0, len(dataset), config.train.pdm_stride))
-    loader = make_loader(subset, PDM_BATCH, shuffle=False, workers=config.data.workers)
     features, scores = [], []
-    training = planner.training
-    planner.eval()
-    try:
-        with torch.no_grad():
-            for batch in tqdm(loader, desc="PDM stage: scoring the modes", unit="batch", disable=not progress):
-                output = planner.forward_batch(batch.to(device))
-                features.append(output.pdm_inputs.float().cpu())
-                for modes, meta in zip(output.trajectories.double().cpu().numpy(), batch.meta, strict=True):
-                    scene, reference = logs.scene_and_reference(meta)
-                    # (N, 8, 3) in one call: each mode's EP is against the reference alone, so each gets the
-                    # score it would get as the plan (tests/test_pdm_head.py)
-                    plans = extend_to_pdm_horizon(modes)
-                    scores.append(torch.from_numpy(pdm.score_trajectories(scene, plans, reference,
-                                                                          logs.regulariser).pdms))
-    finally:
-        planner.train(training)
+    for batch, output in frozen_outputs(planner, subset, config.data.workers, "PDM stage: scoring the modes",
+                                        progress):
+        features.append(output.pdm_inputs.float().cpu())
+        for modes, meta in zip(output.trajectories.double().cpu().numpy(), batch.meta, strict=True):
+            scene, reference = logs.scene_and_reference(meta)
+            # (N, 8, 3) in one call: each mode's EP is against the reference alone, so each gets the score it
+            # would get as the plan (tests/test_pdm_head.py)
+            plans = extend_to_pdm_horizon(modes)
+            scores.append(torch.from_numpy(pdm.score_trajectories(scene, plans, reference, logs.regulariser).pdms))
     return {"features": torch.cat(features), "pdms": torch.stack(scores).float()}
 
 

@@ -12,7 +12,7 @@ Dimensions: S train samples, T waypoints, F = D + 3T the head's input width.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import torch
 from torch import Tensor, nn
@@ -20,32 +20,44 @@ from tqdm.auto import tqdm
 
 from dynflowdrive.config import Config
 from dynflowdrive.data.loader import make_loader
+from dynflowdrive.data.sample import Batch
 from dynflowdrive.losses import winner_l1
-from dynflowdrive.model.planner import Planner
+from dynflowdrive.model.planner import Planner, PlannerOutput
 
 REFINE_LR = 1e-3
 REFINE_BATCH = 64
+STAGE_BATCH = 64  # the planner's pass over the split, before a stage's fit
 SEED_OFFSET = 7919  # the stage's generator differs from the data order's, which config.seed also seeds
+
+
+def frozen_outputs(planner: Planner, dataset, workers: int, desc: str,
+                   progress: bool = False) -> Iterator[tuple[Batch, PlannerOutput]]:
+    """Each batch of ``dataset`` (in order, batches of STAGE_BATCH) on the planner's device with the planner's
+    output, computed in eval mode without gradients; the planner is left in the mode it had."""
+    device = next(planner.parameters()).device
+    loader = make_loader(dataset, STAGE_BATCH, shuffle=False, workers=workers)
+    training = planner.training
+    planner.eval()
+    try:
+        for batch in tqdm(loader, desc=desc, unit="batch", disable=not progress):
+            batch = batch.to(device)
+            with torch.no_grad():
+                output = planner.forward_batch(batch)
+            yield batch, output
+    finally:
+        planner.train(training)
 
 
 def refine_inputs(planner: Planner, dataset, config: Config, progress: bool = False) -> dict[str, Tensor]:
     """What the refine head reads on every sample of ``dataset``, in order: features (S, F), base (S, T, 3),
     gt (S, T, 3), mask (S, T). The planner runs in eval mode on its device; it is left in the mode it had."""
-    device = next(planner.parameters()).device
-    loader = make_loader(dataset, REFINE_BATCH, shuffle=False, workers=config.data.workers)
     columns: dict[str, list[Tensor]] = {"features": [], "base": [], "gt": [], "mask": []}
-    training = planner.training
-    planner.eval()
-    try:
-        with torch.no_grad():
-            for batch in tqdm(loader, desc="refine stage: reading the planner", unit="batch", disable=not progress):
-                output = planner.forward_batch(batch.to(device))
-                features, base = output.refine_inputs
-                for key, value in (("features", features), ("base", base), ("gt", batch.gt_trajectory),
-                                   ("mask", batch.gt_trajectory_mask)):
-                    columns[key].append(value.float().cpu() if key != "mask" else value.cpu())
-    finally:
-        planner.train(training)
+    for batch, output in frozen_outputs(planner, dataset, config.data.workers, "refine stage: reading the planner",
+                                        progress):
+        features, base = output.refine_inputs
+        for key, value in (("features", features), ("base", base), ("gt", batch.gt_trajectory),
+                           ("mask", batch.gt_trajectory_mask)):
+            columns[key].append(value.float().cpu() if key != "mask" else value.cpu())
     return {key: torch.cat(values) for key, values in columns.items()}
 
 
