@@ -11,6 +11,7 @@ import torch
 from dynflowdrive.cli import main
 from dynflowdrive.config import WorldConfig, load_config
 from dynflowdrive.data.synthetic.generate import generate_dataset
+from dynflowdrive.errors import UserError
 from dynflowdrive.experiments import main_job, reports, runs, suites
 from dynflowdrive.experiments.reports import ordering_verdict, summarise
 from dynflowdrive.experiments.suites import PAPER_TABLES, RETUNED, Table, suite_variants
@@ -378,3 +379,18 @@ def test_the_bar_chart_adds_a_pdms_panel_when_every_row_has_it(tmp_path):
     widths = [Image.open(reports.bar_chart(table, rows, tmp_path / f"{name}.png")).size[0]
               for name, rows in (("plain", plain), ("scored", scored), ("mixed", [scored[0], plain[1]]))]
     assert widths[1] > widths[0] == widths[2]  # a third panel only when every row is scored
+
+
+def test_only_trains_the_named_rows_and_reads_the_others(world, tmp_path, monkeypatch):
+    trained = []
+
+    def fake_run(variant, seed, scale, data_root, folder, pdm=True, extra=()):
+        trained.append((variant.key, seed))
+        return {**record(0.5, 0.5, seed=seed), "seconds": 1.0}
+
+    monkeypatch.setattr(runs, "run_one", fake_run)
+    monkeypatch.setattr(runs, "run_health", lambda *a: None)
+    runs.ablate("recommended", 2, "small", world, tmp_path, pdm=False, progress=False, only=("dfd_recommended",))
+    assert trained == [("dfd_recommended", 0), ("dfd_recommended", 1)]
+    with pytest.raises(UserError, match="--only vanila: not a row of suite 'recommended'; its rows: vanilla, "):
+        runs.ablate("recommended", 2, "small", world, tmp_path, progress=False, only=("vanila",))

@@ -354,7 +354,8 @@ def cmd_ablate(args: argparse.Namespace) -> int:
 
     claim_folder(args.out, "ablate", args.overwrite, "the suite's tables and runs", legacy=("summary.json",))
     tables = ablate(args.suite, args.seeds, args.scale, data, args.out, pdm=not args.no_pdm,
-                    progress=not args.quiet, extra=tuple(args.overrides), train=not args.tables_only)
+                    progress=not args.quiet, extra=tuple(args.overrides), train=not args.tables_only,
+                    only=tuple(args.only))
     print(tables.read_text())
     print(f"tables: {tables}")
     return 0
@@ -598,6 +599,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("results"), help="tables, figures and the runs")
     p.add_argument("--no-pdm", action="store_true", help="skip the PDM score")
     p.add_argument("--tables-only", action="store_true", help="tabulate the finished runs; train nothing")
+    p.add_argument("--only", action="append", default=[], metavar="ROW",
+                   help="train only this row (a variant key, e.g. dfd_live_cf_spread; repeat for more); the other "
+                   "rows' finished runs are read")
     p.add_argument("--overwrite", action="store_true", help="write into an --out folder dynflowdrive did not make "
                    "(nothing there is deleted)")
     p.add_argument("--threads", type=POSITIVE, default=None, help="torch threads (e.g. 1 per process when several "

@@ -248,10 +248,12 @@ def trunk_overrides(scale: str, data_root: Path, out: Path, progress: bool) -> t
 
 
 def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str | Path, pdm: bool = True,
-           progress: bool = True, extra: tuple[str, ...] = (), train: bool = True) -> Path:
+           progress: bool = True, extra: tuple[str, ...] = (), train: bool = True,
+           only: tuple[str, ...] = ()) -> Path:
     """Run (or resume) every run of a suite and write its tables; returns ``out/tables.md``.
 
-    With ``train`` false only the finished runs are read and tabulated (nothing is trained).
+    With ``train`` false only the finished runs are read and tabulated (nothing is trained). With ``only`` (variant
+    keys of the suite) only those rows train; the other rows' finished runs are read.
     """
     from tqdm import tqdm
 
@@ -262,6 +264,9 @@ def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str |
     # seed 0 of everything first, then the other seeds of the first (headline) table, then the rest: an
     # interrupted suite has every row, and seed noise where it matters most
     keys, headline, counts = suite_variants(tables), suite_variants(tables[:1]), variant_seeds(tables, seeds)
+    unknown = [key for key in only if key not in keys]
+    if unknown:
+        raise UserError(f"--only {', '.join(unknown)}: not a row of suite {suite!r}; its rows: {', '.join(keys)}")
     jobs = [(key, 0) for key in keys]
     jobs += [(key, seed) for seed in range(1, seeds) for key in headline if seed < counts[key]]
     jobs += [(key, seed) for seed in range(1, seeds) for key in keys if key not in headline and seed < counts[key]]
@@ -272,7 +277,8 @@ def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str |
     for key, seed in bar:
         bar.set_postfix_str(f"{key} seed {seed}")
         folder = out / "runs" / key / f"seed{seed}"
-        if not train and not (folder / "metrics.json").is_file():
+        trains = train and (not only or key in only)
+        if not trains and not (folder / "metrics.json").is_file():
             continue
         with run_lock(folder) as mine:
             if not mine:  # another `ablate` process is training it: its result is read next time
@@ -293,14 +299,10 @@ def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str |
               f"Data: `{data_root}`. Runs: {len(jobs)}; their own time {trained / 60:.1f} min "
               f"(this invocation {wall / 60:.1f} min; finished runs are read, not redone).\n"
               f"Command: `dynflowdrive ablate --suite {suite} --seeds {seeds} --scale {scale} --data {data_root} "
-              f"--out {out}{'' if pdm else ' --no-pdm'}`\n")
+              f"--out {out}{'' if pdm else ' --no-pdm'}{''.join(f' --only {key}' for key in only)}`\n")
     if suite in HEALTH_SUITES:
         write_health_table(out, results, HEALTH_SUITES[suite], suite)
     return write_results(out, tables, results, header, suite)
-
-
-
-
 
 
 def run_health(record: dict, data_root: Path, folder: Path) -> dict | None:
