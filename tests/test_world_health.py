@@ -114,6 +114,28 @@ def test_the_counterfactual_ranking_needs_the_gt_condition(condition, low, high)
     assert low <= ranking <= high, ranking
 
 
+def test_the_ranking_margin_says_exactly_when_the_gt_wins_and_by_how_much():
+    from dynflowdrive.evaluation.world_health import _margin, ranking_margins
+    from dynflowdrive.selection import reconstruction_error
+
+    generator = torch.Generator().manual_seed(3)
+    gt_final = torch.randn(64, 4, 8, generator=generator)
+    residual = torch.randn(64, 4, 8, generator=generator)  # e: the GT rollout misses the future by this
+    effect = torch.randn(64, 2, 4, 8, generator=generator)  # d: each perturbation moves the rollout by this
+    z_next = gt_final + residual
+    finals = torch.cat([gt_final[:, None], gt_final[:, None] + effect], dim=1)
+    response, along = ranking_margins(finals, z_next)
+    d, e = effect.flatten(2).double(), residual.flatten(1).double()[:, None]
+    torch.testing.assert_close(response, d.norm(dim=2) / 2 / 32 ** 0.5)
+    torch.testing.assert_close(along, (e * d).sum(dim=2) / d.norm(dim=2) / 32 ** 0.5)
+    errors = reconstruction_error(finals, z_next)  # (B, 1 + P)
+    assert torch.equal(along < response, errors[:, :1] < errors[:, 1:])  # the GT wins exactly then
+    # a residual that leans along a perturbation's effect by more than half of it loses every pair (bias 2
+    # against a response of 1), and with that bias subtracted the noise (0.5) alone would lose none
+    entry = _margin([(1.0, 2.0 + x) for x in (-0.5, 0.5, -0.5, 0.5)])
+    assert entry == {"response": 1.0, "bias": 2.0, "noise": 0.5, "unbiased_ranking": 1.0}
+
+
 # --------------------------------------------------------------------------- the design switches
 def test_spread_normalisation_counts_in_mode_gaps():
     from dynflowdrive.selection import selection_criterion, spread_normalised

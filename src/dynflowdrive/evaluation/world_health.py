@@ -13,6 +13,12 @@ t + delta:
 - ``counterfactual_ranking``: P[L_rec(GT) < L_rec(T')] over perturbations T' of the GT (``PERTURBATIONS``:
   +-2 m lateral at 3 s growing linearly in time, every position x0.5 and x1.5, and another sample's GT with
   the same command); chance is 0.5; per perturbation in ``counterfactual_by_kind``.
+- ``counterfactual_margin``: per perturbation, where that ranking is won or lost (:func:`ranking_margins`).
+  With d = rollout(T') - rollout(GT) and e = z_w(t+delta) - rollout(GT), the GT wins exactly when the residual
+  along d, e.d/|d|, is below |d|/2. ``response`` is the median |d|/2, ``bias`` and ``noise`` the mean and std of
+  e.d/|d| (all as root-mean-square per latent element), and ``unbiased_ranking`` the ranking with the bias
+  subtracted: a ranking near 0.5 with a large bias is a systematic error of the rollout along the trajectory's
+  effect, one with a small response a trajectory the field hardly reads.
 - ``mode_spread_s`` / ``mode_spread_rec``: the mean over samples of the std across the planner's modes of
   S_n (radians) and of L_rec,n relative to its mean over the modes; ``noise_spread_s`` / ``noise_spread_rec``
   the same std over NOISE_DRAWS repeated rollouts of one mode (0 unless the rollout starts from the noisy
@@ -95,10 +101,29 @@ def counterfactual_errors(world_model, z_t: Tensor, z_next: Tensor, gt: Tensor, 
         generator: for the anchor noise (``rollout_start: anchor``).
     Returns:
         errors: (B, 1 + P), column 0 the GT's; ``errors[:, :1] < errors[:, 1:]`` is the ranking's success.
-        gt_final: (B, Ns, D) the GT-conditioned rollout's end.
+        finals: (B, 1 + P, Ns, D) the rollouts' ends, column 0 conditioned on the GT.
     """
     rollout = world_model.rollout(z_t, torch.cat([gt[:, None], alternatives], dim=1), generator=generator)
-    return reconstruction_error(rollout.final, z_next), rollout.final[:, 0]
+    return reconstruction_error(rollout.final, z_next), rollout.final
+
+
+def ranking_margins(finals: Tensor, z_next: Tensor) -> tuple[Tensor, Tensor]:
+    """Where each perturbation's ranking is won or lost: L_rec(GT) < L_rec(T') exactly when ``along < response``.
+
+    Args:
+        finals: (B, 1 + P, Ns, D) :func:`counterfactual_errors`' rollouts, column 0 the GT's.
+        z_next: (B, Ns, D) the logged future.
+    Returns:
+        response: (B, P) |d| / 2 with d = rollout(T') - rollout(GT), the perturbation's effect on the rollout.
+        along: (B, P) e.d / |d| with e = z_next - rollout(GT), the GT rollout's residual along that effect.
+        Both are divided by sqrt(Ns * D), so they read as root-mean-square per latent element.
+    """
+    finals, z_next = finals.double(), z_next.double()
+    d = (finals[:, 1:] - finals[:, :1]).flatten(2)  # (B, P, Ns*D)
+    e = (z_next - finals[:, 0]).flatten(1)[:, None]  # (B, 1, Ns*D)
+    norm = d.norm(dim=2).clamp_min(1e-30)
+    scale = d.shape[2] ** 0.5
+    return norm / 2 / scale, (e * d).sum(dim=2) / norm / scale
 
 
 def family_ranking(predictions: Tensor, futures: Tensor) -> Tensor:
@@ -235,6 +260,7 @@ class HealthAccumulator:
     rollout_error: float = 0.0
     copy_error: float = 0.0
     ranking: dict[str, list[bool]] = field(default_factory=lambda: {kind: [] for kind in PERTURBATIONS})
+    margins: dict[str, list[tuple[float, float]]] = field(default_factory=lambda: {k: [] for k in PERTURBATIONS})
     spread_s: list[float] = field(default_factory=list)
     spread_rec: list[float] = field(default_factory=list)
     noise_s: list[float] = field(default_factory=list)
@@ -253,7 +279,8 @@ class HealthAccumulator:
 
     def update(self, batch: Batch, trajectories: Tensor, stability: Tensor, reconstruction: Tensor,
                z_t: Tensor, z_next: Tensor, selected: Tensor, closest: Tensor, gt_final: Tensor,
-               counterfactual: Tensor, noise_stability: Tensor, noise_reconstruction: Tensor) -> None:
+               counterfactual: Tensor, noise_stability: Tensor, noise_reconstruction: Tensor,
+               margins: tuple[Tensor, Tensor] | None = None) -> None:
         """Add one batch.
 
         Args:
@@ -269,6 +296,7 @@ class HealthAccumulator:
             counterfactual: (B, 1 + P) L_rec of the GT (column 0) and of each perturbation.
             noise_stability: (R, B) S of mode 0 over R noise draws.
             noise_reconstruction: (R, B) its L_rec over the same draws.
+            margins: :func:`ranking_margins` of the perturbations, (B, P) each, or None.
         """
         valid = _scored(batch)
         if not valid.any():
@@ -284,6 +312,9 @@ class HealthAccumulator:
         for p, kind in enumerate(PERTURBATIONS):
             rows = np.arange(len(errors)) if kind != "other" else np.nonzero(has_other)[0]
             self.ranking[kind] += (errors[rows, 0] < errors[rows, p + 1]).tolist()
+            if margins is not None:
+                response, along = (m[keep].double().numpy()[rows, p] for m in margins)
+                self.margins[kind] += list(zip(response.tolist(), along.tolist(), strict=True))
         s, rec = stability[keep].double().numpy(), reconstruction[keep].double().numpy()  # (B', M)
         self.spread_s += s.std(axis=1).tolist()
         self.spread_rec += (rec.std(axis=1) / np.maximum(np.abs(rec.mean(axis=1)), 1e-12)).tolist()
@@ -316,6 +347,7 @@ class HealthAccumulator:
                   "latent_change": float(np.mean(self.moved)) / max(spread, 1e-12),
                   "rollout_skill": 1.0 - self.rollout_error / max(self.copy_error, 1e-30),
                   "counterfactual_ranking": _mean(pooled), "counterfactual_by_kind": by_kind,
+                  "counterfactual_margin": {kind: _margin(pairs) for kind, pairs in self.margins.items() if pairs},
                   "mode_spread_s": _mean(self.spread_s), "noise_spread_s": _mean(self.noise_s),
                   "mode_spread_rec": _mean(self.spread_rec), "noise_spread_rec": _mean(self.noise_rec)}
         for name, pairs in (("s", self.pair_s), ("rec", self.pair_rec)):
@@ -330,6 +362,14 @@ class HealthAccumulator:
             result["rendered_ranking"] = _mean(self.family)
         result["targets"] = TARGETS
         return result
+
+
+def _margin(pairs: list[tuple[float, float]]) -> dict:
+    """One perturbation's ``counterfactual_margin`` entry from its (response, along) pairs."""
+    response, along = (np.array([pair[k] for pair in pairs]) for k in (0, 1))
+    bias = float(along.mean())
+    return {"response": float(np.median(response)), "bias": bias, "noise": float(along.std()),
+            "unbiased_ranking": float(np.mean(along - bias < response))}
 
 
 def _scored(batch: Batch) -> np.ndarray:
@@ -377,6 +417,10 @@ def format_world_health(health: dict) -> str:
         f"- latent change {pick('latent_change')}; rollout skill {pick('rollout_skill')}",
         f"- counterfactual ranking {pick('counterfactual_ranking')} (chance 0.5; "
         + ", ".join(f"{k} {v:.2f}" for k, v in health["counterfactual_by_kind"].items()) + ")",
+        *(["- its margin per kind, response |d|/2 against the residual along d (bias ± noise): "
+           + ", ".join(f"{k} {m['response']:.2g} vs {m['bias']:+.2g} ± {m['noise']:.2g}"
+                       for k, m in health["counterfactual_margin"].items())]
+          if health.get("counterfactual_margin") else []),
         f"- spread across modes: S {pick('mode_spread_s')} rad (noise {health['noise_spread_s']:.3g}), L_rec "
         f"{health['mode_spread_rec']:.3g} (noise {health['noise_spread_rec']:.3g})",
         f"- safety AUROC of S {pick('safety_auroc_s')} [{low:.2f}, {high:.2f}], of L_rec "
@@ -404,13 +448,14 @@ def measure_batch(flow, planner, batch: Batch, accumulator: HealthAccumulator, t
                         with_flow_loss=False, generator=generator)
     selected, closest = selected_modes(config, batch, output, terms)
     gt, world = batch.gt_trajectory, flow.world_model
-    counterfactual, gt_final = counterfactual_errors(world, terms.z_t, terms.z_next, gt,
-                                                     perturbed_trajectories(gt, times, other_gt(batch)), generator)
+    counterfactual, finals = counterfactual_errors(world, terms.z_t, terms.z_next, gt,
+                                                   perturbed_trajectories(gt, times, other_gt(batch)), generator)
     draws = [world.rollout(terms.z_t, output.trajectories[:, :1], generator=generator) for _ in range(NOISE_DRAWS)]
     noise_s = torch.stack([draw.stability[:, 0] for draw in draws])  # (R, B)
     noise_rec = torch.stack([reconstruction_error(draw.final, terms.z_next)[:, 0] for draw in draws])
     accumulator.update(batch, output.trajectories, terms.stability, terms.reconstruction, terms.z_t, terms.z_next,
-                       selected, closest, gt_final, counterfactual, noise_s, noise_rec)
+                       selected, closest, finals[:, 0], counterfactual, noise_s, noise_rec,
+                       ranking_margins(finals, terms.z_next))
     if rendered is not None:
         conditions = torch.cat([gt[:, None], rendered.trajectories.to(gt.dtype)], dim=1)  # (B, 1 + A, T, 3)
         finals = world.rollout(terms.z_t, conditions, generator=generator).final
