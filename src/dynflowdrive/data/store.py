@@ -27,22 +27,6 @@ FORMAT_VERSION = 2  # 2: log.npz records ego_red_light
 MANIFEST = "manifest.json"
 
 
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 def parse_manifest(path: Path, expected_format: str, expected_version: int, remedy: str) -> dict:
     """Read a manifest JSON and check its format name and version; errors are one line naming the file.
 

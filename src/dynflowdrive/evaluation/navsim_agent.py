@@ -54,34 +54,11 @@ else:
     NAVSIM_IMPORT_ERROR = None
 
 
-
 def missing_navsim() -> ModuleNotFoundError:
     """The error raised when a navsim class is used without the devkit."""
     return ModuleNotFoundError(f"DynFlowDriveAgent needs the NavSim devkit (package 'navsim', installed from "
                                f"https://github.com/autonomousvision/navsim), which failed to import: "
                                f"{NAVSIM_IMPORT_ERROR}")
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 
 
 # ---------------------------------------------------------------------------------------- the agent

@@ -241,22 +241,6 @@ def run_config(variant: Variant, scale: str, seed: int, extra: tuple[str, ...] =
     return load_config(path, [*SETTING, *SCALES[scale], *variant.overrides, f"seed={seed}", *extra])
 
 
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 # ------------------------------------------------------------------------------------------ tables
 
 

@@ -79,8 +79,6 @@ def horizon_rule(num_future: int) -> str:
             "the last step's motion (constant speed and yaw rate)")
 
 
-
-
 class SceneSource(Protocol):
     """Where the PDM scenes of a split's samples come from (``data.synthetic.logs.SyntheticLogs``)."""
 

@@ -35,12 +35,6 @@ from dynflowdrive.train.faults import check_finite_state
 FORMAT = "dynflowdrive-checkpoint-v1"
 
 
-
-
-
-
-
-
 def checkpoint_paths(path: str | Path) -> tuple[Path, Path]:
     """(weights, sidecar) of a checkpoint named by either file or by the common stem."""
     path = Path(path)

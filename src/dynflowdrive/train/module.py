@@ -67,10 +67,6 @@ INIT_STREAM, TRAIN_NOISE_STREAM, VAL_NOISE_STREAM = 1_009, 7_919, 104_729
 GENERATOR_KEY = "world_noise_generator"  # its state in the resume checkpoint
 
 
-
-
-
-
 class PlannerModule(L.LightningModule):
     """Trains :class:`~dynflowdrive.model.planner.Planner`, with the world model of ``config.world_model``."""
 

@@ -107,7 +107,6 @@ def visible_runs(uv: np.ndarray, keep: np.ndarray) -> list[np.ndarray]:
 # --- flow diagnostics (pure) ----------------------------------------------------------------------------
 
 
-
 def pca_2d(points: Tensor) -> tuple[Tensor, Tensor]:
     """Points projected onto their first two principal axes (centred, exact SVD).
 
@@ -127,14 +126,6 @@ def pca_2d(points: Tensor) -> tuple[Tensor, Tensor]:
     explained = torch.zeros(2, dtype=torch.float64)
     explained[:axes] = singular[:axes] ** 2 / (singular**2).sum().clamp(min=1e-30)
     return coordinates, explained
-
-
-# --- the training-time world model ----------------------------------------------------------------------
-
-
-
-
-
 
 
 # --- figures --------------------------------------------------------------------------------------------
