@@ -208,3 +208,25 @@ def test_without_the_query_residual_z_w_holds_only_what_the_layers_added(tiny_da
         features.config = dataclasses.replace(features.config, query_residual=False)
         dropped = features(batch.images, queries)
     torch.testing.assert_close(kept - dropped, queries)
+
+
+def test_rendered_effects_compare_the_fields_effect_with_the_rendered_one():
+    from dynflowdrive.evaluation.world_health import rendered_effects
+    from dynflowdrive.selection import reconstruction_error
+
+    generator = torch.Generator().manual_seed(5)
+    futures = torch.randn(8, 3, 4, 6, generator=generator)  # the logged future, then 2 rendered alternatives
+    residual = 0.1 * torch.randn(8, 4, 6, generator=generator)
+    rendered = futures[:, 1:] - futures[:, :1]
+    gt_rollout = futures[:, 0] - residual
+    # a field whose effect is half the rendered one, in its direction
+    predictions = torch.cat([gt_rollout[:, None], gt_rollout[:, None] + 0.5 * rendered], dim=1)
+    effects = rendered_effects(predictions, futures)
+    torch.testing.assert_close(effects["ratio"], torch.full((8, 2), 0.5, dtype=torch.float64))
+    torch.testing.assert_close(effects["cosine"], torch.ones(8, 2, dtype=torch.float64))
+    torch.testing.assert_close(effects["dot"] / effects["true2"], torch.full((8, 2), 0.5, dtype=torch.float64))
+    logged = reconstruction_error(predictions, futures[:, 0])  # (B, 1 + A) against the logged future
+    assert torch.equal(effects["logged_win"], logged[:, :1] < logged[:, 1:])
+    oracle = reconstruction_error(torch.cat([gt_rollout[:, None], gt_rollout[:, None] + rendered], dim=1),
+                                  futures[:, 0])
+    assert torch.equal(effects["oracle_win"], oracle[:, :1] < oracle[:, 1:])

@@ -36,6 +36,13 @@ t + delta:
   :func:`family_ranking`). Chance is 0.5, a world model that predicts every trajectory's consequence 1. Unlike
   ``counterfactual_ranking`` it compares each trajectory with its own future, not every trajectory with the
   logged one.
+- ``rendered_response`` (with ``rendered``): how the field's effect of switching from the GT to an alternative,
+  rollout(T_a) - rollout(GT), compares with the rendered effect z(t+delta | T_a) - z(t+delta | logged)
+  (:func:`rendered_effects`): the median ``norm_ratio`` of the two, their mean ``cosine``, the ``slope`` of the
+  field's effect on the rendered one; ``logged_ranking``, how often the GT beats the alternative on the logged
+  future as the field predicts both, and ``oracle_ranking``, the same had the field predicted the rendered
+  effect exactly. An oracle ranking near 1 with a low logged one is a field whose response to the trajectory
+  fails, not a residual too large.
 
 Dimensions: B batch, M modes, P perturbations, T waypoints, Ns tokens, D width.
 """
@@ -124,6 +131,30 @@ def ranking_margins(finals: Tensor, z_next: Tensor) -> tuple[Tensor, Tensor]:
     norm = d.norm(dim=2).clamp_min(1e-30)
     scale = d.shape[2] ** 0.5
     return norm / 2 / scale, (e * d).sum(dim=2) / norm / scale
+
+
+def rendered_effects(predictions: Tensor, futures: Tensor) -> dict[str, Tensor]:
+    """The field's effect of each alternative against its rendered effect (``rendered_response``).
+
+    Args:
+        predictions: (B, 1 + A, Ns, D) the rollout's end under the GT (column 0) and each alternative.
+        futures: (B, 1 + A, Ns, D) the logged future (column 0) and each alternative's rendered one.
+    Returns:
+        (B, A) each: ``dot`` and ``true2`` (the effects' inner product and the rendered one's squared norm),
+        ``ratio`` and ``cosine`` of the two effects, ``logged_win`` (the GT's rollout is closer to the logged
+        future than the alternative's) and ``oracle_win`` (the same with the alternative's rollout moved by the
+        rendered effect instead).
+    """
+    predictions, futures = predictions.double(), futures.double()
+    predicted = (predictions[:, 1:] - predictions[:, :1]).flatten(2)  # (B, A, Ns*D)
+    rendered = (futures[:, 1:] - futures[:, :1]).flatten(2)
+    residual = (futures[:, 0] - predictions[:, 0]).flatten(1)[:, None]  # (B, 1, Ns*D)
+    norm_p, norm_r = predicted.norm(dim=2), rendered.norm(dim=2).clamp_min(1e-30)
+    miss = residual.pow(2).sum(dim=2)
+    return {"dot": (predicted * rendered).sum(dim=2), "true2": norm_r.pow(2), "ratio": norm_p / norm_r,
+            "cosine": (predicted * rendered).sum(dim=2) / (norm_p.clamp_min(1e-30) * norm_r),
+            "logged_win": miss < (residual - predicted).pow(2).sum(dim=2),
+            "oracle_win": miss < (residual - rendered).pow(2).sum(dim=2)}
 
 
 def family_ranking(predictions: Tensor, futures: Tensor) -> Tensor:
@@ -271,11 +302,16 @@ class HealthAccumulator:
     nstar_unsafe: list[bool] = field(default_factory=list)
     closest_unsafe: list[bool] = field(default_factory=list)
     family: list[float] = field(default_factory=list)
+    effects: dict[str, list[float]] = field(default_factory=dict)
 
-    def add_family(self, batch: Batch, ranking: Tensor, valid: Tensor) -> None:
-        """Add one batch's :func:`family_ranking` (B,), counted where the sample and its renders have a future."""
+    def add_family(self, batch: Batch, ranking: Tensor, valid: Tensor,
+                   effects: dict[str, Tensor] | None = None) -> None:
+        """Add one batch's :func:`family_ranking` (B,) and :func:`rendered_effects` (B, A each), counted where the
+        sample and its renders have a future."""
         keep = _scored(batch) & valid.numpy()
         self.family += ranking.numpy()[keep].tolist()
+        for key, values in (effects or {}).items():
+            self.effects.setdefault(key, []).extend(values.double().numpy()[keep].ravel().tolist())
 
     def update(self, batch: Batch, trajectories: Tensor, stability: Tensor, reconstruction: Tensor,
                z_t: Tensor, z_next: Tensor, selected: Tensor, closest: Tensor, gt_final: Tensor,
@@ -360,6 +396,13 @@ class HealthAccumulator:
         result["closest_unsafe"] = _mean(self.closest_unsafe)
         if self.family:
             result["rendered_ranking"] = _mean(self.family)
+        if self.effects.get("ratio"):
+            effect = {key: np.array(values) for key, values in self.effects.items()}
+            result["rendered_response"] = {
+                "norm_ratio": float(np.median(effect["ratio"])), "cosine": float(effect["cosine"].mean()),
+                "slope": float(effect["dot"].sum() / max(effect["true2"].sum(), 1e-30)),
+                "logged_ranking": float(effect["logged_win"].mean()),
+                "oracle_ranking": float(effect["oracle_win"].mean()), "pairs": len(effect["ratio"])}
         result["targets"] = TARGETS
         return result
 
@@ -428,7 +471,11 @@ def format_world_health(health: dict) -> str:
         f"- n* differs from the L2-closest mode in {100 * health['nstar_changed']:.1f}% of samples "
         f"(unsafe there: n* {health['nstar_unsafe']:.2f}, L2-closest {health['closest_unsafe']:.2f})",
         *([f"- rendered ranking {health['rendered_ranking']:.3g} (chance 0.5): each trajectory's rollout against its "
-           "own rendered future"] if "rendered_ranking" in health else [])])
+           "own rendered future"] if "rendered_ranking" in health else []),
+        *([f"- the field's effect of an alternative against the rendered one: norm ratio {r['norm_ratio']:.2f}, cosine "
+           f"{r['cosine']:.2f}; the GT beats it on the logged future in {r['logged_ranking']:.2f} of pairs, "
+           f"{r['oracle_ranking']:.2f} had the field predicted the rendered effect"
+           for r in [health["rendered_response"]]] if "rendered_response" in health else [])])
 
 
 @torch.inference_mode()
@@ -460,7 +507,8 @@ def measure_batch(flow, planner, batch: Batch, accumulator: HealthAccumulator, t
         conditions = torch.cat([gt[:, None], rendered.trajectories.to(gt.dtype)], dim=1)  # (B, 1 + A, T, 3)
         finals = world.rollout(terms.z_t, conditions, generator=generator).final
         futures = torch.cat([terms.z_next[:, None], rendered.latents.to(terms.z_next.dtype)], dim=1)
-        accumulator.add_family(batch, family_ranking(finals, futures), rendered.valid)
+        accumulator.add_family(batch, family_ranking(finals, futures), rendered.valid,
+                               rendered_effects(finals, futures))
 
 
 def world_health_of_checkpoint(checkpoint: str | Path, data: str | Path, split: str = "val", batch_size: int = 16,
