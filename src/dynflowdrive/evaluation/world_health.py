@@ -125,12 +125,17 @@ def ranking_margins(finals: Tensor, z_next: Tensor) -> tuple[Tensor, Tensor]:
         along: (B, P) e.d / |d| with e = z_next - rollout(GT), the GT rollout's residual along that effect.
         Both are divided by sqrt(Ns * D), so they read as root-mean-square per latent element.
     """
-    finals, z_next = finals.double(), z_next.double()
-    d = (finals[:, 1:] - finals[:, :1]).flatten(2)  # (B, P, Ns*D)
-    e = (z_next - finals[:, 0]).flatten(1)[:, None]  # (B, 1, Ns*D)
+    d, e = _effects_and_residual(finals, z_next)
     norm = d.norm(dim=2).clamp_min(1e-30)
     scale = d.shape[2] ** 0.5
     return norm / 2 / scale, (e * d).sum(dim=2) / norm / scale
+
+
+def _effects_and_residual(finals: Tensor, logged: Tensor) -> tuple[Tensor, Tensor]:
+    """In float64: each condition's effect on the rollout against the GT's, (B, C - 1, Ns*D), and the GT rollout's
+    residual to the logged future, (B, 1, Ns*D); ``finals`` (B, C, Ns, D) with the GT in column 0."""
+    finals = finals.double()
+    return (finals[:, 1:] - finals[:, :1]).flatten(2), (logged.double() - finals[:, 0]).flatten(1)[:, None]
 
 
 def rendered_effects(predictions: Tensor, futures: Tensor) -> dict[str, Tensor]:
@@ -145,10 +150,8 @@ def rendered_effects(predictions: Tensor, futures: Tensor) -> dict[str, Tensor]:
         future than the alternative's) and ``oracle_win`` (the same with the alternative's rollout moved by the
         rendered effect instead).
     """
-    predictions, futures = predictions.double(), futures.double()
-    predicted = (predictions[:, 1:] - predictions[:, :1]).flatten(2)  # (B, A, Ns*D)
-    rendered = (futures[:, 1:] - futures[:, :1]).flatten(2)
-    residual = (futures[:, 0] - predictions[:, 0]).flatten(1)[:, None]  # (B, 1, Ns*D)
+    predicted, residual = _effects_and_residual(predictions, futures[:, 0])  # (B, A, Ns*D), (B, 1, Ns*D)
+    rendered = _effects_and_residual(futures, futures[:, 0])[0]
     norm_p, norm_r = predicted.norm(dim=2), rendered.norm(dim=2).clamp_min(1e-30)
     miss = residual.pow(2).sum(dim=2)
     return {"dot": (predicted * rendered).sum(dim=2), "true2": norm_r.pow(2), "ratio": norm_p / norm_r,
@@ -345,12 +348,12 @@ class HealthAccumulator:
         self.copy_error += float((z_t - z_next).pow(2).mean(dim=(1, 2)).sum())
         errors = counterfactual[keep].double().numpy()  # (B', 1 + P)
         has_other = _has_other(batch.command.numpy())[valid]  # other_gt picks among the whole batch
+        response, along = (None, None) if margins is None else (m[keep].double().numpy() for m in margins)
         for p, kind in enumerate(PERTURBATIONS):
             rows = np.arange(len(errors)) if kind != "other" else np.nonzero(has_other)[0]
             self.ranking[kind] += (errors[rows, 0] < errors[rows, p + 1]).tolist()
             if margins is not None:
-                response, along = (m[keep].double().numpy()[rows, p] for m in margins)
-                self.margins[kind] += list(zip(response.tolist(), along.tolist(), strict=True))
+                self.margins[kind] += list(zip(response[rows, p].tolist(), along[rows, p].tolist(), strict=True))
         s, rec = stability[keep].double().numpy(), reconstruction[keep].double().numpy()  # (B', M)
         self.spread_s += s.std(axis=1).tolist()
         self.spread_rec += (rec.std(axis=1) / np.maximum(np.abs(rec.mean(axis=1)), 1e-12)).tolist()
