@@ -361,6 +361,10 @@ class WorldModelConfig:
     # trained toward its own future next to the GT's (data/synthetic/counterfactual.py); 0: logged futures only
     # (the paper)
     counterfactuals: int = 0
+    # the flow's path and rollout start, per trajectory, from z_w(t) as the cameras would see it from the pose the
+    # trajectory reaches at t + delta (features grid; model/ego_warp.py), so the field learns only what that
+    # geometry misses; false: every trajectory starts from z_w(t) itself (the paper)
+    ego_warp: bool = False
     query_residual: bool = True  # vae features: z_w keeps the scene queries' residual stream (the paper's eq. 5)
     stop_gradient_target: bool = True  # z_w(t+delta) without gradient; otherwise the latent can collapse
     # true (Dyn-WM): L_rec and L_flow also train the planner through its scene queries and trajectories;
@@ -404,6 +408,9 @@ class WorldModelConfig:
                f"must be [rows, columns] >= 1, got {list(self.grid)}")
         _check(self.field == "transformer" or self.features == "grid", "field",
                f"conv needs features: grid (it convolves each camera's latent grid), got features {self.features!r}")
+        _check(not self.ego_warp or (self.features == "grid" and self.kind == "flow"), "ego_warp",
+               f"needs kind: flow and features: grid (it moves the cells of the latent grid), got kind "
+               f"{self.kind!r} and features {self.features!r}")
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,9 @@ carrying the current world latent z_w(t) towards z_w(t+1):
   a = (1 - alpha) z_w(t) + alpha eps to z_w(t+1), s ~ U(0, 1) per sample and mode (eq. 10);
 - rollout: K steps from z_w(t) (or from the anchor) keeping every velocity      (eqs. 11-12).
 
+``world_model.ego_warp`` (beyond the paper) starts each trajectory's path and rollout from z_w(t) as the cameras
+would see it from the pose that trajectory reaches at t + delta (model/ego_warp.py) instead of z_w(t) itself.
+
 ``world_model.field: conv`` (beyond the paper, for ``features: grid``) replaces the transformer by a
 convolutional field over each camera's latent grid: x_s and lambda_z z_w(t) stacked as channels, and the
 trajectory embedding, the flow time and the camera shifting and scaling every layer (FiLM), so every cell
@@ -36,6 +39,7 @@ from dynflowdrive.config import WorldModelConfig
 from dynflowdrive.flow.euler import integrate
 from dynflowdrive.flow.path import anchor, flow_target, interpolate, sampler_velocity
 from dynflowdrive.flow.stability import stability
+from dynflowdrive.model.ego_warp import EgoMotionWarp
 from dynflowdrive.model.trajectory_embedding import TrajectoryEmbedding, check_trajectories
 
 
@@ -291,7 +295,8 @@ class ConvVelocityNetwork(nn.Module):
 class FlowWorldModel(nn.Module):
     """Trajectory-conditioned velocity field with its training loss and its K-step rollout."""
 
-    def __init__(self, config: WorldModelConfig, latent_width: int, num_tokens: int, num_future: int) -> None:
+    def __init__(self, config: WorldModelConfig, latent_width: int, num_tokens: int, num_future: int,
+                 warp: EgoMotionWarp | None = None, delta: int = 1) -> None:
         """Build the model.
 
         Args:
@@ -299,8 +304,18 @@ class FlowWorldModel(nn.Module):
             latent_width: D of the world latent z_w.
             num_tokens: Ns tokens of z_w.
             num_future: T waypoints of a trajectory.
+            warp: with ``ego_warp``, the warp of the latent grid to a trajectory's pose at t + delta.
+            delta: waypoints between t and the target frame (``data.delta``); waypoint ``delta - 1`` is the pose
+                the warp reads.
         """
         super().__init__()
+        if config.ego_warp and warp is None:
+            raise ValueError("world_model.ego_warp needs the camera rig's warp (model/world_models.py builds it)")
+        if config.ego_warp and not 1 <= delta <= num_future:
+            raise ValueError(f"world_model.ego_warp reads the pose at t + delta: data.delta must be in "
+                             f"[1, data.num_future={num_future}], got {delta}")
+        self.warp = warp if config.ego_warp else None
+        self.delta = delta
         if config.width % 2:
             raise ValueError(f"world_model.width must be even (sine time embedding), got {config.width}")
         self.config = config
@@ -314,6 +329,24 @@ class FlowWorldModel(nn.Module):
         if z.ndim != 3 or z.shape[1:] != (self.num_tokens, self.latent_width):
             raise ValueError(f"{name} must be (B, Ns, D) = (B, {self.num_tokens}, {self.latent_width}), "
                              f"got {tuple(z.shape)}")
+
+    def start(self, z_t: Tensor, trajectories: Tensor) -> Tensor:
+        """Where each trajectory's path begins, before the anchor noise: z_w(t), or with ``ego_warp`` z_w(t) as
+        seen from the pose the trajectory reaches at t + delta.
+
+        Args:
+            z_t: (B, Ns, D) current world latent.
+            trajectories: (B, M, T, 3).
+        Returns:
+            (B, M, Ns, D).
+        """
+        batch, modes = trajectories.shape[:2]
+        shape = (batch, modes, self.num_tokens, self.latent_width)
+        if self.warp is None:
+            return z_t[:, None].expand(shape)
+        poses = trajectories[:, :, self.delta - 1].flatten(0, 1)  # (B*M, 3)
+        warped = self.warp(z_t[:, None].expand(shape).flatten(0, 1), poses)  # (B*M, Ns, D)
+        return warped.reshape(shape).to(z_t.dtype)
 
     def condition(self, z_t: Tensor, trajectories: Tensor) -> FlowCondition:
         """h_n = Concat(lambda_z z_w(t), lambda_T TrajEmb(T_n)) (eq. 8), projected for every layer.
@@ -377,7 +410,7 @@ class FlowWorldModel(nn.Module):
         if self.config.zero_time_share > 0:  # drawn only then, so that the paper's reading keeps its noise stream
             later = torch.rand((batch, 1), generator=generator, device=z_t.device) >= self.config.zero_time_share
             s = s * later  # a sample's every mode at s = 0 together
-        start = anchor(z_t[:, None].expand(shape), noise, self.config.alpha)  # (B, M, Ns, D)
+        start = anchor(self.start(z_t, trajectories), noise, self.config.alpha)  # (B, M, Ns, D)
         end = z_next.expand(shape) if z_next.ndim == 4 else z_next[:, None].expand(shape)
         x_s = interpolate(start, end, s)
         target = flow_target(start, end, s, self.config.target)
@@ -400,7 +433,7 @@ class FlowWorldModel(nn.Module):
         condition = condition if condition is not None else self.condition(z_t, trajectories)
         batch, modes = condition.batch, condition.modes
         shape = (batch, modes, self.num_tokens, self.latent_width)
-        start = z_t[:, None].expand(shape)  # (B, M, Ns, D)
+        start = self.start(z_t, trajectories)  # (B, M, Ns, D)
         if config.rollout_start == "anchor":
             noise = torch.randn(shape, generator=generator, device=z_t.device, dtype=z_t.dtype)
             start = anchor(start, noise, config.alpha)

@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 from dynflowdrive.config import WORLD_MODEL_KINDS, Config, WorldModelConfig
-from dynflowdrive.geometry.cameras import camera_count
+from dynflowdrive.geometry.cameras import camera_count, make_rig
+from dynflowdrive.model.ego_warp import EgoMotionWarp
 from dynflowdrive.model.flow_world_model import FlowWorldModel
 from dynflowdrive.model.static_world_model import StaticWorldModel
 from dynflowdrive.model.world_features import world_latent_tokens
 
 
-def build_world_model(config: WorldModelConfig, latent_width: int, num_tokens: int,
-                      num_future: int) -> FlowWorldModel | StaticWorldModel | None:
+def build_world_model(config: WorldModelConfig, latent_width: int, num_tokens: int, num_future: int,
+                      warp: EgoMotionWarp | None = None,
+                      delta: int = 1) -> FlowWorldModel | StaticWorldModel | None:
     """The latent world model of ``config.kind``: None for the vanilla planner.
 
     Args:
@@ -18,19 +20,27 @@ def build_world_model(config: WorldModelConfig, latent_width: int, num_tokens: i
         latent_width: D of z_w (the planner's width).
         num_tokens: Ns tokens of z_w (the planner's scene queries).
         num_future: T waypoints.
+        warp, delta: the flow's ego-motion warp (``ego_warp``) and the waypoint it reads (``data.delta``).
     """
     if config.kind == "none":
         return None
     if config.kind == "static":
         return StaticWorldModel(config, latent_width, num_tokens, num_future)
     if config.kind == "flow":
-        return FlowWorldModel(config, latent_width, num_tokens, num_future)
+        return FlowWorldModel(config, latent_width, num_tokens, num_future, warp, delta)
     raise ValueError(f"world_model.kind must be one of {', '.join(map(repr, WORLD_MODEL_KINDS))}, "
                      f"got {config.kind!r}")
 
 
 def world_model_of(config: Config) -> FlowWorldModel | StaticWorldModel | None:
     """The world model of a run's config: z_w is D = model.width wide, with the planner's scene queries as
-    tokens, or the latent grid's cells of every camera (``world_model.features: grid``)."""
-    tokens = world_latent_tokens(config.world_model, config.model.scene_queries, camera_count(config.world))
-    return build_world_model(config.world_model, config.model.width, tokens, config.data.num_future)
+    tokens, or the latent grid's cells of every camera (``world_model.features: grid``); ``ego_warp`` traces the
+    world section's camera rig."""
+    world = config.world
+    tokens = world_latent_tokens(config.world_model, config.model.scene_queries, camera_count(world))
+    warp = None
+    if config.world_model.ego_warp:
+        rig = make_rig(world.cameras, world.image_height, world.image_width, world.num_cameras)
+        warp = EgoMotionWarp(rig, tuple(config.world_model.grid))
+    return build_world_model(config.world_model, config.model.width, tokens, config.data.num_future, warp,
+                             config.data.delta)

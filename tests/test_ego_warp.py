@@ -1,0 +1,103 @@
+"""The ego-motion warp of the latent grid (model/ego_warp.py) and the flow's rollout from it (world_model.ego_warp).
+
+Known answers: the warp to the pose at t is the identity; a turn by exactly one camera spacing of a ring moves the
+sky (directions at infinity) one camera over; a forward move samples a ground cell where the numpy projection of
+geometry/cameras.py sees the same ground point from t; a field that outputs nothing rolls out to the warp.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from dynflowdrive.config import WorldModelConfig
+from dynflowdrive.geometry.cameras import back_project, make_rig, project_points
+from dynflowdrive.model.ego_warp import EgoMotionWarp
+from dynflowdrive.model.flow_world_model import FlowWorldModel
+
+GRID = (4, 7)
+WIDTH = 5
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def test_the_warp_to_the_pose_at_t_is_the_identity():
+    rig = make_rig("nuscenes", 64, 112)
+    warp = EgoMotionWarp(rig, GRID)
+    z = torch.randn(3, 6 * 28, WIDTH)
+    assert torch.allclose(warp(z, torch.zeros(3, 3)), z, atol=1e-5)  # float round-off of the round trip
+
+
+def test_a_turn_by_one_camera_spacing_moves_the_sky_one_camera_over():
+    # 8 ring cameras 45 degrees apart, level, with the same intrinsics: turned left by 45 degrees, a direction above
+    # the horizon that camera v sees at the new pose is where camera v+1 (the next one to the left) saw it at t, at
+    # the same cell (a camera that sees it nearer its centre may sample it instead)
+    rig = make_rig("ring", 64, 112, num_cameras=8)
+    warp = EgoMotionWarp(rig, GRID)
+    z = torch.randn(1, 8 * 28, WIDTH)
+    warped = warp(z, torch.tensor([[0.0, 0.0, np.pi / 4]])).reshape(8, 4, 7, WIDTH)
+    cells = z.reshape(8, 4, 7, WIDTH)
+    view, _, seen = warp.sources(torch.tensor([[0.0, 0.0, np.pi / 4]]))
+    view = view.reshape(8, 4, 7)
+    moved = 0
+    for v in range(8):
+        for column in range(7):
+            for row in (0, 1):  # the rows above the horizon (the principal point is the image centre)
+                if view[v, row, column] == (v + 1) % 8:
+                    assert torch.allclose(warped[v, row, column], cells[(v + 1) % 8, row, column], atol=1e-4)
+                    moved += 1
+    assert seen.all() and moved >= 8 * 2 * 3
+
+
+def test_a_forward_move_samples_the_ground_where_the_cameras_at_t_saw_it():
+    rig = make_rig("nuscenes", 64, 112)
+    warp = EgoMotionWarp(rig, GRID)
+    pose = np.array([4.0, 0.5, 0.1])  # x, y, yaw at t + delta in the frame at t
+    view, cell, seen = warp.sources(torch.tensor(pose[None], dtype=torch.float32))
+    # the bottom row's cell centres hit the ground; trace them with the numpy geometry
+    columns = np.arange(7) + 0.5
+    uv = np.stack([columns * 112 / 7, np.full(7, 3.5 * 64 / 4)], -1)  # (7, 2) pixel centres of row 3
+    origins, directions = back_project(rig, np.broadcast_to(uv, (6, 7, 2)))
+    reach = -origins[:, None, 2:3] / directions[..., 2:3]
+    ground = origins[:, None] + reach * directions  # (6, 7, 3) at t + delta
+    cos, sin = np.cos(pose[2]), np.sin(pose[2])
+    at_t = np.stack([pose[0] + cos * ground[..., 0] - sin * ground[..., 1],
+                     pose[1] + sin * ground[..., 0] + cos * ground[..., 1], ground[..., 2]], -1)
+    checked = 0
+    for v in range(6):
+        pixels, _, visible = project_points(rig, at_t[v])  # (V, 7, 2), (V, 7)
+        for column in range(7):
+            index = (v * 4 + 3) * 7 + column
+            if not visible[v, column]:
+                continue
+            assert view[0, index] == v and seen[0, index]  # its own camera still sees it, so it samples there
+            expected = pixels[v, column] / np.array([112 / 7, 64 / 4]) - 0.5
+            np.testing.assert_allclose(cell[0, index].numpy(), expected, atol=1e-3)
+            checked += 1
+    assert checked >= 12
+
+
+def test_rollout_of_a_silent_field_ends_at_the_warp_and_the_switch_needs_the_grid():
+    rig = make_rig("nuscenes", 64, 112)
+    config = WorldModelConfig(kind="flow", features="grid", field="conv", grid=GRID, width=16, layers=1,
+                              alpha=0.0, target="velocity", ego_warp=True)
+    model = FlowWorldModel(config, WIDTH, 6 * 28, 6, EgoMotionWarp(rig, GRID), delta=3)
+    torch.nn.init.zeros_(model.network.output.weight)
+    torch.nn.init.zeros_(model.network.output.bias)
+    z = torch.randn(2, 6 * 28, WIDTH)
+    trajectories = torch.randn(2, 3, 6, 3) * torch.tensor([5.0, 1.0, 0.1])
+    final = model.rollout(z, trajectories).final  # (B, M, Ns, D)
+    expected = model.warp(z[:, None].expand(-1, 3, -1, -1).flatten(0, 1), trajectories[:, :, 2].flatten(0, 1))
+    assert torch.allclose(final, expected.reshape(final.shape))
+    assert not torch.allclose(final[:, 0], final[:, 1])  # two trajectories, two starts
+    plain = FlowWorldModel(dataclasses.replace(config, ego_warp=False), WIDTH, 6 * 28, 6)
+    torch.nn.init.zeros_(plain.network.output.weight)
+    torch.nn.init.zeros_(plain.network.output.bias)
+    assert torch.equal(plain.rollout(z, trajectories).final, z[:, None].expand(-1, 3, -1, -1))
+    with pytest.raises(ValueError, match=r"ego_warp needs kind: flow and features: grid .*features 'vae'"):
+        WorldModelConfig(kind="flow", ego_warp=True)
+    with pytest.raises(ValueError, match=r"data.delta must be in \[1, data.num_future=6\], got 7"):
+        FlowWorldModel(config, WIDTH, 6 * 28, 6, EgoMotionWarp(rig, GRID), delta=7)
