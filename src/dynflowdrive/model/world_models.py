@@ -20,7 +20,8 @@ def build_world_model(config: WorldModelConfig, latent_width: int, num_tokens: i
         latent_width: D of z_w (the planner's width).
         num_tokens: Ns tokens of z_w (the planner's scene queries).
         num_future: T waypoints.
-        warp, delta: the flow's ego-motion warp (``ego_warp``) and the waypoint it reads (``data.delta``).
+        warp: the flow's ego-motion warp of the latent grid (``ego_warp``), else None.
+        delta: waypoints between t and the target frame (``data.delta``); the warp reads the pose there.
     """
     if config.kind == "none":
         return None
