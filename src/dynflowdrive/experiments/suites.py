@@ -131,6 +131,8 @@ VARIANTS = {v.key: v for v in (
     Variant("dfd_live_cf", "dynflowdrive", (*LIVE, f"world_model.counterfactuals={COUNTERFACTUALS}")),
     Variant("dfd_live_cf_spread", "dynflowdrive", (*LIVE, f"world_model.counterfactuals={COUNTERFACTUALS}",
                                                    "selection.normalise=spread")),
+    Variant("dfd_live_warp", "dynflowdrive", (*LIVE, f"world_model.counterfactuals={COUNTERFACTUALS}",
+                                              "selection.normalise=spread", "world_model.ego_warp=true")),
 )}
 RETUNED = "vanilla_retuned"  # not a run: the vanilla run (of the grid) with the best val L2
 SECONDARY_SEEDS = 3  # Tables 4 and 5 read at most 3 seeds; Table 3 and the retuned baseline all of --seeds
@@ -196,7 +198,8 @@ LIVE_TABLE = Table("live", "A velocity field that reads the trajectory (ours)",
                     ("+ convolutional field on the 4 x 7 grid (alpha 0, velocity target)", "dfd_conv"),
                     ("+ half of L_flow at flow time 0", "dfd_live"),
                     ("+ counterfactual futures", "dfd_live_cf"),
-                    ("+ criterion in units of the mode gap", "dfd_live_cf_spread")))
+                    ("+ criterion in units of the mode gap", "dfd_live_cf_spread"),
+                    ("+ rollout from the ego-motion warp", "dfd_live_warp")))
 # "paper": every table; "components": the headline component ablation and the retuned baseline only;
 # "features": the world-latent diagnosis; "cost": the lean world model
 SUITES = {"paper": PAPER_TABLES, "components": (PAPER_TABLES[0], PAPER_TABLES[4]), "features": (FEATURE_TABLE,),
