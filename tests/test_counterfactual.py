@@ -99,13 +99,16 @@ def test_the_cache_holds_each_alternative_s_future_and_resumes(tiny_dataset, tmp
     assert latent_store.counterfactual_folder(tmp_path, again, dataset, 3) != folder  # another count, another cache
 
 
-def test_training_sends_each_alternative_toward_its_own_future(tiny_dataset, tmp_path):
+@pytest.mark.parametrize("warp", [False, True])
+def test_training_sends_each_alternative_toward_its_own_future(tiny_dataset, tmp_path, warp):
+    # warp: every rollout starts from the ego-motion warp of the finer latent (warp_source: latent)
     from dynflowdrive.train.module import PlannerModule
     from dynflowdrive.train.world_terms import loss_terms, selected_modes, world_terms
 
     root, _ = tiny_dataset
     base = config_to_dict(Config())
-    base["world_model"] = {**config_to_dict(GRID), "vae_path": ""}
+    base["world_model"] = {**config_to_dict(GRID), "vae_path": "", "ego_warp": warp,
+                           "warp_source": "latent" if warp else "grid"}
     base["vae"] = config_to_dict(TINY_VAE)
     base["model"].update(width=32, scene_queries=4, heads=2, feedforward=64)
     config = config_from_dict(base)
@@ -121,9 +124,16 @@ def test_training_sends_each_alternative_toward_its_own_future(tiny_dataset, tmp
     assert terms.counterfactual_valid.tolist() == [True, True, False]
     # each alternative's rollout is scored against its own rendered future, not against the logged one
     paths, targets, _ = module.world_features.counterfactuals(list(m["token"] for m in batch.meta), output.scene)
-    rollout = module.world_model.rollout(terms.z_t, paths, module.world_model.condition(terms.z_t, paths)).final
+    world = module.world_model
+    rollout = world.rollout(terms.z_t, paths, world.condition(terms.z_t, paths), source=terms.source).final
     expected = (rollout - targets).pow(2).mean(dim=(2, 3))
     torch.testing.assert_close(terms.counterfactual_reconstruction, expected)
+    assert (terms.source is not None) == warp
+    if warp:  # the source is the finer latent, and the rollouts start from its warp, not from z_t's cells
+        rows, columns = config.world_model.grid
+        assert terms.source.shape[:2] == (3, terms.z_t.shape[1] // (rows * columns)) and terms.source.shape[-1] == 32
+        from_cells = world.rollout(terms.z_t, paths, world.condition(terms.z_t, paths)).final
+        assert not torch.allclose(rollout, from_cells)
     assert not torch.allclose(expected, (rollout - terms.z_next[:, None]).pow(2).mean(dim=(2, 3)))
     selected, closest = selected_modes(config, batch, output, terms)
     rec, _ = loss_terms(config, batch, terms, selected, closest)

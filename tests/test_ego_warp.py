@@ -2,7 +2,8 @@
 
 Known answers: the warp to the pose at t is the identity; a turn by exactly one camera spacing of a ring moves the
 sky (directions at infinity) one camera over; a forward move samples a ground cell where the numpy projection of
-geometry/cameras.py sees the same ground point from t; a field that outputs nothing rolls out to the warp.
+geometry/cameras.py sees the same ground point from t; a field that outputs nothing rolls out to the warp, of the
+grid's cells or of the finer latent pooled afterwards (``warp_source: latent``).
 """
 
 from __future__ import annotations
@@ -26,9 +27,9 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 def test_the_warp_to_the_pose_at_t_is_the_identity():
     rig = make_rig("nuscenes", 64, 112)
-    warp = EgoMotionWarp(rig, GRID)
+    warp = EgoMotionWarp(rig)
     z = torch.randn(3, 6 * 28, WIDTH)
-    assert torch.allclose(warp(z, torch.zeros(3, 3)), z, atol=1e-5)  # float round-off of the round trip
+    assert torch.allclose(warp(z, torch.zeros(3, 3), GRID), z, atol=1e-5)  # float round-off of the round trip
 
 
 def test_a_turn_by_one_camera_spacing_moves_the_sky_one_camera_over():
@@ -36,11 +37,11 @@ def test_a_turn_by_one_camera_spacing_moves_the_sky_one_camera_over():
     # the horizon that camera v sees at the new pose is where camera v+1 (the next one to the left) saw it at t, at
     # the same cell (a camera that sees it nearer its centre may sample it instead)
     rig = make_rig("ring", 64, 112, num_cameras=8)
-    warp = EgoMotionWarp(rig, GRID)
+    warp = EgoMotionWarp(rig)
     z = torch.randn(1, 8 * 28, WIDTH)
-    warped = warp(z, torch.tensor([[0.0, 0.0, np.pi / 4]])).reshape(8, 4, 7, WIDTH)
+    warped = warp(z, torch.tensor([[0.0, 0.0, np.pi / 4]]), GRID).reshape(8, 4, 7, WIDTH)
     cells = z.reshape(8, 4, 7, WIDTH)
-    view, _, seen = warp.sources(torch.tensor([[0.0, 0.0, np.pi / 4]]))
+    view, _, seen = warp.sources(torch.tensor([[0.0, 0.0, np.pi / 4]]), GRID)
     view = view.reshape(8, 4, 7)
     moved = 0
     for v in range(8):
@@ -54,9 +55,9 @@ def test_a_turn_by_one_camera_spacing_moves_the_sky_one_camera_over():
 
 def test_a_forward_move_samples_the_ground_where_the_cameras_at_t_saw_it():
     rig = make_rig("nuscenes", 64, 112)
-    warp = EgoMotionWarp(rig, GRID)
+    warp = EgoMotionWarp(rig)
     pose = np.array([4.0, 0.5, 0.1])  # x, y, yaw at t + delta in the frame at t
-    view, cell, seen = warp.sources(torch.tensor(pose[None], dtype=torch.float32))
+    view, cell, seen = warp.sources(torch.tensor(pose[None], dtype=torch.float32), GRID)
     # the bottom row's cell centres hit the ground; trace them with the numpy geometry
     columns = np.arange(7) + 0.5
     uv = np.stack([columns * 112 / 7, np.full(7, 3.5 * 64 / 4)], -1)  # (7, 2) pixel centres of row 3
@@ -84,15 +85,26 @@ def test_rollout_of_a_silent_field_ends_at_the_warp_and_the_switch_needs_the_gri
     rig = make_rig("nuscenes", 64, 112)
     config = WorldModelConfig(kind="flow", features="grid", field="conv", grid=GRID, width=16, layers=1,
                               alpha=0.0, target="velocity", ego_warp=True)
-    model = FlowWorldModel(config, WIDTH, 6 * 28, 6, EgoMotionWarp(rig, GRID), delta=3)
+    model = FlowWorldModel(config, WIDTH, 6 * 28, 6, EgoMotionWarp(rig), delta=3)
     torch.nn.init.zeros_(model.network.output.weight)
     torch.nn.init.zeros_(model.network.output.bias)
     z = torch.randn(2, 6 * 28, WIDTH)
     trajectories = torch.randn(2, 3, 6, 3) * torch.tensor([5.0, 1.0, 0.1])
     final = model.rollout(z, trajectories).final  # (B, M, Ns, D)
-    expected = model.warp(z[:, None].expand(-1, 3, -1, -1).flatten(0, 1), trajectories[:, :, 2].flatten(0, 1))
+    poses = trajectories[:, :, 2].flatten(0, 1)  # the pose at t + delta, waypoint delta - 1
+    expected = model.warp(z[:, None].expand(-1, 3, -1, -1).flatten(0, 1), poses, GRID)
     assert torch.allclose(final, expected.reshape(final.shape))
     assert not torch.allclose(final[:, 0], final[:, 1])  # two trajectories, two starts
+    # warp_source latent: a 2x finer grid is warped, then averaged over each cell
+    fine = torch.randn(2, 6, 8, 14, WIDTH)
+    pooled = torch.nn.functional.avg_pool2d(fine.flatten(0, 1).permute(0, 3, 1, 2), 2)  # (B*V, D, 4, 7)
+    coarse = pooled.flatten(2).transpose(1, 2).reshape(2, 6 * 28, WIDTH)
+    still = model.rollout(coarse, torch.zeros(2, 1, 6, 3), source=fine).final[:, 0]
+    assert torch.allclose(still, coarse, atol=1e-5)  # at the pose at t, the pooled source itself
+    moved = model.rollout(coarse, trajectories, source=fine).final
+    warped = model.warp(fine[:, None].expand(-1, 3, -1, -1, -1, -1).flatten(0, 1).flatten(1, 3), poses, (8, 14))
+    cells = torch.nn.functional.avg_pool2d(warped.unflatten(1, (6, 8, 14)).flatten(0, 1).permute(0, 3, 1, 2), 2)
+    assert torch.allclose(moved, cells.flatten(2).transpose(1, 2).reshape(moved.shape), atol=1e-5)
     plain = FlowWorldModel(dataclasses.replace(config, ego_warp=False), WIDTH, 6 * 28, 6)
     torch.nn.init.zeros_(plain.network.output.weight)
     torch.nn.init.zeros_(plain.network.output.bias)
@@ -100,4 +112,6 @@ def test_rollout_of_a_silent_field_ends_at_the_warp_and_the_switch_needs_the_gri
     with pytest.raises(ValueError, match=r"ego_warp needs kind: flow and features: grid .*features 'vae'"):
         WorldModelConfig(kind="flow", ego_warp=True)
     with pytest.raises(ValueError, match=r"data.delta must be in \[1, data.num_future=6\], got 7"):
-        FlowWorldModel(config, WIDTH, 6 * 28, 6, EgoMotionWarp(rig, GRID), delta=7)
+        FlowWorldModel(config, WIDTH, 6 * 28, 6, EgoMotionWarp(rig), delta=7)
+    with pytest.raises(ValueError, match=r"warp_source 'latent' needs ego_warp: true"):
+        WorldModelConfig(kind="flow", features="grid", warp_source="latent")

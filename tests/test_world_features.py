@@ -103,6 +103,11 @@ def test_grid_features_are_the_pooled_latents_lifted_without_loss(vae_folder, ba
     scale = (WIDTH / latents.shape[2]) ** 0.5
     recovered = (z_t @ grid.lift.T) / scale**2  # (B, V*6, C)
     torch.testing.assert_close(recovered, cells.transpose(2, 3).reshape(2, 12, -1), atol=1e-5, rtol=1e-5)
+    # the lifted latent before the pooling (what warp_source: latent warps) averages over each cell to z_t
+    fine = grid.fine_grid(batch.images)  # (B, V, h, w, D)
+    assert fine.shape == (2, 2, *latents.shape[3:], WIDTH)
+    pooled = torch.nn.functional.adaptive_avg_pool2d(fine.flatten(0, 1).permute(0, 3, 1, 2), (2, 3))
+    torch.testing.assert_close(pooled.flatten(2).transpose(1, 2).reshape(2, 12, WIDTH), z_t, atol=1e-5, rtol=1e-5)
     # unlike the paper's extractor at initialisation, t and t + delta give clearly different latents
     vae_features = features_from(folder)
     scene = queries()

@@ -365,6 +365,9 @@ class WorldModelConfig:
     # trajectory reaches at t + delta (features grid; model/ego_warp.py), so the field learns only what that
     # geometry misses; false: every trajectory starts from z_w(t) itself (the paper)
     ego_warp: bool = False
+    # what the warp moves: the grid's cells (grid), or the VAE latent at its cached resolution, pooled to the grid
+    # afterwards (latent: keeps what moves within a cell)
+    warp_source: Literal["grid", "latent"] = "grid"
     query_residual: bool = True  # vae features: z_w keeps the scene queries' residual stream (the paper's eq. 5)
     stop_gradient_target: bool = True  # z_w(t+delta) without gradient; otherwise the latent can collapse
     # true (Dyn-WM): L_rec and L_flow also train the planner through its scene queries and trajectories;
@@ -411,6 +414,8 @@ class WorldModelConfig:
         _check(not self.ego_warp or (self.features == "grid" and self.kind == "flow"), "ego_warp",
                f"needs kind: flow and features: grid (it moves the cells of the latent grid), got kind "
                f"{self.kind!r} and features {self.features!r}")
+        _check(self.warp_source == "grid" or self.ego_warp, "warp_source",
+               f"{self.warp_source!r} needs ego_warp: true (it is what the warp moves)")
 
 
 @dataclass(frozen=True)

@@ -96,7 +96,8 @@ def perturbed_trajectories(gt: Tensor, times: Tensor, other: Tensor | None) -> T
 
 
 def counterfactual_errors(world_model, z_t: Tensor, z_next: Tensor, gt: Tensor, alternatives: Tensor,
-                          generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+                          generator: torch.Generator | None = None,
+                          source: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """L_rec of the rollout conditioned on the GT and on each alternative trajectory.
 
     Args:
@@ -106,11 +107,13 @@ def counterfactual_errors(world_model, z_t: Tensor, z_next: Tensor, gt: Tensor, 
         gt: (B, T, 3) the trajectory the logged future followed.
         alternatives: (B, P, T, 3) counterfactual trajectories.
         generator: for the anchor noise (``rollout_start: anchor``).
+        source: the finer grid the flow's ego-motion warp moves (``WorldTerms.source``), or None.
     Returns:
         errors: (B, 1 + P), column 0 the GT's; ``errors[:, :1] < errors[:, 1:]`` is the ranking's success.
         finals: (B, 1 + P, Ns, D) the rollouts' ends, column 0 conditioned on the GT.
     """
-    rollout = world_model.rollout(z_t, torch.cat([gt[:, None], alternatives], dim=1), generator=generator)
+    rollout = world_model.rollout(z_t, torch.cat([gt[:, None], alternatives], dim=1), generator=generator,
+                                  source=source)
     return reconstruction_error(rollout.final, z_next), rollout.final
 
 
@@ -499,8 +502,10 @@ def measure_batch(flow, planner, batch: Batch, accumulator: HealthAccumulator, t
     selected, closest = selected_modes(config, batch, output, terms)
     gt, world = batch.gt_trajectory, flow.world_model
     counterfactual, finals = counterfactual_errors(world, terms.z_t, terms.z_next, gt,
-                                                   perturbed_trajectories(gt, times, other_gt(batch)), generator)
-    draws = [world.rollout(terms.z_t, output.trajectories[:, :1], generator=generator) for _ in range(NOISE_DRAWS)]
+                                                   perturbed_trajectories(gt, times, other_gt(batch)), generator,
+                                                   terms.source)
+    draws = [world.rollout(terms.z_t, output.trajectories[:, :1], generator=generator, source=terms.source)
+             for _ in range(NOISE_DRAWS)]
     noise_s = torch.stack([draw.stability[:, 0] for draw in draws])  # (R, B)
     noise_rec = torch.stack([reconstruction_error(draw.final, terms.z_next)[:, 0] for draw in draws])
     accumulator.update(batch, output.trajectories, terms.stability, terms.reconstruction, terms.z_t, terms.z_next,
@@ -508,7 +513,7 @@ def measure_batch(flow, planner, batch: Batch, accumulator: HealthAccumulator, t
                        ranking_margins(finals, terms.z_next))
     if rendered is not None:
         conditions = torch.cat([gt[:, None], rendered.trajectories.to(gt.dtype)], dim=1)  # (B, 1 + A, T, 3)
-        finals = world.rollout(terms.z_t, conditions, generator=generator).final
+        finals = world.rollout(terms.z_t, conditions, generator=generator, source=terms.source).final
         futures = torch.cat([terms.z_next[:, None], rendered.latents.to(terms.z_next.dtype)], dim=1)
         accumulator.add_family(batch, family_ranking(finals, futures), rendered.valid,
                                rendered_effects(finals, futures))

@@ -133,6 +133,9 @@ VARIANTS = {v.key: v for v in (
                                                    "selection.normalise=spread")),
     Variant("dfd_live_warp", "dynflowdrive", (*LIVE, f"world_model.counterfactuals={COUNTERFACTUALS}",
                                               "selection.normalise=spread", "world_model.ego_warp=true")),
+    Variant("dfd_live_warp_latent", "dynflowdrive", (*LIVE, f"world_model.counterfactuals={COUNTERFACTUALS}",
+                                                     "selection.normalise=spread", "world_model.ego_warp=true",
+                                                     "world_model.warp_source=latent")),
 )}
 RETUNED = "vanilla_retuned"  # not a run: the vanilla run (of the grid) with the best val L2
 SECONDARY_SEEDS = 3  # Tables 4 and 5 read at most 3 seeds; Table 3 and the retuned baseline all of --seeds
@@ -199,7 +202,8 @@ LIVE_TABLE = Table("live", "A velocity field that reads the trajectory (ours)",
                     ("+ half of L_flow at flow time 0", "dfd_live"),
                     ("+ counterfactual futures", "dfd_live_cf"),
                     ("+ criterion in units of the mode gap", "dfd_live_cf_spread"),
-                    ("+ rollout from the ego-motion warp", "dfd_live_warp")))
+                    ("+ rollout from the ego-motion warp of the grid", "dfd_live_warp"),
+                    ("+ the warp at the VAE latent's resolution", "dfd_live_warp_latent")))
 # "paper": every table; "components": the headline component ablation and the retuned baseline only;
 # "features": the world-latent diagnosis; "cost": the lean world model
 SUITES = {"paper": PAPER_TABLES, "components": (PAPER_TABLES[0], PAPER_TABLES[4]), "features": (FEATURE_TABLE,),

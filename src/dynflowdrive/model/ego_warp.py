@@ -7,12 +7,14 @@ of the effect's size (docs/world_model.md). The warp supplies it: each cell of t
 reaches at t + delta is traced back to where the cameras at t saw the same point, and the grid at t is sampled
 there. The flow's rollout then starts from the warped grid and the field learns what the warp misses (the other
 road users' motion, what comes into view), as BEV planners align the previous frame's features by ego motion.
+``world_model.warp_source: latent`` warps the VAE latent at its own (cached) resolution and pools the result to
+the grid, which keeps what moves within a cell.
 
 A cell's ray below the horizon hits the ground (z = 0) at most ``MAX_GROUND`` metres away; a ray above it, or
 further, is a direction at infinity, which only the ego's turn moves. The point is projected into every camera
 at t; the cell's own camera gives the sample if it sees the point, else the camera that sees it nearest its
-image centre, bilinear over its grid with the border
-cells repeated. A point that no camera at t sees keeps the cell's own value.
+image centre, bilinear over its grid with the border cells repeated. A point that no camera at t sees keeps the
+cell's own value.
 
 Dimensions: R rows (sample-modes), V views, r x c cells per view, Ns = V*r*c tokens, D the latent width, S
 sub-points per cell.
@@ -30,96 +32,108 @@ MAX_GROUND = 60.0  # metres: a ground point further than this is treated as a di
 
 
 class EgoMotionWarp(nn.Module):
-    """z_w(t) (R, Ns, D) and the ego pose at t + delta (R, 3) -> the grid seen from that pose (R, Ns, D)."""
+    """A latent grid (R, V*r*c, D) and the ego pose at t + delta (R, 3) -> the grid seen from that pose.
 
-    def __init__(self, rig: CameraRig, grid: tuple[int, int], subpoints: int = 1) -> None:
-        """Trace every cell's sub-points once, in the ego frame at t + delta.
+    The rays of a grid are traced once per grid size and device (a module holds no weights), so one warp serves
+    the world latent's cells and the finer VAE latent alike (``world_model.warp_source``).
+    """
+
+    def __init__(self, rig: CameraRig, subpoints: int = 1) -> None:
+        """Keep the cameras.
 
         Args:
             rig: the cameras (the same rig at t and at t + delta).
-            grid: (rows, columns) cells per view.
             subpoints: S = subpoints^2 rays per cell, averaged, so that a cell samples its whole area; 1 (one ray
                 through the cell's centre) makes the warp to the pose at t exactly the identity.
         """
         super().__init__()
-        rows, columns = grid
-        views = len(rig.names)
-        self.grid, self.views = (rows, columns), views
-        self.image = (rig.height, rig.width)
-        offsets = (np.arange(subpoints) + 0.5) / subpoints  # within a cell, in cell units
-        u = ((np.arange(columns)[:, None] + offsets).reshape(-1)) * rig.width / columns  # (c*S1,)
-        v = ((np.arange(rows)[:, None] + offsets).reshape(-1)) * rig.height / rows  # (r*S1,)
-        uu, vv = np.meshgrid(u, v)  # (r*S1, c*S1)
-        # view-major, then cell row, cell column, then the sub-points of the cell
-        uv = np.stack([uu, vv], -1).reshape(rows, subpoints, columns, subpoints, 2).transpose(0, 2, 1, 3, 4)
-        uv = np.broadcast_to(uv.reshape(1, -1, 2), (views, rows * columns * subpoints ** 2, 2))
-        origins, directions = back_project(rig, uv)  # (V, 3), (V, N, 3)
-        origins = np.broadcast_to(origins[:, None], directions.shape)
-        down = directions[..., 2] < 0
-        with np.errstate(divide="ignore"):
-            reach = np.where(down, -origins[..., 2] / np.where(down, directions[..., 2], -1.0), np.inf)
-        ground = down & (np.linalg.norm(directions[..., :2], axis=-1) * reach <= MAX_GROUND)
-        point = np.where(ground[..., None], origins + np.where(ground, reach, 0.0)[..., None] * directions,
-                         directions)  # a ground point (w = 1) or a direction (w = 0)
-        homogeneous = np.concatenate([point, ground[..., None].astype(np.float64)], -1)  # (V, N, 4)
-        self.subpoints = subpoints ** 2
-        own = torch.arange(views).repeat_interleave(rows * columns * self.subpoints)  # (P,) each sub-point's view
-        self.register_buffer("own_view", nn.functional.one_hot(own, views).float(), persistent=False)  # (P, V)
-        self.register_buffer("points", torch.from_numpy(homogeneous.reshape(-1, 4)).float(), persistent=False)
-        ego_to_camera = np.linalg.inv(rig.extrinsics.astype(np.float64))  # (V, 4, 4)
-        self.register_buffer("ego_to_camera", torch.from_numpy(ego_to_camera).float(), persistent=False)
-        self.register_buffer("intrinsics", torch.from_numpy(rig.intrinsics.astype(np.float64)).float(),
-                             persistent=False)
+        self.rig, self.views, self.subpoints = rig, len(rig.names), subpoints ** 2
+        self._side = subpoints
+        self._traced: dict[tuple[int, int, str], tuple[Tensor, Tensor, Tensor, Tensor, Tensor]] = {}
 
-    def sources(self, poses: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Where the cameras at t see every sub-point of the grid at ``poses``.
+    def _trace(self, grid: tuple[int, int], device: torch.device) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """Every sub-point of ``grid`` in the ego frame at t + delta, and the cameras: points (P, 4) homogeneous
+        (w = 1 a ground point, w = 0 a direction), the cameras' ego-to-camera (V, 4, 4) and intrinsics (V, 3, 3),
+        each sub-point's own camera (P, V) one-hot, and (P,) its view."""
+        key = (*grid, str(device))
+        if key not in self._traced:
+            rig, (rows, columns), side = self.rig, grid, self._side
+            offsets = (np.arange(side) + 0.5) / side  # within a cell, in cell units
+            u = (np.arange(columns)[:, None] + offsets).reshape(-1) * rig.width / columns  # (c*side,)
+            v = (np.arange(rows)[:, None] + offsets).reshape(-1) * rig.height / rows  # (r*side,)
+            uu, vv = np.meshgrid(u, v)  # (r*side, c*side)
+            # view-major, then cell row, cell column, then the sub-points of the cell
+            uv = np.stack([uu, vv], -1).reshape(rows, side, columns, side, 2).transpose(0, 2, 1, 3, 4)
+            uv = np.broadcast_to(uv.reshape(1, -1, 2), (self.views, rows * columns * side ** 2, 2))
+            origins, directions = back_project(rig, uv)  # (V, 3), (V, N, 3)
+            origins = np.broadcast_to(origins[:, None], directions.shape)
+            down = directions[..., 2] < 0
+            with np.errstate(divide="ignore"):
+                reach = np.where(down, -origins[..., 2] / np.where(down, directions[..., 2], -1.0), np.inf)
+            ground = down & (np.linalg.norm(directions[..., :2], axis=-1) * reach <= MAX_GROUND)
+            point = np.where(ground[..., None], origins + np.where(ground, reach, 0.0)[..., None] * directions,
+                             directions)  # a ground point (w = 1) or a direction (w = 0)
+            homogeneous = np.concatenate([point, ground[..., None].astype(np.float64)], -1).reshape(-1, 4)
+            own = torch.arange(self.views).repeat_interleave(rows * columns * self.subpoints)  # (P,)
+            self._traced[key] = tuple(t.to(device) for t in (
+                torch.from_numpy(homogeneous).float(),
+                torch.from_numpy(np.linalg.inv(rig.extrinsics.astype(np.float64))).float(),
+                torch.from_numpy(rig.intrinsics.astype(np.float64)).float(),
+                nn.functional.one_hot(own, self.views).float(), own))
+        return self._traced[key]
+
+    def sources(self, poses: Tensor, grid: tuple[int, int]) -> tuple[Tensor, Tensor, Tensor]:
+        """Where the cameras at t see every sub-point of ``grid`` at ``poses``.
 
         Args:
             poses: (R, 3) x, y (metres) and yaw (radians) of the ego at t + delta in the ego frame at t.
+            grid: (rows, columns) cells per view.
         Returns:
-            view: (R, P) the camera at t that sees each of the P = Ns*S sub-points nearest its image centre;
+            view: (R, P) the camera at t that samples each of the P = Ns*S sub-points: its own camera if that sees
+                it, else the one that sees it nearest its image centre;
             cell: (R, P, 2) continuous cell coordinates (column, row) in that camera's grid, cell centres at
                 integers;
             seen: (R, P) whether any camera at t sees the sub-point.
         """
+        points, ego_to_camera, intrinsics, own_view, _ = self._trace(grid, poses.device)
         cos, sin = poses[:, 2].cos(), poses[:, 2].sin()  # (R,)
         zero, one = torch.zeros_like(cos), torch.ones_like(cos)
         pose = torch.stack([torch.stack([cos, -sin, zero, poses[:, 0]], -1),
                             torch.stack([sin, cos, zero, poses[:, 1]], -1),
                             torch.stack([zero, zero, one, zero], -1),
                             torch.stack([zero, zero, zero, one], -1)], 1)  # (R, 4, 4) ego(t+delta) -> ego(t)
-        at_t = torch.einsum("rij,pj->rpi", pose, self.points)  # (R, P, 4)
-        camera = torch.einsum("vij,rpj->rpvi", self.ego_to_camera, at_t)[..., :3]  # (R, P, V, 3)
+        at_t = torch.einsum("rij,pj->rpi", pose, points)  # (R, P, 4)
+        camera = torch.einsum("vij,rpj->rpvi", ego_to_camera, at_t)[..., :3]  # (R, P, V, 3)
         depth = camera[..., 2]
         near = torch.where(at_t[..., 3:] > 0, NEAR_PLANE, 1e-6)  # (R, P, 1): a direction only needs to face
-        pixels = torch.einsum("vij,rpvj->rpvi", self.intrinsics, camera)
+        pixels = torch.einsum("vij,rpvj->rpvi", intrinsics, camera)
         uv = pixels[..., :2] / pixels[..., 2:].clamp_min(1e-6)  # (R, P, V, 2)
-        height, width = self.image
+        height, width = self.rig.height, self.rig.width
         inside = ((depth > near) & (uv[..., 0] >= 0) & (uv[..., 0] < width) & (uv[..., 1] >= 0)
                   & (uv[..., 1] < height))
-        off_centre = (uv[..., 0] / width - 0.5).abs() - self.own_view  # (R, P, V): the cell's own camera first
-        off_centre = off_centre.masked_fill(~inside, float("inf"))
-        view = off_centre.argmin(-1)  # (R, P)
+        off_centre = (uv[..., 0] / width - 0.5).abs() - own_view  # (R, P, V): the cell's own camera first
+        view = off_centre.masked_fill(~inside, float("inf")).argmin(-1)  # (R, P)
         chosen = uv.gather(2, view[..., None, None].expand(-1, -1, 1, 2))[:, :, 0]  # (R, P, 2)
-        rows, columns = self.grid
+        rows, columns = grid
         cell = chosen / chosen.new_tensor([width / columns, height / rows]) - 0.5
         return view, cell, inside.any(-1)
 
-    def forward(self, z: Tensor, poses: Tensor) -> Tensor:
+    def forward(self, z: Tensor, poses: Tensor, grid: tuple[int, int]) -> Tensor:
         """The grid z (R, Ns, D), view-major then row-major, as seen from ``poses`` (R, 3); differentiable in z.
 
         Args:
-            z: (R, Ns, D) the latent grid at t.
+            z: (R, Ns, D) the latent grid at t, Ns = V * rows * columns.
             poses: (R, 3) the ego pose at t + delta in the ego frame at t.
+            grid: (rows, columns) cells per view.
         Returns:
             (R, Ns, D): each cell the mean of its sub-points' bilinear samples of z; a sub-point that no camera
             sees takes the cell's own value.
         """
-        rows, columns = self.grid
+        rows, columns = grid
         count, width = z.shape[0], z.shape[2]
         if z.shape[1] != self.views * rows * columns:
             raise ValueError(f"ego_warp needs Ns = {self.views} views x {rows} x {columns} cells, got {z.shape[1]}")
-        view, cell, seen = self.sources(poses.float())
+        view, cell, seen = self.sources(poses.float(), grid)
         low = cell.floor()
         fraction = (cell - low).to(z.dtype)  # (R, P, 2)
         samples = z.new_zeros(count, view.shape[1], width)

@@ -330,13 +330,15 @@ class FlowWorldModel(nn.Module):
             raise ValueError(f"{name} must be (B, Ns, D) = (B, {self.num_tokens}, {self.latent_width}), "
                              f"got {tuple(z.shape)}")
 
-    def start(self, z_t: Tensor, trajectories: Tensor) -> Tensor:
+    def start(self, z_t: Tensor, trajectories: Tensor, source: Tensor | None = None) -> Tensor:
         """Where each trajectory's path begins, before the anchor noise: z_w(t), or with ``ego_warp`` z_w(t) as
         seen from the pose the trajectory reaches at t + delta.
 
         Args:
             z_t: (B, Ns, D) current world latent.
             trajectories: (B, M, T, 3).
+            source: with ``ego_warp``, (B, V, h, w, D) a finer grid whose pooling to ``config.grid`` is z_t
+                (``warp_source: latent``): it is warped instead and pooled afterwards; None warps z_t's cells.
         Returns:
             (B, M, Ns, D).
         """
@@ -345,8 +347,14 @@ class FlowWorldModel(nn.Module):
         if self.warp is None:
             return z_t[:, None].expand(shape)
         poses = trajectories[:, :, self.delta - 1].flatten(0, 1)  # (B*M, 3)
-        warped = self.warp(z_t[:, None].expand(shape).flatten(0, 1), poses)  # (B*M, Ns, D)
-        return warped.reshape(shape).to(z_t.dtype)
+        if source is None:
+            warped = self.warp(z_t[:, None].expand(shape).flatten(0, 1), poses, tuple(self.config.grid))
+            return warped.reshape(shape).to(z_t.dtype)
+        views, height, width = source.shape[1:4]
+        fine = source[:, None].expand(-1, modes, -1, -1, -1, -1).flatten(0, 1).flatten(1, 3)  # (B*M, V*h*w, D)
+        warped = self.warp(fine, poses, (height, width)).unflatten(1, (views, height, width))  # (B*M, V, h, w, D)
+        cells = F.adaptive_avg_pool2d(warped.flatten(0, 1).permute(0, 3, 1, 2), tuple(self.config.grid))
+        return cells.flatten(2).transpose(1, 2).reshape(shape).to(z_t.dtype)  # view-major, row-major
 
     def condition(self, z_t: Tensor, trajectories: Tensor) -> FlowCondition:
         """h_n = Concat(lambda_z z_w(t), lambda_T TrajEmb(T_n)) (eq. 8), projected for every layer.
@@ -383,7 +391,7 @@ class FlowWorldModel(nn.Module):
         return output.reshape(x.shape)
 
     def flow_loss(self, z_t: Tensor, z_next: Tensor, trajectories: Tensor, condition: FlowCondition | None = None,
-                  generator: torch.Generator | None = None) -> Tensor:
+                  generator: torch.Generator | None = None, source: Tensor | None = None) -> Tensor:
         """L_flow per sample and mode (eq. 10): the mean squared error of F_theta against the flow target.
 
         Each sample-mode draws its own eps and s ~ U(0, 1); with ``zero_time_share`` that share of the samples
@@ -395,6 +403,7 @@ class FlowWorldModel(nn.Module):
             trajectories: (B, M, T, 3).
             condition: a precomputed :meth:`condition` of (z_t, trajectories), or None to compute it.
             generator: for eps and s.
+            source: the finer grid the warp moves (:meth:`start`), or None.
         Returns:
             (B, M) mean over tokens and channels; mask and average it over modes in the loss.
         """
@@ -410,14 +419,14 @@ class FlowWorldModel(nn.Module):
         if self.config.zero_time_share > 0:  # drawn only then, so that the paper's reading keeps its noise stream
             later = torch.rand((batch, 1), generator=generator, device=z_t.device) >= self.config.zero_time_share
             s = s * later  # a sample's every mode at s = 0 together
-        start = anchor(self.start(z_t, trajectories), noise, self.config.alpha)  # (B, M, Ns, D)
+        start = anchor(self.start(z_t, trajectories, source), noise, self.config.alpha)  # (B, M, Ns, D)
         end = z_next.expand(shape) if z_next.ndim == 4 else z_next[:, None].expand(shape)
         x_s = interpolate(start, end, s)
         target = flow_target(start, end, s, self.config.target)
         return (self.velocity_output(x_s, s, condition) - target).pow(2).mean(dim=(2, 3))
 
     def rollout(self, z_t: Tensor, trajectories: Tensor, condition: FlowCondition | None = None,
-                generator: torch.Generator | None = None) -> FlowRollout:
+                generator: torch.Generator | None = None, source: Tensor | None = None) -> FlowRollout:
         """Integrate the field over K steps from z_w(t) (or from the anchor), per sample and mode (eqs. 11-12).
 
         Args:
@@ -425,6 +434,7 @@ class FlowWorldModel(nn.Module):
             trajectories: (B, M, T, 3).
             condition: a precomputed :meth:`condition`, or None to compute it here (once).
             generator: for the anchor's noise when ``rollout_start`` is ``anchor``.
+            source: the finer grid the warp moves (:meth:`start`), or None.
         Returns:
             The final latents (B, M, Ns, D) and every velocity (K, B, M, Ns, D); differentiable.
         """
@@ -433,7 +443,7 @@ class FlowWorldModel(nn.Module):
         condition = condition if condition is not None else self.condition(z_t, trajectories)
         batch, modes = condition.batch, condition.modes
         shape = (batch, modes, self.num_tokens, self.latent_width)
-        start = self.start(z_t, trajectories)  # (B, M, Ns, D)
+        start = self.start(z_t, trajectories, source)  # (B, M, Ns, D)
         if config.rollout_start == "anchor":
             noise = torch.randn(shape, generator=generator, device=z_t.device, dtype=z_t.dtype)
             start = anchor(start, noise, config.alpha)

@@ -224,6 +224,12 @@ class GridWorldFeatures(FrozenVaeLatents):
         """
         return self.read(self.latents(images, keys), queries)
 
+    def fine_grid(self, images: Tensor, keys: list[str] | None = None) -> Tensor:
+        """The lifted latents before the pooling, (B, V, h, w, D): what ``world_model.warp_source: latent`` warps;
+        their average over each cell of ``grid`` is ``forward``'s output."""
+        latents = self.latents(images, keys)  # (B, V, C, h, w)
+        return latents.permute(0, 1, 3, 4, 2) @ self.lift.to(latents.device)
+
     def read(self, latents: Tensor, queries: Tensor | None = None) -> Tensor:
         """The latent grid of latents (B, V, C, h, w): (B, V * rows * columns, D), as ``forward``."""
         batch = latents.shape[0]

@@ -42,6 +42,6 @@ def world_model_of(config: Config) -> FlowWorldModel | StaticWorldModel | None:
     warp = None
     if config.world_model.ego_warp:
         rig = make_rig(world.cameras, world.image_height, world.image_width, world.num_cameras)
-        warp = EgoMotionWarp(rig, tuple(config.world_model.grid))
+        warp = EgoMotionWarp(rig)
     return build_world_model(config.world_model, config.model.width, tokens, config.data.num_future, warp,
                              config.data.delta)

@@ -41,6 +41,8 @@ class WorldTerms:
             (``counterfactuals``, training samples that have them).
         counterfactual_flow: (B, A) L_flow of each alternative toward its own future (when asked for).
         counterfactual_valid: (B,) the samples that have counterfactual futures.
+        source: (B, V, h, w, D) the finer grid the flow's ego-motion warp moves (``warp_source: latent``), else
+            None; pass it to every rollout of z_t.
     """
 
     reconstruction: Tensor
@@ -55,6 +57,7 @@ class WorldTerms:
     counterfactual_reconstruction: Tensor | None = None
     counterfactual_flow: Tensor | None = None
     counterfactual_valid: Tensor | None = None
+    source: Tensor | None = None
 
 
 def world_terms(world_model: nn.Module | None, features: nn.Module | None, config: Config, batch: Batch,
@@ -101,18 +104,23 @@ def world_terms(world_model: nn.Module | None, features: nn.Module | None, confi
         if teacher:
             _teacher_terms(terms, reconstruction_error(world_model(z_t, conditions), targets), None, alternatives)
         return terms
+    source = None
+    if world.ego_warp and world.warp_source == "latent":
+        source = features.fine_grid(batch.images, sample_keys(batch))  # (B, V, h, w, D)
     condition = world_model.condition(z_t, trajectories)  # projected once, shared by loss and rollout
-    flow = (world_model.flow_loss(z_t, z_next, trajectories, condition, generator)
+    flow = (world_model.flow_loss(z_t, z_next, trajectories, condition, generator, source)
             if with_flow_loss and not teacher else None)
-    rollout = world_model.rollout(z_t, trajectories, condition, generator=generator)
+    rollout = world_model.rollout(z_t, trajectories, condition, generator=generator, source=source)
     with torch.no_grad():
         stability = rollout.stability  # (B, M), eq. 13
-    terms = WorldTerms(reconstruction_error(rollout.final, z_next), z_t, z_next, flow, stability, rollout, change)
+    terms = WorldTerms(reconstruction_error(rollout.final, z_next), z_t, z_next, flow, stability, rollout, change,
+                       source=source)
     if teacher:
         teacher_condition = world_model.condition(z_t, conditions)
-        teacher_flow = (world_model.flow_loss(z_t, targets, conditions, teacher_condition, generator)
+        teacher_flow = (world_model.flow_loss(z_t, targets, conditions, teacher_condition, generator, source)
                         if with_flow_loss else None)
-        teacher_rollout = world_model.rollout(z_t, conditions, teacher_condition, generator=generator)
+        teacher_rollout = world_model.rollout(z_t, conditions, teacher_condition, generator=generator,
+                                              source=source)
         teacher_rec = reconstruction_error(teacher_rollout.final, targets)
         _teacher_terms(terms, teacher_rec, teacher_flow, alternatives)
     return terms
