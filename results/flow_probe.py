@@ -99,9 +99,11 @@ def main() -> None:
         return None if fine is None else fine[index]
 
     def rollouts(index: torch.Tensor, conditions: torch.Tensor) -> torch.Tensor:
-        return torch.cat([world.rollout(z_t[index[i:i + CHUNK]], conditions[i:i + CHUNK],
-                                        source=source(index[i:i + CHUNK])).final
-                          for i in range(0, len(index), CHUNK)])
+        finals = []
+        for i in range(0, len(index), CHUNK):
+            rows, chunk = index[i:i + CHUNK], conditions[i:i + CHUNK]
+            finals.append(world.rollout(z_t[rows], chunk, world.condition(z_t[rows], chunk, source(rows))).final)
+        return torch.cat(finals)
 
     def evaluate() -> dict:
         world.eval()
@@ -133,9 +135,9 @@ def main() -> None:
         pick = torch.from_numpy(np.random.default_rng(step).choice(train_index, BATCH, replace=False))
         conditions = torch.cat([gt[pick][:, None], alt_traj[pick]], dim=1)  # (B, 1+A, T, 3)
         targets = torch.cat([z_next[pick][:, None], alt_z[pick]], dim=1)  # (B, 1+A, Ns, D)
-        condition = world.condition(z_t[pick], conditions)
-        flow = world.flow_loss(z_t[pick], targets, conditions, condition, generator, source(pick)).mean()
-        final = world.rollout(z_t[pick], conditions, condition, generator=generator, source=source(pick)).final
+        condition = world.condition(z_t[pick], conditions, source(pick))
+        flow = world.flow_loss(z_t[pick], targets, conditions, condition, generator).mean()
+        final = world.rollout(z_t[pick], conditions, condition, generator=generator).final
         loss = world_config.rec_weight * reconstruction_error(final, targets).mean() + world_config.flow_weight * flow
         if args.effect:
             effect = (final[:, 1:] - final[:, :1]) - (targets[:, 1:] - targets[:, :1])

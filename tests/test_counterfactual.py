@@ -125,7 +125,7 @@ def test_training_sends_each_alternative_toward_its_own_future(tiny_dataset, tmp
     # each alternative's rollout is scored against its own rendered future, not against the logged one
     paths, targets, _ = module.world_features.counterfactuals(list(m["token"] for m in batch.meta), output.scene)
     world = module.world_model
-    rollout = world.rollout(terms.z_t, paths, world.condition(terms.z_t, paths), source=terms.source).final
+    rollout = world.rollout(terms.z_t, paths, world.condition(terms.z_t, paths, terms.source)).final
     expected = (rollout - targets).pow(2).mean(dim=(2, 3))
     torch.testing.assert_close(terms.counterfactual_reconstruction, expected)
     assert (terms.source is not None) == warp

@@ -99,9 +99,10 @@ def test_rollout_of_a_silent_field_ends_at_the_warp_and_the_switch_needs_the_gri
     fine = torch.randn(2, 6, 8, 14, WIDTH)
     pooled = torch.nn.functional.avg_pool2d(fine.flatten(0, 1).permute(0, 3, 1, 2), 2)  # (B*V, D, 4, 7)
     coarse = pooled.flatten(2).transpose(1, 2).reshape(2, 6 * 28, WIDTH)
-    still = model.rollout(coarse, torch.zeros(2, 1, 6, 3), source=fine).final[:, 0]
+    standing = torch.zeros(2, 1, 6, 3)
+    still = model.rollout(coarse, standing, model.condition(coarse, standing, fine)).final[:, 0]
     assert torch.allclose(still, coarse, atol=1e-5)  # at the pose at t, the pooled source itself
-    moved = model.rollout(coarse, trajectories, source=fine).final
+    moved = model.rollout(coarse, trajectories, model.condition(coarse, trajectories, fine)).final
     warped = model.warp(fine[:, None].expand(-1, 3, -1, -1, -1, -1).flatten(0, 1).flatten(1, 3), poses, (8, 14))
     cells = torch.nn.functional.avg_pool2d(warped.unflatten(1, (6, 8, 14)).flatten(0, 1).permute(0, 3, 1, 2), 2)
     assert torch.allclose(moved, cells.flatten(2).transpose(1, 2).reshape(moved.shape), atol=1e-5)

@@ -112,8 +112,8 @@ def counterfactual_errors(world_model, z_t: Tensor, z_next: Tensor, gt: Tensor, 
         errors: (B, 1 + P), column 0 the GT's; ``errors[:, :1] < errors[:, 1:]`` is the ranking's success.
         finals: (B, 1 + P, Ns, D) the rollouts' ends, column 0 conditioned on the GT.
     """
-    rollout = world_model.rollout(z_t, torch.cat([gt[:, None], alternatives], dim=1), generator=generator,
-                                  source=source)
+    conditions = torch.cat([gt[:, None], alternatives], dim=1)
+    rollout = world_model.rollout(z_t, conditions, world_model.condition(z_t, conditions, source), generator)
     return reconstruction_error(rollout.final, z_next), rollout.final
 
 
@@ -504,8 +504,9 @@ def measure_batch(flow, planner, batch: Batch, accumulator: HealthAccumulator, t
     counterfactual, finals = counterfactual_errors(world, terms.z_t, terms.z_next, gt,
                                                    perturbed_trajectories(gt, times, other_gt(batch)), generator,
                                                    terms.source)
-    draws = [world.rollout(terms.z_t, output.trajectories[:, :1], generator=generator, source=terms.source)
-             for _ in range(NOISE_DRAWS)]
+    first = output.trajectories[:, :1]
+    condition = world.condition(terms.z_t, first, terms.source)  # the same for every draw
+    draws = [world.rollout(terms.z_t, first, condition, generator) for _ in range(NOISE_DRAWS)]
     noise_s = torch.stack([draw.stability[:, 0] for draw in draws])  # (R, B)
     noise_rec = torch.stack([reconstruction_error(draw.final, terms.z_next)[:, 0] for draw in draws])
     accumulator.update(batch, output.trajectories, terms.stability, terms.reconstruction, terms.z_t, terms.z_next,
@@ -513,7 +514,8 @@ def measure_batch(flow, planner, batch: Batch, accumulator: HealthAccumulator, t
                        ranking_margins(finals, terms.z_next))
     if rendered is not None:
         conditions = torch.cat([gt[:, None], rendered.trajectories.to(gt.dtype)], dim=1)  # (B, 1 + A, T, 3)
-        finals = world.rollout(terms.z_t, conditions, generator=generator, source=terms.source).final
+        finals = world.rollout(terms.z_t, conditions, world.condition(terms.z_t, conditions, terms.source),
+                               generator).final
         futures = torch.cat([terms.z_next[:, None], rendered.latents.to(terms.z_next.dtype)], dim=1)
         accumulator.add_family(batch, family_ranking(finals, futures), rendered.valid,
                                rendered_effects(finals, futures))

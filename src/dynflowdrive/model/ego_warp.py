@@ -49,12 +49,12 @@ class EgoMotionWarp(nn.Module):
         super().__init__()
         self.rig, self.views, self.subpoints = rig, len(rig.names), subpoints ** 2
         self._side = subpoints
-        self._traced: dict[tuple[int, int, str], tuple[Tensor, Tensor, Tensor, Tensor, Tensor]] = {}
+        self._traced: dict[tuple[int, int, str], tuple[Tensor, Tensor, Tensor, Tensor]] = {}
 
-    def _trace(self, grid: tuple[int, int], device: torch.device) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    def _trace(self, grid: tuple[int, int], device: torch.device) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Every sub-point of ``grid`` in the ego frame at t + delta, and the cameras: points (P, 4) homogeneous
         (w = 1 a ground point, w = 0 a direction), the cameras' ego-to-camera (V, 4, 4) and intrinsics (V, 3, 3),
-        each sub-point's own camera (P, V) one-hot, and (P,) its view."""
+        and each sub-point's own camera (P, V) one-hot."""
         key = (*grid, str(device))
         if key not in self._traced:
             rig, (rows, columns), side = self.rig, grid, self._side
@@ -79,7 +79,7 @@ class EgoMotionWarp(nn.Module):
                 torch.from_numpy(homogeneous).float(),
                 torch.from_numpy(np.linalg.inv(rig.extrinsics.astype(np.float64))).float(),
                 torch.from_numpy(rig.intrinsics.astype(np.float64)).float(),
-                nn.functional.one_hot(own, self.views).float(), own))
+                nn.functional.one_hot(own, self.views).float()))
         return self._traced[key]
 
     def sources(self, poses: Tensor, grid: tuple[int, int]) -> tuple[Tensor, Tensor, Tensor]:
@@ -95,7 +95,7 @@ class EgoMotionWarp(nn.Module):
                 integers;
             seen: (R, P) whether any camera at t sees the sub-point.
         """
-        points, ego_to_camera, intrinsics, own_view, _ = self._trace(grid, poses.device)
+        points, ego_to_camera, intrinsics, own_view = self._trace(grid, poses.device)
         cos, sin = poses[:, 2].cos(), poses[:, 2].sin()  # (R,)
         zero, one = torch.zeros_like(cos), torch.ones_like(cos)
         pose = torch.stack([torch.stack([cos, -sin, zero, poses[:, 0]], -1),

@@ -28,6 +28,7 @@ L = Ns + 1 condition tokens, K steps, H heads.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -69,6 +70,8 @@ class FlowCondition:
         modulation: (B*M, W) the trajectory's share of every block's modulation
             (``world_model.trajectory_modulation``, and always with ``field: conv``), else None.
         context: (B*M, Ns, D) lambda_z z_w(t) per sample-mode for ``field: conv`` (stacked with x_s), else None.
+        start: (B, M, Ns, D) where each sample-mode's path begins before the anchor noise
+            (:meth:`FlowWorldModel.start`), shared by L_flow and the rollout.
     """
 
     keys_values: list[tuple[Tensor, Tensor]]
@@ -76,6 +79,7 @@ class FlowCondition:
     modes: int
     modulation: Tensor | None = None
     context: Tensor | None = None
+    start: Tensor | None = None
 
 
 @dataclass
@@ -356,12 +360,14 @@ class FlowWorldModel(nn.Module):
         cells = F.adaptive_avg_pool2d(warped.flatten(0, 1).permute(0, 3, 1, 2), tuple(self.config.grid))
         return cells.flatten(2).transpose(1, 2).reshape(shape).to(z_t.dtype)  # view-major, row-major
 
-    def condition(self, z_t: Tensor, trajectories: Tensor) -> FlowCondition:
-        """h_n = Concat(lambda_z z_w(t), lambda_T TrajEmb(T_n)) (eq. 8), projected for every layer.
+    def condition(self, z_t: Tensor, trajectories: Tensor, source: Tensor | None = None) -> FlowCondition:
+        """h_n = Concat(lambda_z z_w(t), lambda_T TrajEmb(T_n)) (eq. 8), projected for every layer, and each
+        trajectory's start (:meth:`start`), once for the loss and the rollout.
 
         Args:
             z_t: (B, Ns, D) current world latent.
             trajectories: (B, M, T, 3) candidate trajectories, metres / radians.
+            source: the finer grid the warp moves (:meth:`start`), or None.
         Returns:
             The projected condition of all B*M sample-modes.
         """
@@ -371,7 +377,8 @@ class FlowWorldModel(nn.Module):
         trajectory = self.config.lambda_T * self.trajectory_embedding(trajectories)  # (B, M, D)
         latent = (self.config.lambda_z * z_t)[:, None].expand(-1, modes, -1, -1)  # (B, M, Ns, D)
         h = torch.cat([latent, trajectory[:, :, None].to(latent.dtype)], dim=2)  # (B, M, Ns+1, D)
-        return self.network.project(h.flatten(0, 1), trajectory.flatten(0, 1).to(latent.dtype), batch, modes)
+        projected = self.network.project(h.flatten(0, 1), trajectory.flatten(0, 1).to(latent.dtype), batch, modes)
+        return dataclasses.replace(projected, start=self.start(z_t, trajectories, source))
 
     def velocity_output(self, x: Tensor, s: Tensor, condition: FlowCondition) -> Tensor:
         """F_theta(x_s, s, h) per sample and mode (eq. 9).
@@ -391,7 +398,7 @@ class FlowWorldModel(nn.Module):
         return output.reshape(x.shape)
 
     def flow_loss(self, z_t: Tensor, z_next: Tensor, trajectories: Tensor, condition: FlowCondition | None = None,
-                  generator: torch.Generator | None = None, source: Tensor | None = None) -> Tensor:
+                  generator: torch.Generator | None = None) -> Tensor:
         """L_flow per sample and mode (eq. 10): the mean squared error of F_theta against the flow target.
 
         Each sample-mode draws its own eps and s ~ U(0, 1); with ``zero_time_share`` that share of the samples
@@ -403,7 +410,6 @@ class FlowWorldModel(nn.Module):
             trajectories: (B, M, T, 3).
             condition: a precomputed :meth:`condition` of (z_t, trajectories), or None to compute it.
             generator: for eps and s.
-            source: the finer grid the warp moves (:meth:`start`), or None.
         Returns:
             (B, M) mean over tokens and channels; mask and average it over modes in the loss.
         """
@@ -419,14 +425,14 @@ class FlowWorldModel(nn.Module):
         if self.config.zero_time_share > 0:  # drawn only then, so that the paper's reading keeps its noise stream
             later = torch.rand((batch, 1), generator=generator, device=z_t.device) >= self.config.zero_time_share
             s = s * later  # a sample's every mode at s = 0 together
-        start = anchor(self.start(z_t, trajectories, source), noise, self.config.alpha)  # (B, M, Ns, D)
+        start = anchor(condition.start, noise, self.config.alpha)  # (B, M, Ns, D)
         end = z_next.expand(shape) if z_next.ndim == 4 else z_next[:, None].expand(shape)
         x_s = interpolate(start, end, s)
         target = flow_target(start, end, s, self.config.target)
         return (self.velocity_output(x_s, s, condition) - target).pow(2).mean(dim=(2, 3))
 
     def rollout(self, z_t: Tensor, trajectories: Tensor, condition: FlowCondition | None = None,
-                generator: torch.Generator | None = None, source: Tensor | None = None) -> FlowRollout:
+                generator: torch.Generator | None = None) -> FlowRollout:
         """Integrate the field over K steps from z_w(t) (or from the anchor), per sample and mode (eqs. 11-12).
 
         Args:
@@ -434,7 +440,6 @@ class FlowWorldModel(nn.Module):
             trajectories: (B, M, T, 3).
             condition: a precomputed :meth:`condition`, or None to compute it here (once).
             generator: for the anchor's noise when ``rollout_start`` is ``anchor``.
-            source: the finer grid the warp moves (:meth:`start`), or None.
         Returns:
             The final latents (B, M, Ns, D) and every velocity (K, B, M, Ns, D); differentiable.
         """
@@ -443,7 +448,7 @@ class FlowWorldModel(nn.Module):
         condition = condition if condition is not None else self.condition(z_t, trajectories)
         batch, modes = condition.batch, condition.modes
         shape = (batch, modes, self.num_tokens, self.latent_width)
-        start = self.start(z_t, trajectories, source)  # (B, M, Ns, D)
+        start = condition.start  # (B, M, Ns, D)
         if config.rollout_start == "anchor":
             noise = torch.randn(shape, generator=generator, device=z_t.device, dtype=z_t.dtype)
             start = anchor(start, noise, config.alpha)

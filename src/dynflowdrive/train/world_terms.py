@@ -107,20 +107,19 @@ def world_terms(world_model: nn.Module | None, features: nn.Module | None, confi
     source = None
     if world.ego_warp and world.warp_source == "latent":
         source = features.fine_grid(batch.images, sample_keys(batch))  # (B, V, h, w, D)
-    condition = world_model.condition(z_t, trajectories)  # projected once, shared by loss and rollout
-    flow = (world_model.flow_loss(z_t, z_next, trajectories, condition, generator, source)
+    condition = world_model.condition(z_t, trajectories, source)  # projected once, shared by loss and rollout
+    flow = (world_model.flow_loss(z_t, z_next, trajectories, condition, generator)
             if with_flow_loss and not teacher else None)
-    rollout = world_model.rollout(z_t, trajectories, condition, generator=generator, source=source)
+    rollout = world_model.rollout(z_t, trajectories, condition, generator=generator)
     with torch.no_grad():
         stability = rollout.stability  # (B, M), eq. 13
     terms = WorldTerms(reconstruction_error(rollout.final, z_next), z_t, z_next, flow, stability, rollout, change,
                        source=source)
     if teacher:
-        teacher_condition = world_model.condition(z_t, conditions)
-        teacher_flow = (world_model.flow_loss(z_t, targets, conditions, teacher_condition, generator, source)
+        teacher_condition = world_model.condition(z_t, conditions, source)
+        teacher_flow = (world_model.flow_loss(z_t, targets, conditions, teacher_condition, generator)
                         if with_flow_loss else None)
-        teacher_rollout = world_model.rollout(z_t, conditions, teacher_condition, generator=generator,
-                                              source=source)
+        teacher_rollout = world_model.rollout(z_t, conditions, teacher_condition, generator=generator)
         teacher_rec = reconstruction_error(teacher_rollout.final, targets)
         _teacher_terms(terms, teacher_rec, teacher_flow, alternatives)
     return terms
