@@ -116,3 +116,60 @@ def test_rollout_of_a_silent_field_ends_at_the_warp_and_the_switch_needs_the_gri
         FlowWorldModel(config, WIDTH, 6 * 28, 6, EgoMotionWarp(rig), delta=7)
     with pytest.raises(ValueError, match=r"warp_source 'latent' needs ego_warp: true"):
         WorldModelConfig(kind="flow", features="grid", warp_source="latent")
+
+
+def test_a_learned_inverse_depth_puts_a_cell_above_the_horizon_at_that_distance():
+    # the head starts at zero (the flat world); with a bias of 1/15 m a ray above the horizon ends 15 m away instead
+    # of at infinity, and the cameras at t see it where the numpy projection sees that point
+    rig = make_rig("nuscenes", 64, 112)
+    flat, learned = EgoMotionWarp(rig), EgoMotionWarp(rig, depth_width=WIDTH)
+    z = torch.randn(1, 6 * 28, WIDTH)
+    pose = np.array([4.0, 0.5, 0.1])
+    poses = torch.tensor(pose[None], dtype=torch.float32)
+    assert torch.allclose(learned(z, poses, GRID), flat(z, poses, GRID), atol=1e-4)
+    torch.nn.init.constant_(learned.depth.bias, 1 / 15)
+    with torch.no_grad():
+        view, cell, _ = learned.sources(poses, GRID, learned.inverse_depth(z, GRID))
+    uv = np.stack([(np.arange(7) + 0.5) * 112 / 7, np.full(7, 0.5 * 64 / 4)], -1)  # row 0, above the horizon
+    origins, directions = back_project(rig, np.broadcast_to(uv, (6, 7, 2)))
+    point = origins[:, None] + 15.0 * directions  # (6, 7, 3) at t + delta
+    cos, sin = np.cos(pose[2]), np.sin(pose[2])
+    at_t = np.stack([pose[0] + cos * point[..., 0] - sin * point[..., 1],
+                     pose[1] + sin * point[..., 0] + cos * point[..., 1], point[..., 2]], -1)
+    _, flat_cell, _ = flat.sources(poses, GRID)
+    checked = 0
+    for v in range(6):
+        pixels, _, visible = project_points(rig, at_t[v])
+        for column in range(7):
+            index = v * 28 + column
+            if visible[v, column] and view[0, index] == v:
+                expected = pixels[v, column] / np.array([112 / 7, 64 / 4]) - 0.5
+                np.testing.assert_allclose(cell[0, index].numpy(), expected, atol=1e-3)
+                assert not np.allclose(flat_cell[0, index].numpy(), expected, atol=0.05)  # infinity is elsewhere
+                checked += 1
+    assert checked >= 24, checked
+    with pytest.raises(ValueError, match=r"warp_depth 'learned' needs ego_warp: true"):
+        WorldModelConfig(kind="flow", features="grid", warp_depth="learned")
+
+
+def test_the_inverse_depth_learns_through_the_sampling():
+    # the target is the grid warped with every ray 20 m away; from the flat world, gradient descent on the head's
+    # bias alone, through the bilinear weights, finds that inverse depth
+    torch.manual_seed(0)
+    rig = make_rig("ring", 64, 112, num_cameras=8)
+    rows, columns = 8, 14
+    column, row = torch.meshgrid(torch.arange(columns), torch.arange(rows), indexing="xy")
+    smooth = torch.stack([torch.sin(column / 3.0 + view) + torch.cos(row / 2.0) for view in range(8)])  # (8, r, c)
+    z = smooth.reshape(1, -1, 1).expand(-1, -1, WIDTH).contiguous()
+    poses = torch.tensor([[3.0, 1.0, 0.2], [5.0, -0.5, -0.1]])
+    teacher = EgoMotionWarp(rig, depth_width=WIDTH)
+    torch.nn.init.constant_(teacher.depth.bias, 1 / 20)
+    target = teacher(z.expand(2, -1, -1), poses, (rows, columns)).detach()
+    student = EgoMotionWarp(rig, depth_width=WIDTH)
+    student.depth.weight.requires_grad_(False)
+    optimiser = torch.optim.Adam([student.depth.bias], lr=2e-3)
+    for _ in range(150):
+        optimiser.zero_grad()
+        (student(z.expand(2, -1, -1), poses, (rows, columns)) - target).pow(2).mean().backward()
+        optimiser.step()
+    assert abs(student.depth.bias.item() - 1 / 20) < 0.01

@@ -368,6 +368,11 @@ class WorldModelConfig:
     # what the warp moves: the grid's cells (grid), or the VAE latent at its cached resolution, pooled to the grid
     # afterwards (latent: keeps what moves within a cell)
     warp_source: Literal["grid", "latent"] = "grid"
+    # where the warp's rays end: on the flat world (ground: the ground plane, else at infinity) or there corrected
+    # by an inverse depth that a linear head reads in each cell and learns with the flow (learned: a nearer car
+    # grows as the ego approaches it)
+    warp_depth: Literal["ground", "learned"] = "ground"
+    warp_subpoints: int = 1  # the warp traces warp_subpoints^2 rays per cell and averages them (1: the centre)
     query_residual: bool = True  # vae features: z_w keeps the scene queries' residual stream (the paper's eq. 5)
     stop_gradient_target: bool = True  # z_w(t+delta) without gradient; otherwise the latent can collapse
     # true (Dyn-WM): L_rec and L_flow also train the planner through its scene queries and trajectories;
@@ -416,6 +421,9 @@ class WorldModelConfig:
                f"{self.kind!r} and features {self.features!r}")
         _check(self.warp_source == "grid" or self.ego_warp, "warp_source",
                f"{self.warp_source!r} needs ego_warp: true (it is what the warp moves)")
+        _at_least(self.warp_subpoints, 1, "warp_subpoints")
+        _check(self.warp_depth == "ground" or self.ego_warp, "warp_depth",
+               f"{self.warp_depth!r} needs ego_warp: true (it is the depth of the warp's rays)")
 
 
 @dataclass(frozen=True)

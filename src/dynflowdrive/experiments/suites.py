@@ -92,6 +92,9 @@ class Table:
         return requested if self.max_seeds is None else min(requested, self.max_seeds)
 
 
+# the warp of the VAE latent on the live reading with counterfactual futures (configs/dynflowdrive_live.yaml)
+WARP_LATENT = (*LIVE, f"world_model.counterfactuals={COUNTERFACTUALS}", "selection.normalise=spread",
+               "world_model.ego_warp=true", "world_model.warp_source=latent")
 VARIANTS = {v.key: v for v in (
     Variant("vanilla", "vanilla"),
     Variant("static_wm", "static_wm"),
@@ -133,9 +136,8 @@ VARIANTS = {v.key: v for v in (
                                                    "selection.normalise=spread")),
     Variant("dfd_live_warp", "dynflowdrive", (*LIVE, f"world_model.counterfactuals={COUNTERFACTUALS}",
                                               "selection.normalise=spread", "world_model.ego_warp=true")),
-    Variant("dfd_live_warp_latent", "dynflowdrive", (*LIVE, f"world_model.counterfactuals={COUNTERFACTUALS}",
-                                                     "selection.normalise=spread", "world_model.ego_warp=true",
-                                                     "world_model.warp_source=latent")),
+    Variant("dfd_live_warp_latent", "dynflowdrive", WARP_LATENT),
+    Variant("dfd_live_warp_depth", "dynflowdrive", (*WARP_LATENT, "world_model.warp_depth=learned")),
 )}
 RETUNED = "vanilla_retuned"  # not a run: the vanilla run (of the grid) with the best val L2
 SECONDARY_SEEDS = 3  # Tables 4 and 5 read at most 3 seeds; Table 3 and the retuned baseline all of --seeds
@@ -203,7 +205,8 @@ LIVE_TABLE = Table("live", "A velocity field that reads the trajectory (ours)",
                     ("+ counterfactual futures", "dfd_live_cf"),
                     ("+ criterion in units of the mode gap", "dfd_live_cf_spread"),
                     ("+ rollout from the ego-motion warp of the grid", "dfd_live_warp"),
-                    ("+ the warp at the VAE latent's resolution", "dfd_live_warp_latent")))
+                    ("+ the warp at the VAE latent's resolution", "dfd_live_warp_latent"),
+                    ("+ a learned inverse depth for the warp's rays", "dfd_live_warp_depth")))
 # "paper": every table; "components": the headline component ablation and the retuned baseline only;
 # "features": the world-latent diagnosis; "cost": the lean world model
 SUITES = {"paper": PAPER_TABLES, "components": (PAPER_TABLES[0], PAPER_TABLES[4]), "features": (FEATURE_TABLE,),

@@ -16,11 +16,21 @@ at t; the cell's own camera gives the sample if it sees the point, else the came
 image centre, bilinear over its grid with the border cells repeated. A point that no camera at t sees keeps the
 cell's own value.
 
+``world_model.warp_depth: learned`` corrects that flat world where it is wrong (another car is nearer than the ground
+behind it, and grows as the ego approaches): a linear head reads each cell of the source at t and adds an inverse
+depth to the cell's flat-world one (1 / ground distance, 0 at infinity). A cell's point is then the homogeneous
+(rho * origin + direction, rho), which is the ground point or the direction at infinity when rho is the flat-world
+inverse depth. The head starts at zero (the flat-world warp) and learns through the bilinear sampling, from the
+flow's loss toward the futures of the trajectories; it reads the cell at t with the same index as the cell at the
+new pose, which is the first-order guess of what that cell sees.
+
 Dimensions: R rows (sample-modes), V views, r x c cells per view, Ns = V*r*c tokens, D the latent width, S
 sub-points per cell.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import torch
@@ -31,6 +41,19 @@ from dynflowdrive.geometry.cameras import NEAR_PLANE, CameraRig, back_project
 MAX_GROUND = 60.0  # metres: a ground point further than this is treated as a direction at infinity
 
 
+@dataclasses.dataclass(frozen=True)
+class _Trace:
+    """The rays of one grid at the pose t + delta, P sub-points, and the cameras at t."""
+
+    points: Tensor  # (P, 4) the flat world's homogeneous points: w = 1 a ground point, w = 0 a direction
+    origins: Tensor  # (P, 3) the camera centre of each ray, ego frame
+    directions: Tensor  # (P, 3) each ray's direction at unit camera depth
+    inverse: Tensor  # (P,) the flat world's inverse depth: 1 / the ground distance, 0 at infinity
+    ego_to_camera: Tensor  # (V, 4, 4)
+    intrinsics: Tensor  # (V, 3, 3)
+    own_view: Tensor  # (P, V) one-hot: each sub-point's own camera
+
+
 class EgoMotionWarp(nn.Module):
     """A latent grid (R, V*r*c, D) and the ego pose at t + delta (R, 3) -> the grid seen from that pose.
 
@@ -38,23 +61,27 @@ class EgoMotionWarp(nn.Module):
     the world latent's cells and the finer VAE latent alike (``world_model.warp_source``).
     """
 
-    def __init__(self, rig: CameraRig, subpoints: int = 1) -> None:
+    def __init__(self, rig: CameraRig, subpoints: int = 1, depth_width: int = 0) -> None:
         """Keep the cameras.
 
         Args:
             rig: the cameras (the same rig at t and at t + delta).
             subpoints: S = subpoints^2 rays per cell, averaged, so that a cell samples its whole area; 1 (one ray
                 through the cell's centre) makes the warp to the pose at t exactly the identity.
+            depth_width: D of the grids warped, for a learned inverse depth per cell (``warp_depth: learned``);
+                0 keeps the flat world and no weights.
         """
         super().__init__()
         self.rig, self.views, self.subpoints = rig, len(rig.names), subpoints ** 2
         self._side = subpoints
-        self._traced: dict[tuple[int, int, str], tuple[Tensor, Tensor, Tensor, Tensor]] = {}
+        self._traced: dict[tuple[int, int, str], _Trace] = {}
+        self.depth = nn.Linear(depth_width, 1) if depth_width else None
+        if self.depth is not None:  # the flat-world warp at the start
+            nn.init.zeros_(self.depth.weight)
+            nn.init.zeros_(self.depth.bias)
 
-    def _trace(self, grid: tuple[int, int], device: torch.device) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """Every sub-point of ``grid`` in the ego frame at t + delta, and the cameras: points (P, 4) homogeneous
-        (w = 1 a ground point, w = 0 a direction), the cameras' ego-to-camera (V, 4, 4) and intrinsics (V, 3, 3),
-        and each sub-point's own camera (P, V) one-hot."""
+    def _trace(self, grid: tuple[int, int], device: torch.device) -> _Trace:
+        """Every sub-point of ``grid`` in the ego frame at t + delta, and the cameras (:class:`_Trace`)."""
         key = (*grid, str(device))
         if key not in self._traced:
             rig, (rows, columns), side = self.rig, grid, self._side
@@ -74,20 +101,23 @@ class EgoMotionWarp(nn.Module):
             point = np.where(ground[..., None], origins + np.where(ground, reach, 0.0)[..., None] * directions,
                              directions)  # a ground point (w = 1) or a direction (w = 0)
             homogeneous = np.concatenate([point, ground[..., None].astype(np.float64)], -1).reshape(-1, 4)
+            inverse = np.where(ground, 1.0 / np.where(ground, reach, 1.0), 0.0).reshape(-1)
             own = torch.arange(self.views).repeat_interleave(rows * columns * self.subpoints)  # (P,)
-            self._traced[key] = tuple(t.to(device) for t in (
-                torch.from_numpy(homogeneous).float(),
-                torch.from_numpy(np.linalg.inv(rig.extrinsics.astype(np.float64))).float(),
-                torch.from_numpy(rig.intrinsics.astype(np.float64)).float(),
-                nn.functional.one_hot(own, self.views).float()))
+            self._traced[key] = _Trace(*(torch.as_tensor(np.ascontiguousarray(a)).float().to(device) for a in (
+                homogeneous, origins.reshape(-1, 3), directions.reshape(-1, 3), inverse,
+                np.linalg.inv(rig.extrinsics.astype(np.float64)), rig.intrinsics.astype(np.float64))),
+                nn.functional.one_hot(own, self.views).float().to(device))
         return self._traced[key]
 
-    def sources(self, poses: Tensor, grid: tuple[int, int]) -> tuple[Tensor, Tensor, Tensor]:
+    def sources(self, poses: Tensor, grid: tuple[int, int], inverse_depth: Tensor | None = None
+                ) -> tuple[Tensor, Tensor, Tensor]:
         """Where the cameras at t see every sub-point of ``grid`` at ``poses``.
 
         Args:
             poses: (R, 3) x, y (metres) and yaw (radians) of the ego at t + delta in the ego frame at t.
             grid: (rows, columns) cells per view.
+            inverse_depth: (R, P) 1 / the distance along each sub-point's ray (per unit of camera depth), 0 a
+                direction at infinity; None the flat world (:meth:`inverse_depth`).
         Returns:
             view: (R, P) the camera at t that samples each of the P = Ns*S sub-points: its own camera if that sees
                 it, else the one that sees it nearest its image centre;
@@ -95,28 +125,44 @@ class EgoMotionWarp(nn.Module):
                 integers;
             seen: (R, P) whether any camera at t sees the sub-point.
         """
-        points, ego_to_camera, intrinsics, own_view = self._trace(grid, poses.device)
+        trace = self._trace(grid, poses.device)
         cos, sin = poses[:, 2].cos(), poses[:, 2].sin()  # (R,)
         zero, one = torch.zeros_like(cos), torch.ones_like(cos)
         pose = torch.stack([torch.stack([cos, -sin, zero, poses[:, 0]], -1),
                             torch.stack([sin, cos, zero, poses[:, 1]], -1),
                             torch.stack([zero, zero, one, zero], -1),
                             torch.stack([zero, zero, zero, one], -1)], 1)  # (R, 4, 4) ego(t+delta) -> ego(t)
-        at_t = torch.einsum("rij,pj->rpi", pose, points)  # (R, P, 4)
-        camera = torch.einsum("vij,rpj->rpvi", ego_to_camera, at_t)[..., :3]  # (R, P, V, 3)
+        if inverse_depth is None:
+            at_t = torch.einsum("rij,pj->rpi", pose, trace.points)  # (R, P, 4)
+        else:  # (rho * origin + direction, rho): the same point as (origin + direction / rho, 1)
+            scale = inverse_depth[..., None]  # (R, P, 1)
+            points = torch.cat([scale * trace.origins + trace.directions, scale], -1)  # (R, P, 4)
+            at_t = torch.einsum("rij,rpj->rpi", pose, points)
+        camera = torch.einsum("vij,rpj->rpvi", trace.ego_to_camera, at_t)[..., :3]  # (R, P, V, 3), times rho
         depth = camera[..., 2]
-        near = torch.where(at_t[..., 3:] > 0, NEAR_PLANE, 1e-6)  # (R, P, 1): a direction only needs to face
-        pixels = torch.einsum("vij,rpvj->rpvi", intrinsics, camera)
+        # in front of the near plane; a direction (rho = 0) only needs to face the camera
+        near = torch.where(scale > 0, NEAR_PLANE * scale, 1e-6) if inverse_depth is not None else \
+            torch.where(at_t[..., 3:] > 0, NEAR_PLANE, 1e-6)  # (R, P, 1)
+        pixels = torch.einsum("vij,rpvj->rpvi", trace.intrinsics, camera)
         uv = pixels[..., :2] / pixels[..., 2:].clamp_min(1e-6)  # (R, P, V, 2)
         height, width = self.rig.height, self.rig.width
         inside = ((depth > near) & (uv[..., 0] >= 0) & (uv[..., 0] < width) & (uv[..., 1] >= 0)
                   & (uv[..., 1] < height))
-        off_centre = (uv[..., 0] / width - 0.5).abs() - own_view  # (R, P, V): the cell's own camera first
+        off_centre = (uv[..., 0] / width - 0.5).abs() - trace.own_view  # (R, P, V): the cell's own camera first
         view = off_centre.masked_fill(~inside, float("inf")).argmin(-1)  # (R, P)
         chosen = uv.gather(2, view[..., None, None].expand(-1, -1, 1, 2))[:, :, 0]  # (R, P, 2)
         rows, columns = grid
         cell = chosen / chosen.new_tensor([width / columns, height / rows]) - 0.5
         return view, cell, inside.any(-1)
+
+    def inverse_depth(self, z: Tensor, grid: tuple[int, int]) -> Tensor | None:
+        """Each sub-point's inverse depth (R, P): the flat world's plus what the head reads in its cell of z
+        (R, Ns, D), at least 0; None without a head (the flat world, exactly as traced)."""
+        if self.depth is None:
+            return None
+        flat = self._trace(grid, z.device).inverse  # (P,)
+        learned = self.depth(z.float()).squeeze(-1).repeat_interleave(self.subpoints, dim=1)  # (R, P)
+        return (flat + learned).clamp_min(0.0)
 
     def forward(self, z: Tensor, poses: Tensor, grid: tuple[int, int]) -> Tensor:
         """The grid z (R, Ns, D), view-major then row-major, as seen from ``poses`` (R, 3); differentiable in z.
@@ -133,7 +179,7 @@ class EgoMotionWarp(nn.Module):
         count, width = z.shape[0], z.shape[2]
         if z.shape[1] != self.views * rows * columns:
             raise ValueError(f"ego_warp needs Ns = {self.views} views x {rows} x {columns} cells, got {z.shape[1]}")
-        view, cell, seen = self.sources(poses.float(), grid)
+        view, cell, seen = self.sources(poses.float(), grid, self.inverse_depth(z, grid))
         low = cell.floor()
         fraction = (cell - low).to(z.dtype)  # (R, P, 2)
         samples = z.new_zeros(count, view.shape[1], width)

@@ -42,6 +42,7 @@ def world_model_of(config: Config) -> FlowWorldModel | StaticWorldModel | None:
     warp = None
     if config.world_model.ego_warp:
         rig = make_rig(world.cameras, world.image_height, world.image_width, world.num_cameras)
-        warp = EgoMotionWarp(rig)
+        learned = config.world_model.warp_depth == "learned"
+        warp = EgoMotionWarp(rig, config.world_model.warp_subpoints, config.model.width if learned else 0)
     return build_world_model(config.world_model, config.model.width, tokens, config.data.num_future, warp,
                              config.data.delta)
