@@ -135,14 +135,14 @@ class EgoMotionWarp(nn.Module):
         if inverse_depth is None:
             at_t = torch.einsum("rij,pj->rpi", pose, trace.points)  # (R, P, 4)
         else:  # (rho * origin + direction, rho): the same point as (origin + direction / rho, 1)
-            scale = inverse_depth[..., None]  # (R, P, 1)
-            points = torch.cat([scale * trace.origins + trace.directions, scale], -1)  # (R, P, 4)
+            rho = inverse_depth[..., None]  # (R, P, 1)
+            points = torch.cat([rho * trace.origins + trace.directions, rho], -1)  # (R, P, 4)
             at_t = torch.einsum("rij,rpj->rpi", pose, points)
         camera = torch.einsum("vij,rpj->rpvi", trace.ego_to_camera, at_t)[..., :3]  # (R, P, V, 3), times rho
         depth = camera[..., 2]
-        # in front of the near plane; a direction (rho = 0) only needs to face the camera
-        near = torch.where(scale > 0, NEAR_PLANE * scale, 1e-6) if inverse_depth is not None else \
-            torch.where(at_t[..., 3:] > 0, NEAR_PLANE, 1e-6)  # (R, P, 1)
+        # in front of the near plane (in units of w, 1 or rho); a direction (w = 0) only needs to face the camera
+        w = at_t[..., 3:]  # (R, P, 1)
+        near = torch.where(w > 0, NEAR_PLANE * w, 1e-6)
         pixels = torch.einsum("vij,rpvj->rpvi", trace.intrinsics, camera)
         uv = pixels[..., :2] / pixels[..., 2:].clamp_min(1e-6)  # (R, P, V, 2)
         height, width = self.rig.height, self.rig.width
