@@ -155,12 +155,16 @@ class EgoMotionWarp(nn.Module):
         cell = chosen / chosen.new_tensor([width / columns, height / rows]) - 0.5
         return view, cell, inside.any(-1)
 
+    def flat_inverse_depth(self, grid: tuple[int, int], device: torch.device | str = "cpu") -> Tensor:
+        """(P,) each sub-point's inverse depth in the flat world: 1 / its ground distance, 0 at infinity."""
+        return self._trace(grid, torch.device(device)).inverse
+
     def inverse_depth(self, z: Tensor, grid: tuple[int, int]) -> Tensor | None:
         """Each sub-point's inverse depth (R, P): the flat world's plus what the head reads in its cell of z
         (R, Ns, D), at least 0; None without a head (the flat world, exactly as traced)."""
         if self.depth is None:
             return None
-        flat = self._trace(grid, z.device).inverse  # (P,)
+        flat = self.flat_inverse_depth(grid, z.device)  # (P,)
         learned = self.depth(z.float()).squeeze(-1).repeat_interleave(self.subpoints, dim=1)  # (R, P)
         return (flat + learned).clamp_min(0.0)
 
