@@ -369,8 +369,8 @@ class WorldModelConfig:
     # afterwards (latent: keeps what moves within a cell)
     warp_source: Literal["grid", "latent"] = "grid"
     # where the warp's rays end: on the flat world (ground: the ground plane, else at infinity) or there corrected
-    # by an inverse depth that a linear head reads in each cell and learns with the flow (learned: a nearer car
-    # grows as the ego approaches it)
+    # by an inverse depth that a linear head reads in each cell and learns with the flow (learned: meant for what
+    # stands above the ground; at scale trunk it learns a near-constant offset, results/README.md)
     warp_depth: Literal["ground", "learned"] = "ground"
     warp_subpoints: int = 1  # the warp traces warp_subpoints^2 rays per cell and averages them (1: the centre)
     query_residual: bool = True  # vae features: z_w keeps the scene queries' residual stream (the paper's eq. 5)
