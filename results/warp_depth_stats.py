@@ -38,7 +38,7 @@ def main() -> None:
         for start in range(0, count, 16):
             batch = collate([dataset[i] for i in range(start, min(start + 16, count))])
             fine = flow.features.fine_grid(batch.images, sample_keys(batch))  # (B, V, h, w, D)
-            learned.append(warp.depth(fine.float()).squeeze(-1))  # (B, V, h, w)
+            learned.append(warp.depth_offset(fine))  # (B, V, h, w)
     learned = torch.cat(learned)
     views, rows, columns = learned.shape[1:]
     flat = warp.flat_inverse_depth((rows, columns)).reshape(views, rows, columns)

@@ -16,6 +16,7 @@ import torch
 
 from dynflowdrive.config import WorldModelConfig
 from dynflowdrive.geometry.cameras import back_project, make_rig, project_points
+from dynflowdrive.geometry.planar import local_to_world
 from dynflowdrive.model.ego_warp import EgoMotionWarp
 from dynflowdrive.model.flow_world_model import FlowWorldModel
 
@@ -23,6 +24,12 @@ GRID = (4, 7)
 WIDTH = 5
 
 pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def _in_the_frame_at_t(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Points (..., 3) of the ego frame at ``pose`` (x, y, yaw in the frame at t), in the frame at t."""
+    xy = local_to_world(np.concatenate([points[..., :2], np.zeros_like(points[..., :1])], -1), pose)[..., :2]
+    return np.concatenate([xy, points[..., 2:]], -1)
 
 
 def test_the_warp_to_the_pose_at_t_is_the_identity():
@@ -64,9 +71,7 @@ def test_a_forward_move_samples_the_ground_where_the_cameras_at_t_saw_it():
     origins, directions = back_project(rig, np.broadcast_to(uv, (6, 7, 2)))
     reach = -origins[:, None, 2:3] / directions[..., 2:3]
     ground = origins[:, None] + reach * directions  # (6, 7, 3) at t + delta
-    cos, sin = np.cos(pose[2]), np.sin(pose[2])
-    at_t = np.stack([pose[0] + cos * ground[..., 0] - sin * ground[..., 1],
-                     pose[1] + sin * ground[..., 0] + cos * ground[..., 1], ground[..., 2]], -1)
+    at_t = _in_the_frame_at_t(ground, pose)
     checked = 0
     for v in range(6):
         pixels, _, visible = project_points(rig, at_t[v])  # (V, 7, 2), (V, 7)
@@ -133,9 +138,7 @@ def test_a_learned_inverse_depth_puts_a_cell_above_the_horizon_at_that_distance(
     uv = np.stack([(np.arange(7) + 0.5) * 112 / 7, np.full(7, 0.5 * 64 / 4)], -1)  # row 0, above the horizon
     origins, directions = back_project(rig, np.broadcast_to(uv, (6, 7, 2)))
     point = origins[:, None] + 15.0 * directions  # (6, 7, 3) at t + delta
-    cos, sin = np.cos(pose[2]), np.sin(pose[2])
-    at_t = np.stack([pose[0] + cos * point[..., 0] - sin * point[..., 1],
-                     pose[1] + sin * point[..., 0] + cos * point[..., 1], point[..., 2]], -1)
+    at_t = _in_the_frame_at_t(point, pose)
     _, flat_cell, _ = flat.sources(poses, GRID)
     checked = 0
     for v in range(6):

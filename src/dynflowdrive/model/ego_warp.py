@@ -165,8 +165,13 @@ class EgoMotionWarp(nn.Module):
         if self.depth is None:
             return None
         flat = self.flat_inverse_depth(grid, z.device)  # (P,)
-        learned = self.depth(z.float()).squeeze(-1).repeat_interleave(self.subpoints, dim=1)  # (R, P)
+        learned = self.depth_offset(z).repeat_interleave(self.subpoints, dim=1)  # (R, P)
         return (flat + learned).clamp_min(0.0)
+
+    def depth_offset(self, z: Tensor) -> Tensor:
+        """What the head adds to the flat world's inverse depth in each cell of z (..., D): (...), 1/m, before the
+        clamp at 0."""
+        return self.depth(z.float()).squeeze(-1)
 
     def forward(self, z: Tensor, poses: Tensor, grid: tuple[int, int]) -> Tensor:
         """The grid z (R, Ns, D), view-major then row-major, as seen from ``poses`` (R, 3); differentiable in z.
