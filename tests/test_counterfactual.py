@@ -76,6 +76,26 @@ def features():
     return build_world_features(GRID, TINY_VAE, 32)
 
 
+def test_rendered_trajectories_read_like_the_logged_future(tiny_dataset):
+    from dynflowdrive.evaluation.world_health import render_trajectories
+
+    root, _ = tiny_dataset
+    dataset = SyntheticDataset(root, "train", DataConfig(delta=3))
+    wf = features()
+    samples = [1, 2]
+    batch = collate([dataset[i] for i in samples])
+    shifted = batch.gt_trajectory.clone()
+    shifted[..., 1] += 2.0
+    paths = torch.stack([batch.gt_trajectory, shifted], dim=1)  # (B, 2, T, 3): the GT, then 2 m to the left
+    futures = render_trajectories(dataset, samples, wf, None, paths.numpy())
+    assert futures.latents.shape == (2, 2, *wf(batch.next_images).shape[1:]) and futures.valid.all()
+    logged = wf(batch.next_images)  # (B, Ns, D): the logged next frame, read the same way
+    gt_gap = (futures.latents[:, 0] - logged).abs().mean()
+    assert gt_gap < 0.05 * (futures.latents[:, 1] - logged).abs().mean()  # only the map's stored rounding differs
+    last = len(dataset.scene(0).images) - 1  # a key frame without a frame at t + delta renders nothing
+    assert not render_trajectories(dataset, [last - 1], wf, None, paths[:1].numpy()).valid.any()
+
+
 def test_the_cache_holds_each_alternative_s_future_and_resumes(tiny_dataset, tmp_path, monkeypatch):
     root, _ = tiny_dataset
     dataset = SyntheticDataset(root, "train", DataConfig(delta=3))

@@ -237,10 +237,18 @@ def test_world_health_command_writes_its_figures_and_keeps_foreign_files(flow_ru
     assert 0.0 <= health["nstar_changed"] <= 1.0 and "rendered_ranking" not in health  # only when asked for
     rendered = tmp_path / "rendered.json"
     assert main(["world-health", "--checkpoint", str(flow_run.path), "--data", str(flow_run.root), "--limit", "6",
-                 "--batch-size", "3", "--rendered", "2", "--out", str(rendered), "--quiet"]) == 0
-    assert "rendered ranking" in capsys.readouterr().out
+                 "--batch-size", "3", "--rendered", "2", "--perturbation-oracle", "--out", str(rendered),
+                 "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "rendered ranking" in printed and "each perturbation against its rendered future" in printed
     again = json.loads(rendered.read_text())
     assert 0.0 <= again["rendered_ranking"] <= 1.0
+    oracle = again["perturbation_oracle"]
+    assert {"left", "right", "slower", "faster"} <= set(oracle) <= set(health["counterfactual_by_kind"])
+    for kind in ("left", "right", "slower", "faster"):  # every scored sample, as the logged ranking counts them
+        assert oracle[kind]["pairs"] == health["samples"] and oracle[kind]["rendered_response"] > 0
+        assert oracle[kind]["logged_ranking"] == pytest.approx(health["counterfactual_by_kind"][kind])
+        assert 0.0 <= oracle[kind]["oracle_ranking"] <= 1.0 and -1.0 <= oracle[kind]["cosine"] <= 1.0
     assert again["counterfactual_ranking"] == health["counterfactual_ranking"]  # the rest as without renders
     foreign = tmp_path / "mine.json"
     foreign.write_text("{}")

@@ -269,7 +269,8 @@ def cmd_world_health(args: argparse.Namespace) -> int:
     if args.out is not None:
         check_file_output(args.out, args.overwrite, "world-health JSON")  # before any work
     health = world_health_of_checkpoint(args.checkpoint, args.data, args.split, args.batch_size, args.limit,
-                                        progress=not args.quiet, rendered=args.rendered)
+                                        progress=not args.quiet, rendered=args.rendered,
+                                        perturbation_oracle=args.perturbation_oracle)
     print(format_world_health(health))
     if args.out is not None:
         print(f"wrote {write_world_health(health, args.out)}")
@@ -524,6 +525,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rendered", type=int, default=0, choices=range(10), metavar="A",
                    help="also render the futures of A alternative trajectories per sample (1-9) and report "
                    "rendered_ranking: each trajectory's rollout against its own future (default 0: none)")
+    p.add_argument("--perturbation-oracle", action="store_true",
+                   help="also render the future of every perturbation of counterfactual_ranking and report "
+                   "perturbation_oracle: per kind, the ranking had the field predicted the rendered effect")
     p.add_argument("--overwrite", action="store_true", help="replace an --out file dynflowdrive did not write")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_world_health)

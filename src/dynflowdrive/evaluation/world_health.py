@@ -43,6 +43,13 @@ t + delta:
   future as the field predicts both, and ``oracle_ranking``, the same had the field predicted the rendered
   effect exactly. An oracle ranking near 1 with a low logged one is a field whose response to the trajectory
   fails, not a residual too large.
+- ``perturbation_oracle`` (with ``perturbation_oracle``, the synthetic world only): the same comparison for each of
+  ``counterfactual_ranking``'s perturbations, whose futures the world renders from the pose each reaches at
+  t + delta: per kind, ``logged_ranking`` (``counterfactual_by_kind`` again), ``oracle_ranking`` (had the field
+  predicted each perturbation's rendered effect), the field's effect's ``norm_ratio`` and ``cosine`` to the rendered
+  one, and ``rendered_response``, the median |rendered effect| / 2 per latent element (``counterfactual_margin``'s
+  ``response`` had the field been right). An oracle ranking below the target is a ceiling the residual sets, not the
+  field's response.
 
 Dimensions: B batch, M modes, P perturbations, T waypoints, Ns tokens, D width.
 """
@@ -93,6 +100,11 @@ def perturbed_trajectories(gt: Tensor, times: Tensor, other: Tensor | None) -> T
         moved[..., :2] *= factor
         scaled.append(moved)
     return torch.stack([left, right, *scaled, gt if other is None else other], dim=1)
+
+
+def batch_perturbations(batch: Batch, times: Tensor) -> Tensor:
+    """(B, P, T, 3) :func:`perturbed_trajectories` of a batch's GT, "other" from :func:`other_gt`."""
+    return perturbed_trajectories(batch.gt_trajectory, times, other_gt(batch))
 
 
 def counterfactual_errors(world_model, z_t: Tensor, z_next: Tensor, gt: Tensor, alternatives: Tensor,
@@ -209,28 +221,50 @@ def rendered_futures(dataset, samples: list[int], count: int, features, queries:
         features: the run's world features (``features: vae`` or ``grid``).
         queries: (B, Ns, D) the planner's scene queries at t (what ``vae`` features read the future with).
     """
-    from dynflowdrive.data.synthetic.counterfactual import FutureRenderer
     from dynflowdrive.data.synthetic.generate import SPLITS
     from dynflowdrive.model.latent_store import COUNTERFACTUAL_SEED
 
-    delta, steps = dataset.data.delta, dataset.data.num_future
+    steps = dataset.data.num_future
+    split = SPLITS.index(dataset.split)
+    return render_trajectories(dataset, samples, features, queries,
+                               lambda renderer, scene, k: renderer.draw(k, count, steps, COUNTERFACTUAL_SEED, split,
+                                                                        scene))
+
+
+def render_trajectories(dataset, samples: list[int], features, queries: Tensor, trajectories) -> RenderedFutures:
+    """The futures of given trajectories for samples ``samples`` of a SyntheticDataset, read as the logged one.
+
+    Args:
+        dataset: the SyntheticDataset the batch came from.
+        samples: its indices of the batch's samples.
+        features: the run's world features (``features: vae`` or ``grid``).
+        queries: (B, Ns, D) the planner's scene queries at t (None for ``grid`` features, which do not read them).
+        trajectories: (B, A, T, 3) ego-frame trajectories per sample, or a function (renderer, scene index, key
+            frame) -> (A, T, 3) that draws them.
+    """
+    from dynflowdrive.data.synthetic.counterfactual import FutureRenderer
+
+    delta = dataset.data.delta
     renderer, scene_of = None, None
-    trajectories, images, valid = [], [], []
-    for i in samples:
+    drawn, images, valid = [], [], []
+    for row, i in enumerate(samples):
         scene_index, k = dataset.index[i]
         if scene_index != scene_of:  # samples are scene-major: one scene's renderer at a time
             renderer, scene_of = FutureRenderer(dataset.root / dataset.scene_names[scene_index],
                                                 dataset.manifest["world"]), scene_index
-        drawn = renderer.draw(k, count, steps, COUNTERFACTUAL_SEED, SPLITS.index(dataset.split), scene_index)
+        paths = (trajectories(renderer, scene_index, k) if callable(trajectories)
+                 else np.asarray(trajectories[row], np.float32))
         ok = k + delta < renderer.keyframes
-        trajectories.append(drawn)
-        images.append(renderer.render(k, drawn, delta) if ok else np.zeros((count, *renderer.image_shape), np.uint8))
+        drawn.append(paths)
+        images.append(renderer.render(k, paths, delta) if ok else np.zeros((len(paths), *renderer.image_shape),
+                                                                             np.uint8))
         valid.append(ok)
+    count = len(drawn[0])
     frames = torch.from_numpy(np.stack(images))  # (B, A, V, 3, H, W)
     latents = features.latents(frames.flatten(0, 1))  # (B*A, V, C, h, w)
-    repeated = queries.repeat_interleave(count, dim=0)  # (B*A, Ns, D)
+    repeated = None if queries is None else queries.repeat_interleave(count, dim=0)  # (B*A, Ns, D)
     read = features.read(latents, repeated).unflatten(0, (len(samples), count))  # (B, A, Ns, D)
-    return RenderedFutures(torch.from_numpy(np.stack(trajectories)), read, torch.tensor(valid))
+    return RenderedFutures(torch.from_numpy(np.stack(drawn)), read, torch.tensor(valid))
 
 
 def unsafe_modes(trajectories: np.ndarray, batch: Batch, cell_size: float) -> np.ndarray:
@@ -309,6 +343,17 @@ class HealthAccumulator:
     closest_unsafe: list[bool] = field(default_factory=list)
     family: list[float] = field(default_factory=list)
     effects: dict[str, list[float]] = field(default_factory=dict)
+    oracle: dict[str, dict[str, list[float]]] = field(default_factory=lambda: {k: {} for k in PERTURBATIONS})
+
+    def add_oracle(self, batch: Batch, effects: dict[str, Tensor], valid: Tensor) -> None:
+        """Add one batch's :func:`rendered_effects` (B, P each) of the perturbations against their rendered
+        futures (``perturbation_oracle``), counted as ``counterfactual_by_kind`` counts them."""
+        keep = _scored(batch) & valid.numpy()
+        has_other = _has_other(batch.command.numpy())
+        for p, kind in enumerate(PERTURBATIONS):
+            rows = keep & has_other if kind == "other" else keep
+            for key, values in effects.items():
+                self.oracle[kind].setdefault(key, []).extend(values[:, p].double().numpy()[rows].tolist())
 
     def add_family(self, batch: Batch, ranking: Tensor, valid: Tensor,
                    effects: dict[str, Tensor] | None = None) -> None:
@@ -383,6 +428,7 @@ class HealthAccumulator:
         if not samples:
             return {"format": FORMAT, "samples": 0}
         spread = float(latent_spread(torch.from_numpy(np.concatenate(self.latents))))
+        scale = float(np.prod(self.latents[0].shape[1:])) ** 0.5  # sqrt(Ns * D): per-element RMS
         by_kind = {kind: _mean(values) for kind, values in self.ranking.items()}
         pooled = [v for values in self.ranking.values() for v in values]
         result = {"format": FORMAT, "samples": samples,
@@ -409,8 +455,19 @@ class HealthAccumulator:
                 "slope": float(effect["dot"].sum() / max(effect["true2"].sum(), 1e-30)),
                 "logged_ranking": float(effect["logged_win"].mean()),
                 "oracle_ranking": float(effect["oracle_win"].mean()), "pairs": len(effect["ratio"])}
+        if any(self.oracle.values()):
+            result["perturbation_oracle"] = {kind: _oracle(values, scale) for kind, values in self.oracle.items()
+                                             if values.get("ratio")}
         result["targets"] = TARGETS
         return result
+
+
+def _oracle(values: dict[str, list[float]], scale: float) -> dict:
+    """One perturbation's ``perturbation_oracle`` entry from its :func:`rendered_effects` values."""
+    effect = {key: np.array(items) for key, items in values.items()}
+    return {"logged_ranking": float(effect["logged_win"].mean()), "oracle_ranking": float(effect["oracle_win"].mean()),
+            "norm_ratio": float(np.median(effect["ratio"])), "cosine": float(effect["cosine"].mean()),
+            "rendered_response": float(np.median(np.sqrt(effect["true2"]))) / 2 / scale, "pairs": len(effect["ratio"])}
 
 
 def _margin(pairs: list[tuple[float, float]]) -> dict:
@@ -481,16 +538,23 @@ def format_world_health(health: dict) -> str:
         *([f"- the field's effect of an alternative against the rendered one: norm ratio {r['norm_ratio']:.2f}, cosine "
            f"{r['cosine']:.2f}; the GT beats it on the logged future in {r['logged_ranking']:.2f} of pairs, "
            f"{r['oracle_ranking']:.2f} had the field predicted the rendered effect"
-           for r in [health["rendered_response"]]] if "rendered_response" in health else [])])
+           for r in [health["rendered_response"]]] if "rendered_response" in health else []),
+        *(["- each perturbation against its rendered future: ranking on the logged future / had the field predicted "
+           "the rendered effect, the field's effect's norm ratio and cosine to it: "
+           + ", ".join(f"{k} {o['logged_ranking']:.2f}/{o['oracle_ranking']:.2f} ({o['norm_ratio']:.2f}, "
+                       f"{o['cosine']:.2f})" for k, o in health["perturbation_oracle"].items())]
+          if "perturbation_oracle" in health else [])])
 
 
 @torch.inference_mode()
 def measure_batch(flow, planner, batch: Batch, accumulator: HealthAccumulator, times: Tensor,
-                  output=None, rendered: RenderedFutures | None = None) -> None:
+                  output=None, rendered: RenderedFutures | None = None,
+                  perturbed: RenderedFutures | None = None) -> None:
     """Run the world model of ``flow`` (``evaluation.flow_world.FlowWorld``) on one batch and add it to ``accumulator``.
 
     ``output`` is the planner's output of ``batch`` when the caller already has it; ``rendered`` the batch's
-    rendered counterfactual futures, for ``rendered_ranking``.
+    rendered counterfactual futures, for ``rendered_ranking``; ``perturbed`` the rendered futures of
+    :func:`batch_perturbations`, for ``perturbation_oracle``.
     """
     from dynflowdrive.train.world_terms import selected_modes, world_terms
 
@@ -502,8 +566,10 @@ def measure_batch(flow, planner, batch: Batch, accumulator: HealthAccumulator, t
     selected, closest = selected_modes(config, batch, output, terms)
     gt, world = batch.gt_trajectory, flow.world_model
     counterfactual, finals = counterfactual_errors(world, terms.z_t, terms.z_next, gt,
-                                                   perturbed_trajectories(gt, times, other_gt(batch)), generator,
-                                                   terms.source)
+                                                   batch_perturbations(batch, times), generator, terms.source)
+    if perturbed is not None:
+        futures = torch.cat([terms.z_next[:, None], perturbed.latents.to(terms.z_next.dtype)], dim=1)
+        accumulator.add_oracle(batch, rendered_effects(finals, futures), perturbed.valid)
     first = output.trajectories[:, :1]
     condition = world.condition(terms.z_t, first, terms.source)  # the same for every draw
     draws = [world.rollout(terms.z_t, first, condition, generator) for _ in range(NOISE_DRAWS)]
@@ -522,7 +588,8 @@ def measure_batch(flow, planner, batch: Batch, accumulator: HealthAccumulator, t
 
 
 def world_health_of_checkpoint(checkpoint: str | Path, data: str | Path, split: str = "val", batch_size: int = 16,
-                               limit: int | None = None, progress: bool = True, rendered: int = 0) -> dict:
+                               limit: int | None = None, progress: bool = True, rendered: int = 0,
+                               perturbation_oracle: bool = False) -> dict:
     """The health figures of a run's flow world model on a split of a synthetic dataset.
 
     Args:
@@ -534,6 +601,8 @@ def world_health_of_checkpoint(checkpoint: str | Path, data: str | Path, split: 
         progress: a tqdm bar over batches.
         rendered: alternatives per sample whose futures are rendered for ``rendered_ranking`` (0: none). Needs
             ``features: vae`` (read with the queries of t) or ``grid``.
+        perturbation_oracle: also render the future of each of ``counterfactual_ranking``'s perturbations and
+            report ``perturbation_oracle``; the same features as ``rendered``.
     Raises:
         UserError: no flow world model beside the checkpoint, an empty split, or ``rendered`` for features the
             rendered futures cannot be read with.
@@ -555,7 +624,7 @@ def world_health_of_checkpoint(checkpoint: str | Path, data: str | Path, split: 
         raise UserError(f"{data}: split {split!r} has no samples")
     check_inputs(checkpoint_record(checkpoint).get("inputs"), dataset[0], Path(checkpoint), f"{data} ({split})")
     world = config.world_model
-    if rendered and not can_render(world.features, world.target_queries):
+    if (rendered or perturbation_oracle) and not can_render(world.features, world.target_queries):
         raise UserError(f"{checkpoint}: rendered futures are read like the logged one only with world_model.features "
                         f"vae or grid and target_queries current; this run has {world.features} and "
                         f"{world.target_queries}")
@@ -566,12 +635,16 @@ def world_health_of_checkpoint(checkpoint: str | Path, data: str | Path, split: 
     for start in tqdm(starts, desc="world-health", unit="batch", disable=not progress):
         indices = list(range(start, min(start + batch_size, count)))
         batch = collate([dataset[i] for i in indices])
-        output = futures = None
-        if rendered:
+        output = futures = perturbed = None
+        if rendered or perturbation_oracle:
             with torch.inference_mode():
                 output = planner.forward_batch(batch)
-                futures = rendered_futures(dataset, indices, rendered, flow.features, output.scene)
-        measure_batch(flow, planner, batch, accumulator, times, output, futures)
+                if rendered:
+                    futures = rendered_futures(dataset, indices, rendered, flow.features, output.scene)
+                if perturbation_oracle:
+                    perturbed = render_trajectories(dataset, indices, flow.features, output.scene,
+                                                    batch_perturbations(batch, times).numpy())
+        measure_batch(flow, planner, batch, accumulator, times, output, futures, perturbed)
     return accumulator.compute()
 
 
