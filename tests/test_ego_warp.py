@@ -176,3 +176,17 @@ def test_the_inverse_depth_learns_through_the_sampling():
         (student(z.expand(2, -1, -1), poses, (rows, columns)) - target).pow(2).mean().backward()
         optimiser.step()
     assert abs(student.depth.bias.item() - 1 / 20) < 0.01
+
+
+def test_a_given_inverse_depth_replaces_the_flat_and_the_learned_one():
+    rig = make_rig("nuscenes", 64, 112)
+    flat, learned = EgoMotionWarp(rig), EgoMotionWarp(rig, depth_width=WIDTH)
+    torch.nn.init.constant_(learned.depth.bias, 1 / 15)  # a head that would put every cell 15 m nearer
+    z = torch.randn(2, 6 * 28, WIDTH)
+    poses = torch.tensor([[4.0, 0.5, 0.1], [-1.0, 0.0, -0.2]])
+    given = flat.flat_inverse_depth(GRID)[None].expand(2, -1)
+    # the flat world's own inverse depth, given, is the flat warp, whatever the head would add
+    torch.testing.assert_close(learned(z, poses, GRID, given), flat(z, poses, GRID), atol=1e-4, rtol=1e-4)
+    # and the head's depth, given, is the learned warp
+    torch.testing.assert_close(flat(z, poses, GRID, learned.inverse_depth(z, GRID)), learned(z, poses, GRID))
+    assert not torch.allclose(learned(z, poses, GRID), flat(z, poses, GRID), atol=1e-2)

@@ -342,3 +342,31 @@ def test_lidar_axes_and_kerb_walls():
     assert len(rows) > 0 and set(rows) <= {47, 48}  # only the wall at x = 8 m
     low_kerb = lidar_bev(np.zeros(3), boxes, wall)  # 0.25 m: the box shows over it
     assert low_kerb[0, :46].sum() > 0
+
+
+def test_inverse_depth_is_the_camera_depth_of_what_each_pixel_sees():
+    rig = make_rig("nuscenes", H, W)
+    front = rig.names.index("CAM_FRONT")
+    camera_x = rig.extrinsics[front][0, 3]  # the front camera's centre ahead of the rear axle
+    box = (12.0, 0.0, 0.0, 4.0, 2.0, 3.0, 0.0)  # aligned with the ego: its near face 10 m ahead
+    renderer = Renderer(rig)
+    images, inverse = renderer.render(grass(), np.zeros(3), np.array([box]), np.array([MAGENTA], np.uint8),
+                                      with_depth=True)
+    assert inverse.shape == (len(rig.names), H, W) and inverse.dtype == np.float32
+    np.testing.assert_array_equal(images, render_one(rig, [box], [MAGENTA]))  # the image is unchanged
+    on_box = magenta_mask(view(images, "CAM_FRONT", rig))
+    assert on_box.sum() > 50  # a face square to the optical axis: the same camera depth on every pixel
+    np.testing.assert_allclose(inverse[front][on_box], 1.0 / (10.0 - camera_x), rtol=1e-5)
+    _, ground_only = renderer.render(grass(), np.zeros(3), np.zeros((0, 7)), np.zeros((0, 3), np.uint8),
+                                     with_depth=True)
+    origins, directions = back_project(rig, np.stack(np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5), -1)
+                                       .reshape(1, -1, 2).repeat(len(rig.names), 0))
+    down = directions[..., 2] < 0  # (V, H*W): rays that meet the ground, at camera depth -z0 / dz
+    expected = np.where(down, -directions[..., 2] / np.where(down, origins[:, None, 2], 1.0), 0.0)
+    np.testing.assert_allclose(ground_only.reshape(len(rig.names), -1), expected, rtol=1e-4, atol=1e-7)
+    assert (ground_only[:, : H // 2 - 1] == 0).all()  # the sky, above the horizon, is at infinity
+    fine = Renderer(scale_rig(rig, 2)).render(grass(), np.zeros(3), np.array([box]), np.array([MAGENTA], np.uint8),
+                                             with_depth=True)[1]
+    coarse = Renderer(rig, supersample=2).render(grass(), np.zeros(3), np.array([box]),
+                                                 np.array([MAGENTA], np.uint8), with_depth=True)[1]
+    np.testing.assert_allclose(coarse, fine.reshape(-1, H, 2, W, 2).mean(axis=(2, 4)), rtol=1e-6)

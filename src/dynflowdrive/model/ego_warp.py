@@ -173,13 +173,15 @@ class EgoMotionWarp(nn.Module):
         clamp at 0."""
         return self.depth(z.float()).squeeze(-1)
 
-    def forward(self, z: Tensor, poses: Tensor, grid: tuple[int, int]) -> Tensor:
+    def forward(self, z: Tensor, poses: Tensor, grid: tuple[int, int], inverse_depth: Tensor | None = None) -> Tensor:
         """The grid z (R, Ns, D), view-major then row-major, as seen from ``poses`` (R, 3); differentiable in z.
 
         Args:
             z: (R, Ns, D) the latent grid at t, Ns = V * rows * columns.
             poses: (R, 3) the ego pose at t + delta in the ego frame at t.
             grid: (rows, columns) cells per view.
+            inverse_depth: (R, P) a given inverse depth per sub-point (:meth:`sources`) instead of the flat or
+                learned one (a measurement with the world's true depth, ``results/depth_oracle.py``).
         Returns:
             (R, Ns, D): each cell the mean of its sub-points' bilinear samples of z; a sub-point that no camera
             sees takes the cell's own value.
@@ -188,7 +190,8 @@ class EgoMotionWarp(nn.Module):
         count, width = z.shape[0], z.shape[2]
         if z.shape[1] != self.views * rows * columns:
             raise ValueError(f"ego_warp needs Ns = {self.views} views x {rows} x {columns} cells, got {z.shape[1]}")
-        view, cell, seen = self.sources(poses.float(), grid, self.inverse_depth(z, grid))
+        depth = self.inverse_depth(z, grid) if inverse_depth is None else inverse_depth
+        view, cell, seen = self.sources(poses.float(), grid, depth)
         low = cell.floor()
         fraction = (cell - low).to(z.dtype)  # (R, P, 2)
         samples = z.new_zeros(count, view.shape[1], width)

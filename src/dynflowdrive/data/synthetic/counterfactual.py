@@ -112,9 +112,11 @@ class FutureRenderer:
         split's index in ``synthetic.SPLITS`` and its own in the split) at the ego's logged speed."""
         return alternatives(self.ego_speed(k), count, num_future, scene_rng(seed, split_index, scene_index, k))
 
-    def render(self, k: int, trajectories: np.ndarray, delta: int) -> np.ndarray:
+    def render(self, k: int, trajectories: np.ndarray, delta: int,
+               with_depth: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
         """The cameras (A, V, 3, H, W) uint8 at key frame k + delta from the pose each trajectory (A, T, 3), in
-        the ego frame of key frame k, reaches then; the other road users are where the log has them."""
+        the ego frame of key frame k, reaches then; the other road users are where the log has them. With
+        ``with_depth`` also their inverse depth (A, V, H, W) (``Renderer.render``)."""
         log, steps = self.log, self.log["keyframe_steps"]
         if not 0 <= k < k + delta < len(steps):
             raise ValueError(f"key frame {k} + delta {delta} is outside the scene's {len(steps)} key frames")
@@ -122,7 +124,10 @@ class FutureRenderer:
         shown = log["present"][step]
         others, colours = log["boxes"][step, shown][:, :7].astype(np.float64), log["colours"][shown]
         poses = geo.local_to_world(trajectories[:, delta - 1].astype(np.float64), log["ego"][t, :3])  # (A, 3)
-        return np.stack([self.renderer.render(self.ground, pose, others, colours) for pose in poses])
+        frames = [self.renderer.render(self.ground, pose, others, colours, with_depth) for pose in poses]
+        if not with_depth:
+            return np.stack(frames)
+        return np.stack([frame[0] for frame in frames]), np.stack([frame[1] for frame in frames])
 
 
 def render_counterfactuals(folder: Path, world: dict, delta: int, num_future: int, count: int, seed: int,

@@ -315,8 +315,9 @@ class Renderer:
         self._rays = _ray_tables(origins, directions, max_distance)
 
     def render(
-        self, ground: GroundRaster, ego_pose: np.ndarray, boxes: np.ndarray, colours: np.ndarray
-    ) -> np.ndarray:
+        self, ground: GroundRaster, ego_pose: np.ndarray, boxes: np.ndarray, colours: np.ndarray,
+        with_depth: bool = False,
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
         """Render every camera of the rig.
 
         Args:
@@ -324,8 +325,10 @@ class Renderer:
             ego_pose: (3,) world (x, y, yaw) of the ego rear axle.
             boxes: (N, 7) world (x, y, z_bottom, length, width, height, yaw), (x, y) the box centre.
             colours: (N, 3) uint8 base RGB per box.
+            with_depth: also return each pixel's inverse camera depth.
         Returns:
-            (V, 3, H, W) uint8 RGB images.
+            (V, 3, H, W) uint8 RGB images; with ``with_depth`` also (V, H, W) float32 the mean over each pixel's
+            s x s rays of 1 / the depth of what the ray sees (0 for the sky).
         """
         ego_pose, boxes, colours = _check_frame(ego_pose, boxes, colours)
         rays = self._rays
@@ -339,25 +342,31 @@ class Renderer:
             start = view * pixels_per_view + first * width
             image[start : start + count] = ground_colour[done : done + count]
             done += count
-        if len(boxes):
-            self._draw_boxes(image, ego_pose, boxes, colours)
-        return self._downsample(image)
+        depth = self._draw_boxes(image, ego_pose, boxes, colours) if len(boxes) else None
+        if not with_depth:
+            return self._downsample(image)
+        depth = self._rays.ground_depth if depth is None else depth
+        fine = self._fine
+        inverse = (1.0 / depth).reshape(len(fine.names), self.rig.height, self.supersample, self.rig.width,
+                                        self.supersample)  # 1 / inf = 0: the sky
+        return self._downsample(image), inverse.mean(axis=(2, 4)).astype(np.float32)
 
     def _draw_boxes(
         self, image: np.ndarray, ego_pose: np.ndarray, boxes: np.ndarray, colours: np.ndarray
-    ) -> None:
-        """Overwrite ``image`` (P,) where a box is the nearest hit in front of the near plane."""
+    ) -> np.ndarray | None:
+        """Overwrite ``image`` (P,) where a box is the nearest hit in front of the near plane; returns the depth
+        (P,) of what every ray sees, or None when no box is in range (the ground's depth then)."""
         centre, yaw, half = boxes_in_ego(ego_pose, boxes)
         distance = np.hypot(centre[:, 0], centre[:, 1])
         keep = np.flatnonzero((distance <= self.max_distance) & (half > 0).all(axis=1))
         if len(keep) == 0:
-            return
+            return None
         centre, yaw, half = centre[keep], yaw[keep], half[keep]
         shades = face_shades(boxes[keep, 6], distance[keep], self.max_distance)  # (N, 6)
         box_table = _pack_rgb((shades[..., None] * colours[keep][:, None]).reshape(-1, 3))  # (N*6,)
         view, box, first, last = self._segments(cuboid_corners(centre, yaw, half))
         if len(view) == 0:
-            return
+            return None
         pix, counts = self._segment_pixels(view, first, last)  # (M,), (K,)
         # per segment: the camera centre in the frame of its box, the box rotation and half extents
         relative = self._origins[view] - centre[box]  # (K, 3)
@@ -383,6 +392,7 @@ class Renderer:
         axis = np.where(near_x[win] == entry[win], 0, np.where(near_y[win] == entry[win], 1, 2))
         forward = np.where(axis == 0, bx[win], np.where(axis == 1, by[win], dz[win])) > 0
         image[pix[win]] = box_table[face0[win].astype(np.int64) + 2 * axis + forward]
+        return depth
 
     def _segments(self, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Pixel rectangles to test per (camera, box): the bounds of the box's visible part.
