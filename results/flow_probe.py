@@ -53,6 +53,9 @@ def main() -> None:
     args = parser.parse_intermixed_args()
     torch.manual_seed(0)
     config = run_config(VARIANTS[args.variant], "trunk", 0, tuple(args.overrides))
+    if config.world_model.warp_source == "pixels":
+        parser.error("the probe trains on cached latents; warp_source: pixels warps the cameras "
+                     "(results/depth_oracle.py measures that warp)")
     dataset = SyntheticDataset(args.data, "train", config.data)
     features = build_world_features(config.world_model, config.vae, config.model.width, config.model.max_views, 0)
     prepare_latents(features, dataset, "runs/latent_cache", progress=False)

@@ -119,16 +119,17 @@ def test_the_cache_holds_each_alternative_s_future_and_resumes(tiny_dataset, tmp
     assert latent_store.counterfactual_folder(tmp_path, again, dataset, 3) != folder  # another count, another cache
 
 
-@pytest.mark.parametrize("warp", [False, True])
+@pytest.mark.parametrize("warp", [None, "latent", "pixels"])
 def test_training_sends_each_alternative_toward_its_own_future(tiny_dataset, tmp_path, warp):
-    # warp: every rollout starts from the ego-motion warp of the finer latent (warp_source: latent)
+    # warp: every rollout starts from the ego-motion warp of the finer latent (warp_source: latent) or of the cameras
+    # (pixels)
     from dynflowdrive.train.module import PlannerModule
     from dynflowdrive.train.world_terms import loss_terms, selected_modes, world_terms
 
     root, _ = tiny_dataset
     base = config_to_dict(Config())
-    base["world_model"] = {**config_to_dict(GRID), "vae_path": "", "ego_warp": warp,
-                           "warp_source": "latent" if warp else "grid"}
+    base["world_model"] = {**config_to_dict(GRID), "vae_path": "", "ego_warp": warp is not None,
+                           "warp_source": warp or "grid"}
     base["vae"] = config_to_dict(TINY_VAE)
     base["model"].update(width=32, scene_queries=4, heads=2, feedforward=64)
     config = config_from_dict(base)
@@ -148,10 +149,16 @@ def test_training_sends_each_alternative_toward_its_own_future(tiny_dataset, tmp
     rollout = world.rollout(terms.z_t, paths, world.condition(terms.z_t, paths, terms.source)).final
     expected = (rollout - targets).pow(2).mean(dim=(2, 3))
     torch.testing.assert_close(terms.counterfactual_reconstruction, expected)
-    assert (terms.source is not None) == warp
-    if warp:  # the source is the finer latent, and the rollouts start from its warp, not from z_t's cells
+    assert (terms.source is not None) == (warp is not None)
+    if warp == "latent":  # the source is the finer latent, and the rollouts start from its warp, not from z_t's cells
         rows, columns = config.world_model.grid
         assert terms.source.shape[:2] == (3, terms.z_t.shape[1] // (rows * columns)) and terms.source.shape[-1] == 32
+    if warp == "pixels":  # the cameras at t, warped and read again: to the pose at t, z_t itself
+        assert torch.equal(terms.source.images, batch.images)
+        standing = torch.zeros_like(paths[:, :1])
+        torch.testing.assert_close(world.start(terms.z_t, standing, terms.source)[:, 0], terms.z_t, atol=1e-4,
+                                   rtol=1e-4)
+    if warp:
         from_cells = world.rollout(terms.z_t, paths, world.condition(terms.z_t, paths)).final
         assert not torch.allclose(rollout, from_cells)
     assert not torch.allclose(expected, (rollout - terms.z_next[:, None]).pow(2).mean(dim=(2, 3)))

@@ -190,3 +190,52 @@ def test_a_given_inverse_depth_replaces_the_flat_and_the_learned_one():
     # and the head's depth, given, is the learned warp
     torch.testing.assert_close(flat(z, poses, GRID, learned.inverse_depth(z, GRID)), learned(z, poses, GRID))
     assert not torch.allclose(learned(z, poses, GRID), flat(z, poses, GRID), atol=1e-2)
+
+
+def test_a_warp_of_the_pixels_shows_the_ground_as_the_cameras_would_see_it_from_there():
+    from dynflowdrive.data.synthetic.renderer import ROAD, GroundRaster, Renderer
+    from dynflowdrive.model.ego_warp import PixelSource
+
+    rig = make_rig("nuscenes", 64, 112)
+    raster = np.zeros((400, 400), np.uint8)
+    raster[180:220] = ROAD  # a road along x with offroad beside it, and 1 m offroad stripes across it every 4 m
+    raster[180:220, (np.arange(400) // 4) % 4 == 0] = 0
+    ground, renderer = GroundRaster(raster, (-50.0, -50.0), 0.25), Renderer(rig, supersample=2)
+    nothing = (np.zeros((0, 7)), np.zeros((0, 3), np.uint8))
+    at_t = torch.from_numpy(renderer.render(ground, np.zeros(3), *nothing))[None]  # (1, V, 3, H, W)
+    pose = np.array([3.0, 0.5, 0.05])
+    seen_there = renderer.render(ground, pose, *nothing).astype(np.float64)
+    warp = EgoMotionWarp(rig)
+    assert torch.equal(warp.warp_images(at_t, torch.zeros(1, 3)), at_t)  # to the pose at t: the frames themselves
+    warped = warp.warp_images(at_t, torch.tensor(pose[None], dtype=torch.float32))[0].double().numpy()
+    front = rig.names.index("CAM_FRONT")  # its lower half: the ground ahead, seen nearer the horizon at t
+    near = np.s_[front, :, 40:, :]
+    before = np.abs(at_t[0].double().numpy()[near] - seen_there[near]).mean()
+    assert before > 4.0  # the move changes what the cameras see
+    assert np.abs(warped[near] - seen_there[near]).mean() < 0.5 * before  # what is left is the bilinear blur
+    # and the warped frames are nearest to the render from the pose they were warped to, not from one 0.3 m off
+    error = {(dx, dy): np.abs(warped - renderer.render(ground, pose + np.array([dx, dy, 0.0]), *nothing)).mean()
+             for dx in (-0.3, 0.0, 0.3) for dy in (-0.3, 0.0, 0.3)}
+    assert min(error, key=error.get) == (0.0, 0.0), error
+    # the flow's rollout from a silent field ends at what the world features read of the warped cameras
+    config = WorldModelConfig(kind="flow", features="grid", field="conv", grid=GRID, width=16, layers=1,
+                              alpha=0.0, target="velocity", ego_warp=True, warp_source="pixels")
+    model = FlowWorldModel(config, WIDTH, 6 * 28, 6, warp, delta=3)
+    torch.nn.init.zeros_(model.network.output.weight)
+    torch.nn.init.zeros_(model.network.output.bias)
+
+    def encode(frames: torch.Tensor) -> torch.Tensor:  # a stand-in reader: each cell's mean colour, padded to D
+        cells = torch.nn.functional.adaptive_avg_pool2d(frames.flatten(0, 1).float(), GRID)  # (N*V, 3, 4, 7)
+        tokens = cells.flatten(2).transpose(1, 2).reshape(len(frames), -1, 3)
+        return torch.nn.functional.pad(tokens, (0, WIDTH - 3))
+
+    images = at_t.expand(2, -1, -1, -1, -1)
+    trajectories = torch.zeros(2, 2, 6, 3)
+    trajectories[:, 1, 2] = torch.tensor(pose, dtype=torch.float32)  # mode 1 reaches the pose at t + delta
+    z = encode(images)
+    final = model.rollout(z, trajectories, model.condition(z, trajectories, PixelSource(images, encode))).final
+    torch.testing.assert_close(final[:, 0], z)
+    torch.testing.assert_close(final[:, 1], encode(torch.from_numpy(warped).round().to(torch.uint8)[None]).expand(
+        2, -1, -1), atol=1e-4, rtol=1e-4)
+    with pytest.raises(ValueError, match=r"warp_depth 'learned' reads latent cells; warp_source: pixels"):
+        WorldModelConfig(kind="flow", features="grid", ego_warp=True, warp_source="pixels", warp_depth="learned")

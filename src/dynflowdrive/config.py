@@ -365,9 +365,11 @@ class WorldModelConfig:
     # trajectory reaches at t + delta (features grid; model/ego_warp.py), so the field learns only what that
     # geometry misses; false: every trajectory starts from z_w(t) itself (the paper)
     ego_warp: bool = False
-    # what the warp moves: the grid's cells (grid), or the VAE latent at its cached resolution, pooled to the grid
-    # afterwards (latent: keeps what moves within a cell)
-    warp_source: Literal["grid", "latent"] = "grid"
+    # what the warp moves: the grid's cells (grid), the VAE latent at its cached resolution, pooled to the grid
+    # afterwards (latent: keeps what moves within a cell), or the camera images at t, pixel by pixel, encoded by the
+    # frozen VAE and read again (pixels: the latent of what the cameras would see, not a warp of the latent; one VAE
+    # encoding per trajectory and camera; results/README.md "A warp of the pixels")
+    warp_source: Literal["grid", "latent", "pixels"] = "grid"
     # where the warp's rays end: on the flat world (ground: the ground plane, else at infinity) or there corrected
     # by an inverse depth that a linear head reads in each cell and learns with the flow (learned: meant for what
     # stands above the ground; at scale trunk it learns a near-constant offset, results/README.md)
@@ -424,6 +426,8 @@ class WorldModelConfig:
         _at_least(self.warp_subpoints, 1, "warp_subpoints")
         _check(self.warp_depth == "ground" or self.ego_warp, "warp_depth",
                f"{self.warp_depth!r} needs ego_warp: true (it is the depth of the warp's rays)")
+        _check(self.warp_depth == "ground" or self.warp_source != "pixels", "warp_depth",
+               f"{self.warp_depth!r} reads latent cells; warp_source: pixels warps the images: use warp_depth: ground")
 
 
 @dataclass(frozen=True)

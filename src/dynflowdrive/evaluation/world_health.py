@@ -68,6 +68,7 @@ from dynflowdrive.data.sample import Batch
 from dynflowdrive.errors import UserError
 from dynflowdrive.losses import trajectory_distance
 from dynflowdrive.metrics.open_loop import vad_collisions
+from dynflowdrive.model.ego_warp import PixelSource
 from dynflowdrive.model.world_features import latent_spread
 from dynflowdrive.selection import reconstruction_error
 
@@ -109,7 +110,7 @@ def batch_perturbations(batch: Batch, times: Tensor) -> Tensor:
 
 def counterfactual_errors(world_model, z_t: Tensor, z_next: Tensor, gt: Tensor, alternatives: Tensor,
                           generator: torch.Generator | None = None,
-                          source: Tensor | None = None) -> tuple[Tensor, Tensor]:
+                          source: Tensor | PixelSource | None = None) -> tuple[Tensor, Tensor]:
     """L_rec of the rollout conditioned on the GT and on each alternative trajectory.
 
     Args:

@@ -31,6 +31,7 @@ sub-points per cell.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -39,6 +40,20 @@ from torch import Tensor, nn
 from dynflowdrive.geometry.cameras import NEAR_PLANE, CameraRig, back_project
 
 MAX_GROUND = 60.0  # metres: a ground point further than this is treated as a direction at infinity
+PIXEL_CHUNK = 8  # rows (sample-modes) of camera frames warped at a time: a row of 6 views is 43,008 rays
+
+
+@dataclasses.dataclass(frozen=True)
+class PixelSource:
+    """What ``warp_source: pixels`` warps: the cameras at t, and how the world features read warped frames.
+
+    Attributes:
+        images: (B, V, 3, H, W) uint8 the cameras at t.
+        encode: frames (N, V, 3, H, W) uint8 -> their world latent (N, Ns, D), read as z_w(t) is; no gradient.
+    """
+
+    images: Tensor
+    encode: Callable[[Tensor], Tensor]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -172,6 +187,24 @@ class EgoMotionWarp(nn.Module):
         """What the head adds to the flat world's inverse depth in each cell of z (..., D): (...), 1/m, before the
         clamp at 0."""
         return self.depth(z.float()).squeeze(-1)
+
+    def warp_images(self, images: Tensor, poses: Tensor) -> Tensor:
+        """The cameras at t (R, V, 3, H, W) uint8 as the flat world looks from ``poses`` (R, 3): every pixel a cell
+        of the warp (``warp_source: pixels``), rounded back to uint8; PIXEL_CHUNK rows at a time."""
+        if self.depth is not None:
+            raise ValueError("a warp of the pixels has no learned depth (its head reads latent cells)")
+        rows, views, _, height, width = images.shape
+        if (views, height, width) != (self.views, self.rig.height, self.rig.width):
+            raise ValueError(f"warp_images needs ({self.views}, 3, {self.rig.height}, {self.rig.width}) frames per "
+                             f"row (the rig's), got {tuple(images.shape[1:])}")
+        out = torch.empty_like(images)
+        for first in range(0, rows, PIXEL_CHUNK):
+            chunk = images[first:first + PIXEL_CHUNK]
+            pixels = chunk.permute(0, 1, 3, 4, 2).flatten(1, 3).float()  # (r, V*H*W, 3)
+            warped = self(pixels, poses[first:first + PIXEL_CHUNK], (height, width))
+            frames = warped.unflatten(1, (views, height, width)).permute(0, 1, 4, 2, 3)
+            out[first:first + PIXEL_CHUNK] = frames.round().clamp(0, 255).to(images.dtype)
+        return out
 
     def forward(self, z: Tensor, poses: Tensor, grid: tuple[int, int], inverse_depth: Tensor | None = None) -> Tensor:
         """The grid z (R, Ns, D), view-major then row-major, as seen from ``poses`` (R, 3); differentiable in z.

@@ -40,7 +40,7 @@ from dynflowdrive.config import WorldModelConfig
 from dynflowdrive.flow.euler import integrate
 from dynflowdrive.flow.path import anchor, flow_target, interpolate, sampler_velocity
 from dynflowdrive.flow.stability import stability
-from dynflowdrive.model.ego_warp import EgoMotionWarp
+from dynflowdrive.model.ego_warp import EgoMotionWarp, PixelSource
 from dynflowdrive.model.trajectory_embedding import TrajectoryEmbedding, check_trajectories
 
 
@@ -334,7 +334,7 @@ class FlowWorldModel(nn.Module):
             raise ValueError(f"{name} must be (B, Ns, D) = (B, {self.num_tokens}, {self.latent_width}), "
                              f"got {tuple(z.shape)}")
 
-    def start(self, z_t: Tensor, trajectories: Tensor, source: Tensor | None = None) -> Tensor:
+    def start(self, z_t: Tensor, trajectories: Tensor, source: Tensor | PixelSource | None = None) -> Tensor:
         """Where each trajectory's path begins, before the anchor noise: z_w(t), or with ``ego_warp`` z_w(t) as
         seen from the pose the trajectory reaches at t + delta.
 
@@ -342,7 +342,8 @@ class FlowWorldModel(nn.Module):
             z_t: (B, Ns, D) current world latent.
             trajectories: (B, M, T, 3).
             source: with ``ego_warp``, (B, V, h, w, D) a finer grid whose pooling to ``config.grid`` is z_t
-                (``warp_source: latent``): it is warped instead and pooled afterwards; None warps z_t's cells.
+                (``warp_source: latent``): it is warped instead and pooled afterwards; the cameras at t
+                (``warp_source: pixels``): they are warped and read again, without gradient; None warps z_t's cells.
         Returns:
             (B, M, Ns, D).
         """
@@ -351,6 +352,11 @@ class FlowWorldModel(nn.Module):
         if self.warp is None:
             return z_t[:, None].expand(shape)
         poses = trajectories[:, :, self.delta - 1].flatten(0, 1)  # (B*M, 3)
+        if isinstance(source, PixelSource):
+            with torch.no_grad():
+                frames = source.images[:, None].expand(-1, modes, *source.images.shape[1:]).flatten(0, 1)
+                warped = self.warp.warp_images(frames, poses.detach())  # (B*M, V, 3, H, W) uint8
+                return source.encode(warped).reshape(shape).to(z_t.dtype)
         if source is None:
             warped = self.warp(z_t[:, None].expand(shape).flatten(0, 1), poses, tuple(self.config.grid))
             return warped.reshape(shape).to(z_t.dtype)
@@ -360,7 +366,8 @@ class FlowWorldModel(nn.Module):
         cells = F.adaptive_avg_pool2d(warped.flatten(0, 1).permute(0, 3, 1, 2), tuple(self.config.grid))
         return cells.flatten(2).transpose(1, 2).reshape(shape).to(z_t.dtype)  # view-major, row-major
 
-    def condition(self, z_t: Tensor, trajectories: Tensor, source: Tensor | None = None) -> FlowCondition:
+    def condition(self, z_t: Tensor, trajectories: Tensor, source: Tensor | PixelSource | None = None
+                  ) -> FlowCondition:
         """h_n = Concat(lambda_z z_w(t), lambda_T TrajEmb(T_n)) (eq. 8), projected for every layer, and each
         trajectory's start (:meth:`start`), once for the loss and the rollout.
 

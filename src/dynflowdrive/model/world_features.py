@@ -230,6 +230,12 @@ class GridWorldFeatures(FrozenVaeLatents):
         latents = self.latents(images, keys)  # (B, V, C, h, w)
         return latents.permute(0, 1, 3, 4, 2) @ self.lift.to(latents.device)
 
+    def encode_frames(self, frames: Tensor, batch_size: int = 16) -> Tensor:
+        """The latent grid (N, V * rows * columns, D) of frames (N, V, 3, H, W) uint8 that no cache holds (the warped
+        cameras of ``warp_source: pixels``), ``batch_size`` frames at a time, without gradient."""
+        return torch.cat([self.read(encode_views(self.vae, frames[first:first + batch_size], self.config.latent_pool))
+                          for first in range(0, len(frames), batch_size)])
+
     def read(self, latents: Tensor, queries: Tensor | None = None) -> Tensor:
         """The latent grid of latents (B, V, C, h, w): (B, V * rows * columns, D), as ``forward``."""
         batch = latents.shape[0]

@@ -17,6 +17,7 @@ from torch import Tensor, nn
 from dynflowdrive.config import Config
 from dynflowdrive.data.sample import Batch
 from dynflowdrive.losses import closest_mode, world_model_term
+from dynflowdrive.model.ego_warp import PixelSource
 from dynflowdrive.model.flow_world_model import FlowRollout
 from dynflowdrive.model.planner import PlannerOutput
 from dynflowdrive.model.world_features import SceneEncoderFn, latent_change, sample_keys, world_latents
@@ -41,8 +42,8 @@ class WorldTerms:
             (``counterfactuals``, training samples that have them).
         counterfactual_flow: (B, A) L_flow of each alternative toward its own future (when asked for).
         counterfactual_valid: (B,) the samples that have counterfactual futures.
-        source: (B, V, h, w, D) the finer grid the flow's ego-motion warp moves (``warp_source: latent``), else
-            None; pass it to every rollout of z_t.
+        source: what the flow's ego-motion warp moves: (B, V, h, w, D) the finer grid (``warp_source: latent``),
+            the cameras at t (``pixels``), else None; pass it to every rollout of z_t.
     """
 
     reconstruction: Tensor
@@ -57,7 +58,7 @@ class WorldTerms:
     counterfactual_reconstruction: Tensor | None = None
     counterfactual_flow: Tensor | None = None
     counterfactual_valid: Tensor | None = None
-    source: Tensor | None = None
+    source: Tensor | PixelSource | None = None
 
 
 def world_terms(world_model: nn.Module | None, features: nn.Module | None, config: Config, batch: Batch,
@@ -107,6 +108,8 @@ def world_terms(world_model: nn.Module | None, features: nn.Module | None, confi
     source = None
     if world.ego_warp and world.warp_source == "latent":
         source = features.fine_grid(batch.images, sample_keys(batch))  # (B, V, h, w, D)
+    elif world.ego_warp and world.warp_source == "pixels":
+        source = PixelSource(batch.images, features.encode_frames)
     condition = world_model.condition(z_t, trajectories, source)  # projected once, shared by loss and rollout
     flow = (world_model.flow_loss(z_t, z_next, trajectories, condition, generator)
             if with_flow_loss and not teacher else None)
