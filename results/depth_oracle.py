@@ -18,7 +18,9 @@ the counterfactual ranking on the logged future per kind, and the effect of swit
 perturbation against its rendered effect (median norm ratio, mean cosine; world_health.rendered_effects).
 
 Usage: ``python results/depth_oracle.py CKPT DATA OUT.json [N]`` from the repository root, CKPT a run with
-``world_model.ego_warp`` and ``warp_source: latent`` (one ray per cell), N the val samples (default all).
+``world_model.ego_warp`` and ``warp_source: latent`` (one ray per cell), N the val samples (default all). It writes
+OUT.json and beside it OUT.png, the ranking per kind of every start; ``python results/depth_oracle.py --chart
+OUT.json`` draws the chart again from the JSON.
 """
 
 from __future__ import annotations
@@ -133,7 +135,38 @@ def _flat(world, pixels: torch.Tensor, poses: torch.Tensor, grid: tuple[int, int
     return world.warp(pixels, poses, grid, flat)
 
 
+def chart(result: dict, path: Path) -> Path:
+    """Grouped bars: the counterfactual ranking per perturbation kind of every start, alone and with the field."""
+    from matplotlib.figure import Figure
+
+    from dynflowdrive.viz.plotting import save_png
+
+    rows = result["rows"]
+    fig = Figure(figsize=(10, 4.2))
+    axes = fig.subplots(1, 2, sharey=True)
+    width = 0.8 / len(STARTS)
+    for ax, field in zip(axes, (False, True), strict=True):
+        for j, start in enumerate(STARTS):
+            row = next(r for r in rows if r["start"] == start and r["field"] == field)
+            x = np.arange(len(PERTURBATIONS) + 1) + (j - (len(STARTS) - 1) / 2) * width
+            ax.bar(x, [row["by_kind"][k] for k in PERTURBATIONS] + [row["ranking"]], width, label=start)
+        ax.axhline(0.8, color="black", lw=0.8, ls="--")
+        ax.axhline(0.5, color="grey", lw=0.6, ls=":")
+        ax.set_xticks(np.arange(len(PERTURBATIONS) + 1), [*PERTURBATIONS, "all"])
+        ax.set_ylim(0.3, 1.02)
+        ax.set_title("the warp alone" if not field else "the run's trained field from it")
+    axes[0].set_ylabel("counterfactual ranking (0.5 chance, 0.8 target)")
+    axes[1].legend(fontsize=7, loc="lower left")
+    fig.suptitle(f"{result['samples']} val samples: where the warp's start is made, and with which depth")
+    fig.tight_layout()
+    return save_png(fig, path)
+
+
 def main() -> None:
+    if len(sys.argv) == 3 and sys.argv[1] == "--chart":
+        path = Path(sys.argv[2])
+        print(f"wrote {chart(json.loads(path.read_text()), path.with_suffix('.png'))}")
+        return
     if len(sys.argv) not in (4, 5):
         sys.exit(__doc__.split("Usage: ")[1].split("\n\n")[0])
     checkpoint, data, out = sys.argv[1], sys.argv[2], Path(sys.argv[3])
@@ -195,6 +228,7 @@ def main() -> None:
                 "norm_ratio": {k: float(np.median(effects[start, field, k]["ratio"])) for k in PERTURBATIONS},
                 "cosine": {k: float(np.mean(effects[start, field, k]["cosine"])) for k in PERTURBATIONS}})
     atomic_write_text(out, json.dumps(result, indent=1) + "\n")
+    chart(result, out.with_suffix(".png"))
     print(f"| start | field | ranking | {' / '.join(PERTURBATIONS)} | cosine {' / '.join(PERTURBATIONS)} |")
     print("|---|---|---|---|---|")
     for row in result["rows"]:

@@ -13,6 +13,9 @@ repository root, after ``dynflowdrive generate --out data/synthetic``; KEY=VALUE
 variant (e.g. ``world_model.ego_warp=true world_model.warp_source=latent``). ``--silent`` zeroes the field's output
 and trains nothing: the rollout is its start (z_w(t), or the warp), so STEPS 0 measures the warp alone.
 ``--effect W`` adds W x |(rollout(T_a) - rollout(GT)) - (z_a - z_logged)|^2, a loss on the effect itself.
+``--train-frames N`` trains on a fixed random N of the train key frames (seeded) instead of all of them. With
+``world_model.warp_source=pixels`` every start (the cameras at t warped to each trajectory's pose, encoded and read)
+is computed once before training, for the training frames and the held-out ones (about 0.1 s a trajectory).
 The counterfactual futures are rendered and encoded once into runs/latent_cache (about 15 min).
 """
 
@@ -31,6 +34,7 @@ from dynflowdrive.data.synthetic.dataset import SyntheticDataset
 from dynflowdrive.evaluation.world_health import PERTURBATIONS, family_ranking, perturbed_trajectories
 from dynflowdrive.experiments.suites import VARIANTS, run_config
 from dynflowdrive.io.files import atomic_write_text
+from dynflowdrive.model.ego_warp import PixelSource
 from dynflowdrive.model.latent_store import prepare_counterfactuals, prepare_latents
 from dynflowdrive.model.world_features import COUNTERFACTUAL_SUFFIX, NEXT_SUFFIX, build_world_features
 from dynflowdrive.model.world_models import world_model_of
@@ -49,13 +53,11 @@ def main() -> None:
     parser.add_argument("--effect", type=float, default=0.0)
     parser.add_argument("--variant", default="dfd_live_cf_spread")
     parser.add_argument("--data", default="data/synthetic")
+    parser.add_argument("--train-frames", type=int, default=0)
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_intermixed_args()
     torch.manual_seed(0)
     config = run_config(VARIANTS[args.variant], "trunk", 0, tuple(args.overrides))
-    if config.world_model.warp_source == "pixels":
-        parser.error("the probe trains on cached latents; warp_source: pixels warps the cameras "
-                     "(results/depth_oracle.py measures that warp)")
     dataset = SyntheticDataset(args.data, "train", config.data)
     features = build_world_features(config.world_model, config.vae, config.model.width, config.model.max_views, 0)
     prepare_latents(features, dataset, "runs/latent_cache", progress=False)
@@ -68,7 +70,7 @@ def main() -> None:
             continue
         sample = dataset.compose(scene, k)
         if sample.next_valid and sample.gt_trajectory_mask.all():
-            rows.append((scene, token, torch.from_numpy(sample.gt_trajectory), sample.command))
+            rows.append((scene, token, torch.from_numpy(sample.gt_trajectory), sample.command, k))
     tokens = [row[1] for row in rows]
     with torch.no_grad():
         latents = torch.stack([features.cache[t] for t in tokens]).float()  # (N, V, C, h, w)
@@ -77,12 +79,13 @@ def main() -> None:
                                                        for t in tokens[i:i + 256]]).float())
                             for i in range(0, len(tokens), 256)])
         alt_z = torch.stack([features.read(features.cache[t + COUNTERFACTUAL_SUFFIX].float()) for t in tokens])
-        # what warp_source: latent warps: the lifted latent before the pooling (GridWorldFeatures.fine_grid)
-        fine = latents.permute(0, 1, 3, 4, 2) @ features.lift if config.world_model.warp_source == "latent" else None
+        fine = latents if config.world_model.warp_source == "latent" else None
     alt_traj = torch.stack([features.counterfactual_trajectories[t] for t in tokens]).float()
     gt = torch.stack([row[2] for row in rows]).float()
     commands, scenes = np.array([row[3] for row in rows]), np.array([row[0] for row in rows])
     train_index, held = np.nonzero(scenes < HELD_OUT_FROM)[0], np.nonzero(scenes >= HELD_OUT_FROM)[0]
+    if args.train_frames:
+        train_index = np.sort(np.random.default_rng(0).choice(train_index, args.train_frames, replace=False))
     other = torch.zeros_like(gt[held])
     for j, i in enumerate(held):  # another held-out sample's GT with the same command
         same = held[(commands[held] == commands[i]) & (held != i)]
@@ -99,13 +102,49 @@ def main() -> None:
     world_config = config.world_model
 
     def source(index: torch.Tensor) -> torch.Tensor | None:
-        return None if fine is None else fine[index]
+        """What warp_source: latent warps: the lifted latent before the pooling (GridWorldFeatures.fine_grid)."""
+        return None if fine is None else fine[index].permute(0, 1, 3, 4, 2) @ features.lift
 
-    def rollouts(index: torch.Tensor, conditions: torch.Tensor) -> torch.Tensor:
+    def condition_of(rows: torch.Tensor, conditions: torch.Tensor, starts: torch.Tensor | None = None):
+        condition = world.condition(z_t[rows], conditions, source(rows))
+        if starts is not None:  # warp_source pixels: the precomputed starts replace the (cells') warp
+            condition.start = starts
+        return condition
+
+    pixels = world_config.ego_warp and world_config.warp_source == "pixels"
+
+    def pixel_starts(index: np.ndarray, conditions: torch.Tensor) -> torch.Tensor:
+        """(R, C, Ns, D) world.start from the warped cameras of key frames ``index`` under ``conditions``."""
+        out = []
+        for i in range(0, len(index), 8):
+            chunk = index[i:i + 8]
+            images = torch.stack([torch.from_numpy(np.asarray(dataset.scene(int(rows[j][0])).images[rows[j][4]]))
+                                  for j in chunk])
+            with torch.no_grad():
+                out.append(world.start(z_t[torch.from_numpy(chunk)], conditions[i:i + 8],
+                                       PixelSource(images, features.encode_frames)))
+        return torch.cat(out)
+
+    held_starts = {}
+    train_starts = None
+    if pixels:
+        began = time.time()
+        index = torch.from_numpy(held)
+        held_starts["perturbed"] = pixel_starts(held, torch.cat(
+            [gt[index][:, None], perturbed_trajectories(gt[index], times, other)], dim=1))
+        held_starts["family"] = pixel_starts(held, torch.cat([gt[index][:, None], alt_traj[index]], dim=1))
+        train_starts = torch.zeros(len(rows), 1 + alt_traj.shape[1], *z_t.shape[1:])
+        index = torch.from_numpy(train_index)
+        train_starts[index] = pixel_starts(train_index, torch.cat([gt[index][:, None], alt_traj[index]], dim=1))
+        print(f"pixel starts of {len(held)} held-out and {len(train_index)} train key frames in "
+              f"{time.time() - began:.0f} s", flush=True)
+
+    def rollouts(index: torch.Tensor, conditions: torch.Tensor, starts: torch.Tensor | None = None) -> torch.Tensor:
         finals = []
         for i in range(0, len(index), CHUNK):
-            rows, chunk = index[i:i + CHUNK], conditions[i:i + CHUNK]
-            finals.append(world.rollout(z_t[rows], chunk, world.condition(z_t[rows], chunk, source(rows))).final)
+            rows_, chunk = index[i:i + CHUNK], conditions[i:i + CHUNK]
+            part = None if starts is None else starts[i:i + CHUNK]
+            finals.append(world.rollout(z_t[rows_], chunk, condition_of(rows_, chunk, part)).final)
         return torch.cat(finals)
 
     def evaluate() -> dict:
@@ -113,10 +152,10 @@ def main() -> None:
         with torch.no_grad():
             index = torch.from_numpy(held)
             perturbed = torch.cat([gt[index][:, None], perturbed_trajectories(gt[index], times, other)], dim=1)
-            final = rollouts(index, perturbed)
+            final = rollouts(index, perturbed, held_starts.get("perturbed"))
             errors = reconstruction_error(final, z_next[index])  # (H, 1 + P)
             wins = (errors[:, :1] < errors[:, 1:]).double()
-            family = rollouts(index, torch.cat([gt[index][:, None], alt_traj[index]], dim=1))
+            family = rollouts(index, torch.cat([gt[index][:, None], alt_traj[index]], dim=1), held_starts.get("family"))
             futures = torch.cat([z_next[index][:, None], alt_z[index]], dim=1)
             predicted = (family[:, 1:] - family[:, :1]).flatten(2).double()
             rendered = (futures[:, 1:] - futures[:, :1]).flatten(2).double()
@@ -138,7 +177,7 @@ def main() -> None:
         pick = torch.from_numpy(np.random.default_rng(step).choice(train_index, BATCH, replace=False))
         conditions = torch.cat([gt[pick][:, None], alt_traj[pick]], dim=1)  # (B, 1+A, T, 3)
         targets = torch.cat([z_next[pick][:, None], alt_z[pick]], dim=1)  # (B, 1+A, Ns, D)
-        condition = world.condition(z_t[pick], conditions, source(pick))
+        condition = condition_of(pick, conditions, None if train_starts is None else train_starts[pick])
         flow = world.flow_loss(z_t[pick], targets, conditions, condition, generator).mean()
         final = world.rollout(z_t[pick], conditions, condition, generator=generator).final
         loss = world_config.rec_weight * reconstruction_error(final, targets).mean() + world_config.flow_weight * flow

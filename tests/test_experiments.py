@@ -271,13 +271,13 @@ def test_the_recommended_suite_runs_past_the_first_epoch_with_its_component_rows
 def test_the_live_suite_adds_one_lever_per_row_on_the_recommended_reading():
     keys = suite_variants(suites.SUITES["live"])
     assert keys == ["vanilla", "dfd_recommended", "dfd_conv", "dfd_live", "dfd_live_cf", "dfd_live_cf_spread",
-                    "dfd_live_warp", "dfd_live_warp_latent", "dfd_live_warp_depth"]
+                    "dfd_live_warp", "dfd_live_warp_latent", "dfd_live_warp_depth", "dfd_live_warp_pixels"]
     configs = [suites.run_config(suites.VARIANTS[key], "long", seed=0) for key in keys[1:]]
-    assert [config.selection.normalise for config in configs] == ["none"] * 4 + ["spread"] * 4
-    assert [config.world_model.ego_warp for config in configs] == [False] * 5 + [True] * 3
-    assert [config.world_model.warp_source for config in configs[-3:]] == ["grid", "latent", "latent"]
-    assert [config.world_model.warp_depth for config in configs[-3:]] == ["ground", "ground", "learned"]
-    assert all(config.world_model.counterfactuals == suites.COUNTERFACTUALS for config in configs[-4:])
+    assert [config.selection.normalise for config in configs] == ["none"] * 4 + ["spread"] * 5
+    assert [config.world_model.ego_warp for config in configs] == [False] * 5 + [True] * 4
+    assert [config.world_model.warp_source for config in configs[-4:]] == ["grid", "latent", "latent", "pixels"]
+    assert [config.world_model.warp_depth for config in configs[-4:]] == ["ground", "ground", "learned", "ground"]
+    assert all(config.world_model.counterfactuals == suites.COUNTERFACTUALS for config in configs[-5:])
     worlds = [config.world_model for config in configs[:4]]
     levers = [("field", "grid", "alpha", "target", "zero_time_share", "counterfactuals")]
     values = [tuple(getattr(world, name) for name in levers[0]) for world in worlds]

@@ -138,6 +138,9 @@ VARIANTS = {v.key: v for v in (
                                               "selection.normalise=spread", "world_model.ego_warp=true")),
     Variant("dfd_live_warp_latent", "dynflowdrive", WARP_LATENT),
     Variant("dfd_live_warp_depth", "dynflowdrive", (*WARP_LATENT, "world_model.warp_depth=learned")),
+    # the cameras warped pixel by pixel and encoded again instead of the latent warped (results/README.md "What the
+    # ranking lacks"); one VAE encoding per trajectory and camera a step
+    Variant("dfd_live_warp_pixels", "dynflowdrive", (*WARP_LATENT, "world_model.warp_source=pixels")),
 )}
 RETUNED = "vanilla_retuned"  # not a run: the vanilla run (of the grid) with the best val L2
 SECONDARY_SEEDS = 3  # Tables 4 and 5 read at most 3 seeds; Table 3 and the retuned baseline all of --seeds
@@ -206,7 +209,8 @@ LIVE_TABLE = Table("live", "A velocity field that reads the trajectory (ours)",
                     ("+ criterion in units of the mode gap", "dfd_live_cf_spread"),
                     ("+ rollout from the ego-motion warp of the grid", "dfd_live_warp"),
                     ("+ the warp at the VAE latent's resolution", "dfd_live_warp_latent"),
-                    ("+ a learned inverse depth for the warp's rays", "dfd_live_warp_depth")))
+                    ("+ a learned inverse depth for the warp's rays", "dfd_live_warp_depth"),
+                    ("the warp of the cameras' pixels instead of the latent", "dfd_live_warp_pixels")))
 # "paper": every table; "components": the headline component ablation and the retuned baseline only;
 # "features": the world-latent diagnosis; "cost": the lean world model
 SUITES = {"paper": PAPER_TABLES, "components": (PAPER_TABLES[0], PAPER_TABLES[4]), "features": (FEATURE_TABLE,),
