@@ -368,7 +368,7 @@ class WorldModelConfig:
     # what the warp moves: the grid's cells (grid), the VAE latent at its cached resolution, pooled to the grid
     # afterwards (latent: keeps what moves within a cell), or the camera images at t, pixel by pixel, encoded by the
     # frozen VAE and read again (pixels: the latent of what the cameras would see, not a warp of the latent; one VAE
-    # encoding per trajectory and camera; results/README.md "A warp of the pixels")
+    # encoding per trajectory and camera; docs/world_model.md "A warp of the pixels")
     warp_source: Literal["grid", "latent", "pixels"] = "grid"
     # where the warp's rays end: on the flat world (ground: the ground plane, else at infinity) or there corrected
     # by an inverse depth that a linear head reads in each cell and learns with the flow (learned: meant for what

@@ -8,7 +8,10 @@ reaches at t + delta is traced back to where the cameras at t saw the same point
 there. The flow's rollout then starts from the warped grid and the field learns what the warp misses (the other
 road users' motion, what comes into view), as BEV planners align the previous frame's features by ego motion.
 ``world_model.warp_source: latent`` warps the VAE latent at its own (cached) resolution and pools the result to
-the grid, which keeps what moves within a cell.
+the grid, which keeps what moves within a cell. ``warp_source: pixels`` warps the cameras themselves, every pixel
+a cell (:meth:`EgoMotionWarp.warp_images`), and the world features encode and read the warped frames again
+(:class:`PixelSource`): the VAE latent of a moved camera is not the moved latent, and a change of speed shows in
+the former (docs/world_model.md "A warp of the pixels").
 
 A cell's ray below the horizon hits the ground (z = 0) at most ``MAX_GROUND`` metres away; a ray above it, or
 further, is a direction at infinity, which only the ego's turn moves. The point is projected into every camera
