@@ -45,6 +45,7 @@ from dynflowdrive.evaluation.world_health import (
     rendered_effects,
 )
 from dynflowdrive.io.files import atomic_write_text
+from dynflowdrive.model.ego_warp import PixelSource
 from dynflowdrive.model.world_features import encode_views
 from dynflowdrive.selection import reconstruction_error
 from dynflowdrive.train.checkpoint import load_planner
@@ -90,49 +91,15 @@ def cell_depth(depth: torch.Tensor, cells: tuple[int, int]) -> torch.Tensor:
     return pooled.reshape(*lead, views * cells[0] * cells[1])
 
 
-def warped_start(world, source: torch.Tensor, conditions: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
-    """world.start's latent warp (B, C, Ns, D) of the fine grid ``source`` with a given inverse depth (B, C, V*h*w)."""
-    batch, count = conditions.shape[:2]
-    views, height, width = source.shape[1:4]
-    fine = source[:, None].expand(-1, count, -1, -1, -1, -1).flatten(0, 1).flatten(1, 3)  # (B*C, V*h*w, D)
-    poses = conditions[:, :, world.delta - 1].flatten(0, 1)  # (B*C, 3)
-    warped = world.warp(fine, poses, (height, width), depth.flatten(0, 1).to(fine.dtype))
-    warped = warped.unflatten(1, (views, height, width))
-    cells = F.adaptive_avg_pool2d(warped.flatten(0, 1).permute(0, 3, 1, 2), tuple(world.config.grid))
-    return cells.flatten(2).transpose(1, 2).reshape(batch, count, -1, source.shape[-1])
+def flat_depth(world, cells: tuple[int, int], conditions: torch.Tensor) -> torch.Tensor:
+    """(B, C, P) the flat world's inverse depth of every cell of a ``cells`` grid, given explicitly (a learned depth
+    head of the run is left out: it reads latent cells)."""
+    return world.warp.flat_inverse_depth(cells)[None, None].expand(*conditions.shape[:2], -1)
 
 
-def pixel_start(world, features, images: torch.Tensor, conditions: torch.Tensor,
-                depth: torch.Tensor | None) -> torch.Tensor:
-    """The cameras at t (B, V, 3, H, W) uint8 warped pixel by pixel to the pose each condition (B, C, T, 3) reaches,
-    with the flat world (``depth`` None) or a given inverse depth per pixel (B, C, V, H, W), then encoded and read
-    as the logged frames are: (B, C, Ns, D)."""
-    batch, count = conditions.shape[:2]
-    views, _, height, width = images.shape[1:]
-    pixels = images.float().permute(0, 1, 3, 4, 2).flatten(1, 3)  # (B, V*H*W, 3)
-    pixels = pixels[:, None].expand(-1, count, -1, -1).flatten(0, 1)
-    poses = conditions[:, :, world.delta - 1].flatten(0, 1)
-    given = None if depth is None else depth.flatten(0, 1).flatten(1)  # (B*C, V*H*W)
-    warped = world.warp(pixels, poses, (height, width), given) if given is not None else _flat(world, pixels,
-                                                                                            poses, (height, width))
-    frames = warped.unflatten(1, (views, height, width)).permute(0, 1, 4, 2, 3).round().clamp(0, 255)
-    return features.read(features.latents(frames.to(torch.uint8))).unflatten(0, (batch, count))
-
-
-def unpooled_start(world, features, images: torch.Tensor, conditions: torch.Tensor) -> torch.Tensor:
-    """The flat world's warp of the VAE latent before ``latent_pool`` (B, C, Ns, D): the latent warp at the VAE's
-    own resolution."""
-    latents = encode_views(features.vae, images, 1)  # (B, V, C, h, w)
-    fine = latents.permute(0, 1, 3, 4, 2) @ features.lift
-    cells = tuple(fine.shape[2:4])
-    flat = world.warp.flat_inverse_depth(cells)[None, None].expand(*conditions.shape[:2], -1)
-    return warped_start(world, fine, conditions, flat)
-
-
-def _flat(world, pixels: torch.Tensor, poses: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
-    """The flat world's warp of a pixel grid (a learned depth head reads latents, not pixels: it is left out)."""
-    flat = world.warp.flat_inverse_depth(grid, pixels.device)[None].expand(len(pixels), -1)
-    return world.warp(pixels, poses, grid, flat)
+def unpooled_source(features, images: torch.Tensor) -> torch.Tensor:
+    """(B, V, h, w, D) the lifted VAE latent before ``latent_pool``: the latent warp at the VAE's own resolution."""
+    return encode_views(features.vae, images, 1).permute(0, 1, 3, 4, 2) @ features.lift
 
 
 def chart(result: dict, path: Path) -> Path:
@@ -198,12 +165,18 @@ def main() -> None:
                           -1, conditions.shape[1], -1),
                       "depth at t + delta": cell_depth(torch.from_numpy(future), cells)}
             condition = world.condition(terms.z_t, conditions, terms.source)
-            starts = {"flat": condition.start, **{name: warped_start(world, terms.source, conditions, depth)
-                                                  for name, depth in depths.items()},
-                      "unpooled latent, flat": unpooled_start(world, flow.features, batch.images, conditions),
-                      "pixels, flat": pixel_start(world, flow.features, batch.images, conditions, None),
-                      "pixels, depth at t + delta": pixel_start(world, flow.features, batch.images, conditions,
-                                                                torch.from_numpy(future))}
+            unpooled = unpooled_source(flow.features, batch.images)
+            pixels = PixelSource(batch.images, flow.features.encode_frames)
+            image_cells = tuple(batch.images.shape[-2:])
+            starts = {"flat": condition.start,
+                      **{name: world.start(terms.z_t, conditions, terms.source, depth)
+                         for name, depth in depths.items()},
+                      "unpooled latent, flat": world.start(terms.z_t, conditions, unpooled,
+                                                           flat_depth(world, tuple(unpooled.shape[2:4]), conditions)),
+                      "pixels, flat": world.start(terms.z_t, conditions, pixels,
+                                                  flat_depth(world, image_cells, conditions)),
+                      "pixels, depth at t + delta": world.start(terms.z_t, conditions, pixels,
+                                                                torch.from_numpy(future).flatten(2))}
             keep = _scored(batch)
             other = keep & _has_other(batch.command.numpy())
             for name, start in starts.items():

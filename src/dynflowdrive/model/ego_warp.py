@@ -191,11 +191,12 @@ class EgoMotionWarp(nn.Module):
         clamp at 0."""
         return self.depth(z.float()).squeeze(-1)
 
-    def warp_images(self, images: Tensor, poses: Tensor) -> Tensor:
+    def warp_images(self, images: Tensor, poses: Tensor, inverse_depth: Tensor | None = None) -> Tensor:
         """The cameras at t (R, V, 3, H, W) uint8 as the flat world looks from ``poses`` (R, 3): every pixel a cell
-        of the warp (``warp_source: pixels``), rounded back to uint8; PIXEL_CHUNK rows at a time."""
-        if self.depth is not None:
-            raise ValueError("a warp of the pixels has no learned depth (its head reads latent cells)")
+        of the warp (``warp_source: pixels``), rounded back to uint8; PIXEL_CHUNK rows at a time. ``inverse_depth``
+        (R, V*H*W), if given, replaces the flat world's (:meth:`forward`)."""
+        if self.depth is not None and inverse_depth is None:
+            raise ValueError("a warp of the pixels has no learned depth (its head reads latent cells): give one")
         rows, views, _, height, width = images.shape
         if (views, height, width) != (self.views, self.rig.height, self.rig.width):
             raise ValueError(f"warp_images needs ({self.views}, 3, {self.rig.height}, {self.rig.width}) frames per "
@@ -204,7 +205,8 @@ class EgoMotionWarp(nn.Module):
         for first in range(0, rows, PIXEL_CHUNK):
             chunk = images[first:first + PIXEL_CHUNK]
             pixels = chunk.permute(0, 1, 3, 4, 2).flatten(1, 3).float()  # (r, V*H*W, 3)
-            warped = self(pixels, poses[first:first + PIXEL_CHUNK], (height, width))
+            depth = None if inverse_depth is None else inverse_depth[first:first + PIXEL_CHUNK]
+            warped = self(pixels, poses[first:first + PIXEL_CHUNK], (height, width), depth)
             frames = warped.unflatten(1, (views, height, width)).permute(0, 1, 4, 2, 3)
             out[first:first + PIXEL_CHUNK] = frames.round().clamp(0, 255).to(images.dtype)
         return out

@@ -334,7 +334,8 @@ class FlowWorldModel(nn.Module):
             raise ValueError(f"{name} must be (B, Ns, D) = (B, {self.num_tokens}, {self.latent_width}), "
                              f"got {tuple(z.shape)}")
 
-    def start(self, z_t: Tensor, trajectories: Tensor, source: Tensor | PixelSource | None = None) -> Tensor:
+    def start(self, z_t: Tensor, trajectories: Tensor, source: Tensor | PixelSource | None = None,
+              inverse_depth: Tensor | None = None) -> Tensor:
         """Where each trajectory's path begins, before the anchor noise: z_w(t), or with ``ego_warp`` z_w(t) as
         seen from the pose the trajectory reaches at t + delta.
 
@@ -344,6 +345,8 @@ class FlowWorldModel(nn.Module):
             source: with ``ego_warp``, (B, V, h, w, D) a finer grid whose pooling to ``config.grid`` is z_t
                 (``warp_source: latent``): it is warped instead and pooled afterwards; the cameras at t
                 (``warp_source: pixels``): they are warped and read again, without gradient; None warps z_t's cells.
+            inverse_depth: (B, M, P) a given inverse depth of every cell of what is warped (EgoMotionWarp.forward)
+                instead of the warp's own (a measurement with the world's true depth, ``results/depth_oracle.py``).
         Returns:
             (B, M, Ns, D).
         """
@@ -352,17 +355,19 @@ class FlowWorldModel(nn.Module):
         if self.warp is None:
             return z_t[:, None].expand(shape)
         poses = trajectories[:, :, self.delta - 1].flatten(0, 1)  # (B*M, 3)
+        depth = None if inverse_depth is None else inverse_depth.flatten(0, 1)  # (B*M, P)
         if isinstance(source, PixelSource):
             with torch.no_grad():
                 frames = source.images[:, None].expand(-1, modes, *source.images.shape[1:]).flatten(0, 1)
-                warped = self.warp.warp_images(frames, poses.detach())  # (B*M, V, 3, H, W) uint8
+                warped = self.warp.warp_images(frames, poses, depth)  # (B*M, V, 3, H, W) uint8
                 return source.encode(warped).reshape(shape).to(z_t.dtype)
         if source is None:
-            warped = self.warp(z_t[:, None].expand(shape).flatten(0, 1), poses, tuple(self.config.grid))
+            warped = self.warp(z_t[:, None].expand(shape).flatten(0, 1), poses, tuple(self.config.grid), depth)
             return warped.reshape(shape).to(z_t.dtype)
         views, height, width = source.shape[1:4]
         fine = source[:, None].expand(-1, modes, -1, -1, -1, -1).flatten(0, 1).flatten(1, 3)  # (B*M, V*h*w, D)
-        warped = self.warp(fine, poses, (height, width)).unflatten(1, (views, height, width))  # (B*M, V, h, w, D)
+        warped = self.warp(fine, poses, (height, width), depth)
+        warped = warped.unflatten(1, (views, height, width))  # (B*M, V, h, w, D)
         cells = F.adaptive_avg_pool2d(warped.flatten(0, 1).permute(0, 3, 1, 2), tuple(self.config.grid))
         return cells.flatten(2).transpose(1, 2).reshape(shape).to(z_t.dtype)  # view-major, row-major
 

@@ -45,9 +45,7 @@ def store_path(cache_dir: str | Path, features: FrozenVaeLatents, dataset) -> Pa
 
 def encode_frames(features: FrozenVaeLatents, images: torch.Tensor, batch_size: int = 16) -> torch.Tensor:
     """Latents (N, V, C, h, w) float16 of frames (N, V, 3, H, W) uint8, ``batch_size`` frames at a time."""
-    parts = [encode_views(features.vae, images[start:start + batch_size], features.config.latent_pool)
-             for start in range(0, len(images), batch_size)]
-    return torch.cat(parts).to(torch.float16)
+    return encode_views(features.vae, images, features.config.latent_pool, batch_size).to(torch.float16)
 
 
 def encode_dataset(features: FrozenVaeLatents, dataset, batch_size: int = 16,

@@ -85,18 +85,22 @@ def vae_input(images: Tensor) -> Tensor:
     return images.float() / 127.5 - 1.0
 
 
-def encode_views(vae: AutoencoderKL, images: Tensor, pool: int = 1) -> Tensor:
+def encode_views(vae: AutoencoderKL, images: Tensor, pool: int = 1, batch_size: int | None = None) -> Tensor:
     """Scaled posterior means of every view, without gradient.
 
     Args:
         vae: the frozen autoencoder.
         images: (B, V, 3, H, W) uint8.
         pool: average-pooling factor of the latent cells.
+        batch_size: encode this many samples at a time (None: all at once).
     Returns:
         (B, V, C, h, w) float32: (mean - shift_factor) * scaling_factor, pooled.
     """
     if images.ndim != 5 or images.shape[2] != 3:
         raise ValueError(f"images must be (B, V, 3, H, W), got {tuple(images.shape)}")
+    if batch_size is not None and len(images) > batch_size:
+        return torch.cat([encode_views(vae, images[first:first + batch_size], pool)
+                          for first in range(0, len(images), batch_size)])
     batch, views = images.shape[:2]
     scale = float(vae.config.scaling_factor)
     shift = float(vae.config.shift_factor or 0.0)
@@ -233,8 +237,7 @@ class GridWorldFeatures(FrozenVaeLatents):
     def encode_frames(self, frames: Tensor, batch_size: int = 16) -> Tensor:
         """The latent grid (N, V * rows * columns, D) of frames (N, V, 3, H, W) uint8 that no cache holds (the warped
         cameras of ``warp_source: pixels``), ``batch_size`` frames at a time, without gradient."""
-        return torch.cat([self.read(encode_views(self.vae, frames[first:first + batch_size], self.config.latent_pool))
-                          for first in range(0, len(frames), batch_size)])
+        return self.read(encode_views(self.vae, frames, self.config.latent_pool, batch_size))
 
     def read(self, latents: Tensor, queries: Tensor | None = None) -> Tensor:
         """The latent grid of latents (B, V, C, h, w): (B, V * rows * columns, D), as ``forward``."""
