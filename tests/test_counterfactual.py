@@ -169,6 +169,67 @@ def test_training_sends_each_alternative_toward_its_own_future(tiny_dataset, tmp
     torch.testing.assert_close(rec, 0.5 * (gt_term + terms.counterfactual_reconstruction[:2].mean()))
 
 
+def test_the_warped_cameras_are_stored_once_and_start_the_teacher_forced_rollouts(tiny_dataset, tmp_path,
+                                                                                  monkeypatch):
+    # warp_source pixels: the GT's and the alternatives' starts are the same at every visit, so training reads them
+    from dynflowdrive.train.loop import prepare_world_latents
+    from dynflowdrive.train.module import PlannerModule
+    from dynflowdrive.train.world_terms import world_terms
+
+    root, _ = tiny_dataset
+    base = config_to_dict(Config())
+    base["world_model"] = {**config_to_dict(GRID), "vae_path": "", "ego_warp": True, "warp_source": "pixels",
+                           "latent_cache_dir": str(tmp_path)}
+    base["vae"] = config_to_dict(TINY_VAE)
+    base["model"].update(width=32, scene_queries=4, heads=2, feedforward=64)
+    config = config_from_dict(base)
+    module = PlannerModule(config).eval()
+    world, wf = module.world_model, module.world_features
+    dataset = SyntheticDataset(root, "train", config.data)
+    latent_store.prepare_latents(wf, dataset, tmp_path, progress=False)
+    latent_store.prepare_counterfactuals(wf, dataset, tmp_path, 2, progress=False)
+    batch = collate([dataset[i] for i in (0, 1, len(dataset) - 1)])  # the last: no future, no alternatives
+    output = module.planner.forward_batch(batch)
+
+    def terms():
+        return world_terms(world, wf, config, batch, output, module.planner.encoder,
+                           generator=torch.Generator().manual_seed(0))
+
+    computed = terms()
+    warps = []
+    original = world.warp.warp_images
+    monkeypatch.setattr(world.warp, "warp_images", lambda *a: warps.append(len(a[0])) or original(*a))
+    terms()
+    assert warps == [3 * 6, 3 * 3]  # without the store: the planner's 6 modes, then the GT and its 2 alternatives
+
+    prepare_world_latents(module, config, dataset, verbose=False)
+    folders = list(tmp_path.glob("warped-train-*"))
+    assert len(folders) == 1 and len(list(folders[0].glob("*.safetensors"))) == 1
+    assert len(wf.warped_poses) == len(dataset)  # every key frame, with or without alternatives
+    keys = [meta["token"] for meta in batch.meta]
+    paths, _, valid = wf.counterfactuals(keys, output.scene)
+    conditions = torch.cat([batch.gt_trajectory[:, None], paths], dim=1)  # (B, 3, T, 3) as training forms them
+    stored = wf.warped_starts(keys, conditions[:, :, 2])
+    torch.testing.assert_close(stored, world.start(computed.z_t, conditions, computed.source), atol=1e-5, rtol=1e-5)
+    assert not valid[2] and torch.equal(wf.warped_poses[keys[2]][1:], torch.zeros(2, 3))
+    warps.clear()
+    read = terms()
+    assert warps == [3 * 6]  # the teacher-forced starts came from the store
+    torch.testing.assert_close(read.gt_reconstruction, computed.gt_reconstruction, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(read.counterfactual_reconstruction, computed.counterfactual_reconstruction,
+                               atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(read.counterfactual_flow, computed.counterfactual_flow, atol=1e-5, rtol=1e-5)
+    moved = conditions[:, :, 2].clone()
+    moved[0, 1, 0] += 0.5  # other poses than those stored: computed, not read
+    assert wf.warped_starts(keys, moved) is None and wf.warped_starts(None, moved) is None
+
+    monkeypatch.setattr(latent_store, "encode_warped_scene", lambda *a, **k: pytest.fail("encoded again"))
+    again = PlannerModule(config).eval()
+    prepare_world_latents(again, config, dataset, verbose=False)
+    assert torch.equal(again.world_features.cache[keys[0] + "@warped"], wf.cache[keys[0] + "@warped"])
+    assert latent_store.warped_folder(tmp_path, wf, dataset, 2, 4) != folders[0]  # another warp, another store
+
+
 def test_counterfactuals_need_teacher_forcing_and_cached_vae_latents():
     with pytest.raises(ValueError, match="counterfactuals needs loss_modes: gt"):
         WorldModelConfig(kind="flow", counterfactuals=2, cache_latents=True)

@@ -371,8 +371,8 @@ class FlowWorldModel(nn.Module):
         cells = F.adaptive_avg_pool2d(warped.flatten(0, 1).permute(0, 3, 1, 2), tuple(self.config.grid))
         return cells.flatten(2).transpose(1, 2).reshape(shape).to(z_t.dtype)  # view-major, row-major
 
-    def condition(self, z_t: Tensor, trajectories: Tensor, source: Tensor | PixelSource | None = None
-                  ) -> FlowCondition:
+    def condition(self, z_t: Tensor, trajectories: Tensor, source: Tensor | PixelSource | None = None,
+                  start: Tensor | None = None) -> FlowCondition:
         """h_n = Concat(lambda_z z_w(t), lambda_T TrajEmb(T_n)) (eq. 8), projected for every layer, and each
         trajectory's start (:meth:`start`), once for the loss and the rollout.
 
@@ -380,6 +380,8 @@ class FlowWorldModel(nn.Module):
             z_t: (B, Ns, D) current world latent.
             trajectories: (B, M, T, 3) candidate trajectories, metres / radians.
             source: the finer grid the warp moves (:meth:`start`), or None.
+            start: (B, M, Ns, D) the starts :meth:`start` would give, already at hand (the stored warped cameras
+                of ``warp_source: pixels``, model/latent_store.py); None computes them.
         Returns:
             The projected condition of all B*M sample-modes.
         """
@@ -390,7 +392,12 @@ class FlowWorldModel(nn.Module):
         latent = (self.config.lambda_z * z_t)[:, None].expand(-1, modes, -1, -1)  # (B, M, Ns, D)
         h = torch.cat([latent, trajectory[:, :, None].to(latent.dtype)], dim=2)  # (B, M, Ns+1, D)
         projected = self.network.project(h.flatten(0, 1), trajectory.flatten(0, 1).to(latent.dtype), batch, modes)
-        return dataclasses.replace(projected, start=self.start(z_t, trajectories, source))
+        if start is None:
+            start = self.start(z_t, trajectories, source)
+        elif start.shape != (batch, modes, self.num_tokens, self.latent_width):
+            raise ValueError(f"start must be (B, M, Ns, D) = ({batch}, {modes}, {self.num_tokens}, "
+                             f"{self.latent_width}), got {tuple(start.shape)}")
+        return dataclasses.replace(projected, start=start.to(z_t.dtype))
 
     def velocity_output(self, x: Tensor, s: Tensor, condition: FlowCondition) -> Tensor:
         """F_theta(x_s, s, h) per sample and mode (eq. 9).

@@ -6,6 +6,12 @@ them to ``world_model.latent_cache_dir`` under a name made of the VAE weights' a
 fills the world features' in-memory cache with the current frame (``token``) and the frame ``delta`` key
 frames later (``token@next``) of every sample. The ablation suite's runs share one file.
 
+With ``world_model.counterfactuals`` the futures of each key frame's alternatives are rendered and encoded once
+(``token@counterfactual``); with ``warp_source: pixels`` and ``loss_modes: gt`` so are the cameras at t warped
+to the pose each teacher-forced trajectory (the GT, then the alternatives) reaches at t + delta
+(``token@warped``): those starts are the same at every visit of a sample, and encoding them was about half of
+such a step.
+
 Dimensions: K key frames of a scene, V views, C latent channels, h x w latent cells.
 """
 
@@ -22,9 +28,16 @@ from tqdm import tqdm
 
 from dynflowdrive.data.store import split_files
 from dynflowdrive.io.files import atomic_write_bytes, module_digest
-from dynflowdrive.model.world_features import COUNTERFACTUAL_SUFFIX, NEXT_SUFFIX, FrozenVaeLatents, encode_views
+from dynflowdrive.model.world_features import (
+    COUNTERFACTUAL_SUFFIX,
+    NEXT_SUFFIX,
+    WARPED_SUFFIX,
+    FrozenVaeLatents,
+    encode_views,
+)
 
 FORMAT = 1
+WARP_VERSION = 1  # of what EgoMotionWarp.warp_images gives a stored frame; a change names new files
 
 
 def vae_digest(features: FrozenVaeLatents) -> str:
@@ -184,3 +197,84 @@ def fill_counterfactuals(features: FrozenVaeLatents, dataset, folder: str | Path
         features.counterfactual_trajectories[token] = scene["trajectories"][k]  # (A, T, 3)
         filled += 1
     return filled
+
+
+def warped_folder(cache_dir: str | Path, features: FrozenVaeLatents, dataset, count: int, subpoints: int) -> Path:
+    """Where the warped cameras of ``dataset``'s teacher-forced trajectories live, one file per scene.
+
+    The name hashes what they depend on: everything the counterfactual alternatives depend on
+    (:func:`counterfactual_folder`), the warp's sub-points and WARP_VERSION.
+    """
+    alternatives = counterfactual_folder(cache_dir, features, dataset, count).name.rsplit("-", 1)[-1]
+    key = hashlib.sha256(f"{alternatives}|{subpoints}|{WARP_VERSION}|".encode()).hexdigest()[:20]
+    return Path(cache_dir) / f"warped-{dataset.split}-{key}"
+
+
+def teacher_poses(features: FrozenVaeLatents, token: str, gt_trajectory: torch.Tensor, count: int,
+                  delta: int) -> torch.Tensor:
+    """(1 + A, 3) the poses at t + delta of a sample's teacher-forced trajectories, as training forms them
+    (train/world_terms.py): the GT, then its A alternatives, zeros where it has none (A = 0 without
+    counterfactuals)."""
+    gt = gt_trajectory.float()[None]  # (1, T, 3)
+    if count:
+        default = torch.zeros(count, *gt.shape[1:], dtype=gt.dtype)
+        gt = torch.cat([gt, features.counterfactual_trajectories.get(token, default).to(gt.dtype)])
+    return gt[:, delta - 1]
+
+
+def encode_warped_scene(features: FrozenVaeLatents, warp, dataset, scene_index: int, count: int,
+                        batch_size: int = 16) -> dict[str, torch.Tensor]:
+    """Warp one scene's cameras at each key frame to its teacher-forced poses and encode them.
+
+    Args:
+        features: grid world features, with the counterfactual alternatives filled when ``count``.
+        warp: the flow's EgoMotionWarp (the flat world).
+        dataset: a SyntheticDataset.
+        scene_index: which scene.
+        count: A, the alternatives per key frame (0: the GT only).
+        batch_size: frames per VAE call (those of training's own call, so that the latents are the same).
+    Returns:
+        ``frames`` (K,) the key frames, ``poses`` (K, 1 + A, 3) and ``latents`` (K, 1 + A, V, C, h, w) float32.
+    """
+    delta = dataset.data.delta
+    frames = [k for scene, k in dataset.index if scene == scene_index]
+    poses, images = [], []
+    for k in frames:
+        sample = dataset.compose(scene_index, k)
+        poses.append(teacher_poses(features, dataset.token(scene_index, k),
+                                   torch.as_tensor(sample.gt_trajectory), count, delta))
+        images.append(torch.from_numpy(np.array(sample.images)))  # off the memory map
+    poses_ = torch.stack(poses)  # (K, M, 3)
+    cameras = torch.stack(images)[:, None].expand(-1, poses_.shape[1], -1, -1, -1, -1).flatten(0, 1)
+    with torch.no_grad():
+        warped = warp.warp_images(cameras, poses_.flatten(0, 1))  # (K*M, V, 3, H, W) uint8
+        latents = encode_views(features.vae, warped, features.config.latent_pool, batch_size)
+    return {"frames": torch.tensor(frames, dtype=torch.int64), "poses": poses_,
+            "latents": latents.unflatten(0, poses_.shape[:2]).contiguous()}
+
+
+def prepare_warped_starts(features: FrozenVaeLatents, warp, dataset, cache_dir: str | Path, count: int,
+                          progress: bool = True) -> Path:
+    """Encode the warped cameras of every scene of ``dataset`` (each scene once, kept in its own file, so an
+    interrupted run resumes where it stopped), then fill ``features`` with those of every sample (its
+    ``warped_poses`` and the cache under the token plus WARPED_SUFFIX). With ``count``, call it after
+    :func:`prepare_counterfactuals`: the alternatives' poses are among the teacher-forced ones.
+
+    Returns:
+        The folder of the per-scene files.
+    """
+    folder = warped_folder(cache_dir, features, dataset, count, warp.subpoints)
+    folder.mkdir(parents=True, exist_ok=True)
+    scenes = range(len(dataset.scene_names))
+    for i in tqdm(scenes, desc=f"warped cameras ({dataset.split})", unit="scene", disable=not progress):
+        path = folder / f"{dataset.scene_names[i].rsplit('/', 1)[-1]}.safetensors"
+        if not path.is_file():
+            tensors = encode_warped_scene(features, warp, dataset, i, count)
+            atomic_write_bytes(path, save(tensors, metadata={"format": str(FORMAT), "alternatives": str(count)}))
+        with safe_open(str(path), framework="pt") as handle:
+            scene = {key: handle.get_tensor(key) for key in handle.keys()}
+        for row, k in enumerate(scene["frames"].tolist()):
+            token = dataset.token(i, k)
+            features.cache[token + WARPED_SUFFIX] = scene["latents"][row]
+            features.warped_poses[token] = scene["poses"][row]
+    return folder

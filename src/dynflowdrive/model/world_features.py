@@ -47,6 +47,8 @@ if TYPE_CHECKING:
 SceneEncoderFn = Callable[[Tensor, Tensor, Tensor], Tensor]  # (images, intrinsics, extrinsics) -> (B, Ns, D)
 NEXT_SUFFIX = "@next"  # cache key suffix of a sample's next_images
 COUNTERFACTUAL_SUFFIX = "@counterfactual"  # cache key suffix of a sample's counterfactual futures (A, V, C, h, w)
+# cache key suffix of a sample's warped cameras, encoded (1 + A, V, C, h, w): warp_source pixels' teacher starts
+WARPED_SUFFIX = "@warped"
 
 
 def build_small_vae(config: VaeConfig, seed: int = 0) -> AutoencoderKL:
@@ -123,6 +125,8 @@ class FrozenVaeLatents(nn.Module):
         self.cache: dict[str, Tensor] = {}  # sample key -> (V, C, h, w) latents on the CPU
         # sample key -> (A, T, 3) the alternatives whose futures the cache holds (model/latent_store.py)
         self.counterfactual_trajectories: dict[str, Tensor] = {}
+        # sample key -> (1 + A, 3) the poses its cameras were warped to, those latents under WARPED_SUFFIX
+        self.warped_poses: dict[str, Tensor] = {}
 
     def train(self, mode: bool = True) -> FrozenVaeLatents:
         """Set the training mode of the trainable parts; the VAE stays in eval mode."""
@@ -238,6 +242,25 @@ class GridWorldFeatures(FrozenVaeLatents):
         """The latent grid (N, V * rows * columns, D) of frames (N, V, 3, H, W) uint8 that no cache holds (the warped
         cameras of ``warp_source: pixels``), ``batch_size`` frames at a time, without gradient."""
         return self.read(encode_views(self.vae, frames, self.config.latent_pool, batch_size))
+
+    def warped_starts(self, keys: list[str] | None, poses: Tensor) -> Tensor | None:
+        """The stored starts of the teacher-forced trajectories (``warp_source: pixels``, model/latent_store.py):
+        the cameras at t warped to each pose, encoded and read as :meth:`encode_frames` reads them.
+
+        Args:
+            keys: the B sample tokens.
+            poses: (B, M, 3) each trajectory's pose at t + delta.
+        Returns:
+            (B, M, Ns, D), or None unless every sample's stored poses are exactly ``poses`` (then the warp is
+            computed as without a store).
+        """
+        if keys is None or any(key not in self.warped_poses for key in keys):
+            return None
+        stored = torch.stack([self.warped_poses[key] for key in keys])  # (B, M, 3)
+        if stored.shape != poses.shape or not torch.equal(stored.to(poses), poses):
+            return None
+        latents = torch.stack([self.cache[key + WARPED_SUFFIX] for key in keys]).to(poses.device)  # (B, M, V, C, h, w)
+        return self.read(latents.flatten(0, 1)).unflatten(0, poses.shape[:2])
 
     def read(self, latents: Tensor, queries: Tensor | None = None) -> Tensor:
         """The latent grid of latents (B, V, C, h, w): (B, V * rows * columns, D), as ``forward``."""

@@ -113,7 +113,8 @@ class SafetensorsCheckpoint(L.Callback):
 def prepare_world_latents(module: PlannerModule, config: Config, data_train: Dataset, verbose: bool) -> None:
     """With ``world_model.cache_latents`` and a latent cache folder, encode the training key frames once
     (or read them from an earlier run) and fill the world features' cache (model/latent_store.py); with
-    ``world_model.counterfactuals`` also render and encode the training split's counterfactual futures.
+    ``world_model.counterfactuals`` also render and encode the training split's counterfactual futures, and with
+    ``warp_source: pixels`` the cameras warped to the teacher-forced trajectories' poses.
 
     Raises:
         UserError: counterfactuals asked for without a stored synthetic world or without a cache folder.
@@ -126,12 +127,15 @@ def prepare_world_latents(module: PlannerModule, config: Config, data_train: Dat
                         f"{world.latent_cache_dir!r} (set counterfactuals: 0)")
     if module.world_features is None or not world.cache_latents or not world.latent_cache_dir or not synthetic:
         return
-    from dynflowdrive.model.latent_store import prepare_counterfactuals, prepare_latents
+    from dynflowdrive.model.latent_store import prepare_counterfactuals, prepare_latents, prepare_warped_starts
 
     prepare_latents(module.world_features, data_train, world.latent_cache_dir, progress=verbose)
     if world.counterfactuals:
         prepare_counterfactuals(module.world_features, data_train, world.latent_cache_dir, world.counterfactuals,
                                 progress=verbose)
+    if world.ego_warp and world.warp_source == "pixels" and world.loss_modes == "gt":
+        prepare_warped_starts(module.world_features, module.world_model.warp, data_train, world.latent_cache_dir,
+                              world.counterfactuals, progress=verbose)
 
 
 def prepare_trunk(module: PlannerModule, config: Config, datasets: Sequence[Dataset | None], verbose: bool) -> None:

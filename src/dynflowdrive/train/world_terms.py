@@ -119,7 +119,10 @@ def world_terms(world_model: nn.Module | None, features: nn.Module | None, confi
     terms = WorldTerms(reconstruction_error(rollout.final, z_next), z_t, z_next, flow, stability, rollout, change,
                        source=source)
     if teacher:
-        teacher_condition = world_model.condition(z_t, conditions, source)
+        stored = None  # the teacher-forced trajectories are the same at every visit: their pixel starts are stored
+        if isinstance(source, PixelSource):
+            stored = features.warped_starts(sample_keys(batch), conditions[:, :, world_model.delta - 1])
+        teacher_condition = world_model.condition(z_t, conditions, source, stored)
         teacher_flow = (world_model.flow_loss(z_t, targets, conditions, teacher_condition, generator)
                         if with_flow_loss else None)
         teacher_rollout = world_model.rollout(z_t, conditions, teacher_condition, generator=generator)
