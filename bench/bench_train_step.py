@@ -16,7 +16,8 @@ table of the last variant. The step-time ratio of the last variant to the first 
 
 A variant is a config name, optionally with overrides of its own after ``+`` signs
 (``dynflowdrive+world_model.features=grid``). With ``model.trunk`` (a frozen trunk) the batch's trunk features
-are cached first, as a training run does for its split.
+are cached first, as a training run does for its split; with ``warp_source: pixels`` so are the teacher-forced
+trajectories' warped cameras (model/latent_store.py), unless the variant's name ends in ``@computed``.
 
 Usage: PYTHONPATH=. python bench/bench_train_step.py [--steps 10] [--variants vanilla dynflowdrive]
        [--no-cache] [--batch 8] [--data DIR] [--set KEY=VALUE ...] [--flops] [--profile]
@@ -36,7 +37,16 @@ from unittest import mock
 import torch
 
 import dynflowdrive.train.world_terms as module_namespace
-from common import CACHED, build_module, fill_counterfactuals, fill_trunk, machine, make_batch, synchronizer
+from common import (
+    CACHED,
+    build_module,
+    fill_counterfactuals,
+    fill_trunk,
+    fill_warped_starts,
+    machine,
+    make_batch,
+    synchronizer,
+)
 from dynflowdrive.model.flow_world_model import FlowRollout
 from dynflowdrive.train.module import PlannerModule
 from dynflowdrive.train.schedule import adamw
@@ -184,11 +194,16 @@ def main() -> None:
     overrides = [*([] if args.no_cache else CACHED), *args.set]
     runs = {}
     for name in args.variants:
-        module = build_module(name, overrides, device)
+        variant, _, starts = name.partition("@")
+        if starts not in ("", "computed"):
+            parser.error(f"variant {name!r}: the only suffix is @computed, got @{starts}")
+        module = build_module(variant, overrides, device)
         if args.channels_last:
             module.planner.encoder.backbone.to(memory_format=torch.channels_last)
         batch = make_batch(args.batch, args.data, args.views, args.height, args.width, module.config.data)
         fill_counterfactuals(module, batch)
+        if not starts:
+            fill_warped_starts(module, batch)
         fill_trunk(module, batch)
         optimizer = adamw(module.parameters(), module.config.train.lr, module.config.train.weight_decay,
                           fused=not args.bf16)  # as training: fused at full precision only

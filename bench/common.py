@@ -94,3 +94,22 @@ def fill_counterfactuals(module: PlannerModule, batch: Batch) -> None:
         paths = alternatives(speed, count, module.config.data.num_future, np.random.default_rng(i))
         features.counterfactual_trajectories[meta["token"]] = torch.from_numpy(paths)
         features.cache[meta["token"] + COUNTERFACTUAL_SUFFIX] = latents[i, None].expand(count, -1, -1, -1, -1).half()
+
+
+def fill_warped_starts(module: PlannerModule, batch: Batch) -> None:
+    """With ``warp_source: pixels`` and ``loss_modes: gt``, store every sample's teacher-forced starts (its cameras
+    warped to the GT's and the alternatives' poses, encoded), as a stored world's training run does before its
+    steps (model/latent_store.py), so that a step encodes only the planner's modes."""
+    from dynflowdrive.model.latent_store import teacher_poses, warp_and_encode
+    from dynflowdrive.model.world_features import WARPED_SUFFIX
+
+    world, features = module.config.world_model, module.world_features
+    if not (world.ego_warp and world.warp_source == "pixels" and world.loss_modes == "gt"):
+        return
+    delta = module.config.data.delta
+    poses = torch.stack([teacher_poses(features, meta["token"], batch.gt_trajectory[i], world.counterfactuals, delta)
+                         for i, meta in enumerate(batch.meta)])  # (B, M, 3)
+    latents = warp_and_encode(features, module.world_model.warp, batch.images.cpu(), poses)
+    for i, meta in enumerate(batch.meta):
+        features.cache[meta["token"] + WARPED_SUFFIX] = latents[i]
+        features.warped_poses[meta["token"]] = poses[i]

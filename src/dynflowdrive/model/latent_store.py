@@ -245,12 +245,19 @@ def encode_warped_scene(features: FrozenVaeLatents, warp, dataset, scene_index: 
                                    torch.as_tensor(sample.gt_trajectory), count, delta))
         images.append(torch.from_numpy(np.array(sample.images)))  # off the memory map
     poses_ = torch.stack(poses)  # (K, M, 3)
-    cameras = torch.stack(images)[:, None].expand(-1, poses_.shape[1], -1, -1, -1, -1).flatten(0, 1)
-    with torch.no_grad():
-        warped = warp.warp_images(cameras, poses_.flatten(0, 1))  # (K*M, V, 3, H, W) uint8
-        latents = encode_views(features.vae, warped, features.config.latent_pool, batch_size)
     return {"frames": torch.tensor(frames, dtype=torch.int64), "poses": poses_,
-            "latents": latents.unflatten(0, poses_.shape[:2]).contiguous()}
+            "latents": warp_and_encode(features, warp, torch.stack(images), poses_, batch_size)}
+
+
+def warp_and_encode(features: FrozenVaeLatents, warp, images: torch.Tensor, poses: torch.Tensor,
+                    batch_size: int = 16) -> torch.Tensor:
+    """The cameras (K, V, 3, H, W) uint8 warped to each of M poses (K, M, 3) and encoded: (K, M, V, C, h, w)
+    float32, what ``FlowWorldModel.start`` reads for ``warp_source: pixels``."""
+    cameras = images[:, None].expand(-1, poses.shape[1], -1, -1, -1, -1).flatten(0, 1)
+    with torch.no_grad():
+        warped = warp.warp_images(cameras, poses.flatten(0, 1))  # (K*M, V, 3, H, W) uint8
+        latents = encode_views(features.vae, warped, features.config.latent_pool, batch_size)
+    return latents.unflatten(0, poses.shape[:2]).contiguous()
 
 
 def prepare_warped_starts(features: FrozenVaeLatents, warp, dataset, cache_dir: str | Path, count: int,
