@@ -118,19 +118,21 @@ def prepare_latents(features: FrozenVaeLatents, dataset, cache_dir: str | Path, 
 COUNTERFACTUAL_SEED = 0  # the alternatives are the same for every run (and seed) on a dataset: one cache
 
 
-def counterfactual_folder(cache_dir: str | Path, features: FrozenVaeLatents, dataset, count: int) -> Path:
-    """Where the counterfactual latents of ``dataset`` (a SyntheticDataset) live, one file per scene.
-
-    The name hashes what they depend on: the VAE and its pooling, the split's image and log files, delta, T,
-    the number of alternatives and the family's version.
-    """
+def counterfactual_key(features: FrozenVaeLatents, dataset, count: int) -> str:
+    """A digest of what the counterfactual latents of ``dataset`` (a SyntheticDataset) depend on: the VAE and its
+    pooling, the split's image and log files, delta, T, the number of alternatives and the family's version."""
     from dynflowdrive.data.synthetic.counterfactual import FAMILY_VERSION
 
     data = dataset.data
     text = (f"{vae_digest(features)}|{features.config.latent_pool}|{dataset.split}|{data.delta}|{data.num_future}|"
             f"{count}|{FAMILY_VERSION}|{COUNTERFACTUAL_SEED}|")
-    key = hashlib.sha256(text.encode() + split_files(dataset, ("/images.npy", "/log.npz"))).hexdigest()[:20]
-    return Path(cache_dir) / f"counterfactuals-{dataset.split}-{key}"
+    return hashlib.sha256(text.encode() + split_files(dataset, ("/images.npy", "/log.npz"))).hexdigest()[:20]
+
+
+def counterfactual_folder(cache_dir: str | Path, features: FrozenVaeLatents, dataset, count: int) -> Path:
+    """Where the counterfactual latents of ``dataset`` live, one file per scene, named by
+    :func:`counterfactual_key`."""
+    return Path(cache_dir) / f"counterfactuals-{dataset.split}-{counterfactual_key(features, dataset, count)}"
 
 
 def encode_counterfactual_scene(features: FrozenVaeLatents, dataset, scene_index: int, count: int,
@@ -203,9 +205,9 @@ def warped_folder(cache_dir: str | Path, features: FrozenVaeLatents, dataset, co
     """Where the warped cameras of ``dataset``'s teacher-forced trajectories live, one file per scene.
 
     The name hashes what they depend on: everything the counterfactual alternatives depend on
-    (:func:`counterfactual_folder`), the warp's sub-points and WARP_VERSION.
+    (:func:`counterfactual_key`), the warp's sub-points and WARP_VERSION.
     """
-    alternatives = counterfactual_folder(cache_dir, features, dataset, count).name.rsplit("-", 1)[-1]
+    alternatives = counterfactual_key(features, dataset, count)
     key = hashlib.sha256(f"{alternatives}|{subpoints}|{WARP_VERSION}|".encode()).hexdigest()[:20]
     return Path(cache_dir) / f"warped-{dataset.split}-{key}"
 
@@ -275,11 +277,12 @@ def prepare_warped_starts(features: FrozenVaeLatents, warp, dataset, cache_dir: 
     scenes = range(len(dataset.scene_names))
     for i in tqdm(scenes, desc=f"warped cameras ({dataset.split})", unit="scene", disable=not progress):
         path = folder / f"{dataset.scene_names[i].rsplit('/', 1)[-1]}.safetensors"
-        if not path.is_file():
-            tensors = encode_warped_scene(features, warp, dataset, i, count)
-            atomic_write_bytes(path, save(tensors, metadata={"format": str(FORMAT), "alternatives": str(count)}))
-        with safe_open(str(path), framework="pt") as handle:
-            scene = {key: handle.get_tensor(key) for key in handle.keys()}
+        if path.is_file():
+            with safe_open(str(path), framework="pt") as handle:
+                scene = {key: handle.get_tensor(key) for key in handle.keys()}
+        else:  # encoded now: kept as it is, not read back
+            scene = encode_warped_scene(features, warp, dataset, i, count)
+            atomic_write_bytes(path, save(scene, metadata={"format": str(FORMAT), "alternatives": str(count)}))
         for row, k in enumerate(scene["frames"].tolist()):
             token = dataset.token(i, k)
             features.cache[token + WARPED_SUFFIX] = scene["latents"][row]
