@@ -170,7 +170,7 @@ def test_resume_from_an_epoch_end_state_and_refusing_another_config(world, refer
     with pytest.raises(RuntimeError, match="simulated crash"):  # a crash is a fault, not a user error
         train_cli(world, out, "train.resume_every=0")  # states at epoch ends only
     monkeypatch.undo()
-    assert json.loads((out / "run.json").read_text())["status"] == "failed"
+    assert json.loads((out / "run.json").read_text())["error"] == "simulated crash"
     state = read_resume_state(out / "checkpoints" / RESUME_FILE)
     assert state["global_step"] == 7 and state["callbacks"]["ResumeState"]["consumed"] == 0
     assert train_cli(world, out, "model.width=64", resume=True) == 2
@@ -178,6 +178,8 @@ def test_resume_from_an_epoch_end_state_and_refusing_another_config(world, refer
             "config") in one_line_error(capsys)
     assert json.loads((out / "run.json").read_text())["status"] == "failed"  # a refused resume changes no record
     assert train_cli(world, out, resume=True) == 0  # resume_every is one of the fields a resume may change
+    record = json.loads((out / "run.json").read_text())
+    assert record["status"] == "complete" and record["resumed"] and "error" not in record  # the crash was mended
     assert_same_weights(weights(out), weights(reference))
     assert logged(out) == logged(reference) and history(out) == history(reference)
 

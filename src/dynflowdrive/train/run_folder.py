@@ -93,9 +93,12 @@ def check_run_output(out: Path, resume: bool, overwrite: bool) -> None:
 
 
 def write_run(out: Path, status: str, **fields: Any) -> None:
-    """Write ``out/run.json`` with ``status`` (and the fields of the record so far)."""
+    """Write ``out/run.json`` with ``status`` (and the fields of the record so far, less the ``error`` of an
+    earlier failure once the run runs again)."""
     record = {**(read_run(out) or {}), "format": RUN_FORMAT, "status": status, **fields,
               "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    if status != "failed":
+        record.pop("error", None)
     atomic_write_text(Path(out) / RUN_FILE, json.dumps(record, indent=1) + "\n")
 
 
