@@ -169,6 +169,39 @@ def test_training_sends_each_alternative_toward_its_own_future(tiny_dataset, tmp
     torch.testing.assert_close(rec, 0.5 * (gt_term + terms.counterfactual_reconstruction[:2].mean()))
 
 
+@pytest.mark.parametrize("warp", ["latent", "pixels"])
+def test_the_live_reading_trains_its_world_model_beside_the_planner_not_through_it(tiny_dataset, tmp_path, warp):
+    # the live reading's world losses read the GT and its counterfactuals from the frozen latent grid: the planner
+    # gets no gradient from them, so its Dyn-WM row is vanilla's planner and its MS row (planner_gradient: false)
+    # DynFlowDrive's, with paired seeds (results/README.md "The pixels' row at the suite's budget")
+    from dynflowdrive.train.module import PlannerModule
+    from dynflowdrive.train.world_terms import loss_terms, selected_modes, world_terms
+
+    root, _ = tiny_dataset
+    base = config_to_dict(Config())
+    base["world_model"] = {**config_to_dict(GRID), "vae_path": "", "ego_warp": True, "warp_source": warp,
+                           "field": "conv", "alpha": 0.0, "target": "velocity", "zero_time_share": 0.5}
+    base["vae"] = config_to_dict(TINY_VAE)
+    base["model"].update(width=32, scene_queries=4, heads=2, feedforward=64)
+    base["selection"].update(criterion="l2_rec_stability", normalise="spread")
+    config = config_from_dict(base)
+    module = PlannerModule(config)
+    dataset = SyntheticDataset(root, "train", config.data)
+    latent_store.prepare_latents(module.world_features, dataset, tmp_path, progress=False)
+    latent_store.prepare_counterfactuals(module.world_features, dataset, tmp_path, 2, progress=False)
+    batch = collate([dataset[i] for i in (0, 1, 2)])
+    output = module.planner.forward_batch(batch)
+    terms = world_terms(module.world_model, module.world_features, config, batch, output, module.planner.encoder,
+                        generator=torch.Generator().manual_seed(0))
+    selected, closest = selected_modes(config, batch, output, terms)
+    rec, flow = loss_terms(config, batch, terms, selected, closest)
+    assert rec > 0 and flow > 0 and terms.counterfactual_valid.all()
+    (rec + flow).backward()
+    assert all(p.grad is None or not p.grad.any() for p in module.planner.parameters())
+    assert any(p.grad is not None and p.grad.any() for p in module.world_model.parameters())
+    assert terms.stability.std(dim=1).min() > 0  # the modes' criterion still reads the world model
+
+
 def test_the_warped_cameras_are_stored_once_and_start_the_teacher_forced_rollouts(tiny_dataset, tmp_path,
                                                                                   monkeypatch):
     # warp_source pixels: the GT's and the alternatives' starts are the same at every visit, so training reads them
