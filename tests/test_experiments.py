@@ -244,9 +244,9 @@ def test_the_recommended_config_is_the_papers_reading_with_the_recommended_switc
     assert main_job.MAIN_ROWS[1][1] == "dfd_recommended"
     # the live reading's file is the suite's row on the recommended reading
     live = load_config("configs/dynflowdrive_live.yaml")
-    overrides = [*suites.VARIANTS["dfd_live_warp_latent"].overrides, "world_model.cache_latents=true"]
+    overrides = [*suites.VARIANTS["dfd_live_warp_pixels"].overrides, "world_model.cache_latents=true"]
     assert live == load_config("configs/dynflowdrive.yaml", overrides)  # the suite's scales cache latents too
-    assert (live.world_model.ego_warp, live.world_model.warp_source) == (True, "latent")
+    assert (live.world_model.ego_warp, live.world_model.warp_source) == (True, "pixels")
 
 
 def test_the_recommended_suite_runs_past_the_first_epoch_with_its_component_rows(tmp_path):

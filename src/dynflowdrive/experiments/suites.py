@@ -92,7 +92,8 @@ class Table:
         return requested if self.max_seeds is None else min(requested, self.max_seeds)
 
 
-# the warp of the VAE latent on the live reading with counterfactual futures (configs/dynflowdrive_live.yaml)
+# the warp of the VAE latent on the live reading with counterfactual futures (configs/dynflowdrive_live.yaml warps the
+# pixels instead: the row dfd_live_warp_pixels below)
 WARP_LATENT = (*LIVE, f"world_model.counterfactuals={COUNTERFACTUALS}", "selection.normalise=spread",
                "world_model.ego_warp=true", "world_model.warp_source=latent")
 VARIANTS = {v.key: v for v in (
