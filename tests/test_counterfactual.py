@@ -119,24 +119,33 @@ def test_the_cache_holds_each_alternative_s_future_and_resumes(tiny_dataset, tmp
     assert latent_store.counterfactual_folder(tmp_path, again, dataset, 3) != folder  # another count, another cache
 
 
+def cached_module(root, cache, world: dict, selection: dict | None = None):
+    """(config, a tiny PlannerModule on GRID with ``world`` over it, the train split) with the split's latents and
+    its 2 counterfactual alternatives cached in ``cache``."""
+    from dynflowdrive.train.module import PlannerModule
+
+    base = config_to_dict(Config())
+    base["world_model"] = {**config_to_dict(GRID), "vae_path": "", **world}
+    base["vae"] = config_to_dict(TINY_VAE)
+    base["model"].update(width=32, scene_queries=4, heads=2, feedforward=64)
+    base["selection"].update(selection or {})
+    config = config_from_dict(base)
+    module = PlannerModule(config)
+    dataset = SyntheticDataset(root, "train", config.data)
+    latent_store.prepare_latents(module.world_features, dataset, cache, progress=False)
+    latent_store.prepare_counterfactuals(module.world_features, dataset, cache, 2, progress=False)
+    return config, module, dataset
+
+
 @pytest.mark.parametrize("warp", [None, "latent", "pixels"])
 def test_training_sends_each_alternative_toward_its_own_future(tiny_dataset, tmp_path, warp):
     # warp: every rollout starts from the ego-motion warp of the finer latent (warp_source: latent) or of the cameras
     # (pixels)
-    from dynflowdrive.train.module import PlannerModule
     from dynflowdrive.train.world_terms import loss_terms, selected_modes, world_terms
 
-    root, _ = tiny_dataset
-    base = config_to_dict(Config())
-    base["world_model"] = {**config_to_dict(GRID), "vae_path": "", "ego_warp": warp is not None,
-                           "warp_source": warp or "grid"}
-    base["vae"] = config_to_dict(TINY_VAE)
-    base["model"].update(width=32, scene_queries=4, heads=2, feedforward=64)
-    config = config_from_dict(base)
-    module = PlannerModule(config).eval()
-    dataset = SyntheticDataset(root, "train", config.data)
-    latent_store.prepare_latents(module.world_features, dataset, tmp_path, progress=False)
-    latent_store.prepare_counterfactuals(module.world_features, dataset, tmp_path, 2, progress=False)
+    config, module, dataset = cached_module(tiny_dataset[0], tmp_path,
+                                            {"ego_warp": warp is not None, "warp_source": warp or "grid"})
+    module.eval()
     batch = collate([dataset[i] for i in (0, 1, len(dataset) - 1)])  # the last one has no future
     output = module.planner.forward_batch(batch)
     torch.manual_seed(0)
@@ -174,21 +183,12 @@ def test_the_live_reading_trains_its_world_model_beside_the_planner_not_through_
     # the live reading's world losses read the GT and its counterfactuals from the frozen latent grid: the planner
     # gets no gradient from them, so its Dyn-WM row is vanilla's planner and its MS row (planner_gradient: false)
     # DynFlowDrive's, with paired seeds (results/README.md "The pixels' row at the suite's budget")
-    from dynflowdrive.train.module import PlannerModule
     from dynflowdrive.train.world_terms import loss_terms, selected_modes, world_terms
 
-    root, _ = tiny_dataset
-    base = config_to_dict(Config())
-    base["world_model"] = {**config_to_dict(GRID), "vae_path": "", "ego_warp": True, "warp_source": warp,
-                           "field": "conv", "alpha": 0.0, "target": "velocity", "zero_time_share": 0.5}
-    base["vae"] = config_to_dict(TINY_VAE)
-    base["model"].update(width=32, scene_queries=4, heads=2, feedforward=64)
-    base["selection"].update(criterion="l2_rec_stability", normalise="spread")
-    config = config_from_dict(base)
-    module = PlannerModule(config)
-    dataset = SyntheticDataset(root, "train", config.data)
-    latent_store.prepare_latents(module.world_features, dataset, tmp_path, progress=False)
-    latent_store.prepare_counterfactuals(module.world_features, dataset, tmp_path, 2, progress=False)
+    live = {"ego_warp": True, "warp_source": warp, "field": "conv", "alpha": 0.0, "target": "velocity",
+            "zero_time_share": 0.5}
+    config, module, dataset = cached_module(tiny_dataset[0], tmp_path, live,
+                                            {"criterion": "l2_rec_stability", "normalise": "spread"})
     batch = collate([dataset[i] for i in (0, 1, 2)])
     output = module.planner.forward_batch(batch)
     terms = world_terms(module.world_model, module.world_features, config, batch, output, module.planner.encoder,
@@ -209,18 +209,10 @@ def test_the_warped_cameras_are_stored_once_and_start_the_teacher_forced_rollout
     from dynflowdrive.train.module import PlannerModule
     from dynflowdrive.train.world_terms import world_terms
 
-    root, _ = tiny_dataset
-    base = config_to_dict(Config())
-    base["world_model"] = {**config_to_dict(GRID), "vae_path": "", "ego_warp": True, "warp_source": "pixels",
-                           "latent_cache_dir": str(tmp_path)}
-    base["vae"] = config_to_dict(TINY_VAE)
-    base["model"].update(width=32, scene_queries=4, heads=2, feedforward=64)
-    config = config_from_dict(base)
-    module = PlannerModule(config).eval()
+    config, module, dataset = cached_module(tiny_dataset[0], tmp_path, {"ego_warp": True, "warp_source": "pixels",
+                                                                         "latent_cache_dir": str(tmp_path)})
+    module.eval()
     world, wf = module.world_model, module.world_features
-    dataset = SyntheticDataset(root, "train", config.data)
-    latent_store.prepare_latents(wf, dataset, tmp_path, progress=False)
-    latent_store.prepare_counterfactuals(wf, dataset, tmp_path, 2, progress=False)
     batch = collate([dataset[i] for i in (0, 1, len(dataset) - 1)])  # the last: no future, no alternatives
     output = module.planner.forward_batch(batch)
 

@@ -170,7 +170,8 @@ def test_resume_from_an_epoch_end_state_and_refusing_another_config(world, refer
     with pytest.raises(RuntimeError, match="simulated crash"):  # a crash is a fault, not a user error
         train_cli(world, out, "train.resume_every=0")  # states at epoch ends only
     monkeypatch.undo()
-    assert json.loads((out / "run.json").read_text())["error"] == "simulated crash"
+    record = json.loads((out / "run.json").read_text())
+    assert record["status"] == "failed" and record["error"] == "simulated crash"
     state = read_resume_state(out / "checkpoints" / RESUME_FILE)
     assert state["global_step"] == 7 and state["callbacks"]["ResumeState"]["consumed"] == 0
     assert train_cli(world, out, "model.width=64", resume=True) == 2
