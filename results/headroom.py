@@ -33,8 +33,10 @@ from dynflowdrive.data.synthetic.dataset import SyntheticDataset
 from dynflowdrive.geometry import planar as geo
 from dynflowdrive.io.files import atomic_write_text
 from dynflowdrive.metrics.open_loop import planning_metrics
+from dynflowdrive.model.ego_mlp import MlpRecipe, fit_l1
 
 ROUTE_POINTS, NEAREST = 10, 10
+RECIPE = MlpRecipe(steps=6000, batch_size=128, hidden=256)  # lr 1e-3 with cosine decay, weight decay 1e-2
 FEATURE_SETS = {"ego": ["ego"], "+route": ["ego", "route"], "+agents": ["ego", "route", "agents"],
                 "+red light": ["ego", "route", "agents", "red"],
                 "+agent motion": ["ego", "route", "agents", "red", "motion"]}
@@ -86,26 +88,15 @@ def _inputs(data: dict[str, np.ndarray], groups: list[str]) -> torch.Tensor:
 
 
 def fit_and_score(train: dict[str, np.ndarray], val: dict[str, np.ndarray], groups: list[str],
-                  steps: int = 6000, seed: int = 0) -> dict[str, float]:
+                  seed: int = 0) -> dict[str, float]:
     """Fit the MLP on train's ``groups``; its VAD L2 avg on val and on train (metres)."""
     x_train, x_val = _inputs(train, groups), _inputs(val, groups)
     mean, std = x_train.mean(0), x_train.std(0) + 1e-3
     x_train, x_val = (x_train - mean) / std, (x_val - mean) / std
-    target, weight = torch.tensor(train["gt"]), torch.tensor(train["mask"])[..., None].float()
     torch.manual_seed(seed)
-    generator = torch.Generator().manual_seed(seed)
     net = nn.Sequential(nn.Linear(x_train.shape[1], 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(),
                         nn.Linear(256, 12))
-    optimiser = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-2)
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
-    for _ in tqdm(range(steps), desc=" ".join(groups), unit="step", leave=False):
-        index = torch.randint(len(x_train), (128,), generator=generator)
-        error = (net(x_train[index]).view(-1, 6, 2) - target[index]).abs() * weight[index]
-        loss = error.sum() / weight[index].sum() / 2
-        optimiser.zero_grad()
-        loss.backward()
-        optimiser.step()
-        schedule.step()
+    fit_l1(net, x_train, torch.tensor(train["gt"]), torch.tensor(train["mask"]), RECIPE, seed, " ".join(groups))
 
     def l2(data: dict[str, np.ndarray], x: torch.Tensor) -> float:
         with torch.no_grad():

@@ -205,16 +205,21 @@ def cmd_pretrain_vae(args: argparse.Namespace) -> int:
 
 def cmd_train_ego_mlp(args: argparse.Namespace) -> int:
     """Fit the ego-status MLP reference row."""
+    import dataclasses
+
     from dynflowdrive.data.loader import make_loader
     from dynflowdrive.data.sources import open_split
     from dynflowdrive.io.outputs import claim_folder
-    from dynflowdrive.model.ego_mlp import train_ego_mlp
+    from dynflowdrive.model.ego_mlp import RECIPES, train_ego_mlp
 
     config = _config(args)
+    recipe = RECIPES[args.recipe]
+    if args.steps is not None:
+        recipe = dataclasses.replace(recipe, steps=args.steps)
     claim_folder(args.out, "train-ego-mlp", args.overwrite, "the ego-status MLP", legacy=("ego_mlp.json",))
     dataset = open_split(config, "train", args.data)
     loader = make_loader(dataset, 64, shuffle=False, workers=config.data.workers)
-    print(f"ego MLP: {train_ego_mlp(loader, args.out, steps=args.steps, seed=config.seed)}")
+    print(f"ego MLP: {train_ego_mlp(loader, args.out, recipe, seed=config.seed)}")
     return 0
 
 
@@ -480,7 +485,10 @@ def build_parser() -> argparse.ArgumentParser:
     config_args(p)
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--steps", type=POSITIVE, default=2000)
+    p.add_argument("--recipe", choices=("tuned", "v1"), default="tuned",
+                   help="tuned: 6,000 steps of 256, cosine lr, standardised inputs (chosen on val); "
+                        "v1: 2,000 steps of 64, the recipe of results written before it")
+    p.add_argument("--steps", type=POSITIVE, default=None, help="the recipe's number of steps, changed")
     p.add_argument("--overwrite", action="store_true", help="write into an --out folder dynflowdrive did not make")
     p.set_defaults(func=cmd_train_ego_mlp)
 
