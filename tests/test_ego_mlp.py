@@ -95,3 +95,58 @@ def test_the_cli_records_the_recipe_it_trained_with(tiny_dataset, tmp_path, reci
     meta = json.loads((out / "ego_mlp.json").read_text())
     assert meta["recipe"] == {**dataclasses.asdict(RECIPES[recipe]), "steps": steps}
     assert meta["hidden"] == hidden and load_ego_mlp(out / "ego_mlp.safetensors").hidden == hidden
+
+
+def _prior_configs(weights) -> tuple:
+    from tests.test_model import small_config
+
+    plain = small_config(ego_status=True, ego_prior=True)
+    return plain, dataclasses.replace(plain, ego_prior_mlp=str(weights))
+
+
+def test_a_planner_on_the_mlp_prior_starts_as_the_mlp_and_leaves_it_frozen(tmp_path):
+    """Every mode of a command moves by the MLP's plan for that command; the rest of the planner initialises as
+    without it, and training does not move the MLP."""
+    from dynflowdrive.model.planner import build_planner
+    from tests.test_model import fake_batch
+
+    weights = train_ego_mlp(_batches(), tmp_path / "mlp", SHORT["tuned"], seed=0)
+    plain, on_mlp = _prior_configs(weights)
+    torch.manual_seed(0)
+    without = build_planner(plain, 6).eval()
+    torch.manual_seed(0)
+    planner = build_planner(on_mlp, 6).eval()
+    batch = fake_batch()
+    mlp = load_ego_mlp(weights)
+    expected = torch.stack([mlp(batch.ego_status, torch.full((2,), c)) for c in range(3)], dim=1)  # (B, Nm, T, 3)
+    moved = planner.forward_batch(batch).all_trajectories - without.forward_batch(batch).all_trajectories
+    torch.testing.assert_close(moved, expected[:, :, None].expand_as(moved).detach(), atol=1e-5, rtol=0)
+    assert expected.abs().max() > 1.0  # the MLP's plan is not a small correction
+    planner.train()
+    planner.forward_batch(batch).all_trajectories.square().sum().backward()
+    assert all(p.grad is None for p in planner.decoder.prior_mlp.parameters())
+    assert planner.decoder.ego_prior[-1].weight.grad.abs().sum() > 0  # the learned prior still learns
+
+
+def test_a_checkpoint_on_the_mlp_prior_needs_no_mlp_file_and_a_wrong_width_is_refused(tmp_path):
+    from dynflowdrive.config import ConfigError, load_config
+    from dynflowdrive.errors import UserError
+    from dynflowdrive.model.planner import build_planner
+    from dynflowdrive.train.checkpoint import load_planner, save_checkpoint
+    from tests.fakes import CueDataset, predict
+
+    weights = train_ego_mlp(_batches(), tmp_path / "mlp", SHORT["tuned"], seed=0)
+    config = load_config(None, ["model.ego_status=true", "model.ego_prior=true", f"model.ego_prior_mlp={weights}"])
+    torch.manual_seed(0)
+    planner = build_planner(config.model, config.data.num_future)
+    path = save_checkpoint(tmp_path / "model", planner, config, {"val/l2": 1.0})
+    weights.unlink()
+    reloaded, _ = load_planner(path)
+    samples = CueDataset(4, seed=3, views=1)
+    assert torch.equal(torch.as_tensor(predict(reloaded, samples)["trajectories"]),
+                       torch.as_tensor(predict(planner, samples)["trajectories"]))
+    narrow = train_ego_mlp(_batches(), tmp_path / "v1", SHORT["v1"], seed=0)
+    with pytest.raises(UserError, match=r"model.ego_prior_mlp: .* through 128 units; .* needs 5, 6 and 256"):
+        build_planner(dataclasses.replace(config.model, ego_prior_mlp=str(narrow)), 6)
+    with pytest.raises(ConfigError, match="model.ego_prior_mlp needs ego_prior: true"):
+        load_config(None, ["model.ego_status=true", f"model.ego_prior_mlp={narrow}"])

@@ -151,6 +151,10 @@ class ModelConfig:
     ego_status: bool = False  # the ◇ variant: ego status enters the trajectory queries
     ego_prior: bool = False  # with ego_status: every command's modes sit on a trajectory an MLP reads from the
     # ego status alone (as the ego-status MLP row does), so the queries learn only what the scene changes
+    # with ego_prior: the weights of an ego-status MLP (`dynflowdrive train-ego-mlp`, its tuned recipe's width),
+    # frozen; every command's prior is then that MLP's plan for the command plus the learned prior, which starts at
+    # zero, so the planner starts as the MLP and its queries learn what the scene adds. "" learns the prior alone
+    ego_prior_mlp: str = ""
     score_reads_trajectory: bool = False  # the score head also reads its mode's refined trajectory (detached)
     # > 0 (with ego_status): the planner predicts the route's first P points from its scene queries and the command
     # (model/route_head.py, trained by loss.route_weight) and reads them beside the ego status: the road ahead as
@@ -198,6 +202,8 @@ class ModelConfig:
         _at_least(self.ego_status_dim, 1, "ego_status_dim")
         _at_least(self.lidar_channels, 1, "lidar_channels")
         _check(self.ego_status or not self.ego_prior, "ego_prior", "needs ego_status: true (the prior reads it)")
+        _check(self.ego_prior or not self.ego_prior_mlp, "ego_prior_mlp",
+               f"needs ego_prior: true (the MLP's plan is the prior's start), got {self.ego_prior_mlp!r}")
         _at_least(self.route_input, 0, "route_input")
         _at_least(self.pdm_weight, 0.0, "pdm_weight")
         _check(self.ego_status or not self.route_input, "route_input",

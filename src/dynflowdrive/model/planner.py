@@ -12,6 +12,7 @@ Trajectories are (x, y, yaw) in the ego frame at t (x forward, y left), metres a
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 from torch import Tensor, nn
@@ -176,7 +177,23 @@ def build_planner(config: ModelConfig, num_future: int) -> Planner:
     anchors = None
     if config.anchors == "kmeans":
         anchors = anchor_tensor(config.anchors_path, config.num_modes, num_future)
-    return Planner(config, num_future, anchors)
+    planner = Planner(config, num_future, anchors)
+    if config.ego_prior_mlp:
+        load_prior_mlp(planner.decoder.prior_mlp, config.ego_prior_mlp)
+    return planner
+
+
+def load_prior_mlp(target: nn.Module, path: str | Path) -> None:
+    """Copy the ego-status MLP of ``path`` (``model.ego_prior_mlp``) into the decoder's frozen ``prior_mlp``."""
+    from dynflowdrive.model.ego_mlp import load_ego_mlp
+
+    source = load_ego_mlp(path)
+    wanted = (target.status_dim, target.num_future, target.hidden)
+    if (source.status_dim, source.num_future, source.hidden) != wanted:
+        raise UserError(f"model.ego_prior_mlp: {path} maps {source.status_dim} ego-status values to "
+                        f"{source.num_future} poses through {source.hidden} units; the planner's prior needs "
+                        f"{wanted[0]}, {wanted[1]} and {wanted[2]} (`dynflowdrive train-ego-mlp`, recipe tuned)")
+    target.load_state_dict(source.state_dict())
 
 
 def empty_anchors(config: ModelConfig, num_future: int) -> Tensor | None:

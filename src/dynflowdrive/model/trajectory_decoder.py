@@ -10,6 +10,8 @@ ego status alone, T_hat = P + anchor + MLP_traj(Q_traj), so that what the ego-st
 the planner does not have to learn through the attention; the queries learn what the scene changes. P starts
 at zero (its last layer is zero-initialised), so the planner starts as the one without it; k-means anchors are
 centred per command first, so that P carries the mean motion and the anchors only the spread around it.
+With ``model.ego_prior_mlp`` P also holds a trained ego-status MLP's plan for each command, frozen
+(``prior_mlp``): the planner then starts as that MLP, and what it learns is what the scene adds to it.
 
 Anchors are learned parameters or fixed k-means centres of training trajectories (``model/anchors.py``).
 Both are stored as ``anchor_units``: the anchor in units of (trajectory_scale m, trajectory_scale m, 1 rad),
@@ -29,6 +31,7 @@ from torch import Tensor, nn
 
 from dynflowdrive.config import ModelConfig
 from dynflowdrive.data.sample import COMMAND_NAMES
+from dynflowdrive.model.ego_mlp import RECIPES, EgoMLP
 from dynflowdrive.model.scene_encoder import attention_stack
 
 NUM_COMMANDS = len(COMMAND_NAMES)  # Nm: 0 right, 1 left, 2 straight
@@ -92,6 +95,11 @@ class TrajectoryDecoder(nn.Module):
         if self.ego_prior is not None:
             nn.init.zeros_(self.ego_prior[-1].weight)
             nn.init.zeros_(self.ego_prior[-1].bias)
+        self.prior_mlp = None  # its weights come from model.ego_prior_mlp (build_planner) or the checkpoint
+        if config.ego_prior_mlp:
+            with torch.random.fork_rng(devices=[]):  # the other parts initialise as without it
+                self.prior_mlp = EgoMLP(config.ego_status_dim, num_future, RECIPES["tuned"].hidden)
+            self.prior_mlp.requires_grad_(False)
         self.layers = attention_stack(config, config.decoder_layers)
         self.trajectory_head = mlp(width, width, num_future * 3)
         self.score_head = mlp(width, width, 1)
@@ -102,6 +110,14 @@ class TrajectoryDecoder(nn.Module):
     def anchors(self) -> Tensor:
         """(Nm, N, T, 3) anchor trajectories in metres / radians."""
         return self.anchor_units * self.unit
+
+    def mlp_plans(self, ego_status: Tensor) -> Tensor:
+        """The frozen ego-status MLP's plan for every command (B, Nm, T, 3), metres / radians (no gradient)."""
+        batch = ego_status.shape[0]
+        with torch.no_grad():
+            plans = [self.prior_mlp(ego_status, torch.full((batch,), c, dtype=torch.long, device=ego_status.device))
+                     for c in range(NUM_COMMANDS)]
+        return torch.stack(plans, dim=1).float()
 
     def queries(self, batch: int, ego_status: Tensor | None) -> Tensor:
         """Initial trajectory queries (B, Nm*N, D): mode embedding + anchor encoding (+ ego status)."""
@@ -138,6 +154,8 @@ class TrajectoryDecoder(nn.Module):
         if self.ego_prior is not None:
             prior = self.ego_prior(ego_status).float().reshape(batch, num_commands, 1, num_future, 3)
             trajectories = trajectories + prior * self.unit  # every mode of a command on its prior P
+        if self.prior_mlp is not None:
+            trajectories = trajectories + self.mlp_plans(ego_status[:, :self.prior_mlp.status_dim])[:, :, None]
         score_input = queries
         if self.score_trajectory is not None:  # the mode's poses in units, detached: L_score does not move them
             units = (trajectories.detach() / self.unit).reshape(batch, num_commands * num_modes, num_future * 3)
