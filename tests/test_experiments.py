@@ -380,6 +380,27 @@ def test_the_trunk_scale_trains_its_donor_once_and_every_run_takes_over_its_froz
     assert runs.trunk_overrides("tiny_trunk", world, tmp_path, progress=False) == overrides
 
 
+def test_the_mlp_prior_scale_trains_its_ego_mlp_once_and_every_run_starts_from_it(world, tmp_path, monkeypatch):
+    from safetensors.torch import load_file
+
+    from dynflowdrive.model.ego_mlp import RECIPES
+
+    monkeypatch.setitem(suites.SCALES, "tiny_mlp", (*suites.SCALES["small"], "train.max_steps=2",
+                                                    "model.ego_status=true", "model.ego_prior=true"))
+    monkeypatch.setitem(suites.MLP_PRIOR_SCALES, "tiny_mlp", 0)
+    assert runs.mlp_prior_overrides("small", world, tmp_path, progress=False) == ()
+    overrides = runs.mlp_prior_overrides("tiny_mlp", world, tmp_path, progress=False)
+    mlp = tmp_path / "ego_mlp" / "seed0" / "ego_mlp.safetensors"
+    assert overrides == (f"model.ego_prior_mlp={mlp}",)
+    assert json.loads(mlp.with_suffix(".json").read_text())["recipe"]["steps"] == RECIPES["tuned"].steps
+    record = runs.run_one(suites.VARIANTS["vanilla"], 1, "tiny_mlp", world, tmp_path / "run", pdm=False,
+                          extra=overrides)
+    trained, given = load_file(record["checkpoint"]), load_file(str(mlp))
+    assert all(torch.equal(trained[f"decoder.prior_mlp.{name}"], given[name]) for name in given)
+    monkeypatch.setattr("dynflowdrive.model.ego_mlp.train_ego_mlp", lambda *a, **k: pytest.fail("trained again"))
+    assert runs.mlp_prior_overrides("tiny_mlp", world, tmp_path, progress=False) == overrides
+
+
 def test_the_bar_chart_adds_a_pdms_panel_when_every_row_has_it(tmp_path):
     from PIL import Image
 

@@ -17,6 +17,7 @@ from dynflowdrive.experiments.suites import (
     HEALTH_RENDERED,
     HEALTH_SAMPLES,
     HEALTH_SUITES,
+    MLP_PRIOR_SCALES,
     SUITES,
     TRUNK_SCALES,
     VARIANTS,
@@ -247,6 +248,31 @@ def trunk_overrides(scale: str, data_root: Path, out: Path, progress: bool) -> t
     return f"model.trunk={record['checkpoint']}", f"model.trunk_cache_dir={out / 'trunk_cache'}"
 
 
+def mlp_prior_overrides(scale: str, data_root: Path, out: Path, progress: bool) -> tuple[str, ...]:
+    """For a scale of MLP_PRIOR_SCALES: train (or read) the suite's tuned ego-status MLP in ``out/ego_mlp`` and
+    return the override that puts every run's prior on it; () for any other scale."""
+    if scale not in MLP_PRIOR_SCALES:
+        return ()
+    from dynflowdrive.data.loader import make_loader
+    from dynflowdrive.data.sources import open_split
+    from dynflowdrive.model.ego_mlp import RECIPES, train_ego_mlp
+
+    seed = MLP_PRIOR_SCALES[scale]
+    folder = out / "ego_mlp" / f"seed{seed}"
+    weights = folder / "ego_mlp.safetensors"
+    with run_lock(folder) as mine:
+        if not mine:
+            raise UserError(f"{folder}: another `ablate` process trains the suite's ego-status MLP; rerun when it "
+                            "is done")
+        if not weights.with_suffix(".json").is_file():  # the sidecar is written last
+            if progress:
+                print(f"training the suite's ego-status MLP (recipe tuned, seed {seed}) in {folder}")
+            config = run_config(VARIANTS["vanilla"], scale, seed, extra=data_rig(data_root))
+            loader = make_loader(open_split(config, "train", data_root), 64, shuffle=False, workers=0)
+            train_ego_mlp(loader, folder, RECIPES["tuned"], seed)
+    return (f"model.ego_prior_mlp={weights}",)
+
+
 def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str | Path, pdm: bool = True,
            progress: bool = True, extra: tuple[str, ...] = (), train: bool = True,
            only: tuple[str, ...] = ()) -> Path:
@@ -260,7 +286,8 @@ def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str |
     if suite not in SUITES:
         raise UserError(f"unknown suite {suite!r}; valid: {', '.join(SUITES)}")
     tables, out, data_root = SUITES[suite], Path(out), Path(data_root)
-    extra = (*extra, *trunk_overrides(scale, data_root, out, progress))
+    extra = (*extra, *trunk_overrides(scale, data_root, out, progress), *mlp_prior_overrides(scale, data_root, out,
+                                                                                          progress))
     # seed 0 of everything first, then the other seeds of the first (headline) table, then the rest: an
     # interrupted suite has every row, and seed noise where it matters most
     keys, headline, counts = suite_variants(tables), suite_variants(tables[:1]), variant_seeds(tables, seeds)

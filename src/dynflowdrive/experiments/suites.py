@@ -64,7 +64,11 @@ LEAN_WORLD_MODEL = ("world_model.width=64", "world_model.feedforward=128", "worl
 # it trains the attention layers and the heads for 2,000 steps at lr 1e-3 (chosen on val), then the refine
 # stage, with the lean world model (a step of 1.8x vanilla's instead of 4.6x with a frozen trunk)
 SCALES["trunk"] = (*SCALES["route"], *LEAN_WORLD_MODEL, "model.refine=true", "train.lr=1e-3", "train.max_steps=2000")
-TRUNK_SCALES = {"trunk": ("route", 0)}  # scale -> (the donor run's scale, its seed)
+# Scale trunk with every command's prior starting from the plan of a tuned ego-status MLP (model.ego_prior_mlp),
+# trained once per suite folder with the seed of MLP_PRIOR_SCALES (results/README.md "A planner on the tuned MLP")
+SCALES["trunk_mlp"] = SCALES["trunk"]
+TRUNK_SCALES = {"trunk": ("route", 0), "trunk_mlp": ("route", 0)}  # scale -> (the donor run's scale, its seed)
+MLP_PRIOR_SCALES = {"trunk_mlp": 0}  # scale -> the seed of the ego-status MLP its runs start from
 
 
 @dataclass(frozen=True)
