@@ -189,3 +189,18 @@ def predict(planner: Planner, dataset: Dataset, batch_size: int = 8, device: str
         parts["command"].append(batch.command.cpu().numpy())
     planner.train(was_training)
     return {name: np.concatenate(values) for name, values in parts.items()}
+
+
+def plans_before_and_after_reload(config, folder, side_file) -> tuple[np.ndarray, np.ndarray]:
+    """The modes (S, N, T, 3) of a fresh planner of ``config`` (seed 0) on four CueDataset samples, and those of its
+    checkpoint in ``folder`` reloaded after ``side_file`` (a file the config names) was deleted."""
+    from dynflowdrive.model.planner import build_planner
+    from dynflowdrive.train.checkpoint import load_planner, save_checkpoint
+
+    torch.manual_seed(0)
+    planner = build_planner(config.model, config.data.num_future)
+    path = save_checkpoint(folder / "model", planner, config, {"val/l2": 1.0})
+    side_file.unlink()
+    reloaded, _ = load_planner(path)
+    samples = CueDataset(4, seed=3, views=1)
+    return predict(planner, samples)["trajectories"], predict(reloaded, samples)["trajectories"]

@@ -4,6 +4,7 @@ import dataclasses
 import json
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 import torch
 
@@ -132,19 +133,12 @@ def test_a_checkpoint_on_the_mlp_prior_needs_no_mlp_file_and_a_wrong_width_is_re
     from dynflowdrive.config import ConfigError, load_config
     from dynflowdrive.errors import UserError
     from dynflowdrive.model.planner import build_planner
-    from dynflowdrive.train.checkpoint import load_planner, save_checkpoint
-    from tests.fakes import CueDataset, predict
+    from tests.fakes import plans_before_and_after_reload
 
     weights = train_ego_mlp(_batches(), tmp_path / "mlp", SHORT["tuned"], seed=0)
     config = load_config(None, ["model.ego_status=true", "model.ego_prior=true", f"model.ego_prior_mlp={weights}"])
-    torch.manual_seed(0)
-    planner = build_planner(config.model, config.data.num_future)
-    path = save_checkpoint(tmp_path / "model", planner, config, {"val/l2": 1.0})
-    weights.unlink()
-    reloaded, _ = load_planner(path)
-    samples = CueDataset(4, seed=3, views=1)
-    assert torch.equal(torch.as_tensor(predict(reloaded, samples)["trajectories"]),
-                       torch.as_tensor(predict(planner, samples)["trajectories"]))
+    before, after = plans_before_and_after_reload(config, tmp_path, weights)
+    assert np.array_equal(before, after)
     narrow = train_ego_mlp(_batches(), tmp_path / "v1", SHORT["v1"], seed=0)
     with pytest.raises(UserError, match=r"model.ego_prior_mlp: .* through 128 units; .* needs 5, 6 and 256"):
         build_planner(dataclasses.replace(config.model, ego_prior_mlp=str(narrow)), 6)

@@ -25,11 +25,10 @@ from dynflowdrive.config import ConfigError, config_to_dict, load_config
 from dynflowdrive.data.sample import collate
 from dynflowdrive.losses import trajectory_distance
 from dynflowdrive.model.anchors import save_anchors
-from dynflowdrive.model.planner import build_planner
-from dynflowdrive.train.checkpoint import load_planner, read_checkpoint, save_checkpoint
+from dynflowdrive.train.checkpoint import load_planner, read_checkpoint
 from dynflowdrive.train.loop import resolve_precision, train
 from dynflowdrive.train.schedule import adamw, warmup_cosine
-from tests.fakes import CueDataset, Modified, constant_velocity, predict
+from tests.fakes import CueDataset, Modified, constant_velocity, plans_before_and_after_reload, predict
 
 pytestmark = [pytest.mark.filterwarnings("ignore:.*does not have many workers:UserWarning"),
               pytest.mark.filterwarnings("ignore:You defined a `validation_step` but have no `val_dataloader`")]
@@ -117,13 +116,7 @@ def test_kmeans_checkpoint_needs_no_anchor_file(tmp_path):
     anchors = np.random.default_rng(0).normal(size=(3, 6, 6, 3)).astype(np.float32)
     anchor_file = save_anchors(tmp_path / "anchors.npy", anchors, {})
     config = load_config(None, ["model.anchors=kmeans", f"model.anchors_path={anchor_file}"])
-    torch.manual_seed(0)
-    planner = build_planner(config.model, config.data.num_future)
-    path = save_checkpoint(tmp_path / "model", planner, config, {"val/l2": 1.0})
-    anchor_file.unlink()
-    reloaded, _ = load_planner(path)
-    samples = CueDataset(4, seed=3, views=1)
-    np.testing.assert_array_equal(predict(reloaded, samples)["trajectories"], predict(planner, samples)["trajectories"])
+    np.testing.assert_array_equal(*plans_before_and_after_reload(config, tmp_path, anchor_file))
 
 
 def test_seeded_runs_give_identical_losses(tmp_path):
