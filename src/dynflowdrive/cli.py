@@ -605,7 +605,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "(model.ego_prior), where five seeds agree to 0.01 m; route: converged with the planner reading "
                    "the route it predicts (model.route_input); trunk: the suite's budget, every run on the frozen "
                    "trunk of one route run (trained first into OUT/trunk), 2,000 steps, the refine stage and the "
-                   "lean world model")
+                   "lean world model; trunk_mlp: trunk with every run's prior on the plan of a tuned ego-status MLP "
+                   "(model.ego_prior_mlp, trained first into OUT/ego_mlp)")
     p.add_argument("--data", type=Path, default=None, help="synthetic dataset (default: the config's data.path; "
                    "generated if missing)")
     p.add_argument("--out", type=Path, default=Path("results"), help="tables, figures and the runs")
