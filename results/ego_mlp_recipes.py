@@ -23,7 +23,7 @@ from dynflowdrive.data.sources import open_split
 from dynflowdrive.evaluation.evaluate import OPEN_LOOP_STEPS, scored_agents
 from dynflowdrive.io.files import atomic_write_text
 from dynflowdrive.metrics import OpenLoopAccumulator
-from dynflowdrive.model.ego_mlp import RECIPES, MlpRecipe, fit_ego_mlp
+from dynflowdrive.model.ego_mlp import RECIPES, MlpRecipe, collect, fit_ego_mlp
 
 V1 = RECIPES["v1"]
 GRID = {
@@ -42,21 +42,21 @@ GRID = {
 SEEDS = 5
 
 
-def read(root: Path, split: str) -> list:
-    """The split's batches of 64 with the images dropped: what the MLP reads and the VAD metric needs."""
-    dataset = open_split(load_config(default_config_path()), split, root)
-    keep = []
-    for batch in make_loader(dataset, 64, shuffle=False, workers=0):
-        keep.append({"ego_status": batch.ego_status, "command": batch.command, "gt": batch.gt_trajectory,
-                     "mask": batch.gt_trajectory_mask, "boxes": batch.agent_boxes_future[:, :OPEN_LOOP_STEPS],
-                     "scored": scored_agents(batch)})
-    return keep
+def loader(root: Path, split: str):
+    """The split's batches of 64, in order."""
+    return make_loader(open_split(load_config(default_config_path()), split, root), 64, shuffle=False, workers=0)
 
 
-def fit_and_score(train: list, val: list, recipe: MlpRecipe, seed: int) -> dict[str, float]:
-    """The same fit as ``train_ego_mlp``; the VAD metrics on val."""
-    data = {key: torch.cat([b[key] for b in train]) for key in ("ego_status", "command", "gt", "mask")}
-    model, _ = fit_ego_mlp(data, recipe, seed)
+def read_val(root: Path) -> list:
+    """The val batches with the images dropped: what the MLP reads and the VAD metric needs."""
+    return [{"ego_status": batch.ego_status, "command": batch.command, "gt": batch.gt_trajectory,
+             "mask": batch.gt_trajectory_mask, "boxes": batch.agent_boxes_future[:, :OPEN_LOOP_STEPS],
+             "scored": scored_agents(batch)} for batch in loader(root, "val")]
+
+
+def fit_and_score(train: dict, val: list, recipe: MlpRecipe, seed: int) -> dict[str, float]:
+    """The same fit as ``train_ego_mlp`` on ``collect``'s train tensors; the VAD metrics on val."""
+    model, _ = fit_ego_mlp(train, recipe, seed)
     accumulator = OpenLoopAccumulator()
     with torch.no_grad():
         for b in val:
@@ -72,7 +72,7 @@ def main() -> None:
     parser.add_argument("data", type=Path, help="a folder written by `dynflowdrive generate`")
     parser.add_argument("--out", type=Path, help="JSON to write (atomically)")
     args = parser.parse_args()
-    train, val = read(args.data, "train"), read(args.data, "val")
+    train, val = collect(loader(args.data, "train")), read_val(args.data)
     rows = {}
     for name, recipe in GRID.items():
         seeds = [fit_and_score(train, val, recipe, seed) for seed in range(SEEDS)]

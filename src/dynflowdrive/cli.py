@@ -207,19 +207,15 @@ def cmd_train_ego_mlp(args: argparse.Namespace) -> int:
     """Fit the ego-status MLP reference row."""
     import dataclasses
 
-    from dynflowdrive.data.loader import make_loader
-    from dynflowdrive.data.sources import open_split
     from dynflowdrive.io.outputs import claim_folder
-    from dynflowdrive.model.ego_mlp import RECIPES, train_ego_mlp
+    from dynflowdrive.model.ego_mlp import RECIPES, train_ego_mlp_on
 
     config = _config(args)
     recipe = RECIPES[args.recipe]
     if args.steps is not None:
         recipe = dataclasses.replace(recipe, steps=args.steps)
     claim_folder(args.out, "train-ego-mlp", args.overwrite, "the ego-status MLP", legacy=("ego_mlp.json",))
-    dataset = open_split(config, "train", args.data)
-    loader = make_loader(dataset, 64, shuffle=False, workers=config.data.workers)
-    print(f"ego MLP: {train_ego_mlp(loader, args.out, recipe, seed=config.seed)}")
+    print(f"ego MLP: {train_ego_mlp_on(config, args.data, args.out, recipe)}")
     return 0
 
 

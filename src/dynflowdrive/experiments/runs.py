@@ -253,9 +253,7 @@ def mlp_prior_overrides(scale: str, data_root: Path, out: Path, progress: bool) 
     return the override that puts every run's prior on it; () for any other scale."""
     if scale not in MLP_PRIOR_SCALES:
         return ()
-    from dynflowdrive.data.loader import make_loader
-    from dynflowdrive.data.sources import open_split
-    from dynflowdrive.model.ego_mlp import RECIPES, train_ego_mlp
+    from dynflowdrive.model.ego_mlp import RECIPES, train_ego_mlp_on
 
     seed = MLP_PRIOR_SCALES[scale]
     folder = out / "ego_mlp" / f"seed{seed}"
@@ -267,9 +265,8 @@ def mlp_prior_overrides(scale: str, data_root: Path, out: Path, progress: bool) 
         if not weights.with_suffix(".json").is_file():  # the sidecar is written last
             if progress:
                 print(f"training the suite's ego-status MLP (recipe tuned, seed {seed}) in {folder}")
-            config = run_config(VARIANTS["vanilla"], scale, seed, extra=data_rig(data_root))
-            loader = make_loader(open_split(config, "train", data_root), 64, shuffle=False, workers=0)
-            train_ego_mlp(loader, folder, RECIPES["tuned"], seed)
+            train_ego_mlp_on(run_config(VARIANTS["vanilla"], scale, seed, extra=data_rig(data_root)), data_root,
+                             folder, RECIPES["tuned"])
     return (f"model.ego_prior_mlp={weights}",)
 
 

@@ -144,6 +144,17 @@ def train_ego_mlp(batches, out_dir: str | Path, recipe: MlpRecipe = RECIPES["tun
     return weights
 
 
+def train_ego_mlp_on(config, data_root: str | Path, out_dir: str | Path, recipe: MlpRecipe = RECIPES["tuned"]
+                     ) -> Path:
+    """Fit the MLP on the train split of ``data_root`` (composed as ``config``'s data section says, seed
+    ``config.seed``); writes into ``out_dir`` and returns the weights path."""
+    from dynflowdrive.data.loader import make_loader
+    from dynflowdrive.data.sources import open_split
+
+    loader = make_loader(open_split(config, "train", data_root), 64, shuffle=False, workers=config.data.workers)
+    return train_ego_mlp(loader, out_dir, recipe, seed=config.seed)
+
+
 def load_ego_mlp(path: str | Path) -> EgoMLP:
     """The MLP from ``ego_mlp.safetensors`` and its JSON sidecar."""
     path = Path(path)
