@@ -162,15 +162,26 @@ def test_the_main_report_quotes_the_suites_seed_noise_beside_its_one_seed(tmp_pa
 
     records = {"vanilla": record(0.6, 0.60), "dfd_recommended": record(0.55, 0.55)}
     vanilla = {"key": "vanilla", "seeds": 3, "test_l2_avg": [0.675, 0.176]}
+    converged = {"key": "vanilla", "seeds": 5, "test_l2_avg": [0.265, 0.002]}
+    paper = {"key": "dynflowdrive", "seeds": 5,
+             "paired_vs_vanilla": {"test_l2_avg": {"mean": 0.001, "ci95": [-0.004, 0.006], "seeds": [0, 1, 2, 3, 4]}}}
     flow = {"key": "dfd_recommended", "seeds": 3,
             "paired_vs_vanilla": {"test_l2_avg": {"mean": -0.012, "ci95": [-0.05, 0.026], "seeds": [0, 1, 2]}}}
-    (tmp_path / "summary.json").write_text(json.dumps({"components": [vanilla]}))
+    (tmp_path / "summary_default.json").write_text(json.dumps({"components": [vanilla]}))
+    (tmp_path / "summary.json").write_text(json.dumps({"components": [converged, paper]}))
     (tmp_path / "summary_recommended.json").write_text(json.dumps({"recommended": [vanilla, flow]}))
     text = "\n".join(seed_noise(tmp_path, records))
     assert "This job, one seed: DynFlowDrive − vanilla, test L2 avg -0.050 m." in text
-    assert "vanilla over 3 seeds at the suite's default budget (300 steps, this job's): test L2 avg 0.675 ± 0.1" in text
-    assert "paired (same seed) over seeds 0, 1, 2 at 600 steps: -0.012 m, 95 % t interval [-0.050, +0.026]" in text
-    (tmp_path / "summary.json").write_text("{not json")  # unreadable, and no recommended suite: says how to run them
+    assert "- 300 steps, this job's budget" in text and "vanilla over 3 seeds, test L2 avg 0.675 ± 0.176 m" in text
+    assert "vanilla over 5 seeds, test L2 avg 0.265 ± 0.002 m" in text
+    assert ("DynFlowDrive (the paper's reading) − vanilla, paired (same seed) over seeds 0, 1, 2, 3, 4: +0.001 m, "
+            "95 % t interval [-0.004, +0.006]") in text
+    assert "recommended reading − vanilla, paired (same seed) over seeds 0, 1, 2: -0.012 m, 95 % t interval " \
+        "[-0.050, +0.026]" in text
+    # the job's budget has no DynFlowDrive row: its line has no paired difference
+    assert text.count("DynFlowDrive (the paper's reading)") == 1
+    for name in ("summary_default.json", "summary.json"):  # unreadable or missing, and no recommended suite
+        (tmp_path / name).write_text("{not json")
     (tmp_path / "summary_recommended.json").unlink()
     assert "`dynflowdrive ablate --suite components`" in "\n".join(seed_noise(tmp_path, records))
 

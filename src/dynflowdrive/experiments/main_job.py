@@ -29,6 +29,9 @@ MAIN_ROWS = (("Vanilla", "vanilla"), ("DynFlowDrive (Dyn-WM + MS)", "dfd_recomme
 FLOW_ROW = MAIN_ROWS[1][1]
 # the ablation suite's tables as the repository keeps them (read for the seed noise beside this job's one seed)
 SUITE_RESULTS = Path("results")
+# the suite summaries there that the report quotes, with the budget each ran at
+NOISE_SOURCES = (("summary_default.json", "300 steps, this job's budget"),
+                 ("summary.json", "the suite's budget (scale trunk_mlp: 2,000 steps on a frozen trunk)"))
 
 
 def reference_rows(data_root: Path, config: Config, pdm: bool) -> dict[str, dict]:
@@ -97,28 +100,41 @@ def _suite_row(path: Path, table: str, key: str) -> dict | None:
 
 def seed_noise(results: Path, records: dict[str, dict]) -> list[str]:
     """The report's section on seed noise: this job's one-seed difference beside the suite's spread of vanilla
-    over seeds at the same budget and its paired difference of DynFlowDrive's reading to vanilla."""
+    over seeds (at this job's budget and at the suite's) and the paired differences to vanilla that hold over
+    seeds."""
     own = records[FLOW_ROW]["test"]["l2_avg"] - records["vanilla"]["test"]["l2_avg"]
     lines = ["## One seed against the seed noise", "",
              f"This job, one seed: DynFlowDrive − vanilla, test L2 avg {own:+.3f} m. The ablation suite's figures:", ""]
-    vanilla = _suite_row(results / "summary.json", "components", "vanilla")
-    if vanilla is not None and vanilla.get("seeds", 0) > 1:
+    for name, budget in NOISE_SOURCES:
+        vanilla = _suite_row(results / name, "components", "vanilla")
+        if vanilla is None or vanilla.get("seeds", 0) < 2:
+            continue
         mean, std = vanilla["test_l2_avg"]
-        lines.append(f"- vanilla over {vanilla['seeds']} seeds at the suite's default budget (300 steps, this job's): "
-                     f"test L2 avg {mean:.3f} ± {std:.3f} m ({results / 'summary.json'}), how far one seed lands from "
-                     "another (another CPU moves it too: README, Determinism).")
-    flow = _suite_row(results / "summary_recommended.json", "recommended", FLOW_ROW)
-    paired = (flow or {}).get("paired_vs_vanilla", {}).get("test_l2_avg")
-    if paired is not None and paired.get("ci95") is not None:
-        low, high = paired["ci95"]
-        lines.append(f"- DynFlowDrive's reading − vanilla, paired (same seed) over seeds "
-                     f"{', '.join(map(str, paired['seeds']))} at 600 steps: {paired['mean']:+.3f} m, 95 % t interval "
-                     f"[{low:+.3f}, {high:+.3f}] ({results / 'summary_recommended.json'}): the difference that holds "
-                     "over seeds.")
+        line = (f"- {budget} ({results / name}): vanilla over {vanilla['seeds']} seeds, test L2 avg {mean:.3f} ± "
+                f"{std:.3f} m, how far one seed lands from another (another CPU moves it too: README, Determinism)")
+        flow = _suite_row(results / name, "components", "dynflowdrive")
+        paired = _paired(flow)
+        if paired is not None:
+            line += f"; DynFlowDrive (the paper's reading) − vanilla, {paired}"
+        lines.append(line + ".")
+    paired = _paired(_suite_row(results / "summary_recommended.json", "recommended", FLOW_ROW))
+    if paired is not None:
+        lines.append(f"- 600 steps ({results / 'summary_recommended.json'}): DynFlowDrive's recommended reading − "
+                     f"vanilla, {paired}.")
     if lines[-1] == "":
         lines.append(f"- none in {results}/: `dynflowdrive ablate --suite components` and `dynflowdrive ablate "
                      "--suite recommended --scale long` measure them.")
     return [*lines, ""]
+
+
+def _paired(row: dict | None) -> str | None:
+    """A summary row's paired test L2 difference to vanilla in words, or None when it has none over seeds."""
+    paired = (row or {}).get("paired_vs_vanilla", {}).get("test_l2_avg")
+    if paired is None or paired.get("ci95") is None:
+        return None
+    low, high = paired["ci95"]
+    return (f"paired (same seed) over seeds {', '.join(map(str, paired['seeds']))}: {paired['mean']:+.3f} m, "
+            f"95 % t interval [{low:+.3f}, {high:+.3f}], the difference that holds over seeds")
 
 
 def write_report(out: Path, records: dict[str, dict], references: dict[str, dict], pictures: list[str],
