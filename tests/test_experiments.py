@@ -421,6 +421,13 @@ def test_the_bar_chart_adds_a_pdms_panel_when_every_row_has_it(tmp_path):
     widths = [Image.open(reports.bar_chart(table, rows, tmp_path / f"{name}.png")).size[0]
               for name, rows in (("plain", plain), ("scored", scored), ("mixed", [scored[0], plain[1]]))]
     assert widths[1] > widths[0] == widths[2]  # a third panel only when every row is scored
+    seeds = {"vanilla": [record(0.5, 0.5, seed=0), record(0.5, 0.6, seed=1)],
+             "dynflowdrive": [record(0.4, 0.45, seed=0), record(0.4, 0.5, seed=1)]}
+    paired = summarise((table,), seeds)["t"]
+    assert paired[1]["paired_vs_vanilla"]["test_l2_avg"]["ci95"] is not None
+    heights = [Image.open(reports.bar_chart(table, rows, tmp_path / f"{name}.png")).size[1]
+               for name, rows in (("one_seed", plain), ("paired", paired))]
+    assert heights[1] > heights[0]  # the paired differences get a line of panels of their own
 
 
 def test_only_trains_the_named_rows_and_reads_the_others(world, tmp_path, monkeypatch):

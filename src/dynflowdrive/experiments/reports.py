@@ -193,7 +193,9 @@ def ordering_verdict(summary: dict[str, list[dict]]) -> str:
 
 
 def bar_chart(table: Table, rows: list[dict], path: Path) -> Path:
-    """Test L2, CR and, when every row has it, PDMS (mean ± std over seeds) per row of one table, as a PNG."""
+    """Test L2, CR and, when every row has it, PDMS (mean ± std over seeds) per row of one table, as a PNG.
+    When rows hold a paired difference to vanilla over several seeds, a second line of panels shows each one's
+    mean with its 95 % interval beside zero: the effect that the seed-to-seed spread above would hide."""
     from matplotlib.figure import Figure
 
     from dynflowdrive.viz.plotting import save_png
@@ -201,17 +203,41 @@ def bar_chart(table: Table, rows: list[dict], path: Path) -> Path:
     panels = [("test_l2_avg", "L2 avg (m)"), ("test_collision_avg", "CR avg (%)")]
     if all(row.get("test_pdms") is not None for row in rows):
         panels.append(("test_pdms", "PDMS"))
-    fig = Figure(figsize=(1.5 * len(panels) + 0.55 * len(panels) * len(rows), 3.6), layout="constrained")
+    paired = any(_interval(row, metric) is not None for row in rows for metric, _ in panels)
+    lines = 2 if paired else 1
+    fig = Figure(figsize=(1.5 * len(panels) + 0.55 * len(panels) * len(rows), 3.6 + 2.8 * (lines - 1)),
+                 layout="constrained")
     labels = [row["label"].split(" (")[0] for row in rows]
     for i, (metric, unit) in enumerate(panels):
-        ax = fig.add_subplot(1, len(panels), i + 1)
+        ax = fig.add_subplot(lines, len(panels), i + 1)
         means = [row[metric][0] for row in rows]
         stds = [row[metric][1] for row in rows]
         ax.bar(range(len(rows)), means, yerr=stds, capsize=3, color=["#8c8c8c"] + ["#3b75af"] * (len(rows) - 1))
         ax.set_xticks(range(len(rows)), labels, rotation=30, ha="right", fontsize=7)
         ax.set_ylabel(f"test {unit}")
-    fig.suptitle(table.title, fontsize=9)
+        if not paired:
+            continue
+        ax = fig.add_subplot(lines, len(panels), len(panels) + i + 1)
+        ax.axhline(0.0, color="#8c8c8c", linewidth=0.8)
+        for j, row in enumerate(rows):
+            found = _interval(row, metric)
+            if found is not None:
+                mean, (low, high) = found
+                ax.errorbar(j, mean, yerr=[[mean - low], [high - mean]], fmt="o", capsize=3, color="#3b75af")
+        ax.set_xlim(-0.5, len(rows) - 0.5)
+        ax.set_xticks(range(len(rows)), labels, rotation=30, ha="right", fontsize=7)
+        ax.set_ylabel(f"{unit} − vanilla, paired", fontsize=8)
+    fig.suptitle(table.title + (" (below: paired difference to vanilla, 95 % t interval over seeds)" if paired
+                                else ""), fontsize=9)
     return save_png(fig, path)
+
+
+def _interval(row: dict, metric: str) -> tuple[float, tuple[float, float]] | None:
+    """A row's paired difference to vanilla in ``metric``: (mean, 95 % interval), None without one over seeds."""
+    paired = row.get("paired_vs_vanilla", {}).get(metric)
+    if paired is None or paired.get("ci95") is None:
+        return None
+    return paired["mean"], tuple(paired["ci95"])
 
 
 def write_results(out: Path, tables: tuple[Table, ...], results: dict[str, list[dict]], header: str,
