@@ -607,7 +607,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "generated if missing)")
     p.add_argument("--out", type=Path, default=Path("results"), help="tables, figures and the runs")
     p.add_argument("--no-pdm", action="store_true", help="skip the PDM score")
-    p.add_argument("--tables-only", action="store_true", help="tabulate the finished runs; train nothing")
+    p.add_argument("--tables-only", action="store_true",
+                   help="tabulate the finished runs; train nothing (without --no-pdm, a finished run whose PDM "
+                        "score is missing or stale is scored first, about 1.5 min a run)")
     p.add_argument("--only", action="append", default=[], metavar="ROW",
                    help="train only this row (a variant key, e.g. dfd_live_cf_spread; repeat for more); the other "
                    "rows' finished runs are read")
