@@ -212,7 +212,8 @@ def bar_chart(table: Table, rows: list[dict], path: Path) -> Path:
         ax = fig.add_subplot(lines, len(panels), i + 1)
         means = [row[metric][0] for row in rows]
         stds = [row[metric][1] for row in rows]
-        ax.bar(range(len(rows)), means, yerr=stds, capsize=3, color=["#8c8c8c"] + ["#3b75af"] * (len(rows) - 1))
+        ax.bar(range(len(rows)), means, yerr=stds, capsize=3,
+               color=["#8c8c8c" if row.get("key") == "vanilla" else "#3b75af" for row in rows])
         ax.set_xticks(range(len(rows)), labels, rotation=30, ha="right", fontsize=7)
         ax.set_ylabel(f"test {unit}")
         if not paired:
