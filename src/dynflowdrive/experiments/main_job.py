@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 
 from dynflowdrive.config import Config, load_config
-from dynflowdrive.experiments.reports import bar_chart, summarise
+from dynflowdrive.experiments.reports import bar_chart, paired_interval, summarise
 from dynflowdrive.experiments.runs import run_one
 from dynflowdrive.experiments.suites import VARIANTS, Table
 from dynflowdrive.io.files import atomic_write_text
@@ -129,8 +129,8 @@ def seed_noise(results: Path, records: dict[str, dict]) -> list[str]:
 
 def _paired(row: dict | None) -> str | None:
     """A summary row's paired test L2 difference to vanilla in words, or None when it has none over seeds."""
-    paired = (row or {}).get("paired_vs_vanilla", {}).get("test_l2_avg")
-    if paired is None or paired.get("ci95") is None:
+    paired = paired_interval(row, "test_l2_avg")
+    if paired is None:
         return None
     low, high = paired["ci95"]
     return (f"paired (same seed) over seeds {', '.join(map(str, paired['seeds']))}: {paired['mean']:+.3f} m, "

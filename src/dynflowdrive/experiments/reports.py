@@ -203,7 +203,7 @@ def bar_chart(table: Table, rows: list[dict], path: Path) -> Path:
     panels = [("test_l2_avg", "L2 avg (m)"), ("test_collision_avg", "CR avg (%)")]
     if all(row.get("test_pdms") is not None for row in rows):
         panels.append(("test_pdms", "PDMS"))
-    paired = any(_interval(row, metric) is not None for row in rows for metric, _ in panels)
+    paired = any(paired_interval(row, metric) is not None for row in rows for metric, _ in panels)
     lines = 2 if paired else 1
     fig = Figure(figsize=(1.5 * len(panels) + 0.55 * len(panels) * len(rows), 3.6 + 2.8 * (lines - 1)),
                  layout="constrained")
@@ -221,9 +221,9 @@ def bar_chart(table: Table, rows: list[dict], path: Path) -> Path:
         ax = fig.add_subplot(lines, len(panels), len(panels) + i + 1)
         ax.axhline(0.0, color="#8c8c8c", linewidth=0.8)
         for j, row in enumerate(rows):
-            found = _interval(row, metric)
+            found = paired_interval(row, metric)
             if found is not None:
-                mean, (low, high) = found
+                mean, (low, high) = found["mean"], found["ci95"]
                 ax.errorbar(j, mean, yerr=[[mean - low], [high - mean]], fmt="o", capsize=3, color="#3b75af")
         ax.set_xlim(-0.5, len(rows) - 0.5)
         ax.set_xticks(range(len(rows)), labels, rotation=30, ha="right", fontsize=7)
@@ -233,12 +233,11 @@ def bar_chart(table: Table, rows: list[dict], path: Path) -> Path:
     return save_png(fig, path)
 
 
-def _interval(row: dict, metric: str) -> tuple[float, tuple[float, float]] | None:
-    """A row's paired difference to vanilla in ``metric``: (mean, 95 % interval), None without one over seeds."""
-    paired = row.get("paired_vs_vanilla", {}).get(metric)
-    if paired is None or paired.get("ci95") is None:
-        return None
-    return paired["mean"], tuple(paired["ci95"])
+def paired_interval(row: dict | None, metric: str) -> dict | None:
+    """A summary row's paired difference to vanilla in ``metric`` (``mean``, ``ci95``, ``seeds``), or None when it
+    has none with an interval (vanilla itself, one seed, no row)."""
+    paired = (row or {}).get("paired_vs_vanilla", {}).get(metric)
+    return paired if paired is not None and paired.get("ci95") is not None else None
 
 
 def write_results(out: Path, tables: tuple[Table, ...], results: dict[str, list[dict]], header: str,
