@@ -5,9 +5,11 @@
 # - loss_modes: gt, L_rec and L_flow conditioned on the logged trajectory whose consequence the logged future
 #   is (teacher-forced), not the mean over the planner's modes.
 # Together they are the only reading that meets the latent-change and rollout-skill targets (rollout skill
-# 0.24 against -205 for the paper's) and costs the planner the least (results/world_health.md). No reading
-# ranks trajectories above chance yet, so n* stays the L2-closest mode. configs/dynflowdrive_paper.yaml is
-# the literal reading the paper's tables run.
+# 0.24 against -205 for the paper's) and costs the planner the least (results/world_health.md). Its
+# transformer field does not rank trajectories above chance, so n* stays the L2-closest mode. The reading
+# that does (0.86 on val, configs/dynflowdrive_live.yaml) needs rendered counterfactual futures and a step
+# about 58x vanilla's, more than the main job's 10 minutes (README "Which reading is the default").
+# configs/dynflowdrive_paper.yaml is the literal reading the paper's tables run.
 # vae_path: the folder `dynflowdrive pretrain-vae --data DIR --out runs/vae` writes (run it first).
 world_model:
   kind: flow

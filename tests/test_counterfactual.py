@@ -119,6 +119,56 @@ def test_the_cache_holds_each_alternative_s_future_and_resumes(tiny_dataset, tmp
     assert latent_store.counterfactual_folder(tmp_path, again, dataset, 3) != folder  # another count, another cache
 
 
+
+HOLD_AND_WRITE = """
+import sys, time, torch
+from pathlib import Path
+from safetensors.torch import save
+from dynflowdrive.io.outputs import lock_path, try_lock
+path = Path(sys.argv[1])
+with try_lock(lock_path(path)) as owner:
+    assert owner is None
+    print("held", flush=True)
+    time.sleep(1.0)
+    path.write_bytes(save({"x": torch.tensor([100])}))
+"""
+
+
+def test_processes_sharing_a_store_split_its_scenes(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from types import SimpleNamespace
+
+    from safetensors.torch import load_file
+
+    from dynflowdrive.io.outputs import lock_path, try_lock
+
+    dataset = SimpleNamespace(scene_names=[f"train/scene_{i}" for i in range(4)])
+    folder = tmp_path / "store"
+    folder.mkdir()
+    with try_lock(lock_path(folder / "x")) as owner:  # held here: a second open of it is refused with our pid
+        assert owner is None
+        with try_lock(lock_path(folder / "x")) as again:
+            assert again == str(os.getpid())
+    # scene 1 is another process's (it holds the lock, then writes the file); scene 3's lock file is a dead
+    # process's (no lock held on it): taken over
+    lock_path(latent_store.scene_file(folder, dataset, 3)).write_text("999999999")
+    other = subprocess.Popen([sys.executable, "-c", HOLD_AND_WRITE, str(latent_store.scene_file(folder, dataset, 1))],
+                             stdout=subprocess.PIPE, text=True)
+    assert other.stdout.readline().strip() == "held"
+    encoded = []
+
+    def encode(i):
+        encoded.append(i)
+        return {"x": torch.tensor([i])}
+
+    latent_store.write_scene_files(folder, dataset, encode, 0, "test", progress=False, poll=0.05)
+    assert other.wait(timeout=300) == 0
+    assert encoded == [0, 2, 3]  # not scene 1, whose file came from the other process
+    assert [int(load_file(latent_store.scene_file(folder, dataset, i))["x"]) for i in range(4)] == [0, 100, 2, 3]
+    assert sorted(p.name for p in folder.iterdir()) == [f"scene_{i}.safetensors" for i in range(4)]  # no lock left
+
 def cached_module(root, cache, world: dict, selection: dict | None = None):
     """(config, a tiny PlannerModule on GRID with ``world`` over it, the train split) with the split's latents and
     its 2 counterfactual alternatives cached in ``cache``."""

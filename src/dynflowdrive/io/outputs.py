@@ -195,7 +195,18 @@ def output_lock(path: str | Path, flag: str = "--out") -> Iterator[None]:
     Raises:
         OutputError: another process holds the lock (it names that process).
     """
-    target = lock_path(Path(path))
+    with try_lock(lock_path(Path(path))) as owner:
+        if owner is not None:
+            raise OutputError(f"{path}: another dynflowdrive process (pid {owner}) is writing it; wait for it to "
+                              f"finish or choose another {flag}")
+        yield
+
+
+@contextmanager
+def try_lock(target: Path) -> Iterator[str | None]:
+    """Hold the lock file ``target`` (it holds this process's pid) for the block and yield None; yield the
+    holder's pid, as text, at once when another process (or another open of it here) holds it. The kernel
+    releases the lock when its holder dies, even by SIGKILL; the file is removed on leaving the block."""
     target.parent.mkdir(parents=True, exist_ok=True)
     while True:
         fd = os.open(target, os.O_RDWR | os.O_CREAT, 0o644)
@@ -204,8 +215,8 @@ def output_lock(path: str | Path, flag: str = "--out") -> Iterator[None]:
         except BlockingIOError:
             owner = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
             os.close(fd)
-            raise OutputError(f"{path}: another dynflowdrive process (pid {owner}) is writing it; wait for it to "
-                              f"finish or choose another {flag}") from None
+            yield owner
+            return
         try:  # the holder before us may have removed the file between our open and our lock: take the new one
             same = os.fstat(fd).st_ino == os.stat(target).st_ino
         except FileNotFoundError:
@@ -216,7 +227,7 @@ def output_lock(path: str | Path, flag: str = "--out") -> Iterator[None]:
     os.ftruncate(fd, 0)
     os.pwrite(fd, str(os.getpid()).encode(), 0)
     try:
-        yield
+        yield None
     finally:
         target.unlink(missing_ok=True)  # before the unlock: a waiting process then sees a new inode
         os.close(fd)

@@ -18,6 +18,8 @@ Dimensions: K key frames of a scene, V views, C latent channels, h x w latent ce
 from __future__ import annotations
 
 import hashlib
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -159,21 +161,53 @@ def encode_counterfactual_scene(features: FrozenVaeLatents, dataset, scene_index
 def prepare_counterfactuals(features: FrozenVaeLatents, dataset, cache_dir: str | Path, count: int,
                             progress: bool = True) -> Path:
     """Encode the counterfactual futures of every scene of ``dataset`` (each scene once, kept in its own file,
-    so an interrupted run resumes where it stopped), then fill ``features`` with those of every sample.
+    so an interrupted run resumes where it stopped and processes sharing the cache split the scenes:
+    :func:`write_scene_files`), then fill ``features`` with those of every sample.
 
     Returns:
         The folder of the per-scene files.
     """
     folder = counterfactual_folder(cache_dir, features, dataset, count)
-    folder.mkdir(parents=True, exist_ok=True)
-    scenes = range(len(dataset.scene_names))
-    for i in tqdm(scenes, desc=f"counterfactual futures ({dataset.split})", unit="scene", disable=not progress):
-        path = folder / f"{dataset.scene_names[i].rsplit('/', 1)[-1]}.safetensors"
-        if not path.is_file():
-            tensors = encode_counterfactual_scene(features, dataset, i, count)
-            atomic_write_bytes(path, save(tensors, metadata={"format": str(FORMAT), "alternatives": str(count)}))
+    write_scene_files(folder, dataset, lambda i: encode_counterfactual_scene(features, dataset, i, count), count,
+                      f"counterfactual futures ({dataset.split})", progress)
     fill_counterfactuals(features, dataset, folder)
     return folder
+
+
+def scene_file(folder: str | Path, dataset, scene_index: int) -> Path:
+    """The file of one scene of ``dataset`` in a per-scene store ``folder``."""
+    return Path(folder) / f"{dataset.scene_names[scene_index].rsplit('/', 1)[-1]}.safetensors"
+
+
+def write_scene_files(folder: Path, dataset, encode: Callable[[int], dict[str, torch.Tensor]], count: int,
+                      desc: str, progress: bool = True, poll: float = 1.0) -> None:
+    """Write the file of every scene of ``dataset`` that ``folder`` lacks, ``encode(scene_index)`` saved whole.
+
+    A scene that another process is encoding (it holds the scene's lock file, ``.NAME.safetensors.lock``) is
+    left to it and waited for after the rest, checked every ``poll`` seconds; it is taken over if that process
+    dies. So `ablate` processes that start together on one cache split its scenes between them.
+    """
+    from dynflowdrive.io.outputs import lock_path, try_lock
+
+    folder.mkdir(parents=True, exist_ok=True)
+    waiting = list(range(len(dataset.scene_names)))
+    with tqdm(total=len(waiting), desc=desc, unit="scene", disable=not progress) as bar:
+        while waiting:
+            busy = []
+            for i in waiting:
+                path = scene_file(folder, dataset, i)
+                if not path.is_file():
+                    with try_lock(lock_path(path)) as owner:
+                        if owner is not None:
+                            busy.append(i)
+                            continue
+                        if not path.is_file():  # not written by the lock's holder just before
+                            metadata = {"format": str(FORMAT), "alternatives": str(count)}
+                            atomic_write_bytes(path, save(encode(i), metadata=metadata))
+                bar.update()
+            if busy:
+                time.sleep(poll)
+            waiting = busy
 
 
 def fill_counterfactuals(features: FrozenVaeLatents, dataset, folder: str | Path) -> int:
@@ -188,8 +222,7 @@ def fill_counterfactuals(features: FrozenVaeLatents, dataset, folder: str | Path
     for scene_index, k in dataset.index:
         if scene_index not in by_scene:
             by_scene.clear()  # the index is scene-major: one scene in memory at a time
-            name = dataset.scene_names[scene_index].rsplit("/", 1)[-1]
-            with safe_open(str(Path(folder) / f"{name}.safetensors"), framework="pt") as handle:
+            with safe_open(str(scene_file(folder, dataset, scene_index)), framework="pt") as handle:
                 by_scene[scene_index] = {key: handle.get_tensor(key) for key in handle.keys()}
         scene = by_scene[scene_index]
         if not bool(scene["valid"][k]):
@@ -265,24 +298,20 @@ def warp_and_encode(features: FrozenVaeLatents, warp, images: torch.Tensor, pose
 def prepare_warped_starts(features: FrozenVaeLatents, warp, dataset, cache_dir: str | Path, count: int,
                           progress: bool = True) -> Path:
     """Encode the warped cameras of every scene of ``dataset`` (each scene once, kept in its own file, so an
-    interrupted run resumes where it stopped), then fill ``features`` with those of every sample (its
-    ``warped_poses`` and the cache under the token plus WARPED_SUFFIX). With ``count``, call it after
+    interrupted run resumes where it stopped and processes sharing the cache split the scenes), then fill
+    ``features`` with those of every sample (its ``warped_poses`` and the cache under the token plus
+    WARPED_SUFFIX). With ``count``, call it after
     :func:`prepare_counterfactuals`: the alternatives' poses are among the teacher-forced ones.
 
     Returns:
         The folder of the per-scene files.
     """
     folder = warped_folder(cache_dir, features, dataset, count, warp.subpoints)
-    folder.mkdir(parents=True, exist_ok=True)
-    scenes = range(len(dataset.scene_names))
-    for i in tqdm(scenes, desc=f"warped cameras ({dataset.split})", unit="scene", disable=not progress):
-        path = folder / f"{dataset.scene_names[i].rsplit('/', 1)[-1]}.safetensors"
-        if path.is_file():
-            with safe_open(str(path), framework="pt") as handle:
-                scene = {key: handle.get_tensor(key) for key in handle.keys()}
-        else:  # encoded now: kept as it is, not read back
-            scene = encode_warped_scene(features, warp, dataset, i, count)
-            atomic_write_bytes(path, save(scene, metadata={"format": str(FORMAT), "alternatives": str(count)}))
+    write_scene_files(folder, dataset, lambda i: encode_warped_scene(features, warp, dataset, i, count), count,
+                      f"warped cameras ({dataset.split})", progress)
+    for i in range(len(dataset.scene_names)):
+        with safe_open(str(scene_file(folder, dataset, i)), framework="pt") as handle:
+            scene = {key: handle.get_tensor(key) for key in handle.keys()}
         for row, k in enumerate(scene["frames"].tolist()):
             token = dataset.token(i, k)
             features.cache[token + WARPED_SUFFIX] = scene["latents"][row]
