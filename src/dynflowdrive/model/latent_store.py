@@ -300,8 +300,8 @@ def prepare_warped_starts(features: FrozenVaeLatents, warp, dataset, cache_dir: 
     """Encode the warped cameras of every scene of ``dataset`` (each scene once, kept in its own file, so an
     interrupted run resumes where it stopped and processes sharing the cache split the scenes), then fill
     ``features`` with those of every sample (its ``warped_poses`` and the cache under the token plus
-    WARPED_SUFFIX). With ``count``, call it after
-    :func:`prepare_counterfactuals`: the alternatives' poses are among the teacher-forced ones.
+    WARPED_SUFFIX). With ``count``, call it after :func:`prepare_counterfactuals`: the alternatives' poses are
+    among the teacher-forced ones.
 
     Returns:
         The folder of the per-scene files.
