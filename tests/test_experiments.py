@@ -200,6 +200,16 @@ def test_run_lock_excludes_a_second_process_and_is_taken_over_from_a_dead_one(tm
     (tmp_path / "b" / ".lock").write_text("999999999")  # no such process
     with run_lock(tmp_path / "b") as mine:
         assert mine
+    # a finished run is anyone's to read, but not while another live process still works on it (its health)
+    (tmp_path / "b" / "metrics.json").write_text("{}")
+    with run_lock(tmp_path / "b") as mine:
+        assert mine
+    (tmp_path / "b" / ".lock").write_text(str(os.getppid()))  # alive, and not this process
+    with run_lock(tmp_path / "b") as mine:
+        assert not mine
+    (tmp_path / "b" / ".lock").write_text(str(os.getpid()))
+    with run_lock(tmp_path / "b") as mine:
+        assert mine
 
 
 def test_tables_only_trains_nothing_and_says_what_is_missing(world, tmp_path, monkeypatch):
