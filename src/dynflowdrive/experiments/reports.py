@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -207,7 +208,7 @@ def bar_chart(table: Table, rows: list[dict], path: Path) -> Path:
     lines = 2 if paired else 1
     fig = Figure(figsize=(1.5 * len(panels) + 0.55 * len(panels) * len(rows), 3.6 + 2.8 * (lines - 1)),
                  layout="constrained")
-    labels = [row["label"].split(" (")[0] for row in rows]
+    labels = [textwrap.fill(row["label"].split(" (")[0], 26) for row in rows]  # a long label must not run off
     for i, (metric, unit) in enumerate(panels):
         ax = fig.add_subplot(lines, len(panels), i + 1)
         means = [row[metric][0] for row in rows]
