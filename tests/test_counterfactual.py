@@ -163,7 +163,7 @@ def test_processes_sharing_a_store_split_its_scenes(tmp_path):
         encoded.append(i)
         return {"x": torch.tensor([i])}
 
-    latent_store.write_scene_files(folder, dataset, encode, 0, "test", progress=False, poll=0.05)
+    latent_store.write_scene_files(folder, dataset, encode, {}, "test", progress=False, poll=0.05)
     assert other.wait(timeout=300) == 0
     assert encoded == [0, 2, 3]  # not scene 1, whose file came from the other process
     assert [int(load_file(latent_store.scene_file(folder, dataset, i))["x"]) for i in range(4)] == [0, 100, 2, 3]

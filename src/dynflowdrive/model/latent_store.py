@@ -168,8 +168,8 @@ def prepare_counterfactuals(features: FrozenVaeLatents, dataset, cache_dir: str 
         The folder of the per-scene files.
     """
     folder = counterfactual_folder(cache_dir, features, dataset, count)
-    write_scene_files(folder, dataset, lambda i: encode_counterfactual_scene(features, dataset, i, count), count,
-                      f"counterfactual futures ({dataset.split})", progress)
+    write_scene_files(folder, dataset, lambda i: encode_counterfactual_scene(features, dataset, i, count),
+                      _store_metadata(count), f"counterfactual futures ({dataset.split})", progress)
     fill_counterfactuals(features, dataset, folder)
     return folder
 
@@ -179,9 +179,15 @@ def scene_file(folder: str | Path, dataset, scene_index: int) -> Path:
     return Path(folder) / f"{dataset.scene_names[scene_index].rsplit('/', 1)[-1]}.safetensors"
 
 
-def write_scene_files(folder: Path, dataset, encode: Callable[[int], dict[str, torch.Tensor]], count: int,
-                      desc: str, progress: bool = True, poll: float = 1.0) -> None:
-    """Write the file of every scene of ``dataset`` that ``folder`` lacks, ``encode(scene_index)`` saved whole.
+def _store_metadata(count: int) -> dict[str, str]:
+    """The header metadata of a per-scene store's files."""
+    return {"format": str(FORMAT), "alternatives": str(count)}
+
+
+def write_scene_files(folder: Path, dataset, encode: Callable[[int], dict[str, torch.Tensor]],
+                      metadata: dict[str, str], desc: str, progress: bool = True, poll: float = 1.0) -> None:
+    """Write the file of every scene of ``dataset`` that ``folder`` lacks: ``encode(scene_index)`` saved whole,
+    with ``metadata`` in its header.
 
     A scene that another process is encoding (it holds the scene's lock file, ``.NAME.safetensors.lock``) is
     left to it and waited for after the rest, checked every ``poll`` seconds; it is taken over if that process
@@ -202,7 +208,6 @@ def write_scene_files(folder: Path, dataset, encode: Callable[[int], dict[str, t
                             busy.append(i)
                             continue
                         if not path.is_file():  # not written by the lock's holder just before
-                            metadata = {"format": str(FORMAT), "alternatives": str(count)}
                             atomic_write_bytes(path, save(encode(i), metadata=metadata))
                 bar.update()
             if busy:
@@ -307,8 +312,8 @@ def prepare_warped_starts(features: FrozenVaeLatents, warp, dataset, cache_dir: 
         The folder of the per-scene files.
     """
     folder = warped_folder(cache_dir, features, dataset, count, warp.subpoints)
-    write_scene_files(folder, dataset, lambda i: encode_warped_scene(features, warp, dataset, i, count), count,
-                      f"warped cameras ({dataset.split})", progress)
+    write_scene_files(folder, dataset, lambda i: encode_warped_scene(features, warp, dataset, i, count),
+                      _store_metadata(count), f"warped cameras ({dataset.split})", progress)
     for i in range(len(dataset.scene_names)):
         with safe_open(str(scene_file(folder, dataset, i)), framework="pt") as handle:
             scene = {key: handle.get_tensor(key) for key in handle.keys()}
