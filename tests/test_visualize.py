@@ -237,11 +237,16 @@ def test_world_health_command_writes_its_figures_and_keeps_foreign_files(flow_ru
     assert 0.0 <= health["nstar_changed"] <= 1.0 and "rendered_ranking" not in health  # only when asked for
     rendered = tmp_path / "rendered.json"
     assert main(["world-health", "--checkpoint", str(flow_run.path), "--data", str(flow_run.root), "--limit", "6",
-                 "--batch-size", "3", "--rendered", "2", "--perturbation-oracle", "--out", str(rendered),
-                 "--quiet"]) == 0
+                 "--batch-size", "3", "--rendered", "2", "--perturbation-oracle", "--selection-sweep",
+                 "--out", str(rendered), "--quiet"]) == 0
     printed = capsys.readouterr().out
     assert "rendered ranking" in printed and "each perturbation against its rendered future" in printed
     again = json.loads(rendered.read_text())
+    assert "selection_sweep" not in health and "| λ_rec | λ_θ |" in printed
+    sweep = {(row["rec_weight"], row["stability_weight"]): row for row in again["selection_sweep"]}
+    assert len(sweep) == 30 and sweep[0.0, 0.0]["nstar_changed"] == 0.0  # no world term: the L2-closest mode
+    selection = flow_run.config.selection  # the run's own weights give the run's own n*
+    assert sweep[selection.rec_weight, selection.stability_weight]["nstar_changed"] == health["nstar_changed"]
     assert 0.0 <= again["rendered_ranking"] <= 1.0
     oracle = again["perturbation_oracle"]
     assert {"left", "right", "slower", "faster"} <= set(oracle) <= set(health["counterfactual_by_kind"])

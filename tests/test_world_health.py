@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 import torch
 
-from dynflowdrive.config import WorldModelConfig
+from dynflowdrive.config import SelectionConfig, WorldModelConfig
 from dynflowdrive.evaluation.world_health import (
     PERTURBATIONS,
+    HealthAccumulator,
     auroc,
     bootstrap_interval,
     counterfactual_errors,
@@ -55,6 +56,33 @@ def test_auroc_pairs_and_interval_on_hand_values():
     # modes 0 and 2 are within 0.3 m of ADE and differ in safety; 1 is far; 3 is as unsafe as 0
     unsafe, safe = similar_pairs(np.array([1.0, 2.0, 1.2, 1.1]), np.array([True, False, False, True]))
     assert sorted(zip(unsafe.tolist(), safe.tolist(), strict=True)) == [(0, 2), (3, 2)]
+
+
+def test_the_selection_sweep_counts_where_n_star_moves_and_how_safe_it_is():
+    # two modes per sample, mode 0 the L2-closest everywhere. A: a stability gap of 1 rad against 0.1 m of L2,
+    # its closest mode the unsafe one. B: a reconstruction gap of 1 against 0.5 m, its other mode unsafe. C, D: no gap.
+    errors = np.array([[1.0, 1.1], [1.0, 1.5], [0.5, 2.0], [0.5, 2.0]])
+    rec = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    s = np.array([[1.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    unsafe = np.array([[True, False], [False, True], [False, False], [False, False]])
+    accumulator = HealthAccumulator(cell_size=0.5)
+    accumulator.criterion_terms.append((errors[:2], rec[:2], s[:2], unsafe[:2], np.zeros(2, np.int64)))
+    accumulator.criterion_terms.append((errors[2:], rec[2:], s[2:], unsafe[2:], np.zeros(2, np.int64)))
+    sweep = accumulator.selection_sweep(SelectionConfig(), rec_weights=(0.0, 1.0), stability_weights=(0.0, 0.3))
+    cells = {(row["rec_weight"], row["stability_weight"]): row for row in sweep}
+    assert len(sweep) == 4 and cells[0.0, 0.0]["changed"] == 0 and not cells[0.0, 0.0]["meets_target"]
+    safer = cells[0.0, 0.3]  # A moves (1.3 > 1.1) to its safe mode
+    assert (safer["changed"], safer["nstar_unsafe"], safer["closest_unsafe"]) == (1, 0, 1)
+    assert safer["nstar_changed"] == 0.25 and safer["unsafe_difference"] == pytest.approx(-25.0)
+    assert safer["meets_target"]
+    worse = cells[1.0, 0.0]  # B moves (2.0 > 1.5) to its unsafe mode
+    assert (worse["changed"], worse["nstar_unsafe"], worse["closest_unsafe"]) == (1, 1, 0)
+    assert worse["unsafe_difference"] == pytest.approx(25.0) and not worse["meets_target"]
+    low, high = worse["unsafe_difference_ci95"]
+    assert 0.0 <= low <= 25.0 <= high <= 100.0
+    both = cells[1.0, 0.3]  # both move: 50 % of samples, beyond the target's 30 %
+    assert both["changed"] == 2 and both["unsafe_difference"] == 0.0 and not both["meets_target"]
+    assert HealthAccumulator(cell_size=0.5).selection_sweep(SelectionConfig()) == []
 
 
 def test_family_ranking_on_hand_values():

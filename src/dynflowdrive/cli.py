@@ -261,6 +261,7 @@ def cmd_visualize(args: argparse.Namespace) -> int:
 def cmd_world_health(args: argparse.Namespace) -> int:
     """Whether a run's flow world model can steer the selection, measured on a split."""
     from dynflowdrive.evaluation.world_health import (
+        format_selection_sweep,
         format_world_health,
         world_health_of_checkpoint,
         write_world_health,
@@ -271,8 +272,11 @@ def cmd_world_health(args: argparse.Namespace) -> int:
         check_file_output(args.out, args.overwrite, "world-health JSON")  # before any work
     health = world_health_of_checkpoint(args.checkpoint, args.data, args.split, args.batch_size, args.limit,
                                         progress=not args.quiet, rendered=args.rendered,
-                                        perturbation_oracle=args.perturbation_oracle)
+                                        perturbation_oracle=args.perturbation_oracle,
+                                        selection_sweep=args.selection_sweep)
     print(format_world_health(health))
+    if health.get("selection_sweep"):
+        print(format_selection_sweep(health["selection_sweep"]))
     if args.out is not None:
         print(f"wrote {write_world_health(health, args.out)}")
     return 0
@@ -532,6 +536,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--perturbation-oracle", action="store_true",
                    help="also render the future of every perturbation of counterfactual_ranking and report "
                    "perturbation_oracle: per kind, the ranking had the field predicted the rendered effect")
+    p.add_argument("--selection-sweep", action="store_true",
+                   help="also report selection_sweep: how often n* leaves the L2-closest mode, and how safe it is "
+                   "then, for a grid of the criterion's weights (lambda_rec, lambda_theta) on the same modes; "
+                   "tune them on val, never on test")
     p.add_argument("--overwrite", action="store_true", help="replace an --out file dynflowdrive did not write")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_world_health)

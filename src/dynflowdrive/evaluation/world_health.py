@@ -29,6 +29,12 @@ t + delta:
   with a bootstrap 95 % interval (BOOTSTRAP resamples of the pairs, seeded) and the number of pairs.
 - ``nstar_changed``: the share of samples whose n* is not the L2-closest mode; on those samples the unsafe
   rates of n* and of the L2-closest mode (``nstar_unsafe``, ``closest_unsafe``).
+- ``selection_sweep`` (with ``selection_sweep``): the same n* figures had the criterion weighed its world terms
+  otherwise, for every pair of ``SWEEP_REC_WEIGHTS`` x ``SWEEP_STABILITY_WEIGHTS`` (lambda_rec, lambda_theta), with
+  the run's L_traj metric, lambda_traj and normalisation, on the same planner modes and world terms
+  (:meth:`HealthAccumulator.selection_sweep`). It is where the criterion's weights are tuned, on val: the planner's
+  modes are those of the trained run, so it reads what each weighting would pick, not what a run trained with it
+  would have learnt.
 - ``rendered_ranking`` (with ``rendered`` alternatives, the synthetic world only): the world renders what each
   of ``rendered`` alternative trajectories of the counterfactual family (``data/synthetic/counterfactual.py``)
   would have led to at t + delta; over the GT and the alternatives, the share of ordered pairs (a, b) in which
@@ -70,7 +76,7 @@ from dynflowdrive.losses import trajectory_distance
 from dynflowdrive.metrics.open_loop import vad_collisions
 from dynflowdrive.model.ego_warp import PixelSource
 from dynflowdrive.model.world_features import latent_spread
-from dynflowdrive.selection import reconstruction_error
+from dynflowdrive.selection import reconstruction_error, trajectory_error
 
 FORMAT = "dynflowdrive world-health v1"
 LATERAL_SHIFT, SHIFT_SECONDS = 2.0, 3.0  # metres at 3 s, growing linearly in time
@@ -79,6 +85,9 @@ PERTURBATIONS = ("left", "right", "slower", "faster", "other")
 NOISE_DRAWS = 4
 SIMILAR_ADE = 0.3  # metres: mode pairs of "similar geometric error"
 BOOTSTRAP = 1000
+SWEEP_REC_WEIGHTS = (0.0, 0.1, 0.3, 1.0, 3.0)  # lambda_rec
+SWEEP_STABILITY_WEIGHTS = (0.0, 0.03, 0.1, 0.3, 1.0, 3.0)  # lambda_theta
+NSTAR_TARGET = (0.05, 0.30)  # the share of samples whose n* may leave the L2-closest mode
 TARGETS = {"latent_change": 0.1, "rollout_skill": 0.2, "counterfactual_ranking": 0.8, "mode_spread_s": 1e-2,
            "safety_auroc_s": 0.6}
 
@@ -342,6 +351,8 @@ class HealthAccumulator:
     changed: list[bool] = field(default_factory=list)
     nstar_unsafe: list[bool] = field(default_factory=list)
     closest_unsafe: list[bool] = field(default_factory=list)
+    # per batch, over its scored samples: L_traj, L_rec and S per mode (B', M), unsafe (B', M), the L2-closest (B',)
+    criterion_terms: list[tuple[np.ndarray, ...]] = field(default_factory=list)
     family: list[float] = field(default_factory=list)
     effects: dict[str, list[float]] = field(default_factory=dict)
     oracle: dict[str, dict[str, list[float]]] = field(default_factory=lambda: {k: {} for k in PERTURBATIONS})
@@ -368,7 +379,7 @@ class HealthAccumulator:
     def update(self, batch: Batch, trajectories: Tensor, stability: Tensor, reconstruction: Tensor,
                z_t: Tensor, z_next: Tensor, selected: Tensor, closest: Tensor, gt_final: Tensor,
                counterfactual: Tensor, noise_stability: Tensor, noise_reconstruction: Tensor,
-               margins: tuple[Tensor, Tensor] | None = None) -> None:
+               margins: tuple[Tensor, Tensor] | None = None, mode_errors: Tensor | None = None) -> None:
         """Add one batch.
 
         Args:
@@ -385,6 +396,7 @@ class HealthAccumulator:
             noise_stability: (R, B) S of mode 0 over R noise draws.
             noise_reconstruction: (R, B) its L_rec over the same draws.
             margins: :func:`ranking_margins` of the perturbations, (B, P) each, or None.
+            mode_errors: (B, M) the criterion's L_traj of the modes, kept for :meth:`selection_sweep`, or None.
         """
         valid = _scored(batch)
         if not valid.any():
@@ -422,6 +434,52 @@ class HealthAccumulator:
         self.changed += changed.tolist()
         self.nstar_unsafe += unsafe[rows, star][changed].tolist()
         self.closest_unsafe += unsafe[rows, near][changed].tolist()
+        if mode_errors is not None:
+            self.criterion_terms.append((mode_errors[keep].double().numpy(), rec, s, unsafe, near))
+
+    def selection_sweep(self, selection, rec_weights=SWEEP_REC_WEIGHTS,
+                        stability_weights=SWEEP_STABILITY_WEIGHTS) -> list[dict]:
+        """n* under other criterion weights, one entry per (lambda_rec, lambda_theta), on the kept terms.
+
+        Args:
+            selection: the run's ``SelectionConfig``: its trajectory weight and normalisation are kept.
+            rec_weights: the grid's lambda_rec.
+            stability_weights: its lambda_theta.
+        Returns:
+            per pair: the weights, ``nstar_changed`` and ``changed`` (samples), ``nstar_unsafe`` and
+            ``closest_unsafe`` (how many of those samples each mode is unsafe on), ``unsafe_difference`` (n*'s
+            unsafe rate minus the L2-closest mode's over all samples, percentage points) with a bootstrap 95 %
+            interval over samples (``unsafe_difference_ci95``), and ``meets_target``: n* moves on a share within
+            NSTAR_TARGET and is unsafe on no more samples than the L2-closest mode.
+        """
+        from dynflowdrive.selection import selection_criterion
+
+        if not self.criterion_terms:
+            return []
+        errors, rec, s, unsafe, near = (np.concatenate(parts) for parts in zip(*self.criterion_terms, strict=True))
+        rows = np.arange(len(near))
+        rng = np.random.default_rng(0)
+        picks = rng.integers(0, len(near), (BOOTSTRAP, len(near)))
+        sweep = []
+        for rec_weight in rec_weights:
+            for stability_weight in stability_weights:
+                values = selection_criterion("l2_rec_stability", *(torch.from_numpy(a) for a in (errors, rec, s)),
+                                             traj_weight=selection.traj_weight, rec_weight=rec_weight,
+                                             stability_weight=stability_weight, normalise=selection.normalise)
+                star = values.argmin(dim=1).numpy()
+                changed = star != near
+                worse = unsafe[rows, star].astype(float) - unsafe[rows, near]  # (S,) in {-1, 0, 1}
+                low, high = np.percentile(100 * worse[picks].mean(axis=1), [2.5, 97.5])
+                share = float(changed.mean())
+                star_unsafe = int(unsafe[rows, star][changed].sum())
+                near_unsafe = int(unsafe[rows, near][changed].sum())
+                sweep.append({"rec_weight": rec_weight, "stability_weight": stability_weight, "nstar_changed": share,
+                              "changed": int(changed.sum()), "nstar_unsafe": star_unsafe,
+                              "closest_unsafe": near_unsafe, "unsafe_difference": float(100 * worse.mean()),
+                              "unsafe_difference_ci95": [float(low), float(high)],
+                              "meets_target": bool(NSTAR_TARGET[0] <= share <= NSTAR_TARGET[1]
+                                                   and star_unsafe <= near_unsafe)})
+        return sweep
 
     def compute(self) -> dict:
         """The health figures (NaN where no sample allows one) and ``samples``."""
@@ -547,6 +605,19 @@ def format_world_health(health: dict) -> str:
           if "perturbation_oracle" in health else [])])
 
 
+def format_selection_sweep(sweep: list[dict]) -> str:
+    """``selection_sweep`` as a markdown table: per (lambda_rec, lambda_theta), how often n* moves, how safe it is."""
+    lines = ["| λ_rec | λ_θ | n* moved (% of samples) | unsafe there: n* / L2-closest | n* − L2-closest unsafe, "
+             "pp [95 % bootstrap] | within target |", "|---|---|---|---|---|---|"]
+    for row in sweep:
+        low, high = row["unsafe_difference_ci95"]
+        lines.append(f"| {row['rec_weight']:g} | {row['stability_weight']:g} | {100 * row['nstar_changed']:.1f} "
+                     f"({row['changed']}) | {row['nstar_unsafe']} / {row['closest_unsafe']} | "
+                     f"{row['unsafe_difference']:+.2f} [{low:+.2f}, {high:+.2f}] | "
+                     f"{'yes' if row['meets_target'] else 'no'} |")
+    return "\n".join(lines)
+
+
 @torch.inference_mode()
 def measure_batch(flow, planner, batch: Batch, accumulator: HealthAccumulator, times: Tensor,
                   output=None, rendered: RenderedFutures | None = None,
@@ -566,6 +637,8 @@ def measure_batch(flow, planner, batch: Batch, accumulator: HealthAccumulator, t
                         with_flow_loss=False, generator=generator)
     selected, closest = selected_modes(config, batch, output, terms)
     gt, world = batch.gt_trajectory, flow.world_model
+    mode_errors = trajectory_error(output.trajectories.detach(), gt, batch.gt_trajectory_mask,
+                                   config.selection.trajectory_metric)
     counterfactual, finals = counterfactual_errors(world, terms.z_t, terms.z_next, gt,
                                                    batch_perturbations(batch, times), generator, terms.source)
     if perturbed is not None:
@@ -578,7 +651,7 @@ def measure_batch(flow, planner, batch: Batch, accumulator: HealthAccumulator, t
     noise_rec = torch.stack([reconstruction_error(draw.final, terms.z_next)[:, 0] for draw in draws])
     accumulator.update(batch, output.trajectories, terms.stability, terms.reconstruction, terms.z_t, terms.z_next,
                        selected, closest, finals[:, 0], counterfactual, noise_s, noise_rec,
-                       ranking_margins(finals, terms.z_next))
+                       ranking_margins(finals, terms.z_next), mode_errors)
     if rendered is not None:
         conditions = torch.cat([gt[:, None], rendered.trajectories.to(gt.dtype)], dim=1)  # (B, 1 + A, T, 3)
         finals = world.rollout(terms.z_t, conditions, world.condition(terms.z_t, conditions, terms.source),
@@ -590,7 +663,7 @@ def measure_batch(flow, planner, batch: Batch, accumulator: HealthAccumulator, t
 
 def world_health_of_checkpoint(checkpoint: str | Path, data: str | Path, split: str = "val", batch_size: int = 16,
                                limit: int | None = None, progress: bool = True, rendered: int = 0,
-                               perturbation_oracle: bool = False) -> dict:
+                               perturbation_oracle: bool = False, selection_sweep: bool = False) -> dict:
     """The health figures of a run's flow world model on a split of a synthetic dataset.
 
     Args:
@@ -604,6 +677,7 @@ def world_health_of_checkpoint(checkpoint: str | Path, data: str | Path, split: 
             ``features: vae`` (read with the queries of t) or ``grid``.
         perturbation_oracle: also render the future of each of ``counterfactual_ranking``'s perturbations and
             report ``perturbation_oracle``; the same features as ``rendered``.
+        selection_sweep: also report ``selection_sweep``, n* under the grid of criterion weights.
     Raises:
         UserError: no flow world model beside the checkpoint, an empty split, or ``rendered`` for features the
             rendered futures cannot be read with.
@@ -646,7 +720,10 @@ def world_health_of_checkpoint(checkpoint: str | Path, data: str | Path, split: 
                     perturbed = render_trajectories(dataset, indices, flow.features, output.scene,
                                                     batch_perturbations(batch, times).numpy())
         measure_batch(flow, planner, batch, accumulator, times, output, futures, perturbed)
-    return accumulator.compute()
+    health = accumulator.compute()
+    if selection_sweep and health["samples"]:
+        health["selection_sweep"] = accumulator.selection_sweep(config.selection)
+    return health
 
 
 def write_world_health(health: dict, path: str | Path) -> Path:
