@@ -74,10 +74,13 @@ def test_the_selection_sweep_counts_where_n_star_moves_and_how_safe_it_is():
     safer = cells[0.0, 0.3]  # A moves (1.3 > 1.1) to its safe mode
     assert (safer["changed"], safer["nstar_unsafe"], safer["closest_unsafe"]) == (1, 0, 1)
     assert safer["nstar_changed"] == 0.25 and safer["unsafe_difference"] == pytest.approx(-25.0)
-    assert safer["meets_target"]
+    assert safer["meets_target"] and safer["unsafe_per_move"] == -1.0
+    # shuffled across A's two modes, its S moves n* on the draws that keep the order: always to the safe mode
+    assert safer["control_unsafe_per_move"] == -1.0 and 0.0 < safer["control_nstar_changed"] < 0.25
     worse = cells[1.0, 0.0]  # B moves (2.0 > 1.5) to its unsafe mode
     assert (worse["changed"], worse["nstar_unsafe"], worse["closest_unsafe"]) == (1, 1, 0)
     assert worse["unsafe_difference"] == pytest.approx(25.0) and not worse["meets_target"]
+    assert worse["unsafe_per_move"] == 1.0 and worse["control_unsafe_per_move"] == 1.0
     low, high = worse["unsafe_difference_ci95"]
     assert 0.0 <= low <= 25.0 <= high <= 100.0
     both = cells[1.0, 0.3]  # both move: 50 % of samples, beyond the target's 30 %

@@ -87,6 +87,7 @@ SIMILAR_ADE = 0.3  # metres: mode pairs of "similar geometric error"
 BOOTSTRAP = 1000
 SWEEP_REC_WEIGHTS = (0.0, 0.1, 0.3, 1.0, 3.0)  # lambda_rec
 SWEEP_STABILITY_WEIGHTS = (0.0, 0.03, 0.1, 0.3, 1.0, 3.0)  # lambda_theta
+CONTROL_DRAWS = 20  # the selection sweep's shuffles of the world terms across a sample's modes
 NSTAR_TARGET = (0.05, 0.30)  # the share of samples whose n* may leave the L2-closest mode
 TARGETS = {"latent_change": 0.1, "rollout_skill": 0.2, "counterfactual_ranking": 0.8, "mode_spread_s": 1e-2,
            "safety_auroc_s": 0.6}
@@ -441,6 +442,11 @@ class HealthAccumulator:
                         stability_weights=SWEEP_STABILITY_WEIGHTS) -> list[dict]:
         """n* under other criterion weights, one entry per (lambda_rec, lambda_theta), on the kept terms.
 
+        Each entry has a control: the same weights on world terms that know nothing, each sample's (L_rec, S)
+        pairs shuffled across its modes (CONTROL_DRAWS seeded shuffles). Moving away from the L2-closest mode
+        tends to make n* less safe whatever moves it; the control says how much, so that a world term's own
+        effect reads as the difference.
+
         Args:
             selection: the run's ``SelectionConfig``: its trajectory weight and normalisation are kept.
             rec_weights: the grid's lambda_rec.
@@ -449,36 +455,43 @@ class HealthAccumulator:
             per pair: the weights, ``nstar_changed`` and ``changed`` (samples), ``nstar_unsafe`` and
             ``closest_unsafe`` (how many of those samples each mode is unsafe on), ``unsafe_difference`` (n*'s
             unsafe rate minus the L2-closest mode's over all samples, percentage points) with a bootstrap 95 %
-            interval over samples (``unsafe_difference_ci95``), and ``meets_target``: n* moves on a share within
-            NSTAR_TARGET and is unsafe on no more samples than the L2-closest mode.
+            interval over samples (``unsafe_difference_ci95``), ``unsafe_per_move`` ((nstar_unsafe -
+            closest_unsafe) / changed), the control's ``control_nstar_changed`` and ``control_unsafe_per_move``
+            (pooled over its shuffles), and ``meets_target``: n* moves on a share within NSTAR_TARGET and is
+            unsafe on no more samples than the L2-closest mode.
         """
-        from dynflowdrive.selection import selection_criterion
-
         if not self.criterion_terms:
             return []
         errors, rec, s, unsafe, near = (np.concatenate(parts) for parts in zip(*self.criterion_terms, strict=True))
-        rows = np.arange(len(near))
         rng = np.random.default_rng(0)
         picks = rng.integers(0, len(near), (BOOTSTRAP, len(near)))
+        order = np.argsort(rng.random((CONTROL_DRAWS, *rec.shape)), axis=2)  # (R, S, M) a shuffle per sample
+        shuffled = [np.take_along_axis(term[None], order, axis=2).reshape(-1, term.shape[1]) for term in (rec, s)]
+        control = (np.tile(errors, (CONTROL_DRAWS, 1)), *shuffled, np.tile(near, CONTROL_DRAWS),
+                   np.tile(unsafe, (CONTROL_DRAWS, 1)))
         sweep = []
         for rec_weight in rec_weights:
             for stability_weight in stability_weights:
-                values = selection_criterion("l2_rec_stability", *(torch.from_numpy(a) for a in (errors, rec, s)),
-                                             traj_weight=selection.traj_weight, rec_weight=rec_weight,
-                                             stability_weight=stability_weight, normalise=selection.normalise)
-                star = values.argmin(dim=1).numpy()
-                changed = star != near
-                worse = unsafe[rows, star].astype(float) - unsafe[rows, near]  # (S,) in {-1, 0, 1}
+                weights = (selection, rec_weight, stability_weight)
+                star_unsafe, near_unsafe = _moved_unsafe(_winners(*weights, errors, rec, s), near, unsafe)
+                control_unsafe, control_near = _moved_unsafe(_winners(*weights, *control[:3]), *control[3:])
+                changed, control_changed = ~np.isnan(star_unsafe), ~np.isnan(control_unsafe)
+                worse = np.nan_to_num(star_unsafe - near_unsafe)  # (S,) in {-1, 0, 1}; 0 where n* stays
                 low, high = np.percentile(100 * worse[picks].mean(axis=1), [2.5, 97.5])
-                share = float(changed.mean())
-                star_unsafe = int(unsafe[rows, star][changed].sum())
-                near_unsafe = int(unsafe[rows, near][changed].sum())
+                share, moves = float(changed.mean()), int(changed.sum())
+                star_count, near_count = int(star_unsafe[changed].sum()), int(near_unsafe[changed].sum())
+                control_moves = int(control_changed.sum())
+                control_worse = float((control_unsafe - control_near)[control_changed].sum())
                 sweep.append({"rec_weight": rec_weight, "stability_weight": stability_weight, "nstar_changed": share,
-                              "changed": int(changed.sum()), "nstar_unsafe": star_unsafe,
-                              "closest_unsafe": near_unsafe, "unsafe_difference": float(100 * worse.mean()),
+                              "changed": moves, "nstar_unsafe": star_count, "closest_unsafe": near_count,
+                              "unsafe_difference": float(100 * worse.mean()),
                               "unsafe_difference_ci95": [float(low), float(high)],
+                              "unsafe_per_move": (star_count - near_count) / moves if moves else float("nan"),
+                              "control_nstar_changed": float(control_changed.mean()),
+                              "control_unsafe_per_move": control_worse / control_moves if control_moves
+                              else float("nan"),
                               "meets_target": bool(NSTAR_TARGET[0] <= share <= NSTAR_TARGET[1]
-                                                   and star_unsafe <= near_unsafe)})
+                                                   and star_count <= near_count)})
         return sweep
 
     def compute(self) -> dict:
@@ -519,6 +532,25 @@ class HealthAccumulator:
                                              if values.get("ratio")}
         result["targets"] = TARGETS
         return result
+
+
+def _winners(selection, rec_weight: float, stability_weight: float, errors: np.ndarray, rec: np.ndarray,
+             s: np.ndarray) -> np.ndarray:
+    """(S,) n* under these criterion weights, from the terms (S, M) of S samples (the run's L_traj metric, lambda_traj
+    and normalisation from ``selection``)."""
+    from dynflowdrive.selection import selection_criterion, winner_mode
+
+    return winner_mode(selection_criterion(
+        "l2_rec_stability", *(torch.from_numpy(a) for a in (errors, rec, s)), traj_weight=selection.traj_weight,
+        rec_weight=rec_weight, stability_weight=stability_weight, normalise=selection.normalise)).numpy()
+
+
+def _moved_unsafe(star: np.ndarray, near: np.ndarray, unsafe: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Whether n* ``star`` and the L2-closest mode ``near`` (S,) are unsafe (``unsafe`` (S, M)), as 0/1 floats (S,)
+    each, NaN where n* is the L2-closest mode."""
+    rows = np.arange(len(near))
+    moved = star != near
+    return (np.where(moved, unsafe[rows, star], np.nan), np.where(moved, unsafe[rows, near], np.nan))
 
 
 def _oracle(values: dict[str, list[float]], scale: float) -> dict:
@@ -608,12 +640,14 @@ def format_world_health(health: dict) -> str:
 def format_selection_sweep(sweep: list[dict]) -> str:
     """``selection_sweep`` as a markdown table: per (lambda_rec, lambda_theta), how often n* moves, how safe it is."""
     lines = ["| λ_rec | λ_θ | n* moved (% of samples) | unsafe there: n* / L2-closest | n* − L2-closest unsafe, "
-             "pp [95 % bootstrap] | within target |", "|---|---|---|---|---|---|"]
+             "pp [95 % bootstrap] | per move: world terms / shuffled (moved %) | within target |",
+             "|---|---|---|---|---|---|---|"]
     for row in sweep:
         low, high = row["unsafe_difference_ci95"]
         lines.append(f"| {row['rec_weight']:g} | {row['stability_weight']:g} | {100 * row['nstar_changed']:.1f} "
                      f"({row['changed']}) | {row['nstar_unsafe']} / {row['closest_unsafe']} | "
-                     f"{row['unsafe_difference']:+.2f} [{low:+.2f}, {high:+.2f}] | "
+                     f"{row['unsafe_difference']:+.2f} [{low:+.2f}, {high:+.2f}] | {row['unsafe_per_move']:+.2f} / "
+                     f"{row['control_unsafe_per_move']:+.2f} ({100 * row['control_nstar_changed']:.1f}) | "
                      f"{'yes' if row['meets_target'] else 'no'} |")
     return "\n".join(lines)
 
