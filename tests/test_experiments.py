@@ -188,28 +188,37 @@ def test_the_main_report_quotes_the_suites_seed_noise_beside_its_one_seed(tmp_pa
 
 def test_run_lock_excludes_a_second_process_and_is_taken_over_from_a_dead_one(tmp_path):
     import os
+    import subprocess
+    import sys
 
     from dynflowdrive.experiments.runs import run_lock
 
     with run_lock(tmp_path / "a") as mine:
         assert mine and (tmp_path / "a" / ".lock").read_text() == str(os.getpid())
-        with run_lock(tmp_path / "a") as other:  # the same pid is alive: the run is busy
+        with run_lock(tmp_path / "a") as other:  # held: the run is busy, even to this process
             assert not other
     assert not (tmp_path / "a" / ".lock").exists()
     (tmp_path / "b").mkdir()
-    (tmp_path / "b" / ".lock").write_text("999999999")  # no such process
+    (tmp_path / "b" / ".lock").write_text("999999999")  # a file left behind, no holder
     with run_lock(tmp_path / "b") as mine:
         assert mine
-    # a finished run is anyone's to read, but not while another live process still works on it (its health)
+    # a finished run too is busy while another process holds it (its world-health figures come after the metrics)
     (tmp_path / "b" / "metrics.json").write_text("{}")
-    with run_lock(tmp_path / "b") as mine:
-        assert mine
-    (tmp_path / "b" / ".lock").write_text(str(os.getppid()))  # alive, and not this process
-    with run_lock(tmp_path / "b") as mine:
-        assert not mine
-    (tmp_path / "b" / ".lock").write_text(str(os.getpid()))
-    with run_lock(tmp_path / "b") as mine:
-        assert mine
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time\nfrom pathlib import Path\nfrom dynflowdrive.experiments.runs import run_lock\n"
+        f"with run_lock(Path({str(tmp_path / 'b')!r})) as mine:\n    print(mine, flush=True)\n    time.sleep(60)")],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "True"
+        with run_lock(tmp_path / "b") as mine:
+            assert not mine
+        holder.kill()  # SIGKILL: no cleanup, the kernel frees the lock
+        holder.wait()
+        with run_lock(tmp_path / "b") as mine:
+            assert mine
+    finally:
+        holder.kill()
+        holder.wait()
 
 
 def test_tables_only_trains_nothing_and_says_what_is_missing(world, tmp_path, monkeypatch):

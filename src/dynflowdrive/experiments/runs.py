@@ -201,47 +201,15 @@ def rescored(record: dict, data_root: Path, config: Config, done: Path) -> dict:
 
 @contextmanager
 def run_lock(folder: Path):
-    """Whether this process may work on the run in ``folder``: a lock file holding the owner's pid, taken
-    over when that process is gone. Several `ablate` processes (one thread each) can share a suite. A finished
-    run (its ``metrics.json``) is anyone's to read, unless another process is still at work on it (its
-    world-health figures come after the metrics)."""
-    import os
+    """Whether this process may work on the run in ``folder``, held for the block: ``io.outputs.try_lock`` on
+    ``folder/.lock``, which the kernel frees when its holder dies. Several `ablate` processes (one thread each) can
+    share a suite; a run another one holds, training it or computing a finished run's world-health figures, is
+    busy."""
+    from dynflowdrive.io.outputs import try_lock
 
     folder.mkdir(parents=True, exist_ok=True)
-    lock = folder / ".lock"
-    if (folder / "metrics.json").is_file():
-        yield _live_owner(lock) in (None, os.getpid())
-        return
-    for _ in range(2):
-        try:
-            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            if _live_owner(lock) is None:
-                lock.unlink(missing_ok=True)  # its owner died: take it over
-                continue
-            yield False
-            return
-        os.write(fd, str(os.getpid()).encode())
-        os.close(fd)
-        try:
-            yield True
-        finally:
-            lock.unlink(missing_ok=True)
-        return
-    yield False
-
-
-def _live_owner(lock: Path) -> int | None:
-    """The pid the lock file ``lock`` holds while that process lives (0 while the file is being written);
-    None without a file or a living owner."""
-    import os
-
-    try:
-        owner = int(lock.read_text() or 0)
-        os.kill(owner, 0)
-    except (ValueError, ProcessLookupError, FileNotFoundError):
-        return None
-    return owner
+    with try_lock(folder / ".lock") as holder:
+        yield holder is None
 
 
 def trunk_overrides(scale: str, data_root: Path, out: Path, progress: bool) -> tuple[str, ...]:
