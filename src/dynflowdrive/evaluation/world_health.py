@@ -88,6 +88,7 @@ BOOTSTRAP = 1000
 SWEEP_REC_WEIGHTS = (0.0, 0.1, 0.3, 1.0, 3.0)  # lambda_rec
 SWEEP_STABILITY_WEIGHTS = (0.0, 0.03, 0.1, 0.3, 1.0, 3.0)  # lambda_theta
 CONTROL_DRAWS = 20  # the selection sweep's shuffles of the world terms across a sample's modes
+CONTROL_SCALES, CONTROL_STEPS = (-12.0, 8.0), 14  # log2 of its weights' scale, bisected for the same share
 NSTAR_TARGET = (0.05, 0.30)  # the share of samples whose n* may leave the L2-closest mode
 TARGETS = {"latent_change": 0.1, "rollout_skill": 0.2, "counterfactual_ranking": 0.8, "mode_spread_s": 1e-2,
            "safety_auroc_s": 0.6}
@@ -442,9 +443,10 @@ class HealthAccumulator:
                         stability_weights=SWEEP_STABILITY_WEIGHTS) -> list[dict]:
         """n* under other criterion weights, one entry per (lambda_rec, lambda_theta), on the kept terms.
 
-        Each entry has a control: the same weights on world terms that know nothing, each sample's (L_rec, S)
-        pairs shuffled across its modes (CONTROL_DRAWS seeded shuffles). Moving away from the L2-closest mode
-        tends to make n* less safe whatever moves it; the control says how much, so that a world term's own
+        Each entry has a control: world terms that know nothing, each sample's (L_rec, S) pairs shuffled across
+        its modes (CONTROL_DRAWS seeded shuffles), weighed in the entry's ratio and scaled (CONTROL_SCALES) so that
+        they move n* on as many samples as the entry does. Moving away from the L2-closest mode tends to make n*
+        less safe whatever moves it; the control says how much at the same share, so that a world term's own
         effect reads as the difference.
 
         Args:
@@ -456,9 +458,9 @@ class HealthAccumulator:
             ``closest_unsafe`` (how many of those samples each mode is unsafe on), ``unsafe_difference`` (n*'s
             unsafe rate minus the L2-closest mode's over all samples, percentage points) with a bootstrap 95 %
             interval over samples (``unsafe_difference_ci95``), ``unsafe_per_move`` ((nstar_unsafe -
-            closest_unsafe) / changed), the control's ``control_nstar_changed`` and ``control_unsafe_per_move``
-            (pooled over its shuffles), and ``meets_target``: n* moves on a share within NSTAR_TARGET and is
-            unsafe on no more samples than the L2-closest mode.
+            closest_unsafe) / changed), the control's ``control_nstar_changed`` (near ``nstar_changed``) and
+            ``control_unsafe_per_move`` (pooled over its shuffles), and ``meets_target``: n* moves on a share
+            within NSTAR_TARGET and is unsafe on no more samples than the L2-closest mode.
         """
         if not self.criterion_terms:
             return []
@@ -474,8 +476,10 @@ class HealthAccumulator:
             for stability_weight in stability_weights:
                 weights = (selection, rec_weight, stability_weight)
                 star_unsafe, near_unsafe = _moved_unsafe(_winners(*weights, errors, rec, s), near, unsafe)
-                control_unsafe, control_near = _moved_unsafe(_winners(*weights, *control[:3]), *control[3:])
-                changed, control_changed = ~np.isnan(star_unsafe), ~np.isnan(control_unsafe)
+                changed = ~np.isnan(star_unsafe)
+                control_unsafe, control_near = _matched_control(selection, rec_weight, stability_weight,
+                                                                float(changed.mean()), control)
+                control_changed = ~np.isnan(control_unsafe)
                 worse = np.nan_to_num(star_unsafe - near_unsafe)  # (S,) in {-1, 0, 1}; 0 where n* stays
                 low, high = np.percentile(100 * worse[picks].mean(axis=1), [2.5, 97.5])
                 share, moves = float(changed.mean()), int(changed.sum())
@@ -543,6 +547,27 @@ def _winners(selection, rec_weight: float, stability_weight: float, errors: np.n
     return winner_mode(selection_criterion(
         "l2_rec_stability", *(torch.from_numpy(a) for a in (errors, rec, s)), traj_weight=selection.traj_weight,
         rec_weight=rec_weight, stability_weight=stability_weight, normalise=selection.normalise)).numpy()
+
+
+def _matched_control(selection, rec_weight: float, stability_weight: float, share: float,
+                     control: tuple[np.ndarray, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_moved_unsafe` of the shuffled world terms ``control`` (errors, rec, s, near, unsafe), the weights
+    scaled so that n* moves on the share nearest ``share``: a bisection of log2 of the scale over CONTROL_SCALES
+    (the share grows with the scale), keeping the nearest seen. NaN (nothing moves) when ``share`` is 0."""
+    if share == 0.0:
+        nothing = np.full(len(control[3]), np.nan)
+        return nothing, nothing
+    low, high = CONTROL_SCALES
+    best = None
+    for _ in range(CONTROL_STEPS):
+        scale = 2.0 ** ((low + high) / 2)
+        moved = _moved_unsafe(_winners(selection, scale * rec_weight, scale * stability_weight, *control[:3]),
+                              *control[3:])
+        reached = float((~np.isnan(moved[0])).mean())
+        if best is None or abs(reached - share) < best[0]:
+            best = (abs(reached - share), moved)
+        low, high = ((low + high) / 2, high) if reached < share else (low, (low + high) / 2)
+    return best[1]
 
 
 def _moved_unsafe(star: np.ndarray, near: np.ndarray, unsafe: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -640,14 +665,14 @@ def format_world_health(health: dict) -> str:
 def format_selection_sweep(sweep: list[dict]) -> str:
     """``selection_sweep`` as a markdown table: per (lambda_rec, lambda_theta), how often n* moves, how safe it is."""
     lines = ["| λ_rec | λ_θ | n* moved (% of samples) | unsafe there: n* / L2-closest | n* − L2-closest unsafe, "
-             "pp [95 % bootstrap] | per move: world terms / shuffled (moved %) | within target |",
+             "pp [95 % bootstrap] | per move: world terms / shuffled at the same share | within target |",
              "|---|---|---|---|---|---|---|"]
     for row in sweep:
         low, high = row["unsafe_difference_ci95"]
         lines.append(f"| {row['rec_weight']:g} | {row['stability_weight']:g} | {100 * row['nstar_changed']:.1f} "
                      f"({row['changed']}) | {row['nstar_unsafe']} / {row['closest_unsafe']} | "
                      f"{row['unsafe_difference']:+.2f} [{low:+.2f}, {high:+.2f}] | {row['unsafe_per_move']:+.2f} / "
-                     f"{row['control_unsafe_per_move']:+.2f} ({100 * row['control_nstar_changed']:.1f}) | "
+                     f"{row['control_unsafe_per_move']:+.2f} (moved {100 * row['control_nstar_changed']:.1f} %) | "
                      f"{'yes' if row['meets_target'] else 'no'} |")
     return "\n".join(lines)
 
