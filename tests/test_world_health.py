@@ -23,6 +23,8 @@ from dynflowdrive.evaluation.world_health import (
     family_ranking,
     perturbed_trajectories,
     similar_pairs,
+    unsafe_kinds,
+    unsafe_modes,
 )
 from dynflowdrive.model.flow_world_model import FlowWorldModel
 
@@ -86,6 +88,24 @@ def test_the_selection_sweep_counts_where_n_star_moves_and_how_safe_it_is():
     both = cells[1.0, 0.3]  # both move: 50 % of samples, beyond the target's 30 %
     assert both["changed"] == 2 and both["unsafe_difference"] == 0.0 and not both["meets_target"]
     assert HealthAccumulator(cell_size=0.5).selection_sweep(SelectionConfig()) == []
+
+
+def test_unsafe_modes_tell_a_collision_from_leaving_the_road():
+    from types import SimpleNamespace
+
+    x = torch.arange(2.0, 14.0, 2.0)  # 6 waypoints, 2 m apart, at a constant y each:
+    paths = torch.stack([torch.stack([x, torch.full_like(x, y), torch.zeros_like(x)], dim=1)
+                         for y in (5.0, 0.0, -10.0)])  # the logged path clear of the car, into it, off the road
+    gt, modes = paths[0], paths[None].numpy()
+    raster = torch.ones(1, 100, 100, dtype=torch.bool)  # 0.5 m cells, +-25 m
+    raster[:, :, 63:] = False  # right of y = -6.5 m is off the road
+    batch = SimpleNamespace(agent_boxes_future=torch.tensor([10.0, 0.0, 4.0, 4.0, 0.0]).expand(1, 6, 1, 5),
+                            agent_future_mask=torch.ones(1, 6, 1, dtype=torch.bool),
+                            agent_mask=torch.ones(1, 1, dtype=torch.bool), gt_trajectory=gt[None],
+                            gt_trajectory_mask=torch.ones(1, 6, dtype=torch.bool), drivable_area=raster)
+    collides, off_road = unsafe_kinds(modes, batch, 0.5)
+    assert collides.tolist() == [[False, True, False]] and off_road.tolist() == [[False, False, True]]
+    assert unsafe_modes(modes, batch, 0.5).tolist() == [[False, True, True]]
 
 
 def test_family_ranking_on_hand_values():

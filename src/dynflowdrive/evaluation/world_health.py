@@ -280,7 +280,15 @@ def render_trajectories(dataset, samples: list[int], features, queries: Tensor, 
 
 
 def unsafe_modes(trajectories: np.ndarray, batch: Batch, cell_size: float) -> np.ndarray:
-    """(B, M) whether each mode collides (VAD boxes, any step) or puts a waypoint off the drivable raster.
+    """(B, M) whether each mode collides (VAD boxes, any step) or puts a waypoint off the drivable raster
+    (:func:`unsafe_kinds`, either)."""
+    collides, off_road = unsafe_kinds(trajectories, batch, cell_size)
+    return collides | off_road
+
+
+def unsafe_kinds(trajectories: np.ndarray, batch: Batch, cell_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """Whether each mode collides (VAD boxes, any step), and whether it puts a waypoint off the drivable raster,
+    (B, M) each.
 
     Args:
         trajectories: (B, M, T, 3) ego-frame poses.
@@ -303,7 +311,7 @@ def unsafe_modes(trajectories: np.ndarray, batch: Batch, cell_size: float) -> np
     drivable = np.zeros(row.shape, bool)
     drivable[inside] = raster[b[inside], row[inside], col[inside]]
     valid = batch.gt_trajectory_mask.numpy()[:, None, :]  # the steps the sample has
-    return hit | ((~drivable) & valid).any(axis=2)
+    return hit, ((~drivable) & valid).any(axis=2)
 
 
 def auroc(unsafe: np.ndarray, safe: np.ndarray) -> float:
