@@ -11,7 +11,8 @@ that reads one error direction more than the other, where unsafety lies along th
 
 Usage: ``python results/safety_cause.py CKPT DATA OUT.json [N]`` from the repository root, CKPT a flow run's
 checkpoint (beside its ``NAME.world.safetensors``), N the first val samples (default all). It writes OUT.json and
-prints the table.
+prints the table. ``python results/safety_cause.py --combine OUT_STEM SEED0.json SEED1.json ...`` writes the seeds'
+files together as OUT_STEM.json and their tables as OUT_STEM.md.
 """
 
 from __future__ import annotations
@@ -116,7 +117,21 @@ def table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def combine(stem: Path, paths: list[str]) -> str:
+    """The per-seed results of ``paths`` as one JSON and one markdown file beside ``stem``; returns the markdown."""
+    per_seed = {f"seed{seed}": json.loads(Path(path).read_text()) for seed, path in enumerate(paths)}
+    text = "\n\n".join(f"### {seed} ({result['samples']} val samples; `{result['command']}`)\n\n{table(result)}"
+                         for seed, result in per_seed.items())
+    record = {"command": f"python results/safety_cause.py --combine {stem} {' '.join(paths)}", "per_seed": per_seed}
+    atomic_write_text(stem.with_suffix(".json"), json.dumps(record, indent=1) + "\n")
+    atomic_write_text(stem.with_suffix(".md"), text + "\n")
+    return text
+
+
 def main(argv: list[str]) -> None:
+    if argv[:1] == ["--combine"] and len(argv) >= 3:
+        print(combine(Path(argv[1]), argv[2:]))
+        return
     if len(argv) not in (3, 4):
         raise SystemExit(__doc__.split("Usage: ")[1])
     checkpoint, data, out = argv[:3]

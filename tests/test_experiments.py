@@ -408,6 +408,8 @@ def test_the_trunk_scale_trains_its_donor_once_and_every_run_takes_over_its_froz
     assert "refine_head.net.0.weight" in trained
     monkeypatch.setattr("dynflowdrive.train.loop.train", lambda *a, **k: pytest.fail("the donor was trained again"))
     assert runs.trunk_overrides("tiny_trunk", world, tmp_path, progress=False) == overrides
+    with runs.run_lock(tmp_path / "trunk" / "seed0") as mine:  # another process holds it: a finished donor is read
+        assert mine and runs.trunk_overrides("tiny_trunk", world, tmp_path, progress=False) == overrides
 
 
 def test_the_mlp_prior_scale_trains_its_ego_mlp_once_and_every_run_starts_from_it(world, tmp_path, monkeypatch):
@@ -429,6 +431,8 @@ def test_the_mlp_prior_scale_trains_its_ego_mlp_once_and_every_run_starts_from_i
     assert all(torch.equal(trained[f"decoder.prior_mlp.{name}"], given[name]) for name in given)
     monkeypatch.setattr("dynflowdrive.model.ego_mlp.train_ego_mlp", lambda *a, **k: pytest.fail("trained again"))
     assert runs.mlp_prior_overrides("tiny_mlp", world, tmp_path, progress=False) == overrides
+    with runs.run_lock(mlp.parent) as mine:  # another process holds it: the finished MLP is read all the same
+        assert mine and runs.mlp_prior_overrides("tiny_mlp", world, tmp_path, progress=False) == overrides
 
 
 def test_the_bar_chart_adds_a_pdms_panel_when_every_row_has_it(tmp_path):

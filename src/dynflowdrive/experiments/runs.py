@@ -6,7 +6,7 @@ import json
 import logging
 import time
 import warnings
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 from dynflowdrive.config import Config, config_to_dict
@@ -219,7 +219,8 @@ def trunk_overrides(scale: str, data_root: Path, out: Path, progress: bool) -> t
         return ()
     donor_scale, donor_seed = TRUNK_SCALES[scale]
     folder = out / "trunk" / f"seed{donor_seed}"
-    with run_lock(folder) as mine:
+    finished = (folder / "metrics.json").is_file()  # read as is, by any number of processes at once
+    with nullcontext(True) if finished else run_lock(folder) as mine:
         if not mine:
             raise UserError(f"{folder}: another `ablate` process trains the suite's trunk; rerun when it is done")
         if progress and not (folder / "metrics.json").is_file():
@@ -238,11 +239,12 @@ def mlp_prior_overrides(scale: str, data_root: Path, out: Path, progress: bool) 
     seed = MLP_PRIOR_SCALES[scale]
     folder = out / "ego_mlp" / f"seed{seed}"
     weights = folder / "ego_mlp.safetensors"
-    with run_lock(folder) as mine:
+    finished = weights.with_suffix(".json").is_file()  # the sidecar is written last
+    with nullcontext(True) if finished else run_lock(folder) as mine:
         if not mine:
             raise UserError(f"{folder}: another `ablate` process trains the suite's ego-status MLP; rerun when it "
                             "is done")
-        if not weights.with_suffix(".json").is_file():  # the sidecar is written last
+        if not finished:
             if progress:
                 print(f"training the suite's ego-status MLP (recipe tuned, seed {seed}) in {folder}")
             train_ego_mlp_on(run_config(VARIANTS["vanilla"], scale, seed, extra=data_rig(data_root)), data_root,
