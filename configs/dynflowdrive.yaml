@@ -8,7 +8,8 @@
 # 0.24 against -205 for the paper's) and costs the planner the least (results/world_health.md). Its
 # transformer field does not rank trajectories above chance, so n* stays the L2-closest mode. The reading
 # that does (0.86 on val, configs/dynflowdrive_live.yaml) needs rendered counterfactual futures and a step
-# about 58x vanilla's, more than the main job's 10 minutes (README "Which reading is the default").
+# about 58x vanilla's, more than the main job's 10 minutes, and where its n* leaves the L2-closest mode it is the
+# less safe mode on every seed, under every weighting tuned on val (README "Which reading is the default").
 # configs/dynflowdrive_paper.yaml is the literal reading the paper's tables run.
 # vae_path: the folder `dynflowdrive pretrain-vae --data DIR --out runs/vae` writes (run it first).
 world_model:
