@@ -39,10 +39,10 @@ from dynflowdrive.data.synthetic.counterfactual import FutureRenderer
 from dynflowdrive.evaluation.flow_world import load_flow_world
 from dynflowdrive.evaluation.world_health import (
     PERTURBATIONS,
-    _has_other,
-    _scored,
     batch_perturbations,
+    has_same_command,
     rendered_effects,
+    scored_samples,
 )
 from dynflowdrive.io.files import atomic_write_text
 from dynflowdrive.model.ego_warp import PixelSource
@@ -177,8 +177,8 @@ def main() -> None:
                                                   flat_depth(world, image_cells, conditions)),
                       "pixels, depth at t + delta": world.start(terms.z_t, conditions, pixels,
                                                                 torch.from_numpy(future).flatten(2))}
-            keep = _scored(batch)
-            other = keep & _has_other(batch.command.numpy())
+            keep = scored_samples(batch)
+            other = keep & has_same_command(batch.command.numpy())
             for name, start in starts.items():
                 condition.start = start
                 rollout = world.rollout(terms.z_t, conditions, condition).final

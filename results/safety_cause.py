@@ -27,7 +27,13 @@ import torch
 from dynflowdrive.data.sample import collate
 from dynflowdrive.data.sources import open_split
 from dynflowdrive.evaluation.flow_world import load_flow_world
-from dynflowdrive.evaluation.world_health import auroc, bootstrap_interval, similar_pairs, unsafe_kinds
+from dynflowdrive.evaluation.world_health import (
+    auroc,
+    bootstrap_interval,
+    scored_samples,
+    similar_pairs,
+    unsafe_kinds,
+)
 from dynflowdrive.io.files import atomic_write_text
 from dynflowdrive.losses import trajectory_distance
 from dynflowdrive.train.checkpoint import load_planner
@@ -66,7 +72,7 @@ def collect(checkpoint: str, data: str, limit: int | None, batch_size: int = 16)
             output = planner.forward_batch(batch)
             terms = world_terms(flow.world_model, flow.features, config, batch, output, planner.encoder,
                                 with_flow_loss=False, generator=generator)
-            keep = batch.next_valid.numpy() & batch.gt_trajectory_mask.all(dim=1).numpy()
+            keep = scored_samples(batch)
             modes, gt = output.trajectories.double().numpy(), batch.gt_trajectory.double().numpy()
             lateral, longitudinal = error_directions(modes, gt)
             collides, off_road = unsafe_kinds(modes, batch, config.data.drivable_resolution)

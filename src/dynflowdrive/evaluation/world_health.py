@@ -370,8 +370,8 @@ class HealthAccumulator:
     def add_oracle(self, batch: Batch, effects: dict[str, Tensor], valid: Tensor) -> None:
         """Add one batch's :func:`rendered_effects` (B, P each) of the perturbations against their rendered
         futures (``perturbation_oracle``), counted as ``counterfactual_by_kind`` counts them."""
-        keep = _scored(batch) & valid.numpy()
-        has_other = _has_other(batch.command.numpy())
+        keep = scored_samples(batch) & valid.numpy()
+        has_other = has_same_command(batch.command.numpy())
         for p, kind in enumerate(PERTURBATIONS):
             rows = keep & has_other if kind == "other" else keep
             for key, values in effects.items():
@@ -381,7 +381,7 @@ class HealthAccumulator:
                    effects: dict[str, Tensor] | None = None) -> None:
         """Add one batch's :func:`family_ranking` (B,) and :func:`rendered_effects` (B, A each), counted where the
         sample and its renders have a future."""
-        keep = _scored(batch) & valid.numpy()
+        keep = scored_samples(batch) & valid.numpy()
         self.family += ranking.numpy()[keep].tolist()
         for key, values in (effects or {}).items():
             self.effects.setdefault(key, []).extend(values.double().numpy()[keep].ravel().tolist())
@@ -408,7 +408,7 @@ class HealthAccumulator:
             margins: :func:`ranking_margins` of the perturbations, (B, P) each, or None.
             mode_errors: (B, M) the criterion's L_traj of the modes, kept for :meth:`selection_sweep`, or None.
         """
-        valid = _scored(batch)
+        valid = scored_samples(batch)
         if not valid.any():
             return
         keep = torch.from_numpy(valid)
@@ -418,7 +418,7 @@ class HealthAccumulator:
         self.rollout_error += float((gt_final[keep].double() - z_next).pow(2).mean(dim=(1, 2)).sum())
         self.copy_error += float((z_t - z_next).pow(2).mean(dim=(1, 2)).sum())
         errors = counterfactual[keep].double().numpy()  # (B', 1 + P)
-        has_other = _has_other(batch.command.numpy())[valid]  # other_gt picks among the whole batch
+        has_other = has_same_command(batch.command.numpy())[valid]  # other_gt picks among the whole batch
         response, along = (None, None) if margins is None else (m[keep].double().numpy() for m in margins)
         for p, kind in enumerate(PERTURBATIONS):
             rows = np.arange(len(errors)) if kind != "other" else np.nonzero(has_other)[0]
@@ -602,7 +602,7 @@ def _margin(pairs: list[tuple[float, float]]) -> dict:
             "unbiased_ranking": float(np.mean(along - bias < response))}
 
 
-def _scored(batch: Batch) -> np.ndarray:
+def scored_samples(batch: Batch) -> np.ndarray:
     """(B,) the samples the figures count: a frame at t + delta and a complete GT."""
     return batch.next_valid.numpy() & batch.gt_trajectory_mask.all(dim=1).numpy()
 
@@ -616,7 +616,7 @@ def _mean(values: list) -> float:
     return float(np.mean(values)) if len(values) else float("nan")
 
 
-def _has_other(commands: np.ndarray) -> np.ndarray:
+def has_same_command(commands: np.ndarray) -> np.ndarray:
     """(B,) whether another sample of the batch has the same command."""
     return (commands[:, None] == commands[None]).sum(axis=1) > 1
 
