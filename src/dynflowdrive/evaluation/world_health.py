@@ -389,7 +389,7 @@ class HealthAccumulator:
     def update(self, batch: Batch, trajectories: Tensor, stability: Tensor, reconstruction: Tensor,
                z_t: Tensor, z_next: Tensor, selected: Tensor, closest: Tensor, gt_final: Tensor,
                counterfactual: Tensor, noise_stability: Tensor, noise_reconstruction: Tensor,
-               margins: tuple[Tensor, Tensor] | None = None, mode_errors: Tensor | None = None) -> None:
+               margins: tuple[Tensor, Tensor] | None = None, *, mode_errors: Tensor) -> None:
         """Add one batch.
 
         Args:
@@ -406,7 +406,7 @@ class HealthAccumulator:
             noise_stability: (R, B) S of mode 0 over R noise draws.
             noise_reconstruction: (R, B) its L_rec over the same draws.
             margins: :func:`ranking_margins` of the perturbations, (B, P) each, or None.
-            mode_errors: (B, M) the criterion's L_traj of the modes, kept for :meth:`selection_sweep`, or None.
+            mode_errors: (B, M) the criterion's L_traj of the modes, kept for :meth:`selection_sweep`.
         """
         valid = scored_samples(batch)
         if not valid.any():
@@ -444,8 +444,7 @@ class HealthAccumulator:
         self.changed += changed.tolist()
         self.nstar_unsafe += unsafe[rows, star][changed].tolist()
         self.closest_unsafe += unsafe[rows, near][changed].tolist()
-        if mode_errors is not None:
-            self.criterion_terms.append((mode_errors[keep].double().numpy(), rec, s, unsafe, near))
+        self.criterion_terms.append((mode_errors[keep].double().numpy(), rec, s, unsafe, near))
 
     def selection_sweep(self, selection, rec_weights=SWEEP_REC_WEIGHTS,
                         stability_weights=SWEEP_STABILITY_WEIGHTS) -> list[dict]:
@@ -718,7 +717,7 @@ def measure_batch(flow, planner, batch: Batch, accumulator: HealthAccumulator, t
     noise_rec = torch.stack([reconstruction_error(draw.final, terms.z_next)[:, 0] for draw in draws])
     accumulator.update(batch, output.trajectories, terms.stability, terms.reconstruction, terms.z_t, terms.z_next,
                        selected, closest, finals[:, 0], counterfactual, noise_s, noise_rec,
-                       ranking_margins(finals, terms.z_next), mode_errors)
+                       ranking_margins(finals, terms.z_next), mode_errors=mode_errors)
     if rendered is not None:
         conditions = torch.cat([gt[:, None], rendered.trajectories.to(gt.dtype)], dim=1)  # (B, 1 + A, T, 3)
         finals = world.rollout(terms.z_t, conditions, world.condition(terms.z_t, conditions, terms.source),
