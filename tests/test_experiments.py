@@ -142,6 +142,11 @@ def test_main_job_writes_the_report_and_reuses_its_runs(tmp_path, monkeypatch):
     extra = (*TINY_RUN, f"world_model.latent_cache_dir={tmp_path / 'latents'}")
     report = main_job(config, tmp_path / "main", progress=False, pictures=1, extra=extra, scale="small")
     text = report.read_text()
+    lines = text.splitlines()
+    assert lines[2].startswith("**Vanilla and DynFlowDrive (Dyn-WM + MS) are one planner here.**")  # by construction
+    assert lines[4].startswith("Machine: ") and "torch threads" in lines[4]
+    assert lines[6].endswith("from nothing (it read no world, VAE, latents or run of an earlier invocation).")
+    assert json.loads((tmp_path / "main" / "main.json").read_text())["planners"]["differing"] == 0
     for row in ("| expert | 0.000 | 0.00 |", "| constant velocity |", "| Vanilla |", "| DynFlowDrive (Dyn-WM + MS) |"):
         assert row in text
     assert "## Closed loop on the test split" in text and "![comparison](comparison.png)" in text
@@ -151,7 +156,9 @@ def test_main_job_writes_the_report_and_reuses_its_runs(tmp_path, monkeypatch):
     pictures = [line for line in text.splitlines() if line.startswith("![") and "pictures/" in line]
     assert pictures and all((tmp_path / "main" / line.split("(")[1].rstrip(")")).is_file() for line in pictures)
     monkeypatch.setattr("dynflowdrive.train.loop.train", lambda *a, **k: pytest.fail("trained again"))
-    main_job(config, tmp_path / "main", progress=False, pictures=1, extra=extra, scale="small")
+    text = main_job(config, tmp_path / "main", progress=False, pictures=1, extra=extra, scale="small").read_text()
+    assert (f"not from nothing: it read the world, VAE latents ({tmp_path / 'latents'}), the Vanilla run and the "
+            "DynFlowDrive (Dyn-WM + MS) run from an earlier invocation.") in text
     with pytest.raises(ValueError, match="holds a run of another config"):
         main_job(config, tmp_path / "main", progress=False, pictures=1, extra=(*extra, "train.lr=0.01"),
                  scale="small")
@@ -184,6 +191,72 @@ def test_the_main_report_quotes_the_suites_seed_noise_beside_its_one_seed(tmp_pa
         (tmp_path / name).write_text("{not json")
     (tmp_path / "summary_recommended.json").unlink()
     assert "`dynflowdrive ablate --suite components`" in "\n".join(seed_noise(tmp_path, records))
+
+
+def test_two_planners_are_one_when_every_tensor_is_equal_bit_for_bit():
+    from dynflowdrive.experiments.main_headline import compare_states
+
+    first = {"a": torch.tensor([1.0, 2.0]), "b": torch.zeros(2, 3)}
+    same = compare_states(first, {name: tensor.clone() for name, tensor in first.items()})
+    assert same.identical and (same.tensors, same.differing, same.largest, same.unshared) == (2, 0, 0.0, 0)
+    nudged = compare_states(first, {"a": torch.tensor([1.0, 2.5]), "b": torch.zeros(2, 3)})
+    assert not nudged.identical and (nudged.tensors, nudged.differing, nudged.largest) == (2, 1, 0.5)
+    # one float32 ulp of 1.0 is a difference too
+    above_one = torch.nextafter(torch.tensor([1.0, 2.0]), torch.tensor([2.0, 2.0]))  # (1 + 2^-23, 2)
+    ulp = compare_states(first, {"a": above_one, "b": torch.zeros(2, 3)})
+    assert ulp.differing == 1 and ulp.largest == pytest.approx(2 ** -23)
+    other = compare_states(first, {"a": torch.tensor([1.0, 2.0]), "b": torch.zeros(3, 2), "c": torch.ones(1)})
+    assert not other.identical and (other.tensors, other.differing, other.unshared) == (1, 0, 2)  # b and c
+
+
+def main_records(flow_l2: float, flow_pdms: float) -> dict[str, dict]:
+    vanilla = {"val": {"l2_avg": 0.505, "collision_avg": 0.35}, "train_seconds": 126.0, "seconds": 160.0,
+               "test": {"l2_avg": 0.506, "collision_avg": 0.29, "pdms": 68.3}}
+    flow = {**vanilla, "train_seconds": 543.0, "seconds": 579.0,
+            "test": {"l2_avg": flow_l2, "collision_avg": 0.29, "pdms": flow_pdms}}
+    return {"vanilla": vanilla, "dfd_recommended": flow}
+
+
+def test_the_main_report_opens_with_one_planner_the_machine_and_one_duration(tmp_path):
+    from dynflowdrive.experiments.main_headline import PlannerDifference, identity_lines, processor
+
+    records = main_records(0.506, 68.3)
+    grid = {"features": "grid", "loss_modes": "gt"}
+    identity = identity_lines(main_job.MAIN_ROWS, records, PlannerDifference(87, 0, 0.0, 0), grid, 0.0)
+    report = main_job.write_report(tmp_path, records, {}, [], {"total": 1334.4}, "dynflowdrive main",
+                                   results=tmp_path, identity=identity, reused=())
+    lines = report.read_text().splitlines()
+    assert lines[2].startswith("**Vanilla and DynFlowDrive (Dyn-WM + MS) are one planner here.** Their "
+                               "checkpoints' 87 planner tensors are equal bit for bit, so the two rows agree to "
+                               "every digit.")
+    assert "its world latent is the frozen VAE's grid and L_rec and L_flow are taught on the logged trajectory" \
+        in lines[2]
+    assert "; and n* stays the L2-closest mode (it leaves it in 0.0 % of the val samples" in lines[2]
+    assert lines[2].endswith("DynFlowDrive (Dyn-WM + MS) trains Vanilla's planner, here in 4.3x Vanilla's training "
+                             "time (543 s against 126 s).")
+    assert lines[4] == f"Machine: {processor()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}."
+    assert processor() and "model name" not in processor()
+    assert lines[6] == ("Duration: 1,334 s (22.2 min), the wall clock of this invocation, from nothing (it read no "
+                        "world, VAE, latents or run of an earlier invocation).")
+    assert sum(line.startswith("Duration:") for line in lines) == 1
+    # the rows' digits are as before
+    assert "| DynFlowDrive (Dyn-WM + MS) | 0.506 | 0.29 | 68.3 | 0.505 | 0.35 |" in lines
+    # two planners: no such sentence, but by how much they differ
+    records = main_records(0.494, 69.0)
+    identity = identity_lines(main_job.MAIN_ROWS, records, PlannerDifference(87, 40, 0.0123, 0), grid, 0.0)
+    reused = ("the world", "the Vanilla run")
+    text = main_job.write_report(tmp_path, records, {}, [], {"total": 504.0}, "dynflowdrive main",
+                                 results=tmp_path, identity=identity, reused=reused).read_text()
+    assert "one planner" not in text and "bit for bit" not in text
+    assert text.splitlines()[2] == ("**Vanilla and DynFlowDrive (Dyn-WM + MS) are two planners**: 40 of their 87 "
+                                    "planner tensors differ, by at most 0.0123; DynFlowDrive (Dyn-WM + MS) − "
+                                    "Vanilla: test L2 avg -0.012 m, test PDMS +0.7. DynFlowDrive (Dyn-WM + MS) "
+                                    "trained in 4.3x Vanilla's training time (543 s against 126 s).")
+    assert ("Duration: 504 s (8.4 min), the wall clock of this invocation, not from nothing: it read the world "
+            "and the Vanilla run from an earlier invocation.") in text
+    # the same weights under another reading: the generic reason, and no n* figure without a health section
+    lines = identity_lines(main_job.MAIN_ROWS, records, PlannerDifference(3, 0, 0.0, 0), {"features": "vae"})
+    assert "digit. The world model did not reach the planner's weights; and n* stays the L2-closest mode. " in lines[0]
 
 
 def test_run_lock_excludes_a_second_process_and_is_taken_over_from_a_dead_one(tmp_path):

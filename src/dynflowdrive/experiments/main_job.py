@@ -3,26 +3,35 @@
 It generates the default synthetic world (once; later runs reuse it), pretrains the world VAE (once),
 trains the vanilla planner and DynFlowDrive with the same budget and seed, scores both and the reference
 rows on the val and held-out test splits (open loop, VAD protocol, and the PDM score), and writes
-``<out>/report.md`` with the comparison table, a bar chart and pictures of DynFlowDrive's plans. Each step
-shows progress; finished steps are read, not redone.
+``<out>/report.md``. Its first lines say whether the two planner rows are one planner (their checkpoints'
+tensors compared bit for bit), the machine and the job's one duration (main_headline.py); then the comparison
+table, a bar chart and pictures of DynFlowDrive's plans. Each step shows progress; finished steps are read, not
+redone.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
-import platform
 import time
 from pathlib import Path
 
-import torch
-
-from dynflowdrive.config import Config, load_config
+from dynflowdrive.compose import compose_config
+from dynflowdrive.config import Config
+from dynflowdrive.experiments.main_headline import (
+    checkpoint_world,
+    compare_checkpoints,
+    duration_line,
+    identity_lines,
+    machine_line,
+    reused_inputs,
+)
 from dynflowdrive.experiments.reports import bar_chart, paired_interval, summarise
-from dynflowdrive.experiments.runs import run_one
-from dynflowdrive.experiments.suites import VARIANTS, Table
+from dynflowdrive.experiments.runs import data_rig, run_one
+from dynflowdrive.experiments.suites import VARIANTS, Table, run_config
 from dynflowdrive.io.files import atomic_write_text
 
-# The main job's budget: at most 15 minutes on two CPU cores in all; 9.9 measured from nothing (bench/RESULTS.md).
+# The main job's budget: minutes on two CPU cores; its report states the duration, bench/RESULTS.md measures it.
 MAIN_SCALE = "main"
 # DynFlowDrive in its recommended reading (configs/dynflowdrive.yaml; the paper's tables run its literal one)
 MAIN_ROWS = (("Vanilla", "vanilla"), ("DynFlowDrive (Dyn-WM + MS)", "dfd_recommended"))
@@ -77,18 +86,6 @@ def with_test_pdms(record: dict, data_root: Path, regulariser: str) -> dict:
                                "pdm_scorer": metrics["closed_loop"]["scorer"], "closed_loop": metrics["closed_loop"]}}
 
 
-def processor() -> str:
-    """The CPU's model name and whether it has AVX-512 (from /proc/cpuinfo; the architecture elsewhere). Training
-    numbers depend on it: torch's kernels differ in the last bits from one CPU to another."""
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return platform.machine()
-    names = [line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")]
-    extension = "AVX-512" if " avx512f" in info else "no AVX-512"
-    return f"{names[0] if names else platform.machine()} ({platform.machine()}, {extension})"
-
-
 def _suite_row(path: Path, table: str, key: str) -> dict | None:
     """Row ``key`` of ``table`` in a suite summary (``ablate``'s summary*.json), or None when there is none."""
     try:
@@ -139,11 +136,14 @@ def _paired(row: dict | None) -> str | None:
 
 def write_report(out: Path, records: dict[str, dict], references: dict[str, dict], pictures: list[str],
                  seconds: dict[str, float], command: str, health: str | None = None,
-                 results: Path = SUITE_RESULTS) -> Path:
-    """``out/report.md``: the comparison table, the chart, the pictures, the steps' wall times."""
-    lines = ["# DynFlowDrive on the synthetic world", "",
-             f"Command: `{command}` — {processor()}, {torch.get_num_threads()} torch threads, "
-             f"torch {torch.__version__}, {time.strftime('%Y-%m-%d')}.", "",
+                 results: Path = SUITE_RESULTS, identity: list[str] | None = None,
+                 reused: tuple[str, ...] = ()) -> Path:
+    """``out/report.md``: whether the two rows are one planner (``identity``, :func:`identity_lines`), the machine,
+    the job's duration (``seconds["total"]``; ``reused``: what this invocation read from an earlier one), then the
+    comparison table, the chart, the pictures, the steps' wall times."""
+    lines = ["# DynFlowDrive on the synthetic world", "", *(identity or []), machine_line(), "",
+             duration_line(seconds["total"], reused), "",
+              f"Command: `{command}`, {time.strftime('%Y-%m-%d')}.", "",
              "Open loop: VAD protocol (L2 and collision averaged over the steps up to 1, 2, 3 s, then over the "
              "three horizons). Closed loop: NavSim v1.1 PDM score (non-reactive) on the stored scene logs.", "",
              "| planner | test L2 avg (m) | test CR avg (%) | test PDMS | val L2 avg (m) | val CR avg (%) |",
@@ -198,11 +198,12 @@ def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, 
     from dynflowdrive.viz.figures import visualize_checkpoint
 
     out = claim_folder(out, "main", overwrite, "the main job's report and runs", legacy=("main.json",))
-    config = load_config(config_path, list(extra)) if config_path else load_config(None, list(extra))
+    config = compose_config(list(extra), config_path)
     data_root = Path(config.data.path)
     seconds: dict[str, float] = {}
     start = time.perf_counter()
-    if not is_generated(data_root, config.world, config.seed):
+    world_there = is_generated(data_root, config.world, config.seed)
+    if not world_there:
         print(f"[1/5] generating the synthetic world into {data_root} (once)")
         ensure_dataset(data_root, config.world, config.seed, progress=progress)
     else:
@@ -210,6 +211,9 @@ def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, 
     seconds["generate the world"] = time.perf_counter() - start
     records = {}
     runs = Path(runs) if runs is not None else out / "runs"
+    flow_config = run_config(VARIANTS[FLOW_ROW], scale, config.seed, extra=(*data_rig(data_root), *extra))
+    reused = reused_inputs(world_there, flow_config,
+                           {label: runs / key / f"seed{config.seed}" for label, key in MAIN_ROWS})
     for step, (label, key) in enumerate(MAIN_ROWS, start=2):
         print(f"[{step}/5] {label}: train and evaluate" + (" (the VAE is pretrained first)" if step == 3 else ""))
         t = time.perf_counter()
@@ -229,17 +233,21 @@ def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, 
     shown = visualize_checkpoint(records[FLOW_ROW]["checkpoint"], data_root, out / "pictures", pictures,
                                  "test", progress=False)
     names = [str(Path(p).relative_to(out)) for p in shown.images]
-    health = None
+    health, nstar_changed = None, None
     if shown.health is not None:  # the flow world model is there: its figures on the first val samples
         from dynflowdrive.evaluation.world_health import world_health_of_checkpoint
         from dynflowdrive.experiments.suites import HEALTH_SAMPLES
 
         figures = world_health_of_checkpoint(records[FLOW_ROW]["checkpoint"], data_root, "val",
                                              limit=HEALTH_SAMPLES, progress=False)
-        health = format_world_health(figures)
+        health, nstar_changed = format_world_health(figures), figures.get("nstar_changed")
+    difference = compare_checkpoints(records[MAIN_ROWS[0][1]]["checkpoint"], records[FLOW_ROW]["checkpoint"])
+    identity = identity_lines(MAIN_ROWS, records, difference, checkpoint_world(records[FLOW_ROW]["checkpoint"]),
+                              nstar_changed)
     seconds["report, pictures and world-model health"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - start
-    report = write_report(out, records, references, names, seconds, "dynflowdrive main", health, Path(results))
-    atomic_write_text(out / "main.json", json.dumps({"runs": records, "references": references,
-                                                     "seconds": seconds}, indent=1))
+    report = write_report(out, records, references, names, seconds, "dynflowdrive main", health, Path(results),
+                          identity, reused)
+    atomic_write_text(out / "main.json", json.dumps({"runs": records, "references": references, "seconds": seconds,
+                                                     "planners": dataclasses.asdict(difference)}, indent=1))
     return report
