@@ -579,7 +579,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_closed_loop)
 
     p = sub.add_parser("main", help="the main job: generate, pretrain the VAE, train and score vanilla and "
-                       "DynFlowDrive, write a report (about 15 CPU minutes)")
+                       "DynFlowDrive, write a report (minutes on a CPU; the report states the duration and the "
+                       "machine)")
     config_args(p)
     p.add_argument("--out", type=Path, default=Path("runs/main"), help="report, figures and the two runs")
     p.add_argument("--runs", type=Path, default=None, help="where the runs live (default OUT/runs); a suite's "
