@@ -195,7 +195,7 @@ def test_the_reactive_world_rerun_meets_the_stored_log_and_the_expert_follows_it
     episode = drive_episode(world, evaluate.expert, config, options, traffic)
     logged = world.log["ego"][START : START + len(episode.states)]
     # NavSim's LQR tracks the plan's speed, not its position: the tracked expert lags or leads its log by up
-    # to ~2 m over 20 s on the test split (results/closed_loop.md); over these 4 s, 0.77 m at most
+    # to ~2 m over 20 s on the test split (results/closed_loop/closed_loop.md); over these 4 s, 0.77 m at most
     assert np.hypot(*(episode.states[:, :2] - logged[:, :2]).T).max() < 1.0
     assert episode.termination == "time_limit" and not [e for e in episode.events if e["kind"] == "collision"]
 

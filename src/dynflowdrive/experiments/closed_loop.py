@@ -62,7 +62,7 @@ ROWS = (
 )
 BASE = "vanilla"
 # GIFs of seed 0's first episodes in reactive traffic: the expert and two planners that drive differently (the
-# recommended reading's planner is vanilla's to the bit at this budget, results/README.md)
+# recommended reading's planner is vanilla's to the bit at this budget, results/recommended_long/README.md)
 VIDEO_ROWS = ("expert", "vanilla", "dynflowdrive")
 # (summary key, column header, digits, scale): what the table shows of each run
 COLUMNS = (
@@ -266,7 +266,7 @@ def markdown(table: dict, seeds: int, scenes: int, seconds: float) -> str:
     """The tables of ``tabulate`` as Markdown."""
     lines = [f"Each cell: mean ± std over seeds ({seeds} paired seeds for trained rows, one run for the others), "
              f"{scenes} test scenes × {seconds:g} s per run. Driving score and its parts: docs/metrics.md "
-             "\"Driving in the loop\"; what the rows show: results/README.md \"Closed loop\".", ""]
+             "\"Driving in the loop\"; what the rows show: results/closed_loop/README.md.", ""]
     for traffic in TRAFFIC:
         rows = table.get(traffic, {})
         lines += [f"## {traffic.capitalize()} traffic", "",

@@ -3,7 +3,7 @@
 An MLP maps the ego status (E) and the one-hot command to the T future poses. It shows how much of a
 planner's score the ego's own motion explains, the shortcut that LAW/SSR users warn about. A baseline is only
 worth beating when it is trained well, so the default recipe (``RECIPES["tuned"]``) was chosen on the default
-world's val split (results/README.md, "A tuned ego-status MLP"); ``RECIPES["v1"]`` is the recipe of every
+world's val split (results/ego_mlp_baseline/README.md); ``RECIPES["v1"]`` is the recipe of every
 result written before it.
 """
 

@@ -219,7 +219,7 @@ class EgoMotionWarp(nn.Module):
             poses: (R, 3) the ego pose at t + delta in the ego frame at t.
             grid: (rows, columns) cells per view.
             inverse_depth: (R, P) a given inverse depth per sub-point (:meth:`sources`) instead of the flat or
-                learned one (a measurement with the world's true depth, ``results/depth_oracle.py``).
+                learned one (a measurement with the world's true depth, ``research/depth_oracle.py``).
         Returns:
             (R, Ns, D): each cell the mean of its sub-points' bilinear samples of z; a sub-point that no camera
             sees takes the cell's own value.

@@ -4,8 +4,8 @@ The refine head is frozen while the planner trains, so the planner learns exactl
 steps are done the head is fitted on the frozen planner's train split, on exactly the features it reads at
 inference: one pass of the planner over the split, then ``train.refine_epochs`` epochs of the head alone
 (AdamW at REFINE_LR, batches of REFINE_BATCH, a generator of its own seeded by ``seed``). Fitting it during
-the steps instead, on features that keep moving, was measured worse (results/README.md, "Select, then
-refine"). The planner's other tensors do not change.
+the steps instead, on features that keep moving, was measured worse (results/select_refine/README.md).
+The planner's other tensors do not change.
 
 Dimensions: S train samples, T waypoints, F = D + 3T the head's input width.
 """
