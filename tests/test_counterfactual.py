@@ -232,7 +232,7 @@ def test_training_sends_each_alternative_toward_its_own_future(tiny_dataset, tmp
 def test_the_live_reading_trains_its_world_model_beside_the_planner_not_through_it(tiny_dataset, tmp_path, warp):
     # the live reading's world losses read the GT and its counterfactuals from the frozen latent grid: the planner
     # gets no gradient from them, so its Dyn-WM row is vanilla's planner and its MS row (planner_gradient: false)
-    # DynFlowDrive's, with paired seeds (results/README.md "The pixels' row at the suite's budget")
+    # DynFlowDrive's, with paired seeds (results/live_trunk/README.md "The pixels' row at the suite's budget")
     from dynflowdrive.train.world_terms import loss_terms, selected_modes, world_terms
 
     live = {"ego_warp": True, "warp_source": warp, "field": "conv", "alpha": 0.0, "target": "velocity",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -174,9 +175,12 @@ def test_the_main_report_quotes_the_suites_seed_noise_beside_its_one_seed(tmp_pa
              "paired_vs_vanilla": {"test_l2_avg": {"mean": 0.001, "ci95": [-0.004, 0.006], "seeds": [0, 1, 2, 3, 4]}}}
     flow = {"key": "dfd_recommended", "seeds": 3,
             "paired_vs_vanilla": {"test_l2_avg": {"mean": -0.012, "ci95": [-0.05, 0.026], "seeds": [0, 1, 2]}}}
-    (tmp_path / "summary_default.json").write_text(json.dumps({"components": [vanilla]}))
-    (tmp_path / "summary.json").write_text(json.dumps({"components": [converged, paper]}))
-    (tmp_path / "summary_recommended.json").write_text(json.dumps({"recommended": [vanilla, flow]}))
+    summaries = {"paper_suite_default/summary_default.json": {"components": [vanilla]},
+                 "paper_suite_trunk_mlp/summary.json": {"components": [converged, paper]},
+                 "recommended_long/summary_recommended.json": {"recommended": [vanilla, flow]}}
+    for name, summary in summaries.items():  # where results/ keeps them
+        (tmp_path / name).parent.mkdir()
+        (tmp_path / name).write_text(json.dumps(summary))
     text = "\n".join(seed_noise(tmp_path, records))
     assert "This job, one seed: DynFlowDrive − vanilla, test L2 avg -0.050 m." in text
     assert "- 300 steps, this job's budget" in text and "vanilla over 3 seeds, test L2 avg 0.675 ± 0.176 m" in text
@@ -187,10 +191,16 @@ def test_the_main_report_quotes_the_suites_seed_noise_beside_its_one_seed(tmp_pa
         "[-0.050, +0.026]" in text
     # the job's budget has no DynFlowDrive row: its line has no paired difference
     assert text.count("DynFlowDrive (the paper's reading)") == 1
-    for name in ("summary_default.json", "summary.json"):  # unreadable or missing, and no recommended suite
+    for name in list(summaries)[:2]:  # unreadable or missing, and no recommended suite
         (tmp_path / name).write_text("{not json")
-    (tmp_path / "summary_recommended.json").unlink()
+    (tmp_path / "recommended_long/summary_recommended.json").unlink()
     assert "`dynflowdrive ablate --suite components`" in "\n".join(seed_noise(tmp_path, records))
+    # the repository's own summaries, as the committed report quotes them
+    text = "\n".join(seed_noise(Path(__file__).parents[1] / "results", records))
+    assert "vanilla over 3 seeds, test L2 avg 0.675 ± 0.176 m" in text
+    assert "vanilla over 5 seeds, test L2 avg 0.265 ± 0.002 m" in text
+    assert "over seeds 0, 1, 2, 3, 4: +0.001 m, 95 % t interval [-0.003, +0.004]" in text
+    assert "recommended reading − vanilla, paired (same seed) over seeds 0, 1, 2: +0.000 m" in text
 
 
 def test_two_planners_are_one_when_every_tensor_is_equal_bit_for_bit():

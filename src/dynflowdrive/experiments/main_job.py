@@ -39,8 +39,11 @@ FLOW_ROW = MAIN_ROWS[1][1]
 # the ablation suite's tables as the repository keeps them (read for the seed noise beside this job's one seed)
 SUITE_RESULTS = Path("results")
 # the suite summaries there that the report quotes, with the budget each ran at
-NOISE_SOURCES = (("summary_default.json", "300 steps, this job's budget"),
-                 ("summary.json", "the suite's budget (scale trunk_mlp: 2,000 steps on a frozen trunk)"))
+NOISE_SOURCES = (("paper_suite_default/summary_default.json", "300 steps, this job's budget"),
+                 ("paper_suite_trunk_mlp/summary.json",
+                  "the suite's budget (scale trunk_mlp: 2,000 steps on a frozen trunk)"))
+# the 600-step suite's summary there: the recommended reading's paired difference to vanilla
+RECOMMENDED_SUMMARY = "recommended_long/summary_recommended.json"
 
 
 def reference_rows(data_root: Path, config: Config, pdm: bool) -> dict[str, dict]:
@@ -114,9 +117,9 @@ def seed_noise(results: Path, records: dict[str, dict]) -> list[str]:
         if paired is not None:
             line += f"; DynFlowDrive (the paper's reading) − vanilla, {paired}"
         lines.append(line + ".")
-    paired = _paired(_suite_row(results / "summary_recommended.json", "recommended", FLOW_ROW))
+    paired = _paired(_suite_row(results / RECOMMENDED_SUMMARY, "recommended", FLOW_ROW))
     if paired is not None:
-        lines.append(f"- 600 steps ({results / 'summary_recommended.json'}): DynFlowDrive's recommended reading − "
+        lines.append(f"- 600 steps ({results / RECOMMENDED_SUMMARY}): DynFlowDrive's recommended reading − "
                      f"vanilla, {paired}.")
     if lines[-1] == "":
         lines.append(f"- none in {results}/: `dynflowdrive ablate --suite components` and `dynflowdrive ablate "

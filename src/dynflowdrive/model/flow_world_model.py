@@ -346,7 +346,7 @@ class FlowWorldModel(nn.Module):
                 (``warp_source: latent``): it is warped instead and pooled afterwards; the cameras at t
                 (``warp_source: pixels``): they are warped and read again, without gradient; None warps z_t's cells.
             inverse_depth: (B, M, P) a given inverse depth of every cell of what is warped (EgoMotionWarp.forward)
-                instead of the warp's own (a measurement with the world's true depth, ``results/depth_oracle.py``).
+                instead of the warp's own (a measurement with the world's true depth, ``research/depth_oracle.py``).
         Returns:
             (B, M, Ns, D).
         """
