@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dynflowdrive.config import default_config_path, load_config
+from dynflowdrive.compose import compose_config
 from dynflowdrive.data.loader import make_loader
 from dynflowdrive.data.sources import open_split
 from dynflowdrive.evaluation.evaluate import OPEN_LOOP_STEPS, scored_agents
@@ -44,7 +44,7 @@ SEEDS = 5
 
 def loader(root: Path, split: str):
     """The split's batches of 64, in order."""
-    return make_loader(open_split(load_config(default_config_path()), split, root), 64, shuffle=False, workers=0)
+    return make_loader(open_split(compose_config(), split, root), 64, shuffle=False, workers=0)
 
 
 def read_val(root: Path) -> list:

@@ -10,12 +10,13 @@ import pytest
 import torch
 
 from dynflowdrive.cli import main
-from dynflowdrive.config import WorldConfig, load_config
+from dynflowdrive.compose import compose_config
+from dynflowdrive.config import WorldConfig
 from dynflowdrive.data.synthetic.generate import generate_dataset
 from dynflowdrive.errors import UserError
 from dynflowdrive.experiments import main_job, reports, runs, suites
 from dynflowdrive.experiments.reports import ordering_verdict, summarise
-from dynflowdrive.experiments.suites import PAPER_TABLES, RETUNED, Table, suite_variants
+from dynflowdrive.experiments.suites import RETUNED, SUITES, Table, suite_variants
 
 TINY_RUN = ("world_model.vae_path=", "vae.block_out_channels=[8,16]", "vae.norm_num_groups=8",
             "train.max_steps=4")
@@ -27,7 +28,7 @@ def record(l2_val: float, l2_test: float, cr_test: float = 0.1, seed: int = 0) -
 
 
 def test_the_paper_suite_trains_each_variant_once():
-    keys = suite_variants(PAPER_TABLES)
+    keys = suite_variants(SUITES["paper"])
     assert len(keys) == len(set(keys)) == 12
     assert keys[:5] == ["vanilla", "static_wm", "dyn_wm", "ms_only", "dynflowdrive"]
     assert {"k1", "k3", "k10", "dyn_wm_scene", "select_rec", "vanilla_lr0.00015", "vanilla_lr0.0015"} <= set(keys)
@@ -80,7 +81,7 @@ def test_ordering_verdict_with_paired_intervals():
     ordered["dynflowdrive"] = [record(0, l2, seed=s) for s, l2 in enumerate((1.1, 1.4, 0.9))]
     # MS: +0.3, -0.3, -0.3; mean -0.1 and an interval that holds 0
     ordered["ms_only"] = [record(0, l2, seed=s) for s, l2 in enumerate((1.8, 1.4, 1.0))]
-    verdict = ordering_verdict(summarise(PAPER_TABLES[:1], ordered))
+    verdict = ordering_verdict(summarise(SUITES["paper"][:1], ordered))
     assert "paper order NOT reproduced" in verdict  # MS's mean 1.40 is above Dyn-WM's 1.30
     # mean -0.3667, sd 0.0577 over 3 seeds, t(0.975, 2 dof) = 4.3027: -/+ 0.1434
     assert ("Dyn-WM + MS (DynFlowDrive) − vanilla, paired over 3 seed(s): -0.367 m, 95 % interval "
@@ -88,7 +89,7 @@ def test_ordering_verdict_with_paired_intervals():
     assert "- MS − vanilla, paired over 3 seed(s): -0.100 m" in verdict
     assert "no difference at this seed count (the interval holds 0)" in verdict
     shifted = {k: [record(0, 1.0 + 0.1 * i, seed=0), record(0, 1.2 + 0.1 * i, seed=1)] for i, k in enumerate(keys)}
-    assert "paper order reproduced" in ordering_verdict(summarise(PAPER_TABLES[:1], shifted))
+    assert "paper order reproduced" in ordering_verdict(summarise(SUITES["paper"][:1], shifted))
 
 
 @pytest.fixture(scope="module")
@@ -311,8 +312,6 @@ def test_tables_only_trains_nothing_and_says_what_is_missing(world, tmp_path, mo
 
 
 def test_a_vae_folder_of_another_architecture_is_refused(tmp_path, monkeypatch):
-    from dynflowdrive.config import load_config
-
     folder = tmp_path / "vae"
     folder.mkdir()
     (folder / "config.json").write_text("{}")
@@ -320,10 +319,10 @@ def test_a_vae_folder_of_another_architecture_is_refused(tmp_path, monkeypatch):
                       "norm_num_groups": 32, "mid_block_attention": False}}
     (folder / "pretrain_vae.json").write_text(json.dumps(record))
     monkeypatch.setattr("dynflowdrive.train.pretrain_vae.pretrain_vae", lambda *a, **k: pytest.fail("pretrained"))
-    same = load_config("configs/dynflowdrive.yaml", [f"world_model.vae_path={folder}"])
+    same = compose_config(["experiment=dfd_recommended", f"world_model.vae_path={folder}"])
     runs.ensure_vae(same, tmp_path, progress=False)  # the folder's VAE fits: kept
-    other = load_config("configs/dynflowdrive.yaml", [f"world_model.vae_path={folder}",
-                                                      "vae.block_out_channels=[16,32]", "vae.norm_num_groups=16"])
+    other = compose_config(["experiment=dfd_recommended", f"world_model.vae_path={folder}",
+                            "vae.block_out_channels=[16,32]", "vae.norm_num_groups=16"])
     with pytest.raises(ValueError, match=r"pretrain_vae.json: the VAE there was pretrained with block_out_channels "
                                          r"\[32, 64\], the config asks for \[16, 32\]"):
         runs.ensure_vae(other, tmp_path, progress=False)
@@ -349,16 +348,17 @@ def test_a_run_from_before_a_new_switch_still_matches(tmp_path):
 
 
 def test_the_recommended_config_is_the_papers_reading_with_the_recommended_switches():
-    recommended = load_config("configs/dynflowdrive.yaml")
-    assert recommended == load_config("configs/dynflowdrive_paper.yaml", list(suites.RECOMMENDED))
+    recommended = compose_config(["experiment=dfd_recommended"])
+    switches = ["world_model.features=grid", "world_model.loss_modes=gt"]
+    assert recommended == compose_config(["experiment=dynflowdrive", *switches])
     assert (recommended.world_model.features, recommended.world_model.loss_modes) == ("grid", "gt")
-    # the paper's tables keep its literal reading; the main job runs the recommended one
-    assert suites.VARIANTS["dynflowdrive"].config == "dynflowdrive_paper"
+    # the paper's tables run its literal reading, the experiment of that name; the main job the recommended one
+    assert compose_config(["experiment=dynflowdrive"]).world_model.features == "vae"
     assert main_job.MAIN_ROWS[1][1] == "dfd_recommended"
-    # the live reading's file is the suite's row on the recommended reading
-    live = load_config("configs/dynflowdrive_live.yaml")
-    overrides = [*suites.VARIANTS["dfd_live_warp_pixels"].overrides, "world_model.cache_latents=true"]
-    assert live == load_config("configs/dynflowdrive.yaml", overrides)  # the suite's scales cache latents too
+    # the live reading is the last lever of the live suite, on the recommended reading
+    live = compose_config(["experiment=dfd_live_warp_pixels"])
+    assert live == compose_config(["experiment=dfd_live_warp_depth", "world_model.warp_depth=ground",
+                                   "world_model.warp_source=pixels", "world_model.cache_latents=true"])
     assert (live.world_model.ego_warp, live.world_model.warp_source) == (True, "pixels")
 
 
@@ -376,7 +376,7 @@ def test_the_recommended_suite_runs_past_the_first_epoch_with_its_component_rows
     assert configs["dynflowdrive"].world_model.features == "vae"
     health = {key: 0.5 for key in reports.HEALTH_KEYS}
     results = {"dfd_recommended": [record(1.0, 0.8) | {"world_health": health}]}
-    path = reports.write_health_table(tmp_path, results, suites.RECOMMENDED_COMPONENTS, "recommended")
+    path = reports.write_health_table(tmp_path, results, suites.HEALTH_SUITES["recommended"], "recommended")
     assert path.name == "world_health_recommended.md" and (tmp_path / "world_health_recommended.json").is_file()
     assert "| Dyn-WM + MS (DynFlowDrive) | 0.800 | 0.5 |" in path.read_text()
 
@@ -390,14 +390,14 @@ def test_the_live_suite_adds_one_lever_per_row_on_the_recommended_reading():
     assert [config.world_model.ego_warp for config in configs] == [False] * 5 + [True] * 4
     assert [config.world_model.warp_source for config in configs[-4:]] == ["grid", "latent", "latent", "pixels"]
     assert [config.world_model.warp_depth for config in configs[-4:]] == ["ground", "ground", "learned", "ground"]
-    assert all(config.world_model.counterfactuals == suites.COUNTERFACTUALS for config in configs[-5:])
+    assert all(config.world_model.counterfactuals == 4 for config in configs[-5:])
     worlds = [config.world_model for config in configs[:4]]
     levers = [("field", "grid", "alpha", "target", "zero_time_share", "counterfactuals")]
     values = [tuple(getattr(world, name) for name in levers[0]) for world in worlds]
     assert values == [("transformer", (2, 4), 0.1, "displacement", 0.0, 0),
                       ("conv", (4, 7), 0.0, "velocity", 0.0, 0),
                       ("conv", (4, 7), 0.0, "velocity", 0.5, 0),
-                      ("conv", (4, 7), 0.0, "velocity", 0.5, suites.COUNTERFACTUALS)]
+                      ("conv", (4, 7), 0.0, "velocity", 0.5, 4)]
     assert all((world.features, world.loss_modes) == ("grid", "gt") for world in worlds)
     assert "live" in suites.HEALTH_SUITES  # its runs get their world-health figures
 
@@ -423,7 +423,7 @@ def test_the_health_suite_sets_each_switch_and_tabulates_the_health_figures(tmp_
     results = {"vanilla": [record(1.0, 1.0) | {"world_health": None}],
                "dfd_gt": [record(1.0, 0.8) | {"world_health": health | {"counterfactual_ranking": 0.7}},
                           record(1.0, 0.6, seed=1) | {"world_health": health | {"counterfactual_ranking": 0.9}}]}
-    text = reports.write_health_table(tmp_path, results, suites.HEALTH_TABLE).read_text()
+    text = reports.write_health_table(tmp_path, results, suites.HEALTH_SUITES["health"]).read_text()
     assert "| Vanilla | 1.000 | — | — |" in text
     row = next(line for line in text.splitlines() if line.startswith("| + teacher-forced"))
     cells = [cell.strip() for cell in row.strip("|").split("|")]
@@ -436,14 +436,14 @@ def test_the_health_suite_sets_each_switch_and_tabulates_the_health_figures(tmp_
 
 
 def test_the_paper_suite_gives_table_3_every_seed_and_tables_4_and_5_three():
-    counts = suites.variant_seeds(PAPER_TABLES, 5)
+    counts = suites.variant_seeds(SUITES["paper"], 5)
     assert counts["vanilla"] == counts["dynflowdrive"] == counts["static_wm"] == counts["ms_only"] == 5  # Table 3
     assert counts["vanilla_lr0.0015"] == 5  # the retuned baseline's grid
     assert counts["dyn_wm_scene"] == counts["k1"] == counts["k10"] == counts["select_rec"] == 3  # Tables 4, 5
-    assert suites.variant_seeds(PAPER_TABLES, 2)["k1"] == 2
+    assert suites.variant_seeds(SUITES["paper"], 2)["k1"] == 2
     # a run shared with Table 3 (Dyn-WM) counts its first three seeds in Table 4, all five in Table 3
     results = {key: [record(0, 1.0 + s, seed=s) for s in range(n)] for key, n in counts.items()}
-    summary = summarise(PAPER_TABLES, results)
+    summary = summarise(SUITES["paper"], results)
     dyn_wm = {table: next(r for r in rows if r["key"] == "dyn_wm") for table, rows in summary.items()
               if any(r["key"] == "dyn_wm" for r in rows)}
     assert dyn_wm["components"]["seeds"] == 5 and dyn_wm["world_model"]["seeds"] == 3
@@ -471,28 +471,36 @@ def test_pdm_subscores_are_summarised_per_row_and_tabulated():
     assert "| Vanilla | 80.5 ± 0.7 | 97.0 ± 1.4 | 90.0 ± 0.0 | 85.0 ± 0.0 | 70.0 ± 0.0 | 100.0 ± 0.0 |" in text
 
 
+def scale_file(folder, name: str, body: str) -> tuple:
+    """A folder of one's own group files holding ``scale/NAME.yaml``: the package's scale small with ``body``."""
+    (folder / "scale").mkdir(parents=True)
+    (folder / "scale" / f"{name}.yaml").write_text(f"# @package _global_\ndefaults:\n  - small\n  - _self_\n{body}")
+    return (folder,)
+
+
 def test_the_trunk_scale_trains_its_donor_once_and_every_run_takes_over_its_frozen_trunk(world, tmp_path,
                                                                                           monkeypatch):
     from safetensors.torch import load_file
 
-    monkeypatch.setitem(suites.SCALES, "tiny_trunk", (*suites.SCALES["small"], "train.max_steps=2",
-                                                      "model.refine=true", "train.refine_epochs=1"))
-    monkeypatch.setitem(runs.TRUNK_SCALES, "tiny_trunk", ("small", 0))
-    assert runs.trunk_overrides("small", world, tmp_path, progress=False) == ()
-    overrides = runs.trunk_overrides("tiny_trunk", world, tmp_path, progress=False)
+    own = scale_file(tmp_path / "configs", "tiny_trunk", "train: {max_steps: 2, refine_epochs: 1}\n"
+                     "model: {refine: true}\nprepare: {trunk: {scale: small, seed: 0}}\n")
+    assert suites.compose_run("vanilla", "small", 0).prepare == {}
+    prepare = suites.compose_run("vanilla", "tiny_trunk", 0, config_dirs=own).prepare
+    assert prepare == {"trunk": {"scale": "small", "seed": 0}}
+    overrides = runs.prepared_overrides(prepare, world, tmp_path, progress=False, config_dirs=own)
     donor = tmp_path / "trunk" / "seed0" / "checkpoints" / "last.safetensors"
     assert overrides == (f"model.trunk={donor}", f"model.trunk_cache_dir={tmp_path / 'trunk_cache'}")
-    record = runs.run_one(suites.VARIANTS["vanilla"], 1, "tiny_trunk", world, tmp_path / "run", pdm=False,
-                          extra=overrides)
+    record = runs.run_one("vanilla", 1, "tiny_trunk", world, tmp_path / "run", pdm=False, extra=overrides,
+                          config_dirs=own)
     trained, given = load_file(record["checkpoint"]), load_file(str(donor))
     trunk = [name for name in given if name.startswith(("encoder.backbone.", "encoder.projection."))]
     assert trunk and all(torch.equal(trained[name], given[name]) for name in trunk)
     assert not torch.equal(trained["encoder.scene_queries"], given["encoder.scene_queries"])
     assert "refine_head.net.0.weight" in trained
     monkeypatch.setattr("dynflowdrive.train.loop.train", lambda *a, **k: pytest.fail("the donor was trained again"))
-    assert runs.trunk_overrides("tiny_trunk", world, tmp_path, progress=False) == overrides
+    assert runs.prepared_overrides(prepare, world, tmp_path, progress=False) == overrides
     with runs.run_lock(tmp_path / "trunk" / "seed0") as mine:  # another process holds it: a finished donor is read
-        assert mine and runs.trunk_overrides("tiny_trunk", world, tmp_path, progress=False) == overrides
+        assert mine and runs.prepared_overrides(prepare, world, tmp_path, progress=False) == overrides
 
 
 def test_the_mlp_prior_scale_trains_its_ego_mlp_once_and_every_run_starts_from_it(world, tmp_path, monkeypatch):
@@ -500,22 +508,22 @@ def test_the_mlp_prior_scale_trains_its_ego_mlp_once_and_every_run_starts_from_i
 
     from dynflowdrive.model.ego_mlp import RECIPES
 
-    monkeypatch.setitem(suites.SCALES, "tiny_mlp", (*suites.SCALES["small"], "train.max_steps=2",
-                                                    "model.ego_status=true", "model.ego_prior=true"))
-    monkeypatch.setitem(suites.MLP_PRIOR_SCALES, "tiny_mlp", 0)
-    assert runs.mlp_prior_overrides("small", world, tmp_path, progress=False) == ()
-    overrides = runs.mlp_prior_overrides("tiny_mlp", world, tmp_path, progress=False)
+    own = scale_file(tmp_path / "configs", "tiny_mlp", "train: {max_steps: 2}\nmodel: {ego_prior: true}\n"
+                     "prepare: {ego_mlp: {scale: tiny_mlp, seed: 0, recipe: tuned}}\n")
+    prepare = suites.compose_run("vanilla", "tiny_mlp", 0, config_dirs=own).prepare
+    overrides = runs.prepared_overrides(prepare, world, tmp_path, progress=False, config_dirs=own)
     mlp = tmp_path / "ego_mlp" / "seed0" / "ego_mlp.safetensors"
     assert overrides == (f"model.ego_prior_mlp={mlp}",)
     assert json.loads(mlp.with_suffix(".json").read_text())["recipe"]["steps"] == RECIPES["tuned"].steps
-    record = runs.run_one(suites.VARIANTS["vanilla"], 1, "tiny_mlp", world, tmp_path / "run", pdm=False,
-                          extra=overrides)
+    record = runs.run_one("vanilla", 1, "tiny_mlp", world, tmp_path / "run", pdm=False, extra=overrides,
+                          config_dirs=own)
     trained, given = load_file(record["checkpoint"]), load_file(str(mlp))
     assert all(torch.equal(trained[f"decoder.prior_mlp.{name}"], given[name]) for name in given)
     monkeypatch.setattr("dynflowdrive.model.ego_mlp.train_ego_mlp", lambda *a, **k: pytest.fail("trained again"))
-    assert runs.mlp_prior_overrides("tiny_mlp", world, tmp_path, progress=False) == overrides
+    assert runs.prepared_overrides(prepare, world, tmp_path, progress=False, config_dirs=own) == overrides
     with runs.run_lock(mlp.parent) as mine:  # another process holds it: the finished MLP is read all the same
-        assert mine and runs.mlp_prior_overrides("tiny_mlp", world, tmp_path, progress=False) == overrides
+        assert mine and runs.prepared_overrides(prepare, world, tmp_path, progress=False,
+                                                config_dirs=own) == overrides
 
 
 def test_the_bar_chart_adds_a_pdms_panel_when_every_row_has_it(tmp_path):

@@ -14,7 +14,7 @@ import dynflowdrive
 # lowest first; a module belongs to the floor of its longest matching prefix (README "Where things are")
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("dynflowdrive", "errors", "numpy_dispatch", "io", "geometry"),
-    ("config", "data.sample"),
+    ("config", "compose", "data.sample"),
     ("flow", "losses", "selection"),
     ("metrics",),
     ("data",),
@@ -116,3 +116,30 @@ def test_the_floor_imports_nothing_but_the_errors_and_itself(floor_zero):
     package = "dynflowdrive." + floor_zero.split(".")[0]
     targets = imports(modules())[f"dynflowdrive.{floor_zero}"]
     assert {t for t in targets if t != "dynflowdrive.errors" and not t.startswith(package + ".")} == set()
+
+
+def test_the_package_never_imports_the_lab():
+    """research/ imports the package; no module of the package imports research/ (or results/)."""
+    offending = []
+    for name, path in modules().items():
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([node.module or ""] if isinstance(node, ast.ImportFrom)
+                     else [alias.name for alias in node.names] if isinstance(node, ast.Import) else [])
+            offending += [f"{name} imports {n}" for n in names if n.split(".")[0] in ("research", "results")]
+    assert not offending
+
+
+def test_the_configs_are_package_data_and_every_group_file_is_shipped():
+    """Every YAML file under dynflowdrive/configs is matched by the package-data globs of pyproject.toml, so an
+    installed package composes from any working directory."""
+    import fnmatch
+    import tomllib
+
+    from dynflowdrive.compose import CONFIG_DIR, GROUPS
+
+    project = tomllib.loads((ROOT.parents[1] / "pyproject.toml").read_text())
+    globs = project["tool"]["setuptools"]["package-data"]["dynflowdrive"]
+    files = [str(p.relative_to(ROOT)) for p in CONFIG_DIR.rglob("*.yaml")]
+    assert len(files) > 50 and all((CONFIG_DIR / group).is_dir() for group in GROUPS)
+    assert [f for f in files if not any(fnmatch.fnmatch(f, g) and f.count("/") == g.count("/") for g in globs)] == []
+    assert not (ROOT.parents[1] / "configs").exists()  # one home for configs: the package

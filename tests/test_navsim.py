@@ -1,4 +1,4 @@
-"""The NavSim setting: closed-loop evaluation, the LiDAR branch, configs/navsim*.yaml and the NavSim agent.
+"""The NavSim setting: closed-loop evaluation, the LiDAR branch, the navsim experiment configs and the NavSim agent.
 
 The agent's plain functions run on our canonical Samples; the navsim-based classes run against a minimal
 stand-in of the devkit's interface (``fake_navsim``), since navsim is not on the package index.
@@ -19,7 +19,8 @@ import pytest
 import torch
 
 from dynflowdrive.cli import main
-from dynflowdrive.config import ConfigError, DataConfig, WorldConfig, load_config
+from dynflowdrive.compose import compose_config
+from dynflowdrive.config import ConfigError, DataConfig, WorldConfig
 from dynflowdrive.data import navsim as navsim_data
 from dynflowdrive.data.loader import make_loader
 from dynflowdrive.data.sample import GO_STRAIGHT, TURN_LEFT, TURN_RIGHT, collate
@@ -60,7 +61,7 @@ def samples(navsim_world):
 
 
 def small_config(*extra: str):
-    return load_config("configs/navsim.yaml", [*SMALL, *extra])
+    return compose_config(["experiment=navsim", *SMALL, *extra])
 
 
 # ---------------------------------------------------------------------------------------- closed loop
@@ -147,17 +148,17 @@ def test_cli_writes_the_pdm_score_next_to_the_open_loop_metrics(tiny_dataset, tm
 
 # ---------------------------------------------------------------------------------------- the setting
 def test_navsim_configs_state_the_setting():
-    for path in ("configs/navsim.yaml", "configs/navsim_dynflowdrive.yaml"):
-        config = load_config(path)
+    for name in ("navsim", "navsim_dynflowdrive"):
+        config = compose_config([f"experiment={name}"])
         assert (config.world.cameras, config.world.lidar, config.model.lidar) == ("front3", True, True)
         assert (config.data.num_future, config.model.num_modes, config.model.anchors) == (8, 256, "kmeans")
         assert (config.train.batch_size, config.train.lr, config.train.weight_decay) == (16, 1e-4, 0.0)
         assert (config.train.warmup_steps, config.train.min_lr_ratio) == (0, 1.0)  # a constant rate
-    assert load_config("configs/navsim_dynflowdrive.yaml").world_model.kind == "flow"
+    assert compose_config(["experiment=navsim_dynflowdrive"]).world_model.kind == "flow"
     with pytest.raises(ConfigError, match="model.lidar needs world.lidar: true"):
-        load_config("configs/navsim.yaml", ["world.lidar=false"])
+        compose_config(["experiment=navsim", "world.lidar=false"])
     with pytest.raises(ConfigError, match="world_model.features 'scene'.*model.lidar"):
-        load_config("configs/navsim_dynflowdrive.yaml", ["world_model.features=scene"])
+        compose_config(["experiment=navsim_dynflowdrive", "world_model.features=scene"])
 
 
 def test_global_anchors_give_every_command_the_same_256_poses():
@@ -302,7 +303,7 @@ def test_training_with_a_stage_after_the_steps_is_refused_since_the_devkit_does_
 
 def test_dynflowdrive_agent_trains_with_its_world_model(samples):
     torch.manual_seed(0)
-    config = load_config("configs/navsim_dynflowdrive.yaml", [*SMALL, "world_model.vae_path=", "world_model.width=32",
+    config = compose_config(["experiment=navsim_dynflowdrive", *SMALL, "world_model.vae_path=", "world_model.width=32",
                                                                "world_model.feedforward=64", "world_model.heads=2",
                                                                "world_model.layers=1"])
     agent = navsim_agent.AgentCore(config, training=True)
@@ -345,7 +346,7 @@ def test_agent_without_navsim_says_what_is_missing():
         pytest.skip("navsim is installed")
     for cls in (navsim_agent.DynFlowDriveAgent, navsim_agent.DynFlowDriveFeatureBuilder):
         with pytest.raises(ModuleNotFoundError, match="package 'navsim'"):
-            cls("configs/navsim.yaml")
+            cls("experiment=navsim")
     with pytest.raises(ModuleNotFoundError, match="package 'navsim'"):
         navsim_agent.AgentCore(small_config()).get_sensor_config()
 

@@ -17,7 +17,8 @@ import shutil
 import numpy as np
 import pytest
 
-from dynflowdrive.config import DataConfig, NuScenesConfig, WorldConfig, load_config
+from dynflowdrive.compose import compose_config
+from dynflowdrive.config import DataConfig, NuScenesConfig, WorldConfig
 from dynflowdrive.data.nuscenes import cache as nuscenes_cache
 from dynflowdrive.data.nuscenes.cache import NuScenesCacheDataset, make_nuscenes_dataset, prepare_nuscenes
 from dynflowdrive.data.nuscenes.export import (
@@ -497,8 +498,8 @@ def test_clear_errors_for_missing_data(exported, tmp_path):
 
 
 def test_paper_configs_load_with_the_paper_settings():
-    for path, backbone in (("configs/nuscenes_ssr.yaml", "resnet50"), ("configs/nuscenes_law.yaml", "swin_t")):
-        config = load_config(path)
+    for name, backbone in (("nuscenes_ssr", "resnet50"), ("nuscenes_law", "swin_t")):
+        config = compose_config([f"experiment={name}"])
         assert config.data_source == "nuscenes" and config.model.backbone == backbone
         assert (config.nuscenes.image_width, config.nuscenes.image_height) == (640, 360)
         assert (config.train.lr, config.train.max_epochs, config.train.batch_size) == (1e-4, 12, 8)

@@ -17,7 +17,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from dynflowdrive.config import load_config
+from dynflowdrive.compose import compose_config
 from dynflowdrive.data.sample import collate
 from dynflowdrive.errors import UserError
 from dynflowdrive.flow.stability import stability
@@ -44,8 +44,21 @@ STEPS = 8
 TWO_VIEWS = ("world.cameras=ring", "world.num_cameras=2")  # the fake batch's rig, for the grid's token count
 
 
+# the variant files these tests were written for, as experiment configs of the package (the ◇ setting off, as
+# the tests' seeded figures were made)
+EXPERIMENTS = {"vanilla": "vanilla", "static_wm": "static_wm", "dyn_wm": "dyn_wm", "ms_only": "ms_only",
+               "dynflowdrive_paper": "dynflowdrive", "dynflowdrive": "dfd_recommended",
+               "dynflowdrive_ego": "dynflowdrive", "dyn_wm_scene": "dyn_wm_scene"}
+
+
+def variant(name: str, *overrides: str):
+    """The experiment config of ``name`` with ``overrides`` (the ego status only where the name says so)."""
+    setting = "setting=ego" if name.endswith("_ego") else "setting=plain"
+    return compose_config([f"experiment={EXPERIMENTS[name]}", setting, *overrides])
+
+
 def tiny(name: str, *overrides: str):
-    return load_config(f"configs/{name}.yaml", TINY + list(overrides))
+    return variant(name, *TINY, *overrides)
 
 
 def fake_data(size: int, seed: int = 0) -> CueDataset:
@@ -68,7 +81,7 @@ def fake_batch(size: int = 4, seed: int = 0):
     ("dyn_wm_scene", "flow", "scene", "none", True, False),
 ])
 def test_every_variant_config_loads(name, kind, features, criterion, planner_gradient, ego):
-    config = load_config(f"configs/{name}.yaml")
+    config = variant(name)
     world = config.world_model
     assert (world.kind, world.features, config.selection.criterion) == (kind, features, criterion)
     assert (world.planner_gradient, config.model.ego_status) == (planner_gradient, ego)

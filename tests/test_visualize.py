@@ -19,7 +19,7 @@ from matplotlib.image import imread
 from safetensors.torch import load_file
 
 from dynflowdrive.cli import main
-from dynflowdrive.config import load_config
+from dynflowdrive.compose import compose_config
 from dynflowdrive.data.sample import collate
 from dynflowdrive.data.synthetic.dataset import SyntheticDataset
 from dynflowdrive.evaluation.flow_world import load_flow_world, rollout_path
@@ -59,7 +59,7 @@ H, W = 64, 112  # the fake rig: fx = fy = 56, principal point (56, 32)
 @pytest.fixture(scope="module")
 def flow_run(one_thread, tiny_dataset, tmp_path_factory):
     root, _ = tiny_dataset
-    config = load_config("configs/dynflowdrive_paper.yaml", TINY + ["train.max_steps=6"])
+    config = compose_config(["experiment=dynflowdrive", "setting=plain", *TINY, "train.max_steps=6"])
     keep = KeepModule()
     out = tmp_path_factory.mktemp("visualize_flow_run")
     path = train(config, out, SyntheticDataset(root, "train", config.data), None, verbose=False, callbacks=[keep])
@@ -270,7 +270,7 @@ def test_cli_missing_checkpoint_is_one_line(tmp_path, capsys):
 
 
 def test_vanilla_planner_on_fake_samples_projects_the_gt_into_the_camera(tmp_path):
-    config = load_config("configs/vanilla.yaml", TINY + ["train.max_steps=4"])
+    config = compose_config(["experiment=vanilla", "setting=plain", *TINY, "train.max_steps=4"])
     data = CueDataset(8, seed=3, views=2, height=32, width=56)
     path = train(config, tmp_path / "run", data, None, verbose=False)
     planner, config = load_planner(path)
@@ -288,7 +288,7 @@ def test_vanilla_planner_on_fake_samples_projects_the_gt_into_the_camera(tmp_pat
 def test_the_bev_picture_draws_the_refined_plan_where_no_mode_lies(tmp_path):
     sample = CueDataset(1, seed=3, views=2, height=32, width=56)[0]
     modes = np.stack([sample.gt_trajectory + [0.0, dy, 0.0] for dy in (-4.0, 0.0, 4.0)])  # (3, T, 3)
-    probabilities, cell = np.array([0.2, 0.5, 0.3]), load_config("configs/vanilla.yaml").data.drivable_resolution
+    probabilities, cell = np.array([0.2, 0.5, 0.3]), compose_config(["experiment=vanilla"]).data.drivable_resolution
     plain = bev_figure(sample, modes, probabilities, 0, cell, [], "s", tmp_path / "plain.png")
     refined = bev_figure(sample, modes, probabilities, 0, cell, [], "s", tmp_path / "refined.png",
                          refined=modes[2] + [0.0, 3.0, 0.0])

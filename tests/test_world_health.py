@@ -201,14 +201,14 @@ def test_spread_normalisation_counts_in_mode_gaps():
 
 
 def _module_and_batch(tiny_dataset, *overrides):
-    from dynflowdrive.config import load_config
+    from dynflowdrive.compose import compose_config
     from dynflowdrive.data.sample import collate
     from dynflowdrive.data.synthetic.dataset import SyntheticDataset
     from dynflowdrive.train.module import PlannerModule
     from tests.test_visualize import TINY
 
     root, _ = tiny_dataset
-    config = load_config("configs/dynflowdrive_paper.yaml", [*TINY, *overrides])
+    config = compose_config(["experiment=dynflowdrive", "setting=plain", *TINY, *overrides])
     dataset = SyntheticDataset(root, "train", config.data)
     return PlannerModule(config).eval(), collate([dataset[i] for i in (0, 3)])
 

@@ -36,11 +36,16 @@ POSITIVE, NONNEGATIVE = _count(1), _count(0)
 PLANNERS = ("model", "expert", "constant_velocity", "ego_mlp")  # evaluation.evaluate.planner_function
 
 
-def _config(args: argparse.Namespace):
-    from dynflowdrive.config import default_config_path, load_config
+def _composed(args: argparse.Namespace, extra: tuple[str, ...] = ()):
+    """The command's config composed from the package's groups, ``--config``, ``--config-dir`` and its
+    GROUP=NAME / section.key=value words."""
+    from dynflowdrive.compose import compose
 
-    path = args.config if args.config is not None else default_config_path()
-    return load_config(path, getattr(args, "overrides", []) or [])
+    return compose([*(getattr(args, "overrides", []) or []), *extra], args.config, tuple(args.config_dir))
+
+
+def _config(args: argparse.Namespace):
+    return _composed(args).config
 
 
 def cmd_generate(args: argparse.Namespace) -> int:
@@ -85,8 +90,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     from dynflowdrive.data.sources import open_split
     from dynflowdrive.train.loop import train
 
-    config = _config(args)
-    root = _data_root(args, config)
+    composed = _composed(args)
+    root = _data_root(args, composed.config)
+    if composed.prepare:  # the scale trains on a trunk donor or an ego-status MLP: built (or read) first
+        from dynflowdrive.experiments.runs import prepared_overrides
+
+        extra = prepared_overrides(composed.prepare, root, args.prepared, not args.quiet, tuple(args.config_dir))
+        composed = _composed(args, extra)
+    config = composed.config
     data_train = open_split(config, "train", root)
     data_val = open_split(config, "val", root)
     weights = train(config, args.out, data_train, data_val if len(data_val) else None, verbose=not args.quiet,
@@ -335,10 +346,12 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
                         "`dynflowdrive main`'s runs/main/runs)")
     config = _config(args)
     dataset = open_split(config, "test", _data_root(args, config))
+    results = args.results if args.results is not None else args.out
     claim_folder(args.out, "closed-loop", args.overwrite, "closed-loop episodes")
-    claim_folder(args.results, "closed-loop", args.overwrite, "the closed-loop table", flag="--results",
-                 legacy=("summary.json", "closed_loop.json"))
-    path = closed_loop_suite(dataset, config, args.runs, args.ego_mlp, args.out, args.results, seeds=args.seeds,
+    if results != args.out:
+        claim_folder(results, "closed-loop", args.overwrite, "the closed-loop table", flag="--results",
+                     legacy=("summary.json", "closed_loop.json"))
+    path = closed_loop_suite(dataset, config, args.runs, args.ego_mlp, args.out, results, seeds=args.seeds,
                              seconds=args.seconds, scenes=args.scenes, videos=args.videos, progress=not args.quiet)
     print(path.read_text())
     print(f"table: {path}")
@@ -361,7 +374,7 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     claim_folder(args.out, "ablate", args.overwrite, "the suite's tables and runs", legacy=("summary.json",))
     tables = ablate(args.suite, args.seeds, args.scale, data, args.out, pdm=not args.no_pdm,
                     progress=not args.quiet, extra=tuple(args.overrides), train=not args.tables_only,
-                    only=tuple(args.only))
+                    only=tuple(args.only), config_dirs=tuple(args.config_dir))
     print(tables.read_text())
     print(f"tables: {tables}")
     return 0
@@ -371,12 +384,10 @@ def cmd_main(args: argparse.Namespace) -> int:
     """The main job: world, VAE, vanilla and DynFlowDrive trained and scored, a report with figures."""
     import time
 
-    from dynflowdrive.config import default_config_path
     from dynflowdrive.experiments.main_job import main_job
 
     start = time.perf_counter()
-    config_path = args.config if args.config is not None else default_config_path()
-    report = main_job(config_path, args.out, pdm=not args.no_pdm, progress=not args.quiet,
+    report = main_job(args.config, args.out, pdm=not args.no_pdm, progress=not args.quiet,
                       extra=tuple(args.overrides), runs=args.runs, overwrite=args.overwrite)
     text = report.read_text()
     table = [line for line in text.splitlines() if line.startswith("|")][:6]
@@ -397,16 +408,24 @@ def _ensure_dataset(args: argparse.Namespace, root: Path) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand."""
-    from dynflowdrive.experiments.suites import SCALES  # the option list, defined once (light: config only)
+    from dynflowdrive.compose import GROUPS, options  # the option lists: the files of the package's groups
+    from dynflowdrive.experiments.suites import SUITES
 
     parser = Parser(prog="dynflowdrive", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"dynflowdrive {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks for errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    def config_args(p: argparse.ArgumentParser) -> None:
+    def config_args(p: argparse.ArgumentParser, overrides: bool = True) -> None:
         p.add_argument("--config", type=Path, default=None,
-                       help="YAML config (default: configs/synthetic.yaml if present, else built-in defaults)")
+                       help="a YAML file merged over the composed groups (a run's config.yaml reproduces the run)")
+        p.add_argument("--config-dir", type=Path, action="append", default=[], metavar="DIR",
+                       help="a folder of your own group files (DIR/world_model/NAME.yaml), searched after the "
+                       "package's")
+        if overrides:
+            p.add_argument("overrides", nargs="*", default=[], metavar="GROUP=NAME|section.key=value",
+                           help=f"pick a group file ({', '.join(GROUPS)}; e.g. experiment=dynflowdrive "
+                           "scale=trunk_mlp) or set one value (train.lr=1e-3)")
 
     def episode_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--data", type=Path, default=None, help="synthetic dataset (default: data.path of the config)")
@@ -437,8 +456,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("train", help="train a planner (Lightning)")
     config_args(p)
-    p.add_argument("overrides", nargs="*", metavar="section.key=value", help="config overrides")
     p.add_argument("--out", type=Path, required=True, help="run folder, e.g. runs/NAME")
+    p.add_argument("--prepared", type=Path, default=Path("runs/prepared"), help="where a scale's prerequisites "
+                   "(scale trunk's donor, trunk_mlp's ego-status MLP) are trained once or read (default "
+                   "runs/prepared; an `ablate --out` folder reuses the suite's)")
     p.add_argument("--data", type=Path, default=None, help="dataset folder (default: data.path of the config)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out from checkpoints/resume.safetensors (weights, optimiser, "
@@ -572,7 +593,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=POSITIVE, default=3, help="seeds of each trained row (default 3)")
     p.add_argument("--videos", type=NONNEGATIVE, default=3, help="GIFs of the first N episodes of a few rows")
     p.add_argument("--out", type=Path, default=Path("runs/closed_loop"), help="the episodes (default runs/closed_loop)")
-    p.add_argument("--results", type=Path, default=Path("results"), help="closed_loop.md, .json and the GIFs")
+    p.add_argument("--results", type=Path, default=None, help="closed_loop.md, .json and the GIFs (default: --out)")
     p.add_argument("--overwrite", action="store_true", help="write into folders dynflowdrive did not make "
                    "(nothing there is deleted)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -589,13 +610,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--overwrite", action="store_true", help="write into an --out folder dynflowdrive did not make "
                    "(nothing there is deleted)")
-    p.add_argument("overrides", nargs="*", default=[], help="section.key=value (world, data, and every run)")
     p.set_defaults(func=cmd_main)
 
     p = sub.add_parser("ablate", help="the paper's ablation suite on the synthetic benchmark (resumable)")
     config_args(p)
     p.add_argument("--suite", default="paper",
-                   choices=("paper", "components", "features", "cost", "health", "recommended", "live"),
+                   choices=tuple(SUITES),
                    help="paper: every table; components: the component ablation and the retuned baseline; "
                    "features: the paper's world-feature extractor against the latent grid; cost: the lean "
                    "world model against the default; health: the world-model switches with their world-health "
@@ -604,7 +624,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "that reads the trajectory, one lever at a time (--scale long)")
     p.add_argument("--seeds", type=POSITIVE, default=3,
                    help="seeds 0..N-1 of every run (the paper suite's Tables 4 and 5 read at most 3)")
-    p.add_argument("--scale", default="default", choices=tuple(SCALES),
+    p.add_argument("--scale", default="default", choices=tuple(options("scale")),
                    help="main: the default's budget with the main job's lighter world VAE; long: main's, 600 "
                    "steps (1.2 epochs instead of 0.6); converged: main's, 3,000 steps with the ego-status prior "
                    "(model.ego_prior), where five seeds agree to 0.01 m; route: converged with the planner reading "
@@ -614,7 +634,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "(model.ego_prior_mlp, trained first into OUT/ego_mlp)")
     p.add_argument("--data", type=Path, default=None, help="synthetic dataset (default: the config's data.path; "
                    "generated if missing)")
-    p.add_argument("--out", type=Path, default=Path("results"), help="tables, figures and the runs")
+    p.add_argument("--out", type=Path, default=Path("runs/ablate"), help="tables, figures and the runs (default "
+                   "runs/ablate)")
     p.add_argument("--no-pdm", action="store_true", help="skip the PDM score")
     p.add_argument("--tables-only", action="store_true",
                    help="tabulate the finished runs; train nothing (without --no-pdm, a finished run whose PDM "
@@ -627,7 +648,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=POSITIVE, default=None, help="torch threads (e.g. 1 per process when several "
                    "ablate processes share a suite; they split its runs between them)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.add_argument("overrides", nargs="*", default=[], help="section.key=value applied to every run")
     p.set_defaults(func=cmd_ablate)
     return parser
 

@@ -2,7 +2,8 @@
 
 YAML is read with a safe loader and mapped field by field onto the dataclasses. Unknown keys, wrong
 types and out-of-range values raise :class:`ConfigError` naming the file and the dotted field, e.g.
-``configs/synthetic.yaml: world.image_height must be >= 16, got 8``. A config cannot run code.
+``my.yaml: world.image_height must be >= 16, got 8``. A config cannot run code. The YAML groups shipped in
+``dynflowdrive/configs`` are composed onto these dataclasses by :mod:`dynflowdrive.compose`.
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ class WorldConfig:
 
     train_scenes: int = 100
     val_scenes: int = 20
-    test_scenes: int = 0  # a held-out split for final tables (configs/synthetic.yaml sets 20); 0 writes none
+    test_scenes: int = 0  # a held-out split for final tables (configs/world/synthetic.yaml sets 20); 0 writes none
     scene_seconds: float = 20.0  # key frames are kept over this span; the log runs on for the futures
     future_seconds: float = 4.0  # extra log after the last key frame (8 waypoints for the NavSim setting)
     sim_hz: int = 10
@@ -713,9 +714,3 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
         return config_from_dict(data)
     except ConfigError as error:
         raise ConfigError(f"{where}: {error}") from None
-
-
-def default_config_path() -> Path | None:
-    """``configs/synthetic.yaml`` in the working directory, if present."""
-    path = Path("configs/synthetic.yaml")
-    return path if path.exists() else None

@@ -31,7 +31,8 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from dynflowdrive.config import Config, load_config
+from dynflowdrive.compose import compose_config
+from dynflowdrive.config import Config
 from dynflowdrive.data.navsim import (
     ALL_CAMERAS,
     AgentSettings,
@@ -66,7 +67,8 @@ class AgentCore(nn.Module):
     """Everything of the NavSim agent that needs no navsim import; ``DynFlowDriveAgent`` adds the base class.
 
     Args:
-        config: our YAML config file (e.g. configs/navsim_dynflowdrive.yaml) or a Config; None takes the
+        config: a YAML file merged over the package's groups, the words of a command line
+            (``"experiment=navsim_dynflowdrive"``), or a Config; None takes the
             checkpoint's.
         checkpoint_path: weights loaded by :meth:`initialize`: our ``.safetensors`` checkpoint, or the
             ``.ckpt`` of a NavSim training run of this agent.
@@ -106,8 +108,11 @@ class AgentCore(nn.Module):
     def _load_config(config: str | Config | None, checkpoint_path: str | None) -> Config:
         if isinstance(config, Config):
             return config
-        if config is not None:
-            return load_config(config)
+        if config is not None:  # a YAML file of one's own, or the words of a command line
+            words = str(config).split()
+            if all("=" in word for word in words) and not Path(str(config)).is_file():
+                return compose_config(words)
+            return compose_config(config_file=config)
         if checkpoint_path is None or not str(checkpoint_path).endswith(".safetensors"):
             raise ValueError("the agent needs a config, or a .safetensors checkpoint_path whose sidecar has it")
         from dynflowdrive.config import config_from_dict

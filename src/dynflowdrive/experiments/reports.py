@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dynflowdrive.experiments.suites import HEALTH_SAMPLES, RETUNE_LR, RETUNED, Table
+from dynflowdrive.experiments.suites import HEALTH_SAMPLES, RETUNE_GRID, RETUNED, Table
 from dynflowdrive.io.files import atomic_write_text
 
 
@@ -20,7 +20,7 @@ def _stats(values: list[float]) -> tuple[float, float]:
 
 def retuned_runs(results: dict[str, list[dict]]) -> tuple[str, list[dict]]:
     """The vanilla learning rate with the lowest mean val L2 over the seeds every candidate has, and its runs."""
-    grid = [k for k in ("vanilla", *(f"vanilla_lr{lr:g}" for lr in RETUNE_LR)) if results.get(k)]
+    grid = [k for k in RETUNE_GRID if results.get(k)]
     common = set.intersection(*({r["seed"] for r in results[k]} for k in grid))  # compare like with like
 
     def val_l2(key: str) -> float:

@@ -17,11 +17,9 @@ from dynflowdrive.experiments.suites import (
     HEALTH_RENDERED,
     HEALTH_SAMPLES,
     HEALTH_SUITES,
-    MLP_PRIOR_SCALES,
     SUITES,
-    TRUNK_SCALES,
-    VARIANTS,
     Variant,
+    compose_run,
     run_config,
     suite_variants,
     variant_seeds,
@@ -79,7 +77,8 @@ def check_same_config(out: Path, record: dict, config: Config) -> None:
 
     The stored config is read with today's defaults filled in, so a switch added since the run was made
     counts as its default, which is what the run used. The ``pdm`` section (how to score), ``data.path`` and
-    ``data.workers`` (where the data lie, how they are read) are left out.
+    ``data.workers`` (where the data lie, how they are read) and ``world.test_scenes`` (how many scenes the
+    world holds out for the final tables, which a run never reads) are left out.
     """
     from dynflowdrive.config import config_from_dict
 
@@ -92,6 +91,7 @@ def check_same_config(out: Path, record: dict, config: Config) -> None:
         config_dict.pop("pdm", None)  # a stale score is scored again (rescored)
         for key in ("path", "workers"):
             config_dict.get("data", {}).pop(key, None)
+        config_dict.get("world", {}).pop("test_scenes", None)  # the size of the world's held-out split
     if stored != wanted:
         keys = sorted(f"{section}.{key}" for section in wanted if isinstance(wanted[section], dict)
                       for key in wanted[section] if stored.get(section, {}).get(key) != wanted[section][key])
@@ -119,14 +119,15 @@ def evaluate_run(weights: Path, data_root: Path, split: str, pdm: bool,
     return evaluate_open_loop(loader, planner.plan, progress=False, closed_loop=logs)
 
 
-def run_one(variant: Variant, seed: int, scale: str, data_root: Path, out: Path, pdm: bool = True,
-            extra: tuple[str, ...] = (), progress: bool = False) -> dict:
+def run_one(variant: Variant | str, seed: int, scale: str, data_root: Path, out: Path, pdm: bool = True,
+            extra: tuple[str, ...] = (), progress: bool = False, config_dirs: tuple[Path, ...] = ()) -> dict:
     """Train and score one run in ``out``. It resumes: an existing ``metrics.json`` is returned as is, and an
     interrupted training continues from its resume state (its train_seconds then count the last part only)."""
     from dynflowdrive.data.sources import open_split
     from dynflowdrive.train.loop import train
 
-    config = run_config(variant, scale, seed, extra=(*data_rig(data_root), *extra))
+    key = variant.key if isinstance(variant, Variant) else variant
+    config = run_config(key, scale, seed, extra=(*data_rig(data_root), *extra), config_dirs=config_dirs)
     done = out / "metrics.json"
     if done.is_file():
         record = json.loads(done.read_text())
@@ -136,7 +137,7 @@ def run_one(variant: Variant, seed: int, scale: str, data_root: Path, out: Path,
 
     if "test" not in read_manifest(data_root)["splits"]:
         raise UserError(f"{data_root}: no test split; generate the world with world.test_scenes > 0 "
-                         "(configs/synthetic.yaml has 20)")
+                         "(the package's world/synthetic.yaml has 20)")
     ensure_vae(config, data_root, progress)
     from dynflowdrive.train.resume import RESUME_FILE
 
@@ -147,7 +148,7 @@ def run_one(variant: Variant, seed: int, scale: str, data_root: Path, out: Path,
         weights = train(config, out, open_split(config, "train", data_root), verbose=progress,
                         resume=resume, overwrite=not resume)
     trained = time.perf_counter() - start
-    record = {"variant": variant.key, "seed": seed, "scale": scale, "train_seconds": round(trained, 1),
+    record = {"variant": key, "seed": seed, "scale": scale, "train_seconds": round(trained, 1),
               "checkpoint": str(weights)}
     for split in ("val", "test"):
         metrics = evaluate_run(weights, data_root, split, pdm, config.pdm.velocity_regulariser)
@@ -212,12 +213,25 @@ def run_lock(folder: Path):
         yield holder is None
 
 
-def trunk_overrides(scale: str, data_root: Path, out: Path, progress: bool) -> tuple[str, ...]:
-    """For a scale of TRUNK_SCALES: train (or read) the suite's trunk donor in ``out/trunk`` and return the
-    overrides that give every run its frozen trunk and the suite's feature cache; () for any other scale."""
-    if scale not in TRUNK_SCALES:
-        return ()
-    donor_scale, donor_seed = TRUNK_SCALES[scale]
+def prepared_overrides(prepare: dict, data_root: Path, out: Path, progress: bool,
+                       config_dirs: tuple[Path, ...] = ()) -> tuple[str, ...]:
+    """What a scale's ``prepare`` section needs, built (or read) once in the suite folder ``out``, as overrides:
+    ``trunk`` trains the trunk donor in ``out/trunk`` (every run takes over its frozen trunk and shares the
+    feature cache ``out/trunk_cache``); ``ego_mlp`` trains the tuned ego-status MLP in ``out/ego_mlp`` (every
+    run's prior starts from its plan). () when the scale prepares nothing."""
+    extra: tuple[str, ...] = ()
+    if "trunk" in prepare:
+        extra += trunk_overrides(prepare["trunk"], data_root, out, progress, config_dirs)
+    if "ego_mlp" in prepare:
+        extra += mlp_prior_overrides(prepare["ego_mlp"], data_root, out, progress, config_dirs)
+    return extra
+
+
+def trunk_overrides(donor: dict, data_root: Path, out: Path, progress: bool,
+                    config_dirs: tuple[Path, ...] = ()) -> tuple[str, ...]:
+    """Train (or read) the suite's trunk donor (vanilla at ``donor["scale"]``, seed ``donor["seed"]``) in
+    ``out/trunk`` and return the overrides that give every run its frozen trunk and the suite's feature cache."""
+    donor_scale, donor_seed = donor["scale"], int(donor["seed"])
     folder = out / "trunk" / f"seed{donor_seed}"
     finished = (folder / "metrics.json").is_file()  # read as is, by any number of processes at once
     with nullcontext(True) if finished else run_lock(folder) as mine:
@@ -225,18 +239,17 @@ def trunk_overrides(scale: str, data_root: Path, out: Path, progress: bool) -> t
             raise UserError(f"{folder}: another `ablate` process trains the suite's trunk; rerun when it is done")
         if progress and not (folder / "metrics.json").is_file():
             print(f"training the suite's trunk (vanilla, scale {donor_scale}, seed {donor_seed}) in {folder}")
-        record = run_one(VARIANTS["vanilla"], donor_seed, donor_scale, data_root, folder, pdm=False)
+        record = run_one("vanilla", donor_seed, donor_scale, data_root, folder, pdm=False, config_dirs=config_dirs)
     return f"model.trunk={record['checkpoint']}", f"model.trunk_cache_dir={out / 'trunk_cache'}"
 
 
-def mlp_prior_overrides(scale: str, data_root: Path, out: Path, progress: bool) -> tuple[str, ...]:
-    """For a scale of MLP_PRIOR_SCALES: train (or read) the suite's tuned ego-status MLP in ``out/ego_mlp`` and
-    return the override that puts every run's prior on it; () for any other scale."""
-    if scale not in MLP_PRIOR_SCALES:
-        return ()
+def mlp_prior_overrides(mlp: dict, data_root: Path, out: Path, progress: bool,
+                        config_dirs: tuple[Path, ...] = ()) -> tuple[str, ...]:
+    """Train (or read) the suite's ego-status MLP (recipe ``mlp["recipe"]``, seed ``mlp["seed"]``, on the inputs
+    of vanilla at ``mlp["scale"]``) in ``out/ego_mlp`` and return the override that puts every run's prior on it."""
     from dynflowdrive.model.ego_mlp import RECIPES, train_ego_mlp_on
 
-    seed = MLP_PRIOR_SCALES[scale]
+    seed, recipe = int(mlp["seed"]), mlp.get("recipe", "tuned")
     folder = out / "ego_mlp" / f"seed{seed}"
     weights = folder / "ego_mlp.safetensors"
     finished = weights.with_suffix(".json").is_file()  # the sidecar is written last
@@ -246,15 +259,15 @@ def mlp_prior_overrides(scale: str, data_root: Path, out: Path, progress: bool) 
                             "is done")
         if not finished:
             if progress:
-                print(f"training the suite's ego-status MLP (recipe tuned, seed {seed}) in {folder}")
-            train_ego_mlp_on(run_config(VARIANTS["vanilla"], scale, seed, extra=data_rig(data_root)), data_root,
-                             folder, RECIPES["tuned"])
+                print(f"training the suite's ego-status MLP (recipe {recipe}, seed {seed}) in {folder}")
+            config = run_config("vanilla", mlp["scale"], seed, extra=data_rig(data_root), config_dirs=config_dirs)
+            train_ego_mlp_on(config, data_root, folder, RECIPES[recipe])
     return (f"model.ego_prior_mlp={weights}",)
 
 
 def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str | Path, pdm: bool = True,
            progress: bool = True, extra: tuple[str, ...] = (), train: bool = True,
-           only: tuple[str, ...] = ()) -> Path:
+           only: tuple[str, ...] = (), config_dirs: tuple[Path, ...] = ()) -> Path:
     """Run (or resume) every run of a suite and write its tables; returns ``out/tables.md``.
 
     With ``train`` false only the finished runs are read and tabulated (nothing is trained). With ``only`` (variant
@@ -265,8 +278,8 @@ def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str |
     if suite not in SUITES:
         raise UserError(f"unknown suite {suite!r}; valid: {', '.join(SUITES)}")
     tables, out, data_root = SUITES[suite], Path(out), Path(data_root)
-    extra = (*extra, *trunk_overrides(scale, data_root, out, progress), *mlp_prior_overrides(scale, data_root, out,
-                                                                                          progress))
+    prepare = compose_run("vanilla", scale, 0, extra, config_dirs).prepare
+    extra = (*extra, *prepared_overrides(prepare, data_root, out, progress, config_dirs))
     # seed 0 of everything first, then the other seeds of the first (headline) table, then the rest: an
     # interrupted suite has every row, and seed noise where it matters most
     keys, headline, counts = suite_variants(tables), suite_variants(tables[:1]), variant_seeds(tables, seeds)
@@ -290,7 +303,7 @@ def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str |
             if not mine:  # another `ablate` process is training it: its result is read next time
                 busy.append(f"{key}/seed{seed}")
                 continue
-            record = run_one(VARIANTS[key], seed, scale, data_root, folder, pdm, extra)
+            record = run_one(key, seed, scale, data_root, folder, pdm, extra, config_dirs=config_dirs)
             if suite in HEALTH_SUITES:
                 record = {**record, "world_health": run_health(record, data_root, folder)}
         results.setdefault(key, []).append(record)

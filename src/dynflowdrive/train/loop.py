@@ -45,7 +45,7 @@ from dynflowdrive.train.resume import (
     load_for_resume,
     read_csv_rows,
 )
-from dynflowdrive.train.run_folder import claimed_run, input_spec
+from dynflowdrive.train.run_folder import claimed_run, input_spec, is_global_rank_zero, write_resolved_config
 
 BEST_METRIC = "val/l2"
 
@@ -183,6 +183,8 @@ def train(config: Config, out_dir: str | Path, data_train: Dataset, data_val: Da
         resume_path = out_dir / "checkpoints" / RESUME_FILE
         restored = load_for_resume(resume_path, config) if resume else None
         start()
+        if is_global_rank_zero():
+            write_resolved_config(out_dir, config, getattr(data_train, "root", None))
         return _fit(config, out_dir, data_train, data_val, verbose, callbacks, restored)
 
 

@@ -30,7 +30,8 @@ from dynflowdrive.io.outputs import check_folder_output, clean_stale_staging, js
 
 RUN_FILE = "run.json"
 RUN_FORMAT = "dynflowdrive-run-v1"
-RUN_PARTS = ("checkpoints", "csv", "tensorboard", RUN_FILE)  # what --overwrite removes
+CONFIG_FILE = "config.yaml"  # the fully resolved config: `train --config OUT/config.yaml` reproduces the run
+RUN_PARTS = ("checkpoints", "csv", "tensorboard", RUN_FILE, CONFIG_FILE)  # what --overwrite removes
 RANK_VARIABLES = ("RANK", "LOCAL_RANK", "NODE_RANK", "GROUP_RANK", "SLURM_PROCID", "JSM_NAMESPACE_RANK")
 
 
@@ -100,6 +101,21 @@ def write_run(out: Path, status: str, **fields: Any) -> None:
     if status != "failed":
         record.pop("error", None)
     atomic_write_text(Path(out) / RUN_FILE, json.dumps(record, indent=1) + "\n")
+
+
+def write_resolved_config(out: Path, config: Any, data: str | Path | None = None) -> Path:
+    """Write ``out/config.yaml``, every field of the run's resolved config: training from that file alone
+    (``dynflowdrive train --config OUT/config.yaml --data DATA --out NEW``) reproduces the run."""
+    import yaml
+
+    from dynflowdrive.config import config_to_dict
+
+    where = f" --data {data}" if data is not None else ""
+    header = (f"# The resolved config of this run. `dynflowdrive train --config {CONFIG_FILE}{where} --out NEW` "
+              "trains it again.\n")
+    path = Path(out) / CONFIG_FILE
+    atomic_write_text(path, header + yaml.safe_dump(config_to_dict(config), sort_keys=False))
+    return path
 
 
 @contextmanager

@@ -1,0 +1,2 @@
+# The vanilla rule: the score head is supervised by the L2-closest mode.
+criterion: none

@@ -1,0 +1,2 @@
+# No world model: the vanilla planner.
+kind: none

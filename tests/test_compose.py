@@ -1,0 +1,132 @@
+"""Composing configs from the package's YAML groups: every suite row as recorded, one-line errors, one's own
+files and folders, and a run folder's config.yaml that trains the run again bit for bit."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import pytest
+from safetensors.torch import load_file
+
+from dynflowdrive.cli import main
+from dynflowdrive.compose import CONFIG_DIR, GROUPS, compose, compose_config, options
+from dynflowdrive.config import ConfigError, config_to_dict
+from dynflowdrive.experiments import suites
+
+REFERENCE = json.loads((Path(__file__).parent / "data" / "resolved_configs.json").read_text())["digests"]
+
+
+def digest(config) -> str:
+    data = config_to_dict(config)
+    data["world"].pop("test_scenes")
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def test_every_suite_row_resolves_to_its_recorded_config():
+    """Every row at the committed suite's scale, and every scale for the first and the last row (a Hydra
+    composition takes about 0.3 s, so not all 296 pairs of the reference)."""
+    variants, scales = {key.split("@")[0] for key in REFERENCE}, {key.split("@")[1] for key in REFERENCE}
+    assert len(variants) == 37 and scales == {"default", "small", "main", "long", "converged", "route", "trunk",
+                                              "trunk_mlp"}
+    assert variants == set(suites.suite_variants(tuple(t for ts in suites.SUITES.values() for t in ts)))
+    pairs = [(key, "trunk_mlp") for key in sorted(variants)]
+    pairs += [(key, scale) for key in ("vanilla", "dfd_live_warp_pixels") for scale in sorted(scales)]
+    wrong = [f"{key}@{scale}" for key, scale in pairs
+             if digest(suites.run_config(key, scale, seed=0)) != REFERENCE[f"{key}@{scale}"]]
+    assert wrong == []
+
+
+def test_a_scale_states_what_it_prepares():
+    assert suites.compose_run("vanilla", "route", 0).prepare == {}
+    assert suites.compose_run("dynflowdrive", "trunk", 0).prepare == {"trunk": {"scale": "route", "seed": 0}}
+    assert suites.compose_run("dynflowdrive", "trunk_mlp", 3).prepare == {
+        "trunk": {"scale": "route", "seed": 0}, "ego_mlp": {"scale": "trunk_mlp", "seed": 0, "recipe": "tuned"}}
+
+
+def test_the_default_composition_is_the_synthetic_world_in_the_ego_setting(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # from any working directory: the groups are package data
+    composed = compose()
+    assert composed.choices == {"world": "synthetic", "world_model": "none", "selection": "none", "setting": "ego",
+                                "scale": None, "experiment": None}
+    config = composed.config
+    assert (config.world.test_scenes, config.data.path, config.model.ego_status) == (20, "data/synthetic", True)
+    assert compose_config(["setting=plain"]).model.ego_status is False
+    paper = compose_config(["experiment=dynflowdrive", "scale=trunk_mlp", "seed=3", "train.lr=2e-3"])
+    assert (paper.world_model.kind, paper.world_model.features, paper.selection.criterion) == (
+        "flow", "vae", "l2_rec_stability")
+    assert (paper.seed, paper.train.lr, paper.train.max_steps, paper.model.refine) == (3, 2e-3, 2000, True)
+
+
+def test_every_group_lists_its_files():
+    assert set(GROUPS) == {p.name for p in CONFIG_DIR.iterdir() if p.is_dir()}
+    assert options("scale") == ["converged", "default", "long", "main", "route", "small", "trunk", "trunk_mlp"]
+    assert {"vanilla", "dynflowdrive", "dfd_recommended", "dfd_live_warp_pixels", "navsim_dynflowdrive",
+            "nuscenes_ssr", "nuscenes_law"} <= set(options("experiment"))
+    for group in GROUPS:  # every file of every group composes on its own
+        for name in options(group):
+            companion = "world_model=flow" if group == "selection" else "world_model.cache_latents=true"
+            navsim = ["world=navsim"] if (group, name) == ("setting", "navsim") else []
+            words = [f"{group}={name}", companion, *navsim]
+            assert compose(words).choices[group] == name
+
+
+@pytest.mark.parametrize("words, message", [
+    (["scale=huge"], r"^scale=huge: no such scale config; valid: converged, default, long, main, route, small, "
+                     r"trunk, trunk_mlp$"),
+    (["experiment=dynflowdrve"], r"^experiment=dynflowdrve: no such experiment config; valid: .*dynflowdrive, "),
+    (["train.lrr=1"], r"^command line: unknown key train.lrr \(valid keys of train: .*\blr\b"),
+    (["colour=red"], r"^command line: unknown key colour \(valid keys of the top level: "),
+    (["train.lr=${model.width}"], r"^command line: train.lr holds an interpolation '\$\{model.width\}'; a config is "
+                                  r"plain data"),
+    (["experiment=dynflowdrive", "world_model.num_steps=0"], r"experiment=dynflowdrive: world_model.num_steps must be "
+                                                             r">= 1, got 0$"),
+    (["train.lr"], r"override 'train.lr' must look like GROUP=NAME or section.key=value"),
+])
+def test_a_wrong_word_is_one_line_naming_the_choices(words, message):
+    with pytest.raises(ConfigError, match=message) as error:
+        compose(words)
+    assert "\n" not in str(error.value)
+
+
+def test_a_class_path_is_an_unknown_key(tmp_path):
+    own = tmp_path / "mine.yaml"
+    own.write_text("model:\n  _target_: os.system\n")
+    with pytest.raises(ConfigError, match=r"^.*mine.yaml: unknown key model._target_ \(valid keys of model: "):
+        compose(config_file=own)
+
+
+def test_ones_own_file_and_group_folder(tmp_path):
+    own = tmp_path / "mine.yaml"
+    own.write_text("defaults:\n  - experiment: dynflowdrive\n  - scale: small\ntrain:\n  max_steps: 7\n")
+    config = compose_config(["seed=2"], config_file=own)
+    assert (config.world_model.kind, config.train.max_steps, config.train.batch_size, config.seed) == (
+        "flow", 7, 4, 2)
+    assert compose_config(["train.max_steps=9"], config_file=own).train.max_steps == 9  # the command line last
+    own.write_text("defaults:\n  - colour: red\n")
+    with pytest.raises(ConfigError, match=r"mine.yaml: defaults entry \{'colour': 'red'\} must be 'GROUP: NAME'"):
+        compose(config_file=own)
+    folder = tmp_path / "groups"
+    (folder / "world_model").mkdir(parents=True)
+    (folder / "world_model" / "wide.yaml").write_text("kind: flow\nfeatures: grid\nwidth: 96\nheads: 4\n")
+    assert "wide" in options("world_model", (folder,))
+    wide = compose_config(["world_model=wide"], config_dirs=(folder,)).world_model
+    assert (wide.kind, wide.features, wide.width) == ("flow", "grid", 96)
+    with pytest.raises(ConfigError, match=r"^world_model=wide: no such world_model config; valid: .*none, static"):
+        compose(["world_model=wide"])  # not searched without the folder
+
+
+def test_a_run_folders_config_yaml_trains_the_run_again_bit_for_bit(tiny_dataset, tmp_path, monkeypatch):
+    root, _ = tiny_dataset
+    monkeypatch.chdir(tmp_path)
+    words = ["experiment=vanilla", "scale=small", "train.max_steps=3", "world.cameras=nuscenes"]
+    assert main(["train", *words, "--data", str(root), "--out", "a", "--quiet"]) == 0
+    saved = tmp_path / "a" / "config.yaml"
+    assert saved.read_text().startswith("# The resolved config of this run.")
+    assert compose_config(config_file=saved) == compose_config(words)
+    assert main(["train", "--config", str(saved), "--data", str(root), "--out", "b", "--quiet"]) == 0
+    first = load_file(str(tmp_path / "a" / "checkpoints" / "last.safetensors"))
+    again = load_file(str(tmp_path / "b" / "checkpoints" / "last.safetensors"))
+    assert first.keys() == again.keys() and all(first[k].equal(again[k]) for k in first)
+    assert (tmp_path / "b" / "config.yaml").read_text() == saved.read_text()
