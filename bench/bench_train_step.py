@@ -36,6 +36,7 @@ from unittest import mock
 
 import torch
 
+import dynflowdrive.model.world_interface as world_namespace
 import dynflowdrive.train.world_terms as module_namespace
 from common import (
     CACHED,
@@ -47,7 +48,7 @@ from common import (
     make_batch,
     synchronizer,
 )
-from dynflowdrive.model.flow_world_model import FlowRollout
+from dynflowdrive.flow.euler import FlowRollout
 from dynflowdrive.train.module import PlannerModule
 from dynflowdrive.train.schedule import adamw
 
@@ -87,7 +88,7 @@ class Stopwatch:
         for name in ("closest_mode", "trajectory_error", "selection_criterion", "winner_mode"):
             wrap(module_namespace, name, "selection")
         if module.world_model is not None:
-            wrap(module_namespace, "world_latents", "VAE features")
+            wrap(world_namespace, "world_latents", "VAE features")
         if hasattr(module.world_model, "rollout"):
             wrap(module.world_model, "condition", "flow: condition h_n")
             wrap(module.world_model, "flow_loss", "flow: L_flow")

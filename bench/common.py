@@ -20,7 +20,7 @@ from dynflowdrive.data.synthetic.dataset import SyntheticDataset
 from dynflowdrive.train.module import PlannerModule
 
 # latents cached in memory per sample token (the VAE is frozen): the first step encodes, later steps read them,
-# as a run with world_model.cache_latents reads the file train/loop.py prepare_world_latents filled
+# as a run with world_model.cache_latents reads the file its world model's prepare filled
 CACHED = ["world_model.cache_latents=true", "world_model.latent_cache_dir="]
 UNTRAINED_VAE = ["world_model.vae_path="]  # the small VAE built from the seed: the compute of a pretrained one
 

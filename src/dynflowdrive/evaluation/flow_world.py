@@ -71,12 +71,18 @@ class FlowWorld:
 
 
 def load_flow_world(checkpoint: str | Path, config: Config) -> tuple[FlowWorld | None, str | None]:
-    """The run's flow world model from ``NAME.world.safetensors``, or None and why not."""
-    world, model = config.world_model, config.model
-    if world.kind != "flow":
-        return None, f"no flow diagnostics: the checkpoint's world_model.kind is {world.kind!r}, not 'flow'"
+    """The run's flow world model from ``NAME.world.safetensors``, or None and why not.
+
+    The diagnostics read S_n and the rollout: a world model that declares ``gives_stability``
+    (model/world_interface.py).
+    """
     from dynflowdrive.model.world_features import build_world_features
-    from dynflowdrive.model.world_models import world_model_of
+    from dynflowdrive.model.world_models import WORLD_MODELS, world_model_of
+
+    world, model = config.world_model, config.model
+    if not getattr(WORLD_MODELS.get(world.kind), "gives_stability", False):
+        return None, (f"no flow diagnostics: the checkpoint's world_model.kind is {world.kind!r}, which gives no "
+                      "stability S_n (its terms hold no rollout)")
     from dynflowdrive.train.checkpoint import FROZEN_VAE_PREFIX, read_world_weights, world_weights_path
 
     path = world_weights_path(checkpoint)

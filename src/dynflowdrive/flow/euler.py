@@ -12,15 +12,35 @@ tensor shaped like z. Gradients flow through every step (no adjoint).
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
 from dynflowdrive.config import SOLVERS, Solver
 from dynflowdrive.errors import MissingDependencyError
+from dynflowdrive.flow.stability import stability
 
 VelocityFn = Callable[[Tensor, Tensor], Tensor]
 ADAPTIVE_RTOL, ADAPTIVE_ATOL = 1e-5, 1e-6  # dopri5 tolerances
+
+
+@dataclass
+class FlowRollout:
+    """A K-step rollout per sample and mode.
+
+    Attributes:
+        final: (B, M, Ns, D) the predicted z_w(t+1).
+        velocities: (K, B, M, Ns, D) the velocity of every step.
+    """
+
+    final: Tensor
+    velocities: Tensor
+
+    @property
+    def stability(self) -> Tensor:
+        """(B, M) mean angle between successive velocities, radians (eq. 13)."""
+        return stability(self.velocities, batch_dims=2)
 
 
 def _check_steps(num_steps: int) -> None:

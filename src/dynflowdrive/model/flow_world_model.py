@@ -36,12 +36,15 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from dynflowdrive.config import WorldModelConfig
-from dynflowdrive.flow.euler import integrate
+from dynflowdrive.config import Config, WorldModelConfig
+from dynflowdrive.flow.euler import FlowRollout, integrate
 from dynflowdrive.flow.path import anchor, flow_target, interpolate, sampler_velocity
-from dynflowdrive.flow.stability import stability
+from dynflowdrive.geometry.cameras import make_rig
 from dynflowdrive.model.ego_warp import EgoMotionWarp, PixelSource
 from dynflowdrive.model.trajectory_embedding import TrajectoryEmbedding, check_trajectories
+from dynflowdrive.model.world_features import FrozenVaeLatents, sample_keys
+from dynflowdrive.model.world_interface import WorldInputs, WorldModel, WorldTerms, latent_tokens
+from dynflowdrive.selection import reconstruction_error
 
 
 def time_embedding(s: Tensor, dim: int) -> Tensor:
@@ -80,24 +83,6 @@ class FlowCondition:
     modulation: Tensor | None = None
     context: Tensor | None = None
     start: Tensor | None = None
-
-
-@dataclass
-class FlowRollout:
-    """A K-step rollout per sample and mode.
-
-    Attributes:
-        final: (B, M, Ns, D) the predicted z_w(t+1).
-        velocities: (K, B, M, Ns, D) the velocity of every step.
-    """
-
-    final: Tensor
-    velocities: Tensor
-
-    @property
-    def stability(self) -> Tensor:
-        """(B, M) mean angle between successive velocities, radians (eq. 13)."""
-        return stability(self.velocities, batch_dims=2)
 
 
 def _split_heads(x: Tensor, heads: int) -> Tensor:
@@ -296,8 +281,16 @@ class ConvVelocityNetwork(nn.Module):
         return out.permute(0, 2, 3, 1).reshape(rows, -1, out.shape[1])
 
 
-class FlowWorldModel(nn.Module):
-    """Trajectory-conditioned velocity field with its training loss and its K-step rollout."""
+class FlowWorldModel(WorldModel):
+    """Trajectory-conditioned velocity field with its training loss and its K-step rollout.
+
+    Its terms (:meth:`terms`) give L_rec,n, L_flow and the stability S_n of every mode; with ``ego_warp`` it
+    warps each rollout's start to the pose the trajectory reaches (model/world_interface.py).
+    """
+
+    gives_stability = True
+    gives_flow_loss = True
+    warps_ego_motion = True
 
     def __init__(self, config: WorldModelConfig, latent_width: int, num_tokens: int, num_future: int,
                  warp: EgoMotionWarp | None = None, delta: int = 1) -> None:
@@ -314,7 +307,7 @@ class FlowWorldModel(nn.Module):
         """
         super().__init__()
         if config.ego_warp and warp is None:
-            raise ValueError("world_model.ego_warp needs the camera rig's warp (model/world_models.py builds it)")
+            raise ValueError("world_model.ego_warp needs the camera rig's warp (FlowWorldModel.from_config builds it)")
         if config.ego_warp and not 1 <= delta <= num_future:
             raise ValueError(f"world_model.ego_warp reads the pose at t + delta: data.delta must be in "
                              f"[1, data.num_future={num_future}], got {delta}")
@@ -328,6 +321,20 @@ class FlowWorldModel(nn.Module):
                                                         config.trajectory_scale)
         network = ConvVelocityNetwork if config.field == "conv" else VelocityNetwork
         self.network = network(config, latent_width, num_tokens)
+
+    @classmethod
+    def from_config(cls, config: Config) -> FlowWorldModel:
+        """The flow world model of a run (:meth:`WorldModel.from_config`); ``ego_warp`` traces the world section's
+        camera rig, and the warp reads the pose at ``data.delta``."""
+        world = config.world_model
+        tokens = latent_tokens(config)
+        warp = None
+        if world.ego_warp:
+            rig = make_rig(config.world.cameras, config.world.image_height, config.world.image_width,
+                           config.world.num_cameras)
+            learned = world.warp_depth == "learned"
+            warp = EgoMotionWarp(rig, world.warp_subpoints, config.model.width if learned else 0)
+        return cls(world, config.model.width, tokens, config.data.num_future, warp, config.data.delta)
 
     def _check_latent(self, name: str, z: Tensor) -> None:
         if z.ndim != 3 or z.shape[1:] != (self.num_tokens, self.latent_width):
@@ -479,3 +486,59 @@ class FlowWorldModel(nn.Module):
 
         final, velocities = integrate(velocity, start, config.num_steps, config.solver)
         return FlowRollout(final=final, velocities=velocities)
+
+    def warp_source(self, inputs: WorldInputs) -> Tensor | PixelSource | None:
+        """What the ego-motion warp moves (:meth:`start`): the finer latent grid (``warp_source: latent``), the
+        cameras at t (``pixels``), or None (z_t's own cells, or no warp)."""
+        if self.warp is None or self.config.warp_source == "grid":
+            return None
+        batch = inputs.batch
+        if self.config.warp_source == "latent":
+            return inputs.features.fine_grid(batch.images, sample_keys(batch))  # (B, V, h, w, D)
+        return PixelSource(batch.images, inputs.features.encode_frames)
+
+    def terms(self, inputs: WorldInputs, with_flow_loss: bool = True,
+              generator: torch.Generator | None = None) -> WorldTerms:
+        """L_flow, the rollout's L_rec,n and S_n of every mode (eqs. 10-13), and with teacher-forced conditions
+        their L_rec and L_flow instead of the modes' L_flow.
+
+        Args:
+            inputs: from :func:`~dynflowdrive.model.world_interface.world_inputs`.
+            with_flow_loss: also compute L_flow (training); the diagnostics skip it.
+            generator: for L_flow's eps and s and an anchor rollout's eps; None uses the global RNG.
+        """
+        z_t, z_next, trajectories = inputs.z_t, inputs.z_next, inputs.trajectories
+        teacher = inputs.conditions is not None
+        source = self.warp_source(inputs)
+        condition = self.condition(z_t, trajectories, source)  # projected once, shared by loss and rollout
+        flow = (self.flow_loss(z_t, z_next, trajectories, condition, generator)
+                if with_flow_loss and not teacher else None)
+        rollout = self.rollout(z_t, trajectories, condition, generator=generator)
+        with torch.no_grad():
+            stability = rollout.stability  # (B, M), eq. 13
+        terms = WorldTerms(reconstruction_error(rollout.final, z_next), z_t, z_next, flow, stability, rollout,
+                           inputs.change, source=source)
+        if teacher:
+            conditions, targets = inputs.conditions, inputs.targets
+            stored = None  # the teacher-forced trajectories are the same at every visit: their pixel starts are stored
+            if isinstance(source, PixelSource):
+                stored = inputs.features.warped_starts(sample_keys(inputs.batch), conditions[:, :, self.delta - 1])
+            teacher_condition = self.condition(z_t, conditions, source, stored)
+            teacher_flow = (self.flow_loss(z_t, targets, conditions, teacher_condition, generator)
+                            if with_flow_loss else None)
+            teacher_rollout = self.rollout(z_t, conditions, teacher_condition, generator=generator)
+            terms.set_teacher(reconstruction_error(teacher_rollout.final, targets), teacher_flow, inputs.alternatives)
+        return terms
+
+    def prepare(self, features: FrozenVaeLatents | None, dataset, progress: bool = True) -> None:
+        """The stored latents and counterfactual futures (:meth:`WorldModel.prepare`), and with ``warp_source:
+        pixels`` and ``loss_modes: gt`` the cameras warped to the teacher-forced trajectories' poses, encoded
+        (model/latent_store.py)."""
+        super().prepare(features, dataset, progress)
+        config = self.config
+        folder = self.latent_store(features, dataset)
+        if folder is None or self.warp is None or config.warp_source != "pixels" or config.loss_modes != "gt":
+            return
+        from dynflowdrive.model.latent_store import prepare_warped_starts
+
+        prepare_warped_starts(features, self.warp, dataset, folder, config.counterfactuals, progress=progress)

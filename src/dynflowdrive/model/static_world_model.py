@@ -3,7 +3,8 @@
 One-shot regression of the next world latent under each candidate trajectory:
 z_hat(t+1) = z_w(t) + Transformer([z_w(t) tokens, TrajEmb(T_n)]), trained with L_rec only. The residual
 form is our choice: an untrained model predicts "nothing changes", the same start as the flow's rollout
-from z_w(t). Batched over modes: every sample-mode is one row of a (B*M)-batch.
+from z_w(t). Batched over modes: every sample-mode is one row of a (B*M)-batch. It gives L_rec,n only: no L_flow,
+no stability (model/world_interface.py).
 
 Dimensions: B batch, M modes, T waypoints, Ns latent tokens, D latent width, W the transformer's width.
 """
@@ -13,11 +14,13 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from dynflowdrive.config import WorldModelConfig
+from dynflowdrive.config import Config, WorldModelConfig
 from dynflowdrive.model.trajectory_embedding import TrajectoryEmbedding, check_trajectories
+from dynflowdrive.model.world_interface import WorldInputs, WorldModel, WorldTerms, latent_tokens
+from dynflowdrive.selection import reconstruction_error
 
 
-class StaticWorldModel(nn.Module):
+class StaticWorldModel(WorldModel):
     """z_w(t) and a trajectory -> z_hat(t+1) in one transformer pass."""
 
     def __init__(self, config: WorldModelConfig, latent_width: int, num_tokens: int, num_future: int) -> None:
@@ -30,6 +33,7 @@ class StaticWorldModel(nn.Module):
             num_future: T waypoints.
         """
         super().__init__()
+        self.config = config
         width = config.width
         self.latent_width, self.num_tokens, self.num_future = latent_width, num_tokens, num_future
         self.trajectory_embedding = TrajectoryEmbedding(num_future, width, width, config.trajectory_scale)
@@ -63,3 +67,19 @@ class StaticWorldModel(nn.Module):
         encoded = self.transformer(tokens.flatten(0, 1))  # (B*M, Ns+1, W)
         change = self.output(encoded[:, : self.num_tokens]).reshape(batch, modes, self.num_tokens, -1)
         return z_t[:, None] + change  # (B, M, Ns, D)
+
+    @classmethod
+    def from_config(cls, config: Config) -> StaticWorldModel:
+        """The static world model of a run (:meth:`WorldModel.from_config`)."""
+        return cls(config.world_model, config.model.width, latent_tokens(config), config.data.num_future)
+
+    def terms(self, inputs: WorldInputs, with_flow_loss: bool = True,
+              generator: torch.Generator | None = None) -> WorldTerms:
+        """L_rec,n of every mode, and with teacher-forced conditions theirs (no noise: ``generator`` is unused)."""
+        predicted = self(inputs.z_t, inputs.trajectories)  # (B, M, Ns, D)
+        terms = WorldTerms(reconstruction_error(predicted, inputs.z_next), inputs.z_t, inputs.z_next,
+                           change=inputs.change)
+        if inputs.conditions is not None:
+            teacher = reconstruction_error(self(inputs.z_t, inputs.conditions), inputs.targets)  # (B, 1 [+ A])
+            terms.set_teacher(teacher, None, inputs.alternatives)
+        return terms

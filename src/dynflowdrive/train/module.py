@@ -5,9 +5,9 @@ The math is in ``losses.py`` and ``selection.py``. One training step (docs/desig
 1. planner forward -> the command's N modes T_n, their scores and the scene queries;
 2. world latents z_w(t), z_w(t+delta) (``world_features.world_latents``: frozen-VAE features, or the scene
    queries themselves with ``world_model.features: scene``);
-3. the world model per mode: ``flow`` conditions once, then L_flow and the K-step rollout share that
-   condition (L_rec,n from the rollout's end, the stability S_n under no_grad); ``static`` regresses
-   z_hat(t+delta) (L_rec,n only);
+3. the world model's terms per mode (``train/world_terms.py``, the interface of ``model/world_interface.py``):
+   ``flow`` conditions once, then L_flow and the K-step rollout share that condition (L_rec,n from the
+   rollout's end, the stability S_n under no_grad); ``static`` regresses z_hat(t+delta) (L_rec,n only);
 4. the selection criterion C_n -> n* (no gradient); the score head is trained against n*, or against the
    L2-closest mode with ``selection.criterion: none`` (the vanilla rule);
 5. L = L_traj + lambda_score L_score + lambda_rec L_rec + lambda_flow L_flow, L_rec and L_flow masked by
@@ -57,7 +57,7 @@ from dynflowdrive.losses import (
 from dynflowdrive.model.planner import PlannerOutput, build_planner
 from dynflowdrive.model.route_head import RouteHead, route_l1
 from dynflowdrive.model.world_features import build_world_features
-from dynflowdrive.model.world_models import world_model_of
+from dynflowdrive.model.world_models import check_world_model
 from dynflowdrive.train.faults import CHECKED_TERMS, NonFiniteLossError, non_finite_flags, non_finite_loss_message
 from dynflowdrive.train.schedule import adamw, warmup_cosine
 from dynflowdrive.train.world_terms import loss_terms, mode_criterion, selected_modes, world_terms
@@ -81,13 +81,14 @@ class PlannerModule(L.LightningModule):
             from dynflowdrive.train.checkpoint import read_checkpoint
 
             load_trunk(self.planner.encoder, read_checkpoint(model.trunk)[0], model.trunk)
+        world_class = check_world_model(config)  # None: the vanilla planner
         self.world_features = None
         with torch.random.fork_rng(devices=[]):  # the world's parts initialise apart from the planner's stream
             torch.manual_seed(config.seed + INIT_STREAM)
-            if world.kind != "none":
+            if world_class is not None:
                 self.world_features = build_world_features(world, config.vae, model.width, model.max_views,
                                                            config.seed)
-            self.world_model = world_model_of(config)
+            self.world_model = None if world_class is None else world_class.from_config(config)
             self.route_head = None  # training only, like the world model: the checkpoint's planner never holds it
             if config.loss.route_weight > 0 and not model.route_input:  # else the planner's own head learns it
                 self.route_head = RouteHead(model.width, config.data.route_points, scale=model.trajectory_scale)
@@ -152,8 +153,8 @@ class PlannerModule(L.LightningModule):
         if terms is not None:
             change = terms.change
             reconstruction, flow_term = loss_terms(config, batch, terms, selected, closest)
+            flow = zero if flow_term is None else flow_term
             if terms.stability is not None:
-                flow = zero if flow_term is None else flow_term
                 stability = world_model_term(terms.stability, valid)
         route = zero
         predicted = output.route  # model.route_input: the route the planner read; else the training-only head's
@@ -174,9 +175,10 @@ class PlannerModule(L.LightningModule):
 
     def _log_terms(self, prefix: str, losses: dict[str, Tensor], batch_size: int) -> None:
         names = ["loss", "trajectory", "score"]
-        if self.world_model is not None:
-            names += ["rec", "flow", "stability"] if self.config.world_model.kind == "flow" else ["rec"]
-            names.append("latent_change")
+        world = self.world_model
+        if world is not None:  # the terms it declares it gives
+            names += ["rec", *(["flow"] if world.gives_flow_loss else []),
+                      *(["stability"] if world.gives_stability else []), "latent_change"]
         if self.config.loss.route_weight > 0:
             names.append("route")
         sync = self._distributed  # the mean over processes: the global batch's value

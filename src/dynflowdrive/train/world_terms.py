@@ -2,72 +2,33 @@
 
 Training (``train/module.py``), the pictures (``viz/figures.py``) and the health metrics
 (``evaluation/world_health.py``) all call :func:`world_terms` and :func:`selected_modes`, so the n* a
-diagnostic reports is the n* that supervised the score head.
+diagnostic reports is the n* that supervised the score head. :func:`world_terms` forms the inputs every world
+model reads and asks the run's world model for its terms (``model/world_interface.py``); it names none.
 
 Dimensions: B batch, M modes, T waypoints, Ns latent tokens, D width.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from dynflowdrive.config import Config
 from dynflowdrive.data.sample import Batch
 from dynflowdrive.losses import closest_mode, world_model_term
-from dynflowdrive.model.ego_warp import PixelSource
-from dynflowdrive.model.flow_world_model import FlowRollout
 from dynflowdrive.model.planner import PlannerOutput
-from dynflowdrive.model.world_features import SceneEncoderFn, latent_change, sample_keys, world_latents
-from dynflowdrive.selection import reconstruction_error, selection_criterion, trajectory_error, winner_mode
+from dynflowdrive.model.world_features import FrozenVaeLatents, SceneEncoderFn
+from dynflowdrive.model.world_interface import WorldModel, WorldTerms, world_inputs
+from dynflowdrive.selection import selection_criterion, trajectory_error, winner_mode
 
 
-@dataclass
-class WorldTerms:
-    """The world model's per-mode quantities of a batch.
-
-    Attributes:
-        reconstruction: (B, M) L_rec,n, differentiable.
-        z_t: (B, Ns, D) the world latent at t.
-        z_next: (B, Ns, D) its target at t + delta (mask it with ``batch.next_valid``).
-        flow: (B, M) L_flow per mode (flow only, and only when asked for), differentiable.
-        stability: (B, M) S_n in radians (flow only), no gradient.
-        rollout: the K-step rollout per mode (flow only).
-        change: () how far the world latent moves from t to t + delta (``world_features.latent_change``).
-        gt_reconstruction: (B, 1) L_rec of the rollout conditioned on the GT trajectory (``loss_modes: gt``).
-        gt_flow: (B, 1) L_flow conditioned on the GT trajectory (``loss_modes: gt``, when asked for).
-        counterfactual_reconstruction: (B, A) L_rec of each counterfactual alternative against its own future
-            (``counterfactuals``, training samples that have them).
-        counterfactual_flow: (B, A) L_flow of each alternative toward its own future (when asked for).
-        counterfactual_valid: (B,) the samples that have counterfactual futures.
-        source: what the flow's ego-motion warp moves: (B, V, h, w, D) the finer grid (``warp_source: latent``),
-            the cameras at t (``pixels``), else None; pass it to every rollout of z_t.
-    """
-
-    reconstruction: Tensor
-    z_t: Tensor
-    z_next: Tensor
-    flow: Tensor | None = None
-    stability: Tensor | None = None
-    rollout: FlowRollout | None = None
-    change: Tensor | None = None
-    gt_reconstruction: Tensor | None = None
-    gt_flow: Tensor | None = None
-    counterfactual_reconstruction: Tensor | None = None
-    counterfactual_flow: Tensor | None = None
-    counterfactual_valid: Tensor | None = None
-    source: Tensor | PixelSource | None = None
-
-
-def world_terms(world_model: nn.Module | None, features: nn.Module | None, config: Config, batch: Batch,
+def world_terms(world_model: WorldModel | None, features: FrozenVaeLatents | None, config: Config, batch: Batch,
                 output: PlannerOutput, encode_scene: SceneEncoderFn, with_flow_loss: bool = True,
                 generator: torch.Generator | None = None) -> WorldTerms | None:
     """z_w(t), z_w(t + delta) and the world model's terms of every mode; None without a world model.
 
     Args:
-        world_model: the run's ``static`` or ``flow`` world model, or None (vanilla).
+        world_model: the run's world model (``model/world_models.py``), or None (vanilla).
         features: the world features (None: the planner's scene queries).
         config: the run's config (the world_model section).
         batch: the batch (images, next_images, next_valid).
@@ -77,74 +38,15 @@ def world_terms(world_model: nn.Module | None, features: nn.Module | None, confi
         generator: for the world model's noise (L_flow's eps and s, an anchor rollout's eps); None uses the
             global RNG.
     """
-    world = config.world_model
     if world_model is None:
         return None
-    scene, trajectories = output.scene, output.trajectories  # (B, Ns, D), (B, M, T, 3)
-    if not world.planner_gradient:  # "MS only": the world model must not shape the planner
-        scene, trajectories = scene.detach(), trajectories.detach()
-    next_scene = None
-    if world.target_queries == "next" and features is not None:
-        with torch.no_grad():  # "the same procedure" on the frame at t + delta
-            next_scene = encode_scene(batch.next_images, batch.intrinsics, batch.extrinsics)
-    z_t, z_next = world_latents(features, batch, scene, encode_scene, world.stop_gradient_target,
-                                next_scene)  # (B, Ns, D) each
-    change = latent_change(z_t, z_next, batch.next_valid)
-    gt = batch.gt_trajectory[:, None].to(trajectories.dtype)  # (B, 1, T, 3): the trajectory the log followed
-    teacher = world.loss_modes == "gt"
-    # teacher-forced conditions: the GT toward the logged future, then each counterfactual toward its own
-    conditions, targets, alternatives = gt, z_next, None
-    if teacher and world.counterfactuals and features is not None:
-        alternatives = features.counterfactuals(sample_keys(batch), scene)
-        if alternatives is not None:
-            conditions = torch.cat([gt, alternatives[0].to(gt.dtype)], dim=1)  # (B, 1+A, T, 3)
-            targets = torch.cat([z_next[:, None], alternatives[1].to(z_next.dtype)], dim=1)  # (B, 1+A, Ns, D)
-    if world.kind == "static":
-        predicted = world_model(z_t, trajectories)  # (B, M, Ns, D)
-        terms = WorldTerms(reconstruction_error(predicted, z_next), z_t, z_next, change=change)
-        if teacher:
-            _teacher_terms(terms, reconstruction_error(world_model(z_t, conditions), targets), None, alternatives)
-        return terms
-    source = None
-    if world.ego_warp and world.warp_source == "latent":
-        source = features.fine_grid(batch.images, sample_keys(batch))  # (B, V, h, w, D)
-    elif world.ego_warp and world.warp_source == "pixels":
-        source = PixelSource(batch.images, features.encode_frames)
-    condition = world_model.condition(z_t, trajectories, source)  # projected once, shared by loss and rollout
-    flow = (world_model.flow_loss(z_t, z_next, trajectories, condition, generator)
-            if with_flow_loss and not teacher else None)
-    rollout = world_model.rollout(z_t, trajectories, condition, generator=generator)
-    with torch.no_grad():
-        stability = rollout.stability  # (B, M), eq. 13
-    terms = WorldTerms(reconstruction_error(rollout.final, z_next), z_t, z_next, flow, stability, rollout, change,
-                       source=source)
-    if teacher:
-        stored = None  # the teacher-forced trajectories are the same at every visit: their pixel starts are stored
-        if isinstance(source, PixelSource):
-            stored = features.warped_starts(sample_keys(batch), conditions[:, :, world_model.delta - 1])
-        teacher_condition = world_model.condition(z_t, conditions, source, stored)
-        teacher_flow = (world_model.flow_loss(z_t, targets, conditions, teacher_condition, generator)
-                        if with_flow_loss else None)
-        teacher_rollout = world_model.rollout(z_t, conditions, teacher_condition, generator=generator)
-        teacher_rec = reconstruction_error(teacher_rollout.final, targets)
-        _teacher_terms(terms, teacher_rec, teacher_flow, alternatives)
-    return terms
-
-
-def _teacher_terms(terms: WorldTerms, reconstruction: Tensor, flow: Tensor | None,
-                   alternatives: tuple[Tensor, Tensor, Tensor] | None) -> None:
-    """Split the teacher-forced terms (B, 1 [+ A]) into the GT's and the counterfactual alternatives'."""
-    terms.gt_reconstruction = reconstruction[:, :1]
-    terms.gt_flow = None if flow is None else flow[:, :1]
-    if alternatives is not None:
-        terms.counterfactual_reconstruction = reconstruction[:, 1:]
-        terms.counterfactual_flow = None if flow is None else flow[:, 1:]
-        terms.counterfactual_valid = alternatives[2]
+    inputs = world_inputs(features, config.world_model, batch, output, encode_scene)
+    return world_model.terms(inputs, with_flow_loss, generator)
 
 
 def loss_terms(config: Config, batch: Batch, terms: WorldTerms, selected: Tensor,
                closest: Tensor) -> tuple[Tensor, Tensor | None]:
-    """L_rec and L_flow of the loss (scalars; L_flow None for the static model), per ``loss_modes``.
+    """L_rec and L_flow of the loss (scalars; L_flow None for a world model that gives none), per ``loss_modes``.
 
     Masked by ``batch.next_valid``; with ``gt`` also by a complete GT trajectory, and with counterfactual futures
     the GT's term and the alternatives' term (over the samples that have them) count half each.
