@@ -255,7 +255,6 @@ def test_the_live_reading_trains_its_world_model_beside_the_planner_not_through_
 def test_the_warped_cameras_are_stored_once_and_start_the_teacher_forced_rollouts(tiny_dataset, tmp_path,
                                                                                   monkeypatch):
     # warp_source pixels: the GT's and the alternatives' starts are the same at every visit, so training reads them
-    from dynflowdrive.train.loop import prepare_world_latents
     from dynflowdrive.train.module import PlannerModule
     from dynflowdrive.train.world_terms import world_terms
 
@@ -277,7 +276,7 @@ def test_the_warped_cameras_are_stored_once_and_start_the_teacher_forced_rollout
     terms()
     assert warps == [3 * 6, 3 * 3]  # without the store: the planner's 6 modes, then the GT and its 2 alternatives
 
-    prepare_world_latents(module, config, dataset, verbose=False)
+    world.prepare(wf, dataset, progress=False)  # what training's loop calls before the first step
     folders = list(tmp_path.glob("warped-train-*"))
     assert len(folders) == 1 and len(list(folders[0].glob("*.safetensors"))) == 1
     assert len(wf.warped_poses) == len(dataset)  # every key frame, with or without alternatives
@@ -300,7 +299,7 @@ def test_the_warped_cameras_are_stored_once_and_start_the_teacher_forced_rollout
 
     monkeypatch.setattr(latent_store, "encode_warped_scene", lambda *a, **k: pytest.fail("encoded again"))
     again = PlannerModule(config).eval()
-    prepare_world_latents(again, config, dataset, verbose=False)
+    again.world_model.prepare(again.world_features, dataset, progress=False)
     assert torch.equal(again.world_features.cache[keys[0] + "@warped"], wf.cache[keys[0] + "@warped"])
     assert latent_store.warped_folder(tmp_path, wf, dataset, 2, 4) != folders[0]  # another warp, another store
 

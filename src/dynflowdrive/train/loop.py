@@ -36,6 +36,7 @@ from dynflowdrive.config import Config, TrainConfig
 from dynflowdrive.data.loader import make_loader
 from dynflowdrive.data.sampler import EpochSampler
 from dynflowdrive.errors import Interrupted, UserError
+from dynflowdrive.model.world_models import check_world_model
 from dynflowdrive.train.checkpoint import mark_complete, save_checkpoint, save_world_weights
 from dynflowdrive.train.module import PlannerModule
 from dynflowdrive.train.resume import (
@@ -110,34 +111,6 @@ class SafetensorsCheckpoint(L.Callback):
             mark_complete(self.directory / "best.json")
 
 
-def prepare_world_latents(module: PlannerModule, config: Config, data_train: Dataset, verbose: bool) -> None:
-    """With ``world_model.cache_latents`` and a latent cache folder, encode the training key frames once
-    (or read them from an earlier run) and fill the world features' cache (model/latent_store.py); with
-    ``world_model.counterfactuals`` also render and encode the training split's counterfactual futures, and with
-    ``warp_source: pixels`` the cameras warped to the teacher-forced trajectories' poses.
-
-    Raises:
-        UserError: counterfactuals asked for without a stored synthetic world or without a cache folder.
-    """
-    world = config.world_model
-    synthetic = hasattr(data_train, "token")  # only stored synthetic worlds know their key frames
-    if world.counterfactuals and not (synthetic and world.latent_cache_dir):
-        raise UserError("world_model.counterfactuals: needs the synthetic world (it renders the futures) and a "
-                        f"world_model.latent_cache_dir; got {type(data_train).__name__} and "
-                        f"{world.latent_cache_dir!r} (set counterfactuals: 0)")
-    if module.world_features is None or not world.cache_latents or not world.latent_cache_dir or not synthetic:
-        return
-    from dynflowdrive.model.latent_store import prepare_counterfactuals, prepare_latents, prepare_warped_starts
-
-    prepare_latents(module.world_features, data_train, world.latent_cache_dir, progress=verbose)
-    if world.counterfactuals:
-        prepare_counterfactuals(module.world_features, data_train, world.latent_cache_dir, world.counterfactuals,
-                                progress=verbose)
-    if world.ego_warp and world.warp_source == "pixels" and world.loss_modes == "gt":
-        prepare_warped_starts(module.world_features, module.world_model.warp, data_train, world.latent_cache_dir,
-                              world.counterfactuals, progress=verbose)
-
-
 def prepare_trunk(module: PlannerModule, config: Config, datasets: Sequence[Dataset | None], verbose: bool) -> None:
     """With ``model.trunk``, fill the scene encoder's cache with the frozen trunk's features of every sample of
     ``datasets`` (read from ``model.trunk_cache_dir`` when an earlier run wrote them; model/trunk_store.py)."""
@@ -176,6 +149,7 @@ def train(config: Config, out_dir: str | Path, data_train: Dataset, data_val: Da
         NonFiniteLossError: a loss term became NaN or inf; the checkpoints on disk are the last good ones.
     """
     out_dir = Path(out_dir)
+    check_world_model(config)  # a config error before the run folder is claimed
     if len(data_train) == 0:
         raise UserError(f"{getattr(data_train, 'root', 'the training data')}: the train split holds no samples; "
                         "generate or prepare a dataset with train scenes")
@@ -247,7 +221,8 @@ def _fit(config: Config, out_dir: Path, data_train: Dataset, data_val: Dataset |
     check_grid_views(config, first.images.shape[0])
     L.seed_everything(config.seed, workers=True, verbose=False)
     module = PlannerModule(config)
-    prepare_world_latents(module, config, data_train, verbose)
+    if module.world_model is not None:  # what its terms read from disk: stored latents, rendered futures, ...
+        module.world_model.prepare(module.world_features, data_train, progress=verbose)
     prepare_trunk(module, config, (data_train, data_val), verbose)
     local_batch = train_config.batch_size // train_config.world_size
     sampler = EpochSampler(len(data_train), shuffle=True, seed=config.seed)
