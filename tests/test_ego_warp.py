@@ -115,7 +115,7 @@ def test_rollout_of_a_silent_field_ends_at_the_warp_and_the_switch_needs_the_gri
     torch.nn.init.zeros_(plain.network.output.weight)
     torch.nn.init.zeros_(plain.network.output.bias)
     assert torch.equal(plain.rollout(z, trajectories).final, z[:, None].expand(-1, 3, -1, -1))
-    with pytest.raises(ValueError, match=r"ego_warp needs kind: flow and features: grid .*features 'vae'"):
+    with pytest.raises(ValueError, match=r"ego_warp needs features: grid .*features 'vae'"):
         WorldModelConfig(kind="flow", ego_warp=True)
     with pytest.raises(ValueError, match=r"data.delta must be in \[1, data.num_future=6\], got 7"):
         FlowWorldModel(config, WIDTH, 6 * 28, 6, EgoMotionWarp(rig), delta=7)

@@ -9,6 +9,7 @@ import torch
 
 from dynflowdrive.config import ConfigError, load_config
 from dynflowdrive.losses import closest_mode, score_loss
+from dynflowdrive.model.world_models import check_world_model
 from dynflowdrive.selection import reconstruction_error, selection_criterion, trajectory_error, winner_mode
 
 # B = 2 samples, M = 3 modes
@@ -104,8 +105,8 @@ def test_config_checks_the_criterion_against_the_world_model():
         == "l2_rec_stability"
     with pytest.raises(ConfigError, match="defaults: selection.criterion 'l2_rec' needs a world model"):
         load_config(None, ["selection.criterion=l2_rec"])
-    with pytest.raises(ConfigError, match="'l2_rec_stability' needs world_model.kind 'flow'"):
-        load_config(None, ["world_model.kind=static", "selection.criterion=l2_rec_stability"])
+    with pytest.raises(ConfigError, match="'l2_rec_stability' needs world_model.kind 'flow'"):  # what static declares
+        check_world_model(load_config(None, ["world_model.kind=static", "selection.criterion=l2_rec_stability"]))
     with pytest.raises(ConfigError, match="unknown key world_model.num_step "):
         load_config(None, ["world_model.num_step=3"])
     with pytest.raises(ConfigError, match="world_model.target must be one of 'displacement', 'velocity', got 'noise'"):

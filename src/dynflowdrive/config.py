@@ -20,11 +20,9 @@ import yaml
 
 from dynflowdrive.errors import UserError
 
-# the option lists other modules check against: one definition each, here
-WorldModelKind = Literal["none", "static", "flow"]
+# the option lists other modules check against: one definition each, here (world_model.kind: model/world_models.py)
 Solver = Literal["euler", "midpoint", "rk4", "dopri5"]  # all but euler through torchdiffeq
 Criterion = Literal["none", "l2", "l2_rec", "l2_rec_stability"]
-WORLD_MODEL_KINDS: tuple[str, ...] = typing.get_args(WorldModelKind)
 SOLVERS: tuple[str, ...] = typing.get_args(Solver)
 CRITERIA: tuple[str, ...] = typing.get_args(Criterion)
 
@@ -326,7 +324,9 @@ class VaeConfig:
 class WorldModelConfig:
     """World features and the latent world model, training only (docs/design.md sections 3.3-3.5)."""
 
-    kind: WorldModelKind = "none"  # none: the vanilla planner
+    # none: the vanilla planner; else a name of model/world_models.py's WORLD_MODELS, which checks it and what the
+    # rest of the config asks of that world model (model code: this module cannot import it)
+    kind: str = "none"
     # vae: frozen-VAE latents read by the scene queries (the paper); grid: the frozen-VAE latent grid itself,
     # each view pooled to grid cells (no learned part, so it cannot collapse); scene: the planner's own queries
     features: Literal["vae", "grid", "scene"] = "vae"
@@ -425,9 +425,8 @@ class WorldModelConfig:
                f"must be [rows, columns] >= 1, got {list(self.grid)}")
         _check(self.field == "transformer" or self.features == "grid", "field",
                f"conv needs features: grid (it convolves each camera's latent grid), got features {self.features!r}")
-        _check(not self.ego_warp or (self.features == "grid" and self.kind == "flow"), "ego_warp",
-               f"needs kind: flow and features: grid (it moves the cells of the latent grid), got kind "
-               f"{self.kind!r} and features {self.features!r}")
+        _check(not self.ego_warp or self.features == "grid", "ego_warp",
+               f"needs features: grid (it moves the cells of the latent grid), got features {self.features!r}")
         _check(self.warp_source == "grid" or self.ego_warp, "warp_source",
                f"{self.warp_source!r} needs ego_warp: true (it is what the warp moves)")
         _at_least(self.warp_subpoints, 1, "warp_subpoints")
@@ -518,12 +517,12 @@ class Config:
 
     def __post_init__(self) -> None:
         _at_least(self.seed, 0, "seed")
-        # The reconstruction and stability terms of the criterion need a world model that produces them.
+        # The reconstruction term of the criterion needs a world model; the stability term one that gives it,
+        # which model/world_models.py checks against what the world model declares.
         kind, criterion = self.world_model.kind, self.selection.criterion
         _check(kind != "none" or criterion in ("none", "l2"), "selection.criterion",
-               f"{criterion!r} needs a world model (world_model.kind static or flow), got world_model.kind 'none'")
-        _check(kind == "flow" or criterion != "l2_rec_stability", "selection.criterion",
-               f"'l2_rec_stability' needs world_model.kind 'flow' (stability comes from the flow), got {kind!r}")
+               f"{criterion!r} needs a world model (a world_model.kind other than 'none'), got world_model.kind "
+               "'none'")
         _check(self.data.history or not self.model.history, "model.history",
                "needs data.history: true (the samples must carry prev_images), got data.history false")
         _check(not (self.model.history and kind != "none" and self.world_model.features == "scene"),
