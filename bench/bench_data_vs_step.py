@@ -28,7 +28,7 @@ import torch
 
 from bench_train_step import interleaved_steps
 from common import CACHED, build_module, machine, synchronizer
-from dynflowdrive.config import load_config
+from dynflowdrive.compose import compose_config
 from dynflowdrive.data.loader import make_loader
 from dynflowdrive.data.synthetic.dataset import SyntheticDataset
 from dynflowdrive.train.schedule import adamw
@@ -66,14 +66,14 @@ def main() -> None:
                         help="time after one whole epoch, once the workers have opened every scene")
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=2)
-    parser.add_argument("--variants", nargs="+", default=["vanilla", "dynflowdrive"])
+    parser.add_argument("--variants", nargs="+", default=["vanilla", "dfd_recommended"])
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides, every variant")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--bf16", action="store_true", help="bf16 autocast (as the Trainer on a GPU)")
     args = parser.parse_args()
     device = torch.device(args.device)
     sync = synchronizer(device)
-    config = load_config(f"configs/{args.variants[0]}.yaml", args.set)
+    config = compose_config([f"experiment={args.variants[0]}", "setting=plain", *args.set])
     workers = config.data.workers if args.workers is None else args.workers
     dataset = SyntheticDataset(args.data, "train", config.data, verify=args.verify)
     skip = args.skip + (-(-len(dataset) // args.batch) if args.later_epoch else 0)

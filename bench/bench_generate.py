@@ -1,6 +1,6 @@
 """Wall time of generating the default synthetic world (train + val), and its disk size.
 
-Usage: python bench/bench_generate.py [--out DIR] [--config configs/synthetic.yaml]
+Usage: python bench/bench_generate.py [--out DIR] [--config FILE]
 Prints the figures; the last line is the wall time in seconds.
 """
 
@@ -14,16 +14,16 @@ import tempfile
 import time
 from pathlib import Path
 
-from dynflowdrive.config import load_config
+from dynflowdrive.compose import compose_config
 from dynflowdrive.data.synthetic.generate import generate_dataset
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default="configs/synthetic.yaml")
+    parser.add_argument("--config", default=None, help="a YAML file over the package's world=synthetic")
     parser.add_argument("--out", default=None, help="keep the dataset here (default: a temporary folder)")
     args = parser.parse_args()
-    world = load_config(args.config).world
+    world = compose_config(config_file=args.config).world
     tmp = None
     if args.out is None:
         tmp = tempfile.mkdtemp(prefix="dynflowdrive-bench-")

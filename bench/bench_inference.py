@@ -1,7 +1,7 @@
 """Inference samples/s of the DynFlowDrive inference model (the exported planner) vs the vanilla planner.
 
-Both planners are built from their configs (``configs/dynflowdrive.yaml`` through the training module, with its
-VAE and flow world model, and ``configs/vanilla.yaml``), written with ``save_checkpoint`` and read back with
+Both planners are built from their configs (``experiment=dfd_recommended`` through the training module, with its
+VAE and flow world model, and ``experiment=vanilla``), written with ``save_checkpoint`` and read back with
 ``load_planner``, the path ``evaluate`` takes: the world model and the VAE stay behind in training, so the two
 exported planners must have the same parameters and the same speed. Each repetition times ``--batches``
 calls of ``Planner.plan`` (forward + the best mode) per planner, the planners alternating, under
@@ -28,7 +28,7 @@ from dynflowdrive.config import Config
 from dynflowdrive.model.planner import Planner
 from dynflowdrive.train.checkpoint import load_planner, save_checkpoint
 
-VARIANTS = ("vanilla", "dynflowdrive")
+VARIANTS = ("vanilla", "dfd_recommended")
 
 
 def exported(variant: str, overrides: list[str], folder: Path) -> tuple[Planner, Config, int, int]:
@@ -88,9 +88,9 @@ def main() -> None:
         print(f"{name}: exported planner {count / 1e6:.3f} M parameters (training module {training / 1e6:.3f} M), "
               f"median {statistics.median(rates[name]):.1f} samples/s "
               f"(min {min(rates[name]):.1f}, max {max(rates[name]):.1f})")
-    same = shapes["dynflowdrive"] == shapes["vanilla"]
+    same = shapes["dfd_recommended"] == shapes["vanilla"]
     print(f"the exported planners hold the same tensors (names and shapes): {'yes' if same else 'NO'}")
-    paired = [d / v for d, v in zip(rates["dynflowdrive"], rates["vanilla"], strict=True)]  # drift-free pairs
+    paired = [d / v for d, v in zip(rates["dfd_recommended"], rates["vanilla"], strict=True)]  # drift-free pairs
     print(f"ratio dynflowdrive / vanilla inference samples/s (median of {args.repeats} paired repetitions, "
           f"range {min(paired):.2f}-{max(paired):.2f}): {statistics.median(paired):.2f}")
 

@@ -29,7 +29,7 @@ import torch
 from dynflowdrive.config import WorldModelConfig
 from dynflowdrive.model.flow_world_model import FlowWorldModel
 
-TOKENS, WIDTH, FUTURE = 16, 128, 6  # Ns, D and T of the default planner (configs/synthetic.yaml)
+TOKENS, WIDTH, FUTURE = 16, 128, 6  # Ns, D and T of the default planner (the synthetic world)
 
 
 def one_pass(model: FlowWorldModel, z_t: torch.Tensor, z_next: torch.Tensor, trajectories: torch.Tensor,

@@ -1,6 +1,6 @@
 """Training step time (forward + backward + AdamW step) of variants, their ratio and where the time goes.
 
-By default: the sizes of configs/VARIANT.yaml (the defaults of configs/synthetic.yaml), a fake batch of 8
+By default: the sizes of experiment=VARIANT on the synthetic world, a fake batch of 8
 samples with 6 cameras of 64 x 112 (tests/fakes.py) or the first samples of a stored world (``--data``), on
 whatever device torch picks. The VAE-feature variants get the small default VAE built untrained from the seed
 (``world_model.vae_path: ""``): the compute of a pretrained one. Latents are cached per sample (the realistic
@@ -19,7 +19,7 @@ A variant is a config name, optionally with overrides of its own after ``+`` sig
 are cached first, as a training run does for its split; with ``warp_source: pixels`` so are the teacher-forced
 trajectories' warped cameras (model/latent_store.py), unless the variant's name ends in ``@computed``.
 
-Usage: PYTHONPATH=. python bench/bench_train_step.py [--steps 10] [--variants vanilla dynflowdrive]
+Usage: PYTHONPATH=. python bench/bench_train_step.py [--steps 10] [--variants vanilla dfd_recommended]
        [--no-cache] [--batch 8] [--data DIR] [--set KEY=VALUE ...] [--flops] [--profile]
        [--device cuda --bf16 --channels-last --sync-debug]
 """
@@ -174,7 +174,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=2)
-    parser.add_argument("--variants", nargs="+", default=["vanilla", "dynflowdrive"])
+    parser.add_argument("--variants", nargs="+", default=["vanilla", "dfd_recommended"])
     parser.add_argument("--no-cache", action="store_true", help="encode every step's images with the VAE")
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--views", type=int, default=6)

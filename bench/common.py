@@ -1,7 +1,8 @@
 """What the benchmarks share: the machine line, a batch (fake or stored), the variants' modules, timing.
 
-Run the benchmarks from the repository root with ``PYTHONPATH=.`` (they read ``tests/fakes.py`` and
-``configs/``); this folder is on ``sys.path`` when a benchmark runs as ``python bench/NAME.py``.
+Run the benchmarks from the repository root with ``PYTHONPATH=.`` (they read ``tests/fakes.py``); a variant is
+an experiment config of the package (``vanilla``, ``dfd_recommended``, ``dynflowdrive`` ...); this folder is on
+``sys.path`` when a benchmark runs as ``python bench/NAME.py``.
 """
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ from collections.abc import Callable
 import torch
 from tests.fakes import CueDataset
 
-from dynflowdrive.config import DataConfig, load_config
+from dynflowdrive.compose import compose_config
+from dynflowdrive.config import DataConfig
 from dynflowdrive.data.sample import Batch, collate
 from dynflowdrive.data.synthetic.dataset import SyntheticDataset
 from dynflowdrive.train.module import PlannerModule
@@ -54,13 +56,14 @@ def make_batch(size: int, data: str = "", views: int = 6, height: int = 64, widt
 
 
 def build_module(variant: str, overrides: list[str], device: torch.device, seed: int = 0) -> PlannerModule:
-    """The training module of ``configs/VARIANT.yaml`` with the overrides, in train mode on ``device``.
+    """The training module of ``experiment=VARIANT`` (without the ego status, as the recorded figures were made)
+    with the overrides, in train mode on ``device``.
 
     ``variant`` may carry overrides of its own after ``+`` signs: ``dynflowdrive+world_model.features=grid``.
     """
     torch.manual_seed(seed)
     name, *own = variant.split("+")
-    config = load_config(f"configs/{name}.yaml", [*UNTRAINED_VAE, *overrides, *own])
+    config = compose_config([f"experiment={name}", "setting=plain", *UNTRAINED_VAE, *overrides, *own])
     return PlannerModule(config).train().to(device)
 
 

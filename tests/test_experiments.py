@@ -547,8 +547,8 @@ def test_the_bar_chart_adds_a_pdms_panel_when_every_row_has_it(tmp_path):
 def test_only_trains_the_named_rows_and_reads_the_others(world, tmp_path, monkeypatch):
     trained = []
 
-    def fake_run(variant, seed, scale, data_root, folder, pdm=True, extra=()):
-        trained.append((variant.key, seed))
+    def fake_run(variant, seed, scale, data_root, folder, pdm=True, extra=(), config_dirs=()):
+        trained.append((variant, seed))
         return {**record(0.5, 0.5, seed=seed), "seconds": 1.0}
 
     monkeypatch.setattr(runs, "run_one", fake_run)

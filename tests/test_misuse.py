@@ -306,8 +306,8 @@ class _nothing:
         return None
 
 
-def test_the_count_of_misuse_classes_is_the_one_the_readme_states():
-    readme = (Path(__file__).parents[1] / "README.md").read_text()
+def test_the_count_of_misuse_classes_is_the_one_the_quickstart_states():
+    readme = (Path(__file__).parents[1] / "docs" / "quickstart.md").read_text()
     classes = len(CASES) + len(INTERRUPT_CASES)
     assert f"{classes} classes of bad input and misuse" in readme, classes
 

@@ -33,7 +33,7 @@ from dynflowdrive.io.files import atomic_write_text
 
 # The main job's budget: minutes on two CPU cores; its report states the duration, bench/RESULTS.md measures it.
 MAIN_SCALE = "main"
-# DynFlowDrive in its recommended reading (configs/dynflowdrive.yaml; the paper's tables run its literal one)
+# DynFlowDrive in its recommended reading (experiment=dfd_recommended; the paper's tables run its literal one)
 MAIN_ROWS = (("Vanilla", "vanilla"), ("DynFlowDrive (Dyn-WM + MS)", "dfd_recommended"))
 FLOW_ROW = MAIN_ROWS[1][1]
 # the ablation suite's tables as the repository keeps them (read for the seed noise beside this job's one seed)
@@ -155,7 +155,7 @@ def write_report(out: Path, records: dict[str, dict], references: dict[str, dict
     lines += [_line(label, records[key]) for label, key in MAIN_ROWS]
     lines += ["", "Both planners: the ◇ setting (ego status on; one synthetic frame does not show the ego speed), "
               "the same seed, steps and learning rate. One seed: for seed noise see the ablation suite "
-              "(`dynflowdrive ablate`, results/). DynFlowDrive runs its recommended reading, configs/dynflowdrive.yaml "
+              "(`dynflowdrive ablate`, results/). DynFlowDrive runs its recommended reading, experiment=dfd_recommended "
               "(the frozen VAE latent grid as world latent, world losses on the logged trajectory; "
               "docs/world_model.md).", "", "![comparison](comparison.png)", ""]
     scored = [(name.replace("_", " "), row) for name, row in references.items()]
