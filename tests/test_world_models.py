@@ -217,3 +217,28 @@ def test_conv_field_reads_each_cameras_grid_and_needs_the_grid_features():
         FlowWorldModel(config, WIDTH, 10, FUTURE)
     with pytest.raises(ValueError, match=r"field conv needs features: grid .*got features 'vae'"):
         WorldModelConfig(field="conv")
+
+
+def test_every_shipped_config_names_a_mapped_world_model_that_gives_what_the_config_asks():
+    # world_model.kind is checked against WORLD_MODELS and the classes' declarations when a run starts, not when
+    # the config is composed (config.py cannot import model code): every shipped group file passes that check
+    from dynflowdrive.compose import compose_config, options
+    from dynflowdrive.config import ConfigError
+    from dynflowdrive.model.world_models import WORLD_MODELS, check_world_model
+
+    assert WORLD_MODELS == {"none": None, "static": StaticWorldModel, "flow": FlowWorldModel}
+    asked = set()
+    for group in ("world_model", "experiment"):
+        for name in options(group):
+            for scale in ([], ["scale=small"]):  # a row that needs cached latents composes with its scale
+                try:
+                    config = compose_config([f"{group}={name}", *scale])
+                    break
+                except ConfigError:
+                    continue
+            else:
+                pytest.fail(f"{group}={name} composes with no scale")
+            world_class = check_world_model(config)
+            asked.add((config.world_model.kind, config.selection.criterion, config.world_model.ego_warp))
+            assert world_class is WORLD_MODELS[config.world_model.kind]
+    assert {("flow", "l2_rec_stability", True), ("static", "none", False), ("none", "none", False)} <= asked
