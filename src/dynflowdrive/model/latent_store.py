@@ -253,8 +253,8 @@ def warped_folder(cache_dir: str | Path, features: FrozenVaeLatents, dataset, co
 def teacher_poses(features: FrozenVaeLatents, token: str, gt_trajectory: torch.Tensor, count: int,
                   delta: int) -> torch.Tensor:
     """(1 + A, 3) the poses at t + delta of a sample's teacher-forced trajectories, as training forms them
-    (train/world_terms.py): the GT, then its A alternatives, zeros where it has none (A = 0 without
-    counterfactuals)."""
+    (``world_inputs``, model/world_interface.py): the GT, then its A alternatives, zeros where it has none
+    (A = 0 without counterfactuals)."""
     gt = gt_trajectory.float()[None]  # (1, T, 3)
     if count:
         default = torch.zeros(count, *gt.shape[1:], dtype=gt.dtype)
