@@ -130,3 +130,19 @@ def test_a_run_folders_config_yaml_trains_the_run_again_bit_for_bit(tiny_dataset
     again = load_file(str(tmp_path / "b" / "checkpoints" / "last.safetensors"))
     assert first.keys() == again.keys() and all(first[k].equal(again[k]) for k in first)
     assert (tmp_path / "b" / "config.yaml").read_text() == saved.read_text()
+
+
+def test_an_experimental_switch_is_noted_in_one_line_and_listed_in_the_docs(tmp_path, capsys):
+    from dynflowdrive.config import EXPERIMENTAL, experimental_notes
+
+    assert experimental_notes(compose_config(["experiment=dynflowdrive"])) == []
+    notes = experimental_notes(compose_config(["loss.score_target=criterion", "world_model.warp_depth=learned",
+                                               "world_model.ego_warp=true", "world_model.features=grid",
+                                               "world_model.kind=flow"]))
+    assert [note.split(" is experimental: ")[0] for note in notes] == [
+        "loss.score_target=criterion", "world_model.warp_depth=learned"]
+    assert main(["train", "loss.score_temperature=0.3", "--data", str(tmp_path / "none"), "--out",
+                 str(tmp_path / "run")]) == 2  # no data: refused, after the note
+    assert "note: loss.score_temperature=0.3 is experimental: soft score targets" in capsys.readouterr().err
+    table = (Path(__file__).parents[1] / "docs" / "configs.md").read_text().split("## Experimental switches")[1]
+    assert [line.split("`")[1] for line in table.splitlines() if line.startswith("| `")] == list(EXPERIMENTAL)

@@ -40,8 +40,13 @@ def _composed(args: argparse.Namespace, extra: tuple[str, ...] = ()):
     """The command's config composed from the package's groups, ``--config``, ``--config-dir`` and its
     GROUP=NAME / section.key=value words."""
     from dynflowdrive.compose import compose
+    from dynflowdrive.config import experimental_notes
 
-    return compose([*(getattr(args, "overrides", []) or []), *extra], args.config, tuple(args.config_dir))
+    composed = compose([*(getattr(args, "overrides", []) or []), *extra], args.config, tuple(args.config_dir))
+    if not extra:  # once per command
+        for note in experimental_notes(composed.config):
+            print(f"note: {note}", file=sys.stderr)
+    return composed
 
 
 def _config(args: argparse.Namespace):
@@ -554,6 +559,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rendered", type=int, default=0, choices=range(10), metavar="A",
                    help="also render the futures of A alternative trajectories per sample (1-9) and report "
                    "rendered_ranking: each trajectory's rollout against its own future (default 0: none)")
+    # a probe of the ranking study, experimental (docs/configs.md)
     p.add_argument("--perturbation-oracle", action="store_true",
                    help="also render the future of every perturbation of counterfactual_ranking and report "
                    "perturbation_oracle: per kind, the ranking had the field predicted the rendered effect")

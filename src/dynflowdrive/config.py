@@ -713,3 +713,32 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
         return config_from_dict(data)
     except ConfigError as error:
         raise ConfigError(f"{where}: {error}") from None
+
+
+# --------------------------------------------------------------------------------------------------
+# Experimental switches: measured on the synthetic world and not adopted. They stay selectable for studies, and
+# a composed config that moves one off its default gets a one-line note (dynflowdrive.compose) naming what was
+# measured; docs/configs.md "Experimental switches" lists the same.
+EXPERIMENTAL: dict[str, str] = {
+    "model.pdm_head": "a head that reads only each mode's query reaches a val BCE of 0.63 against the modes' PDM "
+                      "scores, and the refine stage undoes its choice (results/pdm_choice)",
+    "model.score_reads_trajectory": "val L2 0.361 against 0.357 without it at 3,000 steps (results/planner_budget)",
+    "loss.score_target": "criterion (the score regresses each mode's ADE): val L2 0.451 against 0.357 for winner "
+                         "(results/planner_budget)",
+    "loss.score_temperature": "soft score targets: val L2 0.397 / 0.373 at T 0.3 / 1.0 m against 0.357 "
+                              "(results/planner_budget)",
+    "world_model.trajectory_modulation": "no better rollout skill in 600 flow-only steps (results/ranking_probes)",
+    "world_model.warp_depth": "learned: a global offset, not a depth map; it moves neither the ranking nor the "
+                              "safety reading (results/live_trunk)",
+}
+
+
+def experimental_notes(config: Config) -> list[str]:
+    """One line per experimental switch the config moves off its default."""
+    notes = []
+    for dotted, why in EXPERIMENTAL.items():
+        section, key = dotted.split(".")
+        value, default = getattr(getattr(config, section), key), getattr(getattr(Config(), section), key)
+        if value != default:
+            notes.append(f"{dotted}={value} is experimental: {why}")
+    return notes
