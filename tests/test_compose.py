@@ -21,6 +21,7 @@ REFERENCE = json.loads((Path(__file__).parent / "data" / "resolved_configs.json"
 def digest(config) -> str:
     data = config_to_dict(config)
     data["world"].pop("test_scenes")
+    assert data.pop("allow_untrained") is False  # read on real data only (data/sources.py check_pretrained)
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -146,3 +147,15 @@ def test_an_experimental_switch_is_noted_in_one_line_and_listed_in_the_docs(tmp_
     assert "note: loss.score_temperature=0.3 is experimental: soft score targets" in capsys.readouterr().err
     table = (Path(__file__).parents[1] / "docs" / "configs.md").read_text().split("## Experimental switches")[1]
     assert [line.split("`")[1] for line in table.splitlines() if line.startswith("| `")] == list(EXPERIMENTAL)
+
+
+def test_a_command_checks_its_config_against_what_the_world_model_declares(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["train", "world_model=static", "selection=stability", "--out", str(out)]) == 2
+    assert capsys.readouterr().err.strip() == (
+        "error: world_model=static selection=stability: selection.criterion 'l2_rec_stability' needs "
+        "world_model.kind 'flow' (a world model that gives the stability S), got 'static'")
+    assert main(["evaluate", "--planner", "expert", "world_model.kind=bogus"]) == 2
+    assert "error: command line: world_model.kind must be one of 'none', 'static', 'flow', got 'bogus'" in (
+        capsys.readouterr().err)
+    assert not out.exists()

@@ -39,14 +39,28 @@ PLANNERS = ("model", "expert", "constant_velocity", "ego_mlp")  # evaluation.eva
 def _composed(args: argparse.Namespace, extra: tuple[str, ...] = ()):
     """The command's config composed from the package's groups, ``--config``, ``--config-dir`` and its
     GROUP=NAME / section.key=value words."""
-    from dynflowdrive.compose import compose
+    from dynflowdrive.compose import compose, split_overrides
     from dynflowdrive.config import experimental_notes
 
-    composed = compose([*(getattr(args, "overrides", []) or []), *extra], args.config, tuple(args.config_dir))
+    words = [*(getattr(args, "overrides", []) or []), *extra]
+    composed = compose(words, args.config, tuple(args.config_dir))
+    check_world_model_of(composed.config, args.config or " ".join(split_overrides(words)[0]) or "command line")
     if not extra:  # once per command
         for note in experimental_notes(composed.config):
             print(f"note: {note}", file=sys.stderr)
     return composed
+
+
+def check_world_model_of(config, where: str) -> None:
+    """What the config asks of its world model, checked against what the world model's class declares (the config
+    layer cannot read the classes), with the same one-line error naming where the config came from."""
+    from dynflowdrive.config import ConfigError
+    from dynflowdrive.model.world_models import check_world_model
+
+    try:
+        check_world_model(config)
+    except ConfigError as error:
+        raise ConfigError(f"{where}: {error}") from None
 
 
 def _config(args: argparse.Namespace):
