@@ -520,9 +520,16 @@ def test_train_and_evaluate_read_nuscenes_when_the_config_says_so(exported, tmp_
                       "  image_height: 0\n  image_width: 0\ndata:\n  workers: 0\n")
     tiny = ["model.width=32", "model.scene_queries=4", "model.heads=2", "model.feedforward=64", "train.max_steps=2",
             "train.batch_size=2", "train.val_every=100", "train.max_epochs=100"]
-    assert main(["train", "--config", str(config), "--out", str(tmp_path / "run"), "--quiet", *tiny]) == 0
+    train = ["train", "--config", str(config), "--out", str(tmp_path / "run"), "--quiet", *tiny]
+    assert main(train) == 2  # the small CNN from random weights on real data: said explicitly, or refused
+    assert capsys.readouterr().err.strip() == (
+        f"error: model.backbone_weights is 'none': on nuScenes ({tmp_path / 'cache'}) the small_cnn backbone would "
+        "train from random weights; name a local ImageNet state dict (.pth / .safetensors), or allow_untrained=true "
+        "to start from random weights on purpose")
+    assert not (tmp_path / "run").exists()  # refused before the run folder is claimed
+    assert main([*train, "allow_untrained=true"]) == 0
     checkpoint = tmp_path / "run" / "checkpoints" / "last.safetensors"
-    assert main(["evaluate", "--checkpoint", str(checkpoint), "--data", "unused", "--quiet",
+    assert main(["evaluate", "--checkpoint", str(checkpoint), "--quiet",  # the cache of the checkpoint's config
                  "--out", str(tmp_path / "m.json")]) == 0
     metrics = json.loads((tmp_path / "m.json").read_text())
     val = NuScenesCacheDataset(tmp_path / "cache", "val", DataConfig())
@@ -552,3 +559,97 @@ def test_a_download_with_only_some_splits_is_prepared_and_the_rest_named(tmp_pat
                   "present (--splits val)" and not (tmp_path / "val").exists()
     with pytest.raises(DatasetError, match="none of the scenes of the official splits .train, val. is present"):
         present_splits(types.SimpleNamespace(scene=[{"name": "scene-9999"}]), tmp_path, VERSION, None)
+
+
+# ------------------------------------------------------------------------------------------------ the journey
+# The documented commands shrunk to seconds on the export (words added after the subcommand): the exported 64 x 112
+# images kept, the small scale's planner for 2 steps on a CPU, no progress bars.
+JOURNEY = {
+    "prepare-nuscenes": ["nuscenes.image_height=0", "nuscenes.image_width=0"],
+    "train": ["scale=small", "train.max_steps=2", "train.batch_size=1", "train.devices=1", "train.accelerator=cpu",
+              "--quiet"],
+    "evaluate": ["--quiet"],
+}
+
+
+def test_the_documented_nuscenes_journey_runs_on_the_export(exported, tmp_path, monkeypatch, capsys):
+    """docs/nuscenes.md's commands, prepare, train and evaluate on val, verbatim but for JOURNEY's words, with
+    stand-ins of the pretrained weights they name (ResNet-50's and an AutoencoderKL's layouts, random weights)."""
+    import torch
+    import torchvision
+
+    from dynflowdrive.cli import main
+    from dynflowdrive.config import VaeConfig
+    from dynflowdrive.model.world_features import build_small_vae
+    from dynflowdrive.train.checkpoint import read_checkpoint
+    from tests.documented import documented_commands, shrunk
+
+    _, root, _ = exported
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "nuscenes").symlink_to(root)
+    (tmp_path / "weights").mkdir()
+    torch.save(torchvision.models.resnet50().state_dict(), tmp_path / "weights" / "resnet50_imagenet.pth")
+    build_small_vae(VaeConfig(), seed=0).save_pretrained(tmp_path / "weights" / "sd_vae")
+    commands = documented_commands("nuscenes.md")
+    assert [words[0] for words in commands] == ["prepare-nuscenes", "train", "evaluate"]
+    for words in commands:
+        assert main(shrunk(words, JOURNEY)) == 0, words
+    _, record = read_checkpoint(tmp_path / "runs" / "ssr" / "checkpoints" / "last.safetensors")
+    trained = record["config"]
+    assert (trained["data_source"], trained["model"]["backbone"], trained["world_model"]["kind"]) == (
+        "nuscenes", "resnet50", "flow")
+    assert (trained["model"]["backbone_weights"], trained["world_model"]["vae_path"]) == (
+        "weights/resnet50_imagenet.pth", "weights/sd_vae")
+    metrics = json.loads((tmp_path / "runs" / "ssr" / "val_metrics.json").read_text())
+    assert metrics["data"] == {"path": "data/nuscenes_cache", "split": "val"}
+    assert metrics["samples"] == KEYFRAMES - 6  # the val scene's last 6 key frames have no full 3 s future
+    assert set(metrics["open_loop"]) == {"vad", "stp3", "polygon"}
+    assert "closed_loop" not in metrics and "PDM score skipped" in metrics["closed_loop_note"]
+    capsys.readouterr()
+
+
+def test_data_folders_are_read_by_their_manifest(exported, tmp_path, monkeypatch, capsys):
+    """--data is a synthetic dataset or a prepared nuScenes cache whatever the config's data_source; a folder that
+    holds neither is refused in one line."""
+    from dynflowdrive.cli import main
+    from dynflowdrive.data.sources import data_source_of, open_split
+
+    synthetic, root, _ = exported
+    cache = tmp_path / "prepared" / "anywhere"
+    prepare_nuscenes(root, VERSION, cache, options=NuScenesConfig(**NATIVE), progress=False)
+    monkeypatch.chdir(tmp_path)  # the config's nuscenes.cache (data/nuscenes_cache) is not here
+    default, paper = compose_config(), compose_config(["experiment=nuscenes_ssr"])
+    assert (data_source_of(default, cache), data_source_of(paper, synthetic)) == ("nuscenes", "synthetic")
+    assert isinstance(open_split(default, "val", cache), NuScenesCacheDataset)
+    assert isinstance(open_split(paper, "val", synthetic), SyntheticDataset)
+    assert len(open_split(default, "train", cache)) == 2 * KEYFRAMES
+
+    out = tmp_path / "expert.json"
+    assert main(["evaluate", "--planner", "expert", "--data", str(cache), "--split", "val", "--quiet",
+                 "--out", str(out)]) == 0
+    metrics = json.loads(out.read_text())
+    assert metrics["samples"] == KEYFRAMES - 6
+    assert metrics["open_loop"]["vad"]["l2_avg"] == 0.0 and metrics["open_loop"]["vad"]["collision_avg"] == 0.0
+    anchors = tmp_path / "anchors.safetensors"
+    assert main(["anchors", "--data", str(cache), "--modes", "2", "--global", "--out", str(anchors)]) == 0
+    from dynflowdrive.model.anchors import load_anchors
+
+    assert load_anchors(anchors)[1]["source"] == "nuscenes"
+    capsys.readouterr()
+    assert main(["pretrain-vae", "--data", str(cache), "--out", str(tmp_path / "vae")]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"error: {cache}: holds a prepared nuScenes cache; pretrain-vae trains the small VAE on the synthetic "
+        "world's images: on nuScenes point world_model.vae_path at a pretrained AutoencoderKL (e.g. an SD VAE)")
+
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "manifest.json").write_text(json.dumps({"format": "somebody-else"}))
+    for command in (["evaluate", "--planner", "expert"], ["train", "--out", str(tmp_path / "run")]):
+        assert main([*command, "--data", str(other), "--quiet"]) == 2
+        assert capsys.readouterr().err.strip() == (
+            f"error: {other / 'manifest.json'}: format 'somebody-else' is neither a synthetic dataset "
+            "('dynflowdrive-synthetic', `dynflowdrive generate`) nor a prepared nuScenes cache "
+            "('dynflowdrive-nuscenes-cache', `dynflowdrive prepare-nuscenes`)")
+    assert main(["evaluate", "--planner", "expert", "--data", str(tmp_path / "nowhere"), "--quiet"]) == 2
+    assert "nowhere: dataset folder does not exist" in capsys.readouterr().err

@@ -105,8 +105,8 @@ def _data_root(args: argparse.Namespace, config) -> Path:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    """Train a planner on a generated dataset (or nuScenes, with ``data_source: nuscenes``)."""
-    from dynflowdrive.data.sources import open_split
+    """Train a planner on a generated dataset or a prepared nuScenes cache (``--data``, or the config's)."""
+    from dynflowdrive.data.sources import check_pretrained, data_location, data_source_of, open_split
     from dynflowdrive.train.loop import train
 
     composed = _composed(args)
@@ -117,8 +117,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         extra = prepared_overrides(composed.prepare, root, args.prepared, not args.quiet, tuple(args.config_dir))
         composed = _composed(args, extra)
     config = composed.config
-    data_train = open_split(config, "train", root)
-    data_val = open_split(config, "val", root)
+    if data_source_of(config, args.data) == "nuscenes":  # real data: pretrained weights, or said otherwise
+        check_pretrained(config, f"nuScenes ({data_location(config, args.data)})")
+    data_train = open_split(config, "train", args.data)
+    data_val = open_split(config, "val", args.data)
     weights = train(config, args.out, data_train, data_val if len(data_val) else None, verbose=not args.quiet,
                     resume=args.resume, overwrite=args.overwrite)
     from lightning.pytorch.utilities import rank_zero_only
@@ -138,7 +140,7 @@ def _planner_fn(args: argparse.Namespace):
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """Open-loop metrics and the PDM score of a planner (or a reference row) on a dataset split."""
     from dynflowdrive.data.loader import make_loader
-    from dynflowdrive.data.sources import open_split
+    from dynflowdrive.data.sources import check_pretrained, data_location, data_source_of, open_split
     from dynflowdrive.data.synthetic.logs import pdm_logs
     from dynflowdrive.evaluation.distributed import evaluate_distributed, launched_world_size
     from dynflowdrive.evaluation.evaluate import evaluate_open_loop, write_metrics
@@ -149,10 +151,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     for path, flag in ((args.out, "--out"), (args.save_predictions, "--save-predictions")):
         if path is not None:
             check_file_output(path, args.overwrite, flag)
+    config = _config(args)
     predict, name, source = _planner_fn(args)
     data_config = source.data
-    root = _data_root(args, _config(args))
-    dataset = open_split(source, args.split, root)
+    root = data_location(source, args.data)
+    if args.planner == "model" and data_source_of(source, args.data) == "nuscenes":
+        check_pretrained(source, f"nuScenes ({root})", world_model=False, allow_untrained=config.allow_untrained)
+    dataset = open_split(source, args.split, args.data)
     if not len(dataset):
         raise UserError(f"{root}: the {args.split} split holds no samples")
     unfinished = None
@@ -163,7 +168,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         record = checkpoint_record(args.checkpoint)
         check_inputs(record.get("inputs"), dataset[0], args.checkpoint, f"{root} ({args.split})")
         unfinished = unfinished_note(args.checkpoint, record)
-    regulariser = _config(args).pdm.velocity_regulariser  # how to score is --config's, not the checkpoint's
+    regulariser = config.pdm.velocity_regulariser  # how to score is --config's, not the checkpoint's
     logs, pdm_note = (None, "PDM score skipped (--no-pdm)") if args.no_pdm else pdm_logs(dataset, regulariser)
     options = {"progress": not args.quiet, "save_predictions": args.save_predictions, "closed_loop": logs}
     if launched_world_size() > 1:  # torchrun: each process plans its share of the batches, rank 0 scores all
@@ -195,7 +200,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def cmd_anchors(args: argparse.Namespace) -> int:
     """k-means anchor trajectories of a dataset's train split."""
     from dynflowdrive.data.loader import make_loader
-    from dynflowdrive.data.sources import open_split
+    from dynflowdrive.data.sources import data_source_of, open_split
     from dynflowdrive.io.outputs import check_file_output
     from dynflowdrive.model.anchors import compute_anchors, save_anchors
 
@@ -213,8 +218,8 @@ def cmd_anchors(args: argparse.Namespace) -> int:
     anchors = compute_anchors(trajectories, commands, args.modes, per_command=not args.global_anchors,
                               seed=args.seed)
     path = save_anchors(args.out, anchors, {"format": "dynflowdrive-anchors-v1", "data": str(args.data),
-                                            "modes": args.modes, "seed": args.seed,
-                                            "per_command": not args.global_anchors,
+                                            "source": data_source_of(config, args.data), "modes": args.modes,
+                                            "seed": args.seed, "per_command": not args.global_anchors,
                                             "samples": int(len(trajectories))})
     print(f"anchors {tuple(anchors.shape)} from {len(trajectories)} trajectories: {path}")
     return 0
@@ -222,10 +227,15 @@ def cmd_anchors(args: argparse.Namespace) -> int:
 
 def cmd_pretrain_vae(args: argparse.Namespace) -> int:
     """Pretrain the small world VAE on a dataset's camera images."""
+    from dynflowdrive.data.sources import held_by
     from dynflowdrive.io.outputs import claim_folder
     from dynflowdrive.train.pretrain_vae import METRICS_NAME, pretrain_vae
 
     config = _config(args)
+    if held_by(args.data) == "nuscenes":
+        raise UserError(f"{args.data}: holds a prepared nuScenes cache; pretrain-vae trains the small VAE on the "
+                        "synthetic world's images: on nuScenes point world_model.vae_path at a pretrained "
+                        "AutoencoderKL (e.g. an SD VAE)")
     claim_folder(args.out, "pretrain-vae", args.overwrite, "a VAE", legacy=(METRICS_NAME,))
     metrics = pretrain_vae(args.data, args.out, config.vae, seed=config.seed, progress=True)
     figures = ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if isinstance(v, float))
@@ -326,15 +336,15 @@ def cmd_drive(args: argparse.Namespace) -> int:
     """Drive a planner (or a reference row) in the loop on a split of the synthetic world."""
     import json
 
-    from dynflowdrive.data.sources import open_split
+    from dynflowdrive.data.sources import data_location, open_split
     from dynflowdrive.evaluation.drive import FORMAT, REPLAN_STEPS, DriveOptions, check_time_limit
     from dynflowdrive.experiments.closed_loop import check_drivable, write_drive
     from dynflowdrive.io.outputs import claim_folder, output_lock
 
     out = args.out if args.out is not None else Path("runs/drive") / f"{args.planner}-{args.traffic}"
     predict, name, source = _planner_fn(args)
-    root = _data_root(args, _config(args))
-    dataset = check_drivable(open_split(source, args.split, root), args.planner, args.checkpoint)
+    root = data_location(source, args.data)
+    dataset = check_drivable(open_split(source, args.split, args.data), args.planner, args.checkpoint)
     options = DriveOptions(seconds=args.seconds, traffic=args.traffic, start_keyframe=args.start_keyframe,
                            record=args.video)
     check_time_limit(dataset, options, REPLAN_STEPS * source.data.num_future if args.planner == "expert" else 0)
@@ -364,7 +374,7 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
         raise UserError(f"--runs {args.runs}: no such folder (the seed runs, RUNS/VARIANT/seedN, e.g. "
                         "`dynflowdrive main`'s runs/main/runs)")
     config = _config(args)
-    dataset = open_split(config, "test", _data_root(args, config))
+    dataset = open_split(config, "test", args.data)
     results = args.results if args.results is not None else args.out
     claim_folder(args.out, "closed-loop", args.overwrite, "closed-loop episodes")
     if results != args.out:

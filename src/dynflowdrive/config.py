@@ -514,6 +514,9 @@ class Config:
     data_source: Literal["synthetic", "nuscenes"] = "synthetic"  # what train and evaluate read
     nuscenes: NuScenesConfig = field(default_factory=NuScenesConfig)
     pdm: PdmConfig = field(default_factory=PdmConfig)
+    # real data (nuScenes, NavSim's agent) refuses model.backbone_weights "none" and an empty world_model.vae_path
+    # (random weights) unless this is true (data/sources.py check_pretrained); the synthetic world never asks
+    allow_untrained: bool = False
 
     def __post_init__(self) -> None:
         _at_least(self.seed, 0, "seed")
