@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import json
+import pathlib
 import sys
 import types
 from abc import ABC, abstractmethod
@@ -351,6 +352,11 @@ def test_agent_without_navsim_says_what_is_missing():
         navsim_agent.AgentCore(small_config()).get_sensor_config()
 
 
+def test_the_devkit_agent_plans_on_real_data_and_checks_its_config(fake_navsim):
+    with pytest.raises(ConfigError, match="model.backbone_weights is 'none': on real NavSim data the small_cnn"):
+        fake_navsim.DynFlowDriveAgent(small_config())
+
+
 # A stand-in of the devkit's agent interface (navsim v1.1: abstract_agent, dataclasses, feature builders).
 class _AbstractAgent(torch.nn.Module, ABC):
     def __init__(self, requires_scene: bool = False):
@@ -413,7 +419,7 @@ def fake_navsim(monkeypatch):
 
 def test_agent_implements_the_navsim_interface(fake_navsim, samples):
     torch.manual_seed(0)
-    agent = fake_navsim.DynFlowDriveAgent(small_config())
+    agent = fake_navsim.DynFlowDriveAgent(small_config("allow_untrained=true"))  # the small CNN of random weights
     assert isinstance(agent, _AbstractAgent) and agent.name() == "DynFlowDriveAgent"
     sensors = agent.get_sensor_config()
     assert (sensors.cam_f0, sensors.cam_r0, sensors.cam_l0, sensors.lidar_pc) == ([3], [3], [3], [3])
@@ -427,5 +433,112 @@ def test_agent_implements_the_navsim_interface(fake_navsim, samples):
     with torch.no_grad():
         expected = agent.planner.forward_batch(collate(samples[:1])).best_trajectory[0].numpy()
     np.testing.assert_allclose(poses, expected, atol=1e-5)
-    history = fake_navsim.DynFlowDriveAgent(small_config("model.history=true", "data.history=true"))
+    history = fake_navsim.DynFlowDriveAgent(small_config("model.history=true", "data.history=true",
+                                                         "allow_untrained=true"))
     assert history.get_sensor_config().cam_l0 == [2, 3]  # and t - 0.5 s for prev_images
+
+
+# ---------------------------------------------------------------------------------------- real NavSim data
+REAL = ["experiment=navsim_dynflowdrive", "model.num_modes=4", *SMALL[2:], "world_model.width=32",
+        "world_model.feedforward=64", "world_model.heads=2", "world_model.layers=1", "vae.block_out_channels=[8,16]",
+        "vae.norm_num_groups=8"]  # the NavSim DynFlowDrive config with its k-means anchors, small
+
+
+def test_on_real_navsim_data_the_agent_refuses_random_weights_and_the_synthetic_worlds_vae_and_anchors(
+        navsim_world, default_subset, tmp_path, monkeypatch, capsys):
+    """docs/navsim.md's anchors and pretrain-vae commands (shrunk) make what experiment=navsim_dynflowdrive points
+    at; the agent on real data refuses each, naming the field, and builds once all are NavSim's or said."""
+    from dynflowdrive.model.anchors import save_anchors
+    from dynflowdrive.model.world_features import build_small_vae
+    from tests.documented import documented_commands, shrunk
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "navsim").symlink_to(navsim_world)
+    commands = {words[0]: words for words in documented_commands("navsim.md")}
+    # 4 global anchors of the default world's longer scenes (the 4 s NavSim-form scenes have no full 8-pose future)
+    assert main(shrunk(commands["anchors"], {}, {"--modes": "4", "--data": str(default_subset)})) == 0
+    assert main(shrunk(commands["pretrain-vae"], {"pretrain-vae": ["vae.steps=2", *REAL[-2:]]})) == 0
+    capsys.readouterr()
+
+    def refused(*extra: str, training: bool = True) -> str:
+        with pytest.raises(ConfigError) as error:
+            navsim_agent.AgentCore(compose_config([*REAL, *extra]), training=training, real_data=True)
+        return str(error.value)
+
+    assert refused() == ("model.backbone_weights is 'none': on real NavSim data the small_cnn backbone would train "
+                         "from random weights; name a local ImageNet state dict (.pth / .safetensors), or "
+                         "allow_untrained=true to start from random weights on purpose")
+    assert refused("allow_untrained=true") == (
+        "world_model.vae_path runs/navsim_vae: a VAE that `dynflowdrive pretrain-vae` trained on the synthetic world "
+        "(data/navsim); on real NavSim data name a pretrained AutoencoderKL (e.g. an SD VAE)")
+    build_small_vae(compose_config(REAL).vae, seed=0).save_pretrained(tmp_path / "sd_vae")  # a stand-in's layout
+    assert refused("allow_untrained=true", "world_model.vae_path=sd_vae") == (
+        f"model.anchors_path runs/navsim_anchors256.safetensors: k-means anchors of the synthetic world "
+        f"({default_subset}); on real NavSim data cluster NavSim's own train trajectories "
+        "(dynflowdrive.model.anchors.compute_anchors, save_anchors) or set model.anchors=learned")
+    assert refused("allow_untrained=true", "world_model.vae_path=", training=False).startswith("model.anchors_path")
+    rng = np.random.default_rng(0)
+    trajectories = np.stack([arc(k, 8.0, 8) for k in rng.uniform(-0.04, 0.04, 40)])
+    save_anchors("navtrain_anchors.safetensors", compute_anchors(trajectories, rng.integers(0, 3, 40), 4,
+                                                                 per_command=False, seed=0), {"source": "navtrain"})
+    agent = navsim_agent.AgentCore(compose_config([*REAL, "allow_untrained=true", "world_model.vae_path=sd_vae",
+                                                   "model.anchors_path=navtrain_anchors.safetensors"]),
+                                   training=True, real_data=True)
+    assert agent.module.world_model is not None and agent.planner.decoder.anchor_units.shape == (3, 4, 8, 3)
+    planning = navsim_agent.AgentCore(compose_config([*REAL, "allow_untrained=true", "world_model.vae_path=",
+                                                      "model.anchors=learned"]), real_data=True)
+    assert planning.module is None  # planning reads no VAE
+    synthetic = navsim_agent.AgentCore(compose_config(REAL), training=True)  # the synthetic world: as configured
+    assert synthetic.config.world_model.vae_path == "runs/navsim_vae"
+
+
+class Payload:
+    """Unpickling this creates ``marker``: any code could run there instead."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (pathlib.Path.touch, (self.marker,))
+
+
+def test_agent_reads_a_lightning_ckpt_with_the_restricted_unpickler_and_refuses_other_objects(samples, tmp_path):
+    import lightning.pytorch as pl
+
+    torch.manual_seed(0)
+    config = small_config()
+    agent = navsim_agent.AgentCore(config, training=True)
+    keys = ("images", "intrinsics", "extrinsics", "ego_status", "command", "lidar_bev")
+    features = {key: torch.stack([navsim_data.features_from_sample(s, agent.settings)[key] for s in samples])
+                for key in keys}
+    targets = {key: torch.stack([navsim_data.targets_from_sample(s, agent.settings)[key] for s in samples])
+               for key in ("trajectory", "trajectory_mask")}
+
+    class AgentLightningModule(pl.LightningModule):  # as the devkit's trainer holds the agent: "agent."
+        def __init__(self, agent):
+            super().__init__()
+            self.agent = agent
+
+        def training_step(self, batch, _):
+            return self.agent.compute_loss(batch[0], batch[1], self.agent(batch[0]))
+
+        def configure_optimizers(self):
+            return self.agent.get_optimizers()
+
+    loader = torch.utils.data.DataLoader([(features, targets)], batch_size=None)
+    trainer = pl.Trainer(max_steps=1, accelerator="cpu", logger=False, enable_progress_bar=False,
+                         enable_model_summary=False, default_root_dir=tmp_path,
+                         callbacks=[pl.callbacks.ModelCheckpoint(dirpath=tmp_path, filename="epoch")])
+    trainer.fit(AgentLightningModule(agent), loader)
+    assert set(torch.load(tmp_path / "epoch.ckpt", weights_only=True)) >= {"state_dict", "optimizer_states", "loops"}
+    evaluation = navsim_agent.AgentCore(config, checkpoint_path=str(tmp_path / "epoch.ckpt")).eval()
+    evaluation.initialize()
+    with torch.no_grad():
+        torch.testing.assert_close(evaluation(features)["trajectory"], agent.eval()(features)["trajectory"],
+                                   rtol=0, atol=0)
+    marker = tmp_path / "ran"
+    torch.save({"state_dict": {}, "hyper_parameters": Payload(marker)}, tmp_path / "evil.ckpt")
+    with pytest.raises(UserError, match="evil.ckpt: refused, the pickle holds more than tensors and plain data"):
+        navsim_agent.AgentCore(config, checkpoint_path=str(tmp_path / "evil.ckpt")).initialize()
+    assert not marker.exists()

@@ -22,6 +22,19 @@ Feature dict (one sample; NavSim adds the batch dimension B): images (V, 3, H, W
 (V, 3, 3), extrinsics (V, 4, 4), ego_status (5,), command () int64, lidar_bev (1, S, S) and prev_images
 (V, 3, H, W) when the model reads them. Targets: trajectory (8, 3), trajectory_mask (8,), and with a
 world model next_images (V, 3, H, W) and next_valid (). Poses (x, y, yaw) in the rear-axle frame at t.
+
+On real NavSim data (``DynFlowDriveAgent``; ``AgentCore(real_data=True)``) the config names what was made for it:
+``model.backbone_weights`` a local ImageNet state dict and, where the world model trains, ``world_model.vae_path`` a
+pretrained AutoencoderKL, unless ``allow_untrained=true`` says that random weights are meant
+(``data.sources.check_pretrained``); and neither the VAE nor the k-means anchors may be the synthetic world's (a
+``dynflowdrive pretrain-vae`` folder, a ``dynflowdrive anchors`` file made from a generated dataset), which the
+``experiment=navsim*`` configs point at (:func:`check_real_navsim`).
+
+Weights: our ``.safetensors`` checkpoint is read as every checkpoint of the package is (no pickle). A NavSim
+training run's Lightning ``.ckpt`` is a pickle; it is read with ``torch.load(weights_only=True)``, PyTorch's
+restricted unpickler, which builds only tensors and plain containers (dict, list, tuple, str, numbers) and refuses
+any other object without running it (one line naming the file); of what it holds only ``state_dict``'s
+``agent.*`` tensors are kept (``model.backbone.read_state_dict``).
 """
 
 from __future__ import annotations
@@ -41,6 +54,7 @@ from dynflowdrive.data.navsim import (
     features_from_agent_input,
     targets_from_scene,
 )
+from dynflowdrive.data.sources import check_pretrained, uses_vae
 from dynflowdrive.errors import UserError
 from dynflowdrive.model.planner import Planner, PlannerOutput, build_planner
 from dynflowdrive.train.schedule import adamw
@@ -62,6 +76,37 @@ def missing_navsim() -> ModuleNotFoundError:
                                f"{NAVSIM_IMPORT_ERROR}")
 
 
+# ---------------------------------------------------------------------------------------- real data
+def check_real_navsim(config: Config, training: bool) -> None:
+    """Refuse a config for real NavSim data that starts from random weights or reads the synthetic world's VAE or
+    anchors (the ``experiment=navsim*`` configs point at both).
+
+    Args:
+        config: the agent's config.
+        training: the agent trains (the world model, and so its VAE, is built only then).
+    Raises:
+        ConfigError: one line naming the field and what to give instead.
+    """
+    from dynflowdrive.config import ConfigError
+    from dynflowdrive.io.files import read_json
+    from dynflowdrive.model.anchors import load_anchors
+    from dynflowdrive.train.pretrain_vae import METRICS_NAME
+
+    check_pretrained(config, "real NavSim data", world_model=training)
+    vae = Path(config.world_model.vae_path)
+    if training and uses_vae(config) and config.world_model.vae_path and (vae / METRICS_NAME).is_file():
+        raise ConfigError(f"world_model.vae_path {vae}: a VAE that `dynflowdrive pretrain-vae` trained on the "
+                          f"synthetic world ({read_json(vae / METRICS_NAME).get('data', '?')}); on real NavSim data "
+                          "name a pretrained AutoencoderKL (e.g. an SD VAE)")
+    anchors = Path(config.model.anchors_path)
+    metadata = load_anchors(anchors)[1] if config.model.anchors == "kmeans" and anchors.is_file() else {}
+    if metadata.get("source") == "synthetic":
+        raise ConfigError(f"model.anchors_path {anchors}: k-means anchors of the synthetic world "
+                          f"({metadata.get('data', '?')}); on real NavSim data cluster NavSim's own train "
+                          "trajectories (dynflowdrive.model.anchors.compute_anchors, save_anchors) or set "
+                          "model.anchors=learned")
+
+
 # ---------------------------------------------------------------------------------------- the agent
 class AgentCore(nn.Module):
     """Everything of the NavSim agent that needs no navsim import; ``DynFlowDriveAgent`` adds the base class.
@@ -74,14 +119,18 @@ class AgentCore(nn.Module):
             ``.ckpt`` of a NavSim training run of this agent.
         training: build the world model and its features for ``compute_loss`` (NavSim training).
         current_frame: index of the frame at t in NavSim's scenes.
+        real_data: the agent plans on real NavSim data (``DynFlowDriveAgent``): the config is checked by
+            :func:`check_real_navsim`.
     """
 
     def __init__(self, config: str | Config | None = None, checkpoint_path: str | None = None,
-                 training: bool = False, current_frame: int = 3) -> None:
+                 training: bool = False, current_frame: int = 3, real_data: bool = False) -> None:
         super().__init__()
         self.requires_scene = False
         self.checkpoint_path = checkpoint_path
         self.config = self._load_config(config, checkpoint_path)
+        if real_data:
+            check_real_navsim(self.config, training)
         self.settings = agent_settings(self.config, training and self.config.world_model.kind != "none",
                                        current_frame)
         self.module = None
@@ -134,7 +183,9 @@ class AgentCore(nn.Module):
 
             self.planner.load_state_dict(read_checkpoint(path)[0], strict=True)
             return
-        state = torch.load(path, map_location="cpu", weights_only=True)["state_dict"]  # NavSim's Lightning .ckpt
+        from dynflowdrive.model.backbone import read_state_dict
+
+        state = read_state_dict(path)  # NavSim's Lightning .ckpt: torch.load(weights_only=True), its "state_dict"
         state = {key.removeprefix("agent."): value for key, value in state.items()}
         own = self.state_dict()
         missing = sorted(set(own) - set(state))
@@ -229,7 +280,11 @@ if NAVSIM_IMPORT_ERROR is None:
             return targets_from_scene(scene, self.settings)
 
     class DynFlowDriveAgent(AgentCore, AbstractAgent):
-        """The NavSim agent (see :class:`AgentCore` for the arguments)."""
+        """The NavSim agent on real NavSim data (see :class:`AgentCore` for the arguments)."""
+
+        def __init__(self, config: str | Config | None = None, checkpoint_path: str | None = None,
+                     training: bool = False, current_frame: int = 3) -> None:
+            super().__init__(config, checkpoint_path, training, current_frame, real_data=True)
 
 else:
 
