@@ -41,8 +41,8 @@ pytestmark = [pytest.mark.filterwarnings("ignore:.*does not have many workers:Us
 
 # the tiny world and planner of tests/test_reliability.py; 4 steps an epoch, 3 steps a finished run
 RUN = [*TINY, "train.max_steps=3", "train.max_epochs=5", "train.warmup_steps=1", "train.batch_size=4"]
-WORLD_YAML = ("world:\n  train_scenes: 2\n  val_scenes: 1\n  scene_seconds: 3.5\n  cameras: front\n  image_height: 32\n"
-              "  image_width: 48\n  workers: 1\n")
+WORLD_YAML = ("world:\n  train_scenes: 2\n  val_scenes: 1\n  test_scenes: 0\n  scene_seconds: 3.5\n  cameras: front\n"
+              "  image_height: 32\n  image_width: 48\n  workers: 1\n")
 
 
 def tree_digest(path: Path) -> str:
