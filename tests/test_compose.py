@@ -159,3 +159,12 @@ def test_a_command_checks_its_config_against_what_the_world_model_declares(tmp_p
     assert "error: command line: world_model.kind must be one of 'none', 'static', 'flow', got 'bogus'" in (
         capsys.readouterr().err)
     assert not out.exists()
+
+
+def test_the_words_may_stand_on_either_side_of_the_options(capsys):
+    from dynflowdrive.cli import build_parser, parse_words
+
+    args = parse_words(build_parser(), ["train", "scale=small", "--out", "x", "train.lr=1e-3", "seed=2"])
+    assert (args.overrides, str(args.out)) == (["scale=small", "train.lr=1e-3", "seed=2"], "x")
+    assert main(["train", "scale=small", "--out", "x", "--bogus"]) == 2
+    assert "error: unrecognized arguments: --bogus" in capsys.readouterr().err

@@ -682,6 +682,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def parse_words(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """Parse ``argv``, taking the GROUP=NAME / section.key=value words on either side of the options (argparse
+    alone takes one run of positional words); anything else left over is a usage error."""
+    args, rest = parser.parse_known_args(argv)
+    words = [word for word in rest if "=" in word and not word.startswith("-")]
+    unknown = [word for word in rest if word not in words]
+    if unknown or (words and not hasattr(args, "overrides")):
+        parser.error(f"unrecognized arguments: {' '.join(unknown or words)}")
+    if words:
+        args.overrides = [*args.overrides, *words]
+    return args
+
+
 class Parser(argparse.ArgumentParser):
     """argparse with its usage errors on one line (status 2), like every other error of the command."""
 
@@ -700,7 +713,7 @@ def main(argv: list[str] | None = None) -> int:
     """
     parser = build_parser()
     try:
-        args = parser.parse_args(argv)
+        args = parse_words(parser, argv)
     except SystemExit as done:  # --help, --version, or a usage error (already printed on one line)
         return int(done.code or 0)
     if args.command is None:
