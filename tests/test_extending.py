@@ -112,5 +112,6 @@ def test_a_name_that_is_not_mapped_and_a_capability_it_lacks_are_one_line_errors
                "--out", str(out), "--quiet"]
     assert main(command) == 2
     assert capsys.readouterr().err.strip() == (
-        "error: world_model.kind must be one of 'none', 'static', 'flow', got 'linear'")
+        "error: world_model=linear scale=small: world_model.kind must be one of 'none', 'static', 'flow', got "
+        "'linear'")
     assert not out.exists()  # refused before the run folder is claimed
