@@ -155,7 +155,8 @@ def write_report(out: Path, records: dict[str, dict], references: dict[str, dict
     lines += [_line(label, records[key]) for label, key in MAIN_ROWS]
     lines += ["", "Both planners: the ◇ setting (ego status on; one synthetic frame does not show the ego speed), "
               "the same seed, steps and learning rate. One seed: for seed noise see the ablation suite "
-              "(`dynflowdrive ablate`, results/). DynFlowDrive runs its recommended reading, experiment=dfd_recommended "
+              "(`dynflowdrive ablate`, results/). DynFlowDrive runs its recommended reading, "
+              "experiment=dfd_recommended "
               "(the frozen VAE latent grid as world latent, world losses on the logged trajectory; "
               "docs/world_model.md).", "", "![comparison](comparison.png)", ""]
     scored = [(name.replace("_", " "), row) for name, row in references.items()]
