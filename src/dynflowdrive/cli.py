@@ -39,12 +39,11 @@ PLANNERS = ("model", "expert", "constant_velocity", "ego_mlp")  # evaluation.eva
 def _composed(args: argparse.Namespace, extra: tuple[str, ...] = ()):
     """The command's config composed from the package's groups, ``--config``, ``--config-dir`` and its
     GROUP=NAME / section.key=value words."""
-    from dynflowdrive.compose import compose, split_overrides
+    from dynflowdrive.compose import compose
     from dynflowdrive.config import experimental_notes
 
-    words = [*(getattr(args, "overrides", []) or []), *extra]
-    composed = compose(words, args.config, tuple(args.config_dir))
-    check_world_model_of(composed.config, args.config or " ".join(split_overrides(words)[0]) or "command line")
+    composed = compose([*(getattr(args, "overrides", []) or []), *extra], args.config, tuple(args.config_dir))
+    check_world_model_of(composed.config, composed.source)
     if not extra:  # once per command
         for note in experimental_notes(composed.config):
             print(f"note: {note}", file=sys.stderr)
@@ -100,17 +99,13 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     return 0
 
 
-def _data_root(args: argparse.Namespace, config) -> Path:
-    return Path(args.data) if getattr(args, "data", None) is not None else Path(config.data.path)
-
-
 def cmd_train(args: argparse.Namespace) -> int:
     """Train a planner on a generated dataset or a prepared nuScenes cache (``--data``, or the config's)."""
     from dynflowdrive.data.sources import check_pretrained, data_location, data_source_of, open_split
     from dynflowdrive.train.loop import train
 
     composed = _composed(args)
-    root = _data_root(args, composed.config)
+    root = data_location(composed.config, args.data)
     if composed.prepare:  # the scale trains on a trunk donor or an ego-status MLP: built (or read) first
         from dynflowdrive.experiments.runs import prepared_overrides
 
@@ -445,16 +440,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show tracebacks for errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    def config_args(p: argparse.ArgumentParser, overrides: bool = True) -> None:
+    def config_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--config", type=Path, default=None,
                        help="a YAML file merged over the composed groups (a run's config.yaml reproduces the run)")
         p.add_argument("--config-dir", type=Path, action="append", default=[], metavar="DIR",
                        help="a folder of your own group files (DIR/world_model/NAME.yaml), searched after the "
                        "package's")
-        if overrides:
-            p.add_argument("overrides", nargs="*", default=[], metavar="GROUP=NAME|section.key=value",
-                           help=f"pick a group file ({', '.join(GROUPS)}; e.g. experiment=dynflowdrive "
-                           "scale=trunk_mlp) or set one value (train.lr=1e-3)")
+        p.add_argument("overrides", nargs="*", default=[], metavar="GROUP=NAME|section.key=value",
+                       help=f"pick a group file ({', '.join(GROUPS)}; e.g. experiment=dynflowdrive "
+                       "scale=trunk_mlp) or set one value (train.lr=1e-3)")
 
     def episode_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--data", type=Path, default=None, help="synthetic dataset (default: data.path of the config)")

@@ -32,12 +32,14 @@ PREPARE = "prepare"  # a scale's prerequisites (a trunk donor, an ego-status MLP
 
 @dataclass(frozen=True)
 class Composed:
-    """A composed config: the validated run config, the group choices it was made of, and what its scale needs
-    built before the run (``prepare``: {} for most scales; ``{"trunk": {"scale": "route", "seed": 0}}``)."""
+    """A composed config: the validated run config, the group choices it was made of, what its scale needs
+    built before the run (``prepare``: {} for most scales; ``{"trunk": {"scale": "route", "seed": 0}}``), and
+    where it came from as its errors name it (``source``: the file, the group words, or "command line")."""
 
     config: Config
     choices: dict[str, str | None]
     prepare: dict[str, dict[str, Any]]
+    source: str
 
 
 def options(group: str, config_dirs: tuple[Path, ...] = ()) -> list[str]:
@@ -160,7 +162,7 @@ def compose(overrides: list[str] | tuple[str, ...] = (), config_file: str | Path
     prepare = data.pop(PREPARE, None) or {}
     where = str(config_file) if config_file is not None else " ".join(split_overrides(overrides)[0]) or "command line"
     try:
-        return Composed(config_from_dict(data), choices, prepare)
+        return Composed(config_from_dict(data), choices, prepare, where)
     except ConfigError as error:
         raise ConfigError(f"{where}: {error}") from None
 

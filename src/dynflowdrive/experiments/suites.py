@@ -87,7 +87,6 @@ def read_suites(path: Path = SUITES_FILE) -> tuple[dict[str, tuple[Table, ...]],
 
 
 SUITES, HEALTH_SUITES = read_suites()
-SCALES = tuple(options("scale"))
 
 
 def _table_variants(table: Table) -> list[str]:
