@@ -142,6 +142,33 @@ def test_ttc_fires_for_a_projection_into_a_stopped_car():
     assert score_trajectories(straight_scene(agents=[far]), constant_speed(10.0)).ttc[0] == 1.0
 
 
+def _sliding(v_x: float, v_y: float, agents: list[tuple]) -> pdm.PDMScene:
+    """A straight-road scene whose ego starts with the logged ego-frame velocity (v_x, v_y)."""
+    return dataclasses.replace(straight_scene(agents=agents), ego_velocity=np.array([v_x, v_y]))
+
+
+def test_the_ego_is_stopped_at_t0_only_when_its_full_speed_is_below_the_threshold():
+    # a parked car's box overlaps the ego's front at t = 0; the plan stands still, so v_x stays near 0.02 m/s
+    car = (6.0, 0.0, 0.0, 4.5, 1.9, 0.0, 0.0, False)  # rear at 3.75 m, the ego's front bumper at 4.049 m
+    standstill = np.zeros((1, 8, 3))
+    # v_x = 0.02 m/s alone reads "stopped" (not at fault); with v_y = 1 m/s the ego moves: hitting a stopped
+    # track is its fault (NavSim: hypot(v_x, v_y) > 0.05)
+    assert score_trajectories(_sliding(0.02, 0.0, [car]), standstill).nc[0] == 1.0
+    assert score_trajectories(_sliding(0.02, 1.0, [car]), standstill).nc[0] == 0.0
+    assert pdm.ego_speed(np.zeros((1, 3, 7)), np.array([0.02, 1.0]))[0].tolist() == [np.hypot(0.02, 1.0), 0, 0]
+
+
+def test_ttc_projects_the_first_state_by_its_full_speed():
+    # v_x = 0.004 m/s is below TTC's 5e-3 threshold; the car's rear is 0.6 m ahead of the front bumper, which
+    # only a projection at 1 m/s for 0.6-0.9 s reaches
+    car = (6.9, 0.0, 0.0, 4.5, 1.9, 0.0, 0.0, False)
+    standstill = np.zeros((1, 8, 3))
+    slow = score_trajectories(_sliding(0.004, 0.0, [car]), standstill)
+    assert slow.nc[0] == 1.0 and slow.ttc[0] == 1.0
+    sliding = score_trajectories(_sliding(0.004, 1.0, [car]), standstill)
+    assert sliding.nc[0] == 1.0 and sliding.ttc[0] == 0.0
+
+
 # ------------------------------------------------------------------ the EP reference: NavSim's PDM-Closed
 def test_idm_step_on_hand_values():
     # v = 10 at the 10 m/s target, a leader 30 m ahead at 5 m/s: s* = 1 + 1.5 * 10 + 10 * 5 / (2 sqrt(1.5 * 3))

@@ -256,8 +256,23 @@ def bearing(states: np.ndarray, target: np.ndarray) -> np.ndarray:
     return np.abs(sim.wrap(np.arctan2(d[:, 1], d[:, 0]) - states[:, YAW]))
 
 
+def ego_speed(states: np.ndarray, start_velocity: np.ndarray | None = None) -> np.ndarray:
+    """The ego's speed at every simulated state (N, T): hypot(v_x, v_y), as NavSim reads it.
+
+    A simulated state carries v_x alone (the bicycle model's v_y is 0), so its speed is |v_x|; the first state is
+    the logged one, whose ego-frame ``start_velocity`` (v_x, v_y) may have a lateral part. NC's "ego is stopped"
+    test and TTC read this speed; the bicycle model keeps v_x.
+    """
+    speed = np.abs(states[..., V])
+    if start_velocity is not None:
+        speed = speed.copy()
+        speed[..., 0] = np.hypot(*np.asarray(start_velocity, dtype=np.float64)[:2])
+    return speed
+
+
 def collision_at_fault(states: np.ndarray, corners: np.ndarray, boxes: np.ndarray, stopped_track: np.ndarray,
-                       off_road: np.ndarray, lanes: Sequence[shapely.Geometry]) -> np.ndarray:
+                       off_road: np.ndarray, lanes: Sequence[shapely.Geometry],
+                       speed: np.ndarray | None = None) -> np.ndarray:
     """Which ego-box overlaps are the ego's fault (section 1.8): never while the ego stands; always when the
     other road user stands; else when it is hit by the ego's front edge, or from the side while the ego is off
     the road or across lanes, but never from behind.
@@ -269,10 +284,11 @@ def collision_at_fault(states: np.ndarray, corners: np.ndarray, boxes: np.ndarra
         stopped_track: (E,) whether each road user counts as stopped.
         off_road: (E,) whether the ego is outside the drivable area.
         lanes: the lane polygons that "across lanes" is tested against.
+        speed: (E,) the ego's speed there (:func:`ego_speed`); None: |v_x| of ``states``.
     Returns:
         (E,) bool.
     """
-    stopped_ego = np.abs(states[:, V]) <= STOPPED_SPEED
+    stopped_ego = (np.abs(states[:, V]) if speed is None else speed) <= STOPPED_SPEED
     rear = bearing(states, boxes[:, :2]) > BEHIND_ANGLE
     front = sim.segment_hits_box(corners[:, 0], corners[:, 3], boxes[:, :2], boxes[:, 2], boxes[:, 3:5] / 2)
     lateral = ~(stopped_ego | stopped_track | rear | front)
@@ -282,7 +298,8 @@ def collision_at_fault(states: np.ndarray, corners: np.ndarray, boxes: np.ndarra
 
 
 def no_at_fault_collisions(scene: PDMScene, states: np.ndarray, corners: np.ndarray, off_road: np.ndarray,
-                           events: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+                           events: tuple[np.ndarray, np.ndarray, np.ndarray],
+                           speed: np.ndarray | None = None) -> np.ndarray:
     """NC (section 1.8): the worst at-fault collision; a track is ignored after a not-at-fault one.
 
     Args:
@@ -291,19 +308,21 @@ def no_at_fault_collisions(scene: PDMScene, states: np.ndarray, corners: np.ndar
         corners: (N, T, 4, 2) ego corners, FL, RL, RR, FR.
         off_road: (N, T) NON_DRIVABLE_AREA.
         events: (n, t, m) ego-box overlaps at frame t.
+        speed: (N, T) the ego's speed (:func:`ego_speed`); None: |v_x| of ``states``.
     Returns:
         (N,) in {0, 0.5, 1}.
     """
+    speed = ego_speed(states) if speed is None else speed
     n, t, m = (e[first_per_track(events[0], events[2], events[1])] for e in events)
     at_fault = collision_at_fault(states[n, t], corners[n, t], scene.agent_boxes[t, m], scene.agent_stopped[m],
-                                  off_road[n, t], scene.lanes)
+                                  off_road[n, t], scene.lanes, speed[n, t])
     nc = np.ones(len(states))
     np.minimum.at(nc, n[at_fault], np.where(scene.agent_static[m[at_fault]], STATIC_PENALTY, 0.0))
     return nc
 
 
 def time_to_collision(scene: PDMScene, agents: np.ndarray, states: np.ndarray, centres: np.ndarray,
-                      corners: np.ndarray, off_road: np.ndarray) -> np.ndarray:
+                      corners: np.ndarray, off_road: np.ndarray, speed: np.ndarray | None = None) -> np.ndarray:
     """TTC (section 1.11): the ego box moved on at constant velocity for 0, 0.3, 0.6, 0.9 s, at frame t + k.
 
     Args:
@@ -313,10 +332,11 @@ def time_to_collision(scene: PDMScene, agents: np.ndarray, states: np.ndarray, c
         centres: (N, T, 2) ego box centres.
         corners: (N, T, 4, 2) ego corners.
         off_road: (N, T) NON_DRIVABLE_AREA.
+        speed: (N, T) the ego's speed (:func:`ego_speed`), by which its box is projected; None: |v_x|.
     Returns:
         (N,) in {0, 1}.
     """
-    speed = np.abs(states[..., V])
+    speed = ego_speed(states) if speed is None else speed
     direction = np.stack([np.cos(states[..., YAW]), np.sin(states[..., YAW])], axis=-1)
     steps = np.arange(states.shape[1])
     found = []
@@ -409,19 +429,21 @@ def score_states(scene: PDMScene, states: np.ndarray) -> dict[str, np.ndarray]:
 
     Args:
         scene: the scene.
-        states: (N, 41, 7) simulated states (``pdm_sim.simulate``).
+        states: (N, 41, 7) simulated states (``pdm_sim.simulate``); row 0 is the logged state, whose speed is
+            hypot of ``scene.ego_velocity`` (:func:`ego_speed`).
     Returns:
         nc, dac, ddc, ttc, c and progress (metres), (N,) each.
     """
     centres, corners = sim.ego_footprint(states, scene.ego_shape)
     off_road = ~inside_polygons(scene.drivable_area, corners.reshape(-1, 2)).any(axis=1)
     off_road = off_road.reshape(corners.shape[:3]).any(axis=-1)  # (N, T) some corner outside every polygon
-    agents = relevant_agents(scene, centres, states[..., V])
+    speed = ego_speed(states, scene.ego_velocity)  # row 0 of every trajectory is the logged state
+    agents = relevant_agents(scene, centres, speed)
     events = overlaps(scene, agents, centres, states[..., YAW], np.arange(states.shape[1]))
-    return {"nc": no_at_fault_collisions(scene, states, corners, off_road, events),
+    return {"nc": no_at_fault_collisions(scene, states, corners, off_road, events, speed),
             "dac": (~off_road.any(axis=1)).astype(np.float64),
             "ddc": driving_direction(scene, centres),
-            "ttc": time_to_collision(scene, agents, states, centres, corners, off_road),
+            "ttc": time_to_collision(scene, agents, states, centres, corners, off_road, speed),
             "c": comfort(states),
             "progress": route_progress(scene.centreline, centres)}
 

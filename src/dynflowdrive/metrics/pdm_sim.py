@@ -293,7 +293,8 @@ def initial_state(pose: np.ndarray, velocity: np.ndarray, acceleration: np.ndarr
 
     Args:
         pose: (3,) world rear-axle pose.
-        velocity: (2,) ego-frame (v_x, v_y); the bicycle uses v_x.
+        velocity: (2,) ego-frame (v_x, v_y); the bicycle uses v_x (NC and TTC read the full speed at t = 0 from
+            the scene: ``pdm.ego_speed``).
         acceleration: (2,) ego-frame (a_x, a_y).
     Returns:
         (7,) state.
