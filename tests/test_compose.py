@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -12,7 +13,7 @@ from safetensors.torch import load_file
 
 from dynflowdrive.cli import main
 from dynflowdrive.compose import CONFIG_DIR, GROUPS, compose, compose_config, options
-from dynflowdrive.config import ConfigError, config_to_dict
+from dynflowdrive.config import Config, ConfigError, config_to_dict
 from dynflowdrive.experiments import suites
 
 REFERENCE = json.loads((Path(__file__).parent / "data" / "resolved_configs.json").read_text())["digests"]
@@ -168,3 +169,25 @@ def test_the_words_may_stand_on_either_side_of_the_options(capsys):
     assert (args.overrides, str(args.out)) == (["scale=small", "train.lr=1e-3", "seed=2"], "x")
     assert main(["train", "scale=small", "--out", "x", "--bogus"]) == 2
     assert "error: unrecognized arguments: --bogus" in capsys.readouterr().err
+
+
+def test_every_value_of_the_literal_reading_is_marked_paper_or_ours():
+    """experiment/dynflowdrive.yaml marks each value as stated by the paper or chosen by us (docs/world_model.md)."""
+    import yaml
+
+    path = CONFIG_DIR / "experiment" / "dynflowdrive.yaml"
+    lines = path.read_text().splitlines()
+    sections = yaml.safe_load(path.read_text())
+    values = [(section, key) for section in ("world_model", "selection", "loss") for key in sections[section]]
+    assert len(values) >= 30
+    for section, key in values:
+        line = next(line for line in lines if line.startswith(f"  {key}:")
+                    and lines.index(line) > lines.index(f"{section}:"))
+        assert re.search(r"#\s*(paper|ours):", line), f"{section}.{key} is not marked: {line!r}"
+    # spelled out, they are the schema's defaults but for the two that make it DynFlowDrive: the file restates the
+    # reading and changes none of it
+    config, defaults = compose_config(["experiment=dynflowdrive"]), Config()
+    for section, key in values:
+        assert getattr(getattr(config, section), key) == sections[section][key], f"{section}.{key}"
+        if (section, key) not in (("world_model", "kind"), ("selection", "criterion")):
+            assert getattr(getattr(defaults, section), key) == sections[section][key], f"{section}.{key}"
