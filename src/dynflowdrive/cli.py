@@ -143,9 +143,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from dynflowdrive.metrics import format_metrics_table
     from dynflowdrive.metrics.closed_loop import format_pdm_table
 
-    for path, flag in ((args.out, "--out"), (args.save_predictions, "--save-predictions")):
+    for path, kind, flag in ((args.out, "metrics", "--out"), (args.save_predictions, "predictions",
+                                                                "--save-predictions")):
         if path is not None:
-            check_file_output(path, args.overwrite, flag)
+            check_file_output(path, kind, args.overwrite, flag)
     config = _config(args)
     predict, name, source = _planner_fn(args)
     data_config = source.data
@@ -199,7 +200,8 @@ def cmd_anchors(args: argparse.Namespace) -> int:
     from dynflowdrive.io.outputs import check_file_output
     from dynflowdrive.model.anchors import compute_anchors, save_anchors
 
-    check_file_output(args.out, args.overwrite)
+    for path in (args.out, *([args.out.with_suffix(".json")] if args.out.suffix == ".npy" else [])):
+        check_file_output(path, "anchors", args.overwrite)  # .npy anchors keep their metadata beside them
     config = _config(args)
     dataset = open_split(config, "train", args.data)
     parts = {"gt": [], "command": []}
@@ -224,14 +226,14 @@ def cmd_pretrain_vae(args: argparse.Namespace) -> int:
     """Pretrain the small world VAE on a dataset's camera images."""
     from dynflowdrive.data.sources import held_by
     from dynflowdrive.io.outputs import claim_folder
-    from dynflowdrive.train.pretrain_vae import METRICS_NAME, pretrain_vae
+    from dynflowdrive.train.pretrain_vae import METRICS_NAME, VAE_FILES, pretrain_vae
 
     config = _config(args)
     if held_by(args.data) == "nuscenes":
         raise UserError(f"{args.data}: holds a prepared nuScenes cache; pretrain-vae trains the small VAE on the "
                         "synthetic world's images: on nuScenes point world_model.vae_path at a pretrained "
                         "AutoencoderKL (e.g. an SD VAE)")
-    claim_folder(args.out, "pretrain-vae", args.overwrite, "a VAE", legacy=(METRICS_NAME,))
+    claim_folder(args.out, "pretrain-vae", args.overwrite, "a VAE", legacy=(METRICS_NAME,), writes=VAE_FILES)
     metrics = pretrain_vae(args.data, args.out, config.vae, seed=config.seed, progress=True)
     figures = ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if isinstance(v, float))
     print(f"VAE written to {args.out} ({figures})")
@@ -249,7 +251,8 @@ def cmd_train_ego_mlp(args: argparse.Namespace) -> int:
     recipe = RECIPES[args.recipe]
     if args.steps is not None:
         recipe = dataclasses.replace(recipe, steps=args.steps)
-    claim_folder(args.out, "train-ego-mlp", args.overwrite, "the ego-status MLP", legacy=("ego_mlp.json",))
+    claim_folder(args.out, "train-ego-mlp", args.overwrite, "the ego-status MLP", legacy=("ego_mlp.json",),
+                 writes={"ego_mlp.safetensors": "ego_mlp", "ego_mlp.json": "ego_mlp"})
     print(f"ego MLP: {train_ego_mlp_on(config, args.data, args.out, recipe)}")
     return 0
 
@@ -304,7 +307,7 @@ def cmd_world_health(args: argparse.Namespace) -> int:
     from dynflowdrive.io.outputs import check_file_output
 
     if args.out is not None:
-        check_file_output(args.out, args.overwrite, "world-health JSON")  # before any work
+        check_file_output(args.out, "world_health", args.overwrite)  # before any work
     health = world_health_of_checkpoint(args.checkpoint, args.data, args.split, args.batch_size, args.limit,
                                         progress=not args.quiet, rendered=args.rendered,
                                         perturbation_oracle=args.perturbation_oracle,
@@ -343,7 +346,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
     options = DriveOptions(seconds=args.seconds, traffic=args.traffic, start_keyframe=args.start_keyframe,
                            record=args.video)
     check_time_limit(dataset, options, REPLAN_STEPS * source.data.num_future if args.planner == "expert" else 0)
-    claim_folder(out, "drive", args.overwrite, "closed-loop episodes")
+    claim_folder(out, "drive", args.overwrite, "closed-loop episodes", writes={"summary.json": "episodes"})
     header = {"format": FORMAT, "planner": name, "traffic": args.traffic, "seconds": args.seconds,
               "start_keyframe": args.start_keyframe, "data": {"path": str(root), "split": args.split}}
     with output_lock(out):
@@ -371,10 +374,12 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     config = _config(args)
     dataset = open_split(config, "test", args.data)
     results = args.results if args.results is not None else args.out
-    claim_folder(args.out, "closed-loop", args.overwrite, "closed-loop episodes")
+    tables = {"closed_loop.md": "table", "closed_loop.json": "table"}
+    claim_folder(args.out, "closed-loop", args.overwrite, "closed-loop episodes",
+                 writes=tables if results == args.out else None)
     if results != args.out:
         claim_folder(results, "closed-loop", args.overwrite, "the closed-loop table", flag="--results",
-                     legacy=("summary.json", "closed_loop.json"))
+                     legacy=("summary.json", "closed_loop.json"), writes=tables)
     path = closed_loop_suite(dataset, config, args.runs, args.ego_mlp, args.out, results, seeds=args.seeds,
                              seconds=args.seconds, scenes=args.scenes, videos=args.videos, progress=not args.quiet)
     print(path.read_text())
@@ -384,6 +389,7 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
 
 def cmd_ablate(args: argparse.Namespace) -> int:
     """The paper's ablation suite on the synthetic benchmark (resumable)."""
+    from dynflowdrive.experiments.reports import suite_files
     from dynflowdrive.experiments.runs import ablate
 
     if args.threads is not None:
@@ -395,7 +401,8 @@ def cmd_ablate(args: argparse.Namespace) -> int:
         _ensure_dataset(args, data)
     from dynflowdrive.io.outputs import claim_folder
 
-    claim_folder(args.out, "ablate", args.overwrite, "the suite's tables and runs", legacy=("summary.json",))
+    claim_folder(args.out, "ablate", args.overwrite, "the suite's tables and runs", legacy=("summary.json",),
+                 writes=suite_files(args.suite))
     tables = ablate(args.suite, args.seeds, args.scale, data, args.out, pdm=not args.no_pdm,
                     progress=not args.quiet, extra=tuple(args.overrides), train=not args.tables_only,
                     only=tuple(args.only), config_dirs=tuple(args.config_dir))
@@ -465,7 +472,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=POSITIVE, default=None, help="parallel processes")
     p.add_argument("--force", action="store_true", help="regenerate even if the folder holds this dataset")
     p.add_argument("--overwrite", action="store_true",
-                   help="replace --out even when it holds another dataset or files dynflowdrive did not make")
+                   help="write --out even when it holds another dataset (the files its manifest lists are "
+                   "replaced) or files dynflowdrive did not make (kept)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_generate)
 
@@ -488,8 +496,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="continue the run in --out from checkpoints/resume.safetensors (weights, optimiser, "
                         "schedule, RNG states, data position)")
     p.add_argument("--overwrite", action="store_true",
-                   help="start anew in an --out that holds a run (its checkpoints and logs are removed) or other "
-                        "files (kept)")
+                   help="start anew in an --out that holds a run (the files its run.json lists are removed, "
+                        "nothing else) or other files (kept)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
@@ -551,7 +559,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", type=Path, required=True, help="synthetic dataset folder")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--version", default="v1.0-trainval")
-    p.add_argument("--overwrite", action="store_true", help="replace an --out folder that is not an export")
+    p.add_argument("--overwrite", action="store_true", help="write into an --out folder that is not an export "
+                   "(its files are kept)")
     p.set_defaults(func=cmd_export_nuscenes)
 
     p = sub.add_parser("visualize", help="BEV, camera and flow-diagnostic PNGs of a checkpoint's plans")

@@ -201,7 +201,8 @@ def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, 
     from dynflowdrive.io.outputs import claim_folder
     from dynflowdrive.viz.figures import visualize_checkpoint
 
-    out = claim_folder(out, "main", overwrite, "the main job's report and runs", legacy=("main.json",))
+    out = claim_folder(out, "main", overwrite, "the main job's report and runs", legacy=("main.json",),
+                       writes={"report.md": "report", "main.json": "report", "comparison.png": "figure"})
     config = compose_config(list(extra), config_path)
     data_root = Path(config.data.path)
     seconds: dict[str, float] = {}

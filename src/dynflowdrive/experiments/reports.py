@@ -9,8 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from dynflowdrive.experiments.suites import HEALTH_SAMPLES, RETUNE_GRID, RETUNED, Table
+from dynflowdrive.experiments.suites import HEALTH_SAMPLES, HEALTH_SUITES, RETUNE_GRID, RETUNED, Table
 from dynflowdrive.io.files import atomic_write_text
+from dynflowdrive.io.outputs import record_files
 
 
 def _stats(values: list[float]) -> tuple[float, float]:
@@ -257,7 +258,18 @@ def write_results(out: Path, tables: tuple[Table, ...], results: dict[str, list[
         "".join(f"![{name}]({name})\n" for name in figures)
     atomic_write_text(out / f"summary{suffix}.json", json.dumps(summary, indent=1))
     atomic_write_text(out / f"tables{suffix}.md", text)
+    record_files(out, "ablate", {**{name: "figure" for name in figures}, **suite_files(suite)})
     return out / f"tables{suffix}.md"
+
+
+def suite_files(suite: str) -> dict[str, str]:
+    """The tables a suite writes into its ``out`` (relative path -> kind, ``dynflowdrive.io.kinds``)."""
+    suffix = _suffix(suite, "paper")
+    files = {f"summary{suffix}.json": "table", f"tables{suffix}.md": "table"}
+    if suite in HEALTH_SUITES:
+        health = _suffix(suite, "health")
+        files.update({f"world_health{health}.md": "table", f"world_health{health}.json": "table"})
+    return files
 
 
 def _seed_cell(values: list[float], spec: str) -> str:
@@ -281,8 +293,6 @@ HEALTH_KEYS = ("latent_change", "rollout_skill", "counterfactual_ranking", "rend
 def write_health_table(out: Path, results: dict[str, list[dict]], table: Table, suite: str = "health") -> Path:
     """``out/world_health.md``: every row's world-health figures (seed mean, ± std over several) beside its
     test L2; every run's figures in ``out/world_health.json`` (``world_health_SUITE.*`` for another suite)."""
-    from dynflowdrive.io.files import atomic_write_text
-
     head = "| variant | test L2 avg (m) | " + " | ".join(HEALTH_KEYS) + " | seeds |"
     lines = [f"# {table.title}", "", f"World-health figures on the first {HEALTH_SAMPLES} val samples "
              "(`dynflowdrive world-health`; targets: latent_change >= 0.1, rollout_skill >= 0.2, "

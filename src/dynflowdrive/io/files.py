@@ -14,7 +14,7 @@ import os
 import shutil
 import tempfile
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -97,14 +97,23 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 
 @contextmanager
-def staging_dir(final: Path) -> Iterator[Path]:
-    """A temporary folder beside ``final`` that replaces it on success and is removed on failure."""
+def staging_dir(final: Path, before_swap: Callable[[Path, Path], None] | None = None) -> Iterator[Path]:
+    """A temporary folder beside ``final`` that replaces it on success and is removed on failure.
+
+    Args:
+        final: the folder to replace.
+        before_swap: called with (``final``, the temporary folder) once the block succeeded, right before the
+            swap (``io.outputs.staged_folder`` carries the files the package did not write over); an error
+            there removes the temporary folder and leaves ``final`` as it was.
+    """
     final = Path(os.path.abspath(final))  # "." and ".." have no name to stage beside
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent))
     tmp.chmod(0o755)
     try:
         yield tmp
+        if before_swap is not None:
+            before_swap(final, tmp)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -1,15 +1,21 @@
-"""Output paths: a command replaces only what this package made, and one process writes a path at a time.
+"""Output paths: a command replaces only files of the kinds it writes, and one process writes a path at a time.
 
-Every command that writes checks its output path first and refuses, in one line and before any work, when
-the path holds something this package did not make (:class:`~dynflowdrive.errors.OutputError`, exit 2);
-``--overwrite`` lifts that refusal. What counts as "made here":
+Every file the package writes records its kind (``dynflowdrive.io.kinds``: a checkpoint's weights, a dataset's
+manifest, a table, ...). Every command that writes checks its output paths first, in one line and before any
+work (:class:`~dynflowdrive.errors.OutputError`, exit 2):
 
-- a dataset folder: its ``manifest.json`` (synthetic world, nuScenes cache) or ``dynflowdrive_export.json`` (nuScenes
-  export) of a dynflowdrive format;
-- a run folder: ``run.json``, or a checkpoint sidecar of the checkpoint format;
-- any other output folder (pictures, reports, tables): the :data:`MARKER` file this module writes into it;
-- a single file: a JSON document whose ``format`` names dynflowdrive, a PNG whose ``Software`` text chunk
-  does, an ``.npz`` with a ``dynflowdrive_format`` member, a safetensors file whose header metadata does.
+- a file of a kind the command writes is replaced;
+- a file of another kind of the package's (a manifest, a checkpoint, a run record it did not write) is never
+  replaced, ``--overwrite`` or not: losing a dataset's manifest to a metrics JSON is never what it means;
+- any other file (the package did not write it) is replaced only with ``--overwrite``;
+- an output folder is never a file, and a file output never a folder.
+
+A folder output is the command's own when its record says so: a dataset's ``manifest.json``, a nuScenes
+export's ``dynflowdrive_export.json``, a run's ``run.json`` (or a checkpoint sidecar), or the :data:`MARKER`
+that :func:`claim_folder` writes; writing into any other non-empty folder needs ``--overwrite``. The names a
+command writes there are checked like file outputs. Nothing else in the folder is touched: a command that
+replaces its output whole (:func:`staged_folder`) removes only the files its record lists and carries every
+other file over; ``train --overwrite`` removes only the files its run record lists.
 
 A path that is the working directory or one of its parents is always refused: replacing it would pull the
 folder out from under the process. Writers hold :func:`output_lock` while they work, a lock file beside the
@@ -25,16 +31,16 @@ import glob
 import json
 import os
 import shutil
-import zipfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator, Mapping
 from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
 
 from dynflowdrive.errors import OutputError
+from dynflowdrive.io.kinds import MARKER, describe, file_kind
 
-MARKER = ".dynflowdrive.json"
 FORMAT_PREFIX = "dynflowdrive"
+MARKER_FORMAT = "dynflowdrive-output-v1"
 # Names that never make a folder "not empty": the package's own locks
 QUIET_NAMES = frozenset({".lock", MARKER})
 
@@ -62,89 +68,72 @@ def json_format(path: Path) -> str | None:
     return found if isinstance(found, str) else None
 
 
-def is_own_file(path: Path) -> bool:
-    """Whether the file at ``path`` was written by this package (see the module docstring)."""
-    path = Path(path)
-    if not path.is_file():
-        return False
-    suffix = path.suffix.lower()
-    if suffix == ".json":
-        return (json_format(path) or "").startswith(FORMAT_PREFIX)
-    if suffix == ".png":
-        from PIL import Image
+def check_file_output(path: str | Path, kinds: str | tuple[str, ...], overwrite: bool, flag: str = "--out") -> None:
+    """Refuse to write the file ``path`` over a file of another kind (see the module docstring).
 
-        try:
-            with Image.open(path) as image:
-                return str(image.info.get("Software", "")).startswith(FORMAT_PREFIX)
-        except OSError:
-            return False
-    if suffix == ".npz":
-        try:
-            with zipfile.ZipFile(path) as archive:
-                return "dynflowdrive_format.npy" in archive.namelist()
-        except (OSError, zipfile.BadZipFile):
-            return False
-    if suffix in (".safetensors", ".npy"):
-        sidecar = path.with_suffix(".json")
-        if sidecar.is_file() and (json_format(sidecar) or "").startswith(FORMAT_PREFIX):
-            return True
-        return suffix == ".safetensors" and FORMAT_PREFIX in _safetensors_metadata(path)
-    return False
-
-
-def _safetensors_metadata(path: Path) -> str:
-    try:
-        with open(path, "rb") as handle:
-            size = int.from_bytes(handle.read(8), "little")
-            if size > 100_000_000:
-                return ""
-            header = json.loads(handle.read(size))
-    except (OSError, ValueError, UnicodeDecodeError):
-        return ""
-    return json.dumps(header.get("__metadata__") or {}) if isinstance(header, dict) else ""
-
-
-def check_file_output(path: str | Path, overwrite: bool, flag: str = "--out") -> None:
-    """Refuse to write the file ``path`` when something there was not made by this package.
-
+    Args:
+        path: the file the command writes.
+        kinds: the kind(s) (``dynflowdrive.io.kinds.KINDS``) the command writes there.
+        overwrite: the user passed ``--overwrite``: a file the package did not write may be replaced.
+        flag: the option that named the path, for the message.
     Raises:
-        OutputError: ``path`` is a folder, or a file of someone else's and ``overwrite`` is false.
+        OutputError: ``path`` is a folder, a file of another kind of the package's, or a file of someone
+            else's and ``overwrite`` is false.
     """
     path = Path(path)
+    kinds = (kinds,) if isinstance(kinds, str) else tuple(kinds)
     if path.is_dir():
         raise OutputError(f"{path}: is a folder; {flag} names a file here")
-    if path.exists() and not overwrite and not is_own_file(path):
+    if not path.exists() and not path.is_symlink():
+        return
+    kind = file_kind(path)
+    if kind in kinds:
+        return
+    if kind is not None:
+        raise OutputError(f"{path}: holds {describe(kind)} written by dynflowdrive, and {flag} writes "
+                          f"{describe(kinds)}; a file of another kind is never replaced, not even with "
+                          f"--overwrite: choose another {flag}")
+    if not overwrite:
         raise OutputError(f"{path}: exists and was not written by dynflowdrive; choose another {flag} or pass "
                           "--overwrite to replace it")
 
 
 def check_folder_output(path: str | Path, own: Callable[[Path], bool], overwrite: bool, what: str,
-                        flag: str = "--out") -> str:
+                        flag: str = "--out", writes: Mapping[str, str] | None = None) -> str:
     """Whether the folder output ``path`` may be written; refuses in one line when it may not.
 
     Args:
         path: the output folder.
         own: whether an existing, non-empty folder is one this package made (its manifest or sidecar).
-        overwrite: the user passed ``--overwrite``: a folder of someone else's may be replaced too.
+        overwrite: the user passed ``--overwrite``: a folder of someone else's may be written too.
         what: what the command writes there, for the message (e.g. "a dataset").
         flag: the option that named the path.
+        writes: the files the command writes there (relative path -> kind), each checked as
+            :func:`check_file_output` checks a file output.
     Returns:
         "new" (missing or empty), "own" (made by this package) or "foreign" (only with ``overwrite``).
     Raises:
-        OutputError: the path is the working directory or a parent, or holds someone else's files.
+        OutputError: the path is a file, the working directory or a parent, holds someone else's files, or
+            holds a file of another kind where the command writes one.
     """
     path = Path(path)
     refusal = enclosing_refusal(path)
     if refusal:
         raise OutputError(f"{refusal}; choose another {flag}")
+    if (path.exists() or path.is_symlink()) and not path.is_dir():
+        kind = file_kind(path)
+        held = f"a file of {describe(kind)} written by dynflowdrive" if kind else "a file"
+        raise OutputError(f"{path}: is {held}, where {what} would go; {flag} names a folder, which never replaces "
+                          f"a file: choose another {flag}")
+    for name, kind in (writes or {}).items():
+        check_file_output(path / name, kind, overwrite, f"{flag} {path}")
     if not path.exists() or is_empty_folder(path):
         return "new"
-    if path.is_dir() and own(path):
+    if own(path):
         return "own"
     if overwrite:
         return "foreign"
-    kind = "a folder" if path.is_dir() else "a file"
-    raise OutputError(f"{path}: is {kind} that dynflowdrive did not make, where {what} would go; choose another "
+    raise OutputError(f"{path}: is a folder that dynflowdrive did not make, where {what} would go; choose another "
                       f"{flag} or pass --overwrite to replace it")
 
 
@@ -159,27 +148,129 @@ def is_own_output(folder: Path, legacy: tuple[str, ...] = ()) -> bool:
 
 
 def claim_folder(path: str | Path, command: str, overwrite: bool, what: str, flag: str = "--out",
-                 legacy: tuple[str, ...] = ()) -> Path:
+                 legacy: tuple[str, ...] = (), writes: Mapping[str, str] | None = None) -> Path:
     """Check the output folder of ``command`` (its own folders carry :data:`MARKER`), create it and mark it.
 
-    Files already in a folder are kept; the command replaces only the files it writes itself.
+    Files already in a folder are kept; the command replaces only the files it writes itself, of its kinds.
 
     Args:
         path: the folder.
         command: the command that writes it, recorded in the marker.
-        overwrite: write into a folder dynflowdrive did not make (nothing there is deleted).
+        overwrite: write into a folder dynflowdrive did not make (nothing there is deleted), and replace the
+            files there that the command writes and dynflowdrive did not.
         what: what goes there, for the message.
         flag: the option that named it.
         legacy: files that mark the command's own folder written before markers existed (e.g. ``summary.json``).
+        writes: the files of fixed names the command writes there (relative path -> kind): checked before any
+            work and recorded in the marker (files of other names record their kind themselves).
     """
+    path = Path(path)
+    check_folder_output(path, partial(is_own_output, legacy=legacy), overwrite, what, flag, writes)
+    record_files(path, command, writes or {})
+    return path
+
+
+def record_files(folder: str | Path, command: str, files: Mapping[str, str]) -> None:
+    """Record in ``folder``'s :data:`MARKER` (written if missing) that ``command`` writes ``files`` there
+    (relative path -> kind)."""
     from dynflowdrive.io.files import atomic_write_text
 
-    path = Path(path)
-    check_folder_output(path, partial(is_own_output, legacy=legacy), overwrite, what, flag)
-    path.mkdir(parents=True, exist_ok=True)
-    if not has_marker(path):
-        atomic_write_text(path / MARKER, json.dumps({"format": "dynflowdrive-output-v1", "command": command}) + "\n")
-    return path
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    try:
+        marker = json.loads((folder / MARKER).read_text()) if has_marker(folder) else {}
+    except (OSError, ValueError):
+        marker = {}
+    recorded = marker.get("files") if isinstance(marker.get("files"), dict) else {}
+    updated = {"format": MARKER_FORMAT, "command": marker.get("command", command), "files": {**recorded, **files}}
+    if updated != marker:
+        atomic_write_text(folder / MARKER, json.dumps(updated, indent=1) + "\n")
+
+
+def remove_files(folder: str | Path, files: Collection[str]) -> list[Path]:
+    """Remove the files ``files`` (paths relative to ``folder``, none outside it) that are there; folders are
+    never removed. Returns what was removed."""
+    removed = []
+    for rel in sorted(files):
+        if Path(rel).is_absolute() or ".." in Path(rel).parts:
+            continue
+        target = Path(folder) / rel
+        if target.is_file() or target.is_symlink():
+            target.unlink()
+            removed.append(target)
+    return removed
+
+
+@contextmanager
+def staged_folder(final: str | Path, owned: Callable[[Path], Collection[str]], what: str,
+                  flag: str = "--out") -> Iterator[Path]:
+    """A staging folder that replaces ``final`` once the block succeeds (``io.files.staging_dir``), keeping
+    every file of the old ``final`` that the package did not write there.
+
+    Args:
+        final: the output folder.
+        owned: the files of an existing ``final`` that its record lists (relative paths): these are the ones
+            replaced or removed; every other file (and folder) is carried into the new one.
+        what: what the command writes, for the message.
+        flag: the option that named ``final``.
+    Raises:
+        OutputError: a file of the package's that ``owned`` does not list (another kind) is where the new
+            folder has a file; nothing is replaced then.
+    """
+    from dynflowdrive.io.files import staging_dir
+
+    carry = partial(_carry_over, owned=owned, what=what, flag=flag)
+    with staging_dir(Path(final), before_swap=carry) as tmp:
+        yield tmp
+
+
+def _carry_over(old: Path, new: Path, owned: Callable[[Path], Collection[str]], what: str, flag: str) -> None:
+    """Link every file, link and folder of ``old`` outside ``owned(old)`` into ``new`` (old stays as it is)."""
+    if not old.is_dir():
+        return
+    mine = set(owned(old))
+    theirs = {parent.as_posix() for rel in mine for parent in Path(rel).parents}  # folders the record implies
+    kept: list[tuple[Path, str]] = []
+    for root, folders, names in os.walk(old):
+        base = Path(root)
+        for name in [*names, *(f for f in folders if (base / f).is_symlink())]:
+            source = base / name
+            rel = source.relative_to(old).as_posix()
+            if rel in mine:
+                continue
+            if _taken(new, rel):
+                kind = file_kind(source)
+                if kind is not None:
+                    raise OutputError(f"{source}: holds {describe(kind)} written by dynflowdrive, where {what} puts a "
+                                      f"file of its own; a file of another kind is never replaced, not even with "
+                                      f"--overwrite: move it or choose another {flag}")
+                continue  # someone else's file where the new folder has one: replaced (--overwrite)
+            kept.append((source, rel))
+        for name in folders:  # a folder of someone else's is kept even when empty
+            rel = (base / name).relative_to(old).as_posix()
+            if not (base / name).is_symlink() and rel not in theirs and not _taken(new, rel):
+                kept.append((base / name, rel))
+    for source, rel in kept:
+        target = new / rel
+        if source.is_dir() and not source.is_symlink():
+            target.mkdir(parents=True, exist_ok=True)
+            continue
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if source.is_symlink():
+            os.symlink(os.readlink(source), target)
+            continue
+        try:
+            os.link(source, target)  # the same file under both names until the old folder goes
+        except OSError:
+            shutil.copy2(source, target)
+
+
+def _taken(new: Path, rel: str) -> bool:
+    """Whether ``new`` holds something at ``rel`` (or a file where one of its folders would be)."""
+    target = new / rel
+    if target.exists() or target.is_symlink():
+        return True
+    return any(parent.is_file() for parent in target.parents if parent != new and new in parent.parents)
 
 
 def lock_path(path: Path) -> Path:

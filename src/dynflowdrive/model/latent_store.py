@@ -86,7 +86,8 @@ def load_or_encode(features: FrozenVaeLatents, dataset, cache_dir: str | Path,
         return path, False
     latents = encode_dataset(features, dataset, progress=progress)
     tensors = {name.replace("/", "|"): value for name, value in latents.items()}
-    atomic_write_bytes(path, save(tensors, metadata={"format": str(FORMAT), "split": dataset.split}))
+    metadata = {"format": str(FORMAT), "kind": "feature_cache", "split": dataset.split}
+    atomic_write_bytes(path, save(tensors, metadata=metadata))
     return path, True
 
 
@@ -181,7 +182,7 @@ def scene_file(folder: str | Path, dataset, scene_index: int) -> Path:
 
 def _store_metadata(count: int) -> dict[str, str]:
     """The header metadata of a per-scene store's files."""
-    return {"format": str(FORMAT), "alternatives": str(count)}
+    return {"format": str(FORMAT), "kind": "feature_cache", "alternatives": str(count)}
 
 
 def write_scene_files(folder: Path, dataset, encode: Callable[[int], dict[str, torch.Tensor]],

@@ -110,6 +110,7 @@ def prepare_trunk_features(encoder: SceneEncoder, dataset, cache_dir: str | Path
     else:
         features = encode_dataset(encoder, dataset, workers, progress=progress)
         if path is not None:
-            write_safetensors(path, features, {"format": str(FORMAT), "split": getattr(dataset, "split", "")})
+            write_safetensors(path, features, {"format": str(FORMAT), "kind": "feature_cache",
+                                               "split": getattr(dataset, "split", "")})
     encoder.feature_cache.update(features)
     return path

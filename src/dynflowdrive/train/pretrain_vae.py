@@ -12,7 +12,8 @@ Layout of ``out_dir`` (``world_model.vae_path`` points at it)::
     reconstructions.png    top row originals, bottom row reconstructions (posterior mean)
     pretrain_vae.json      losses before and after, steps, seconds, seed
 
-Every file is written to a temporary name and renamed into place.
+Every file is written to a temporary name and renamed into place, and the folder's marker records each with
+its kind (:data:`VAE_FILES`; ``dynflowdrive.io.kinds``).
 """
 
 from __future__ import annotations
@@ -34,10 +35,14 @@ from tqdm import tqdm
 from dynflowdrive.config import VaeConfig, config_to_dict
 from dynflowdrive.data.synthetic.dataset import SyntheticDataset
 from dynflowdrive.errors import UserError
+from dynflowdrive.io.outputs import record_files
 from dynflowdrive.model.world_features import build_small_vae, vae_input
 
 PNG_NAME = "reconstructions.png"
 METRICS_NAME = "pretrain_vae.json"
+# what ``out_dir`` receives (relative path -> kind): checked before a VAE is written, recorded in its marker
+VAE_FILES = {"config.json": "vae", "diffusion_pytorch_model.safetensors": "vae", PNG_NAME: "figure",
+             METRICS_NAME: "vae"}
 
 
 class CameraImages:
@@ -176,4 +181,5 @@ def pretrain_vae(data_root: str | Path, out_dir: str | Path, config: VaeConfig |
                "scaling_factor": scaling, "seed": seed, "data": str(data_root), "split": split,
                "vae": config_to_dict(config)}
     _atomic_write(out / METRICS_NAME, lambda temp: temp.write_text(json.dumps(metrics, indent=2) + "\n"))
+    record_files(out, "pretrain-vae", VAE_FILES)
     return metrics

@@ -1,11 +1,14 @@
 """A training run's folder: who may write it, whether it finished, and what data its planner needs.
 
 ``OUT/run.json`` records the run's status: ``running`` while a process trains it, then ``complete``,
-``interrupted`` (Ctrl-C) or ``failed``; a run killed outright stays ``running`` with its lock released. A
-new ``train --out OUT`` refuses a folder that holds a run (finished or not) unless it is ``--resume``d or
+``interrupted`` (Ctrl-C) or ``failed``; a run killed outright stays ``running`` with its lock released. It
+also records the files the run wrote (``files``, relative path -> kind, of ``dynflowdrive.io.kinds.RUN_LAYOUT``).
+A new ``train --out OUT`` refuses a folder that holds a run (finished or not) unless it is ``--resume``d or
 ``--overwrite`` starts it anew, and refuses a non-empty folder that holds no run unless ``--overwrite``;
-``--overwrite`` removes only the run's own parts (:data:`RUN_PARTS`), and only from a folder that holds a run;
-in someone else's folder it deletes nothing. One process trains a folder at a time
+``--overwrite`` removes exactly the files the run record lists (a record written before it listed them: the
+files of the layout), never a folder and nothing else in ``checkpoints/``, ``csv/`` or ``tensorboard/``, and
+only from a folder that holds a run; in someone else's folder it deletes nothing. A file of another kind
+where the run writes one is refused, ``--overwrite`` or not. One process trains a folder at a time
 (:func:`dynflowdrive.io.outputs.output_lock`); under DDP only the global rank 0 takes the lock and writes the
 record, the other ranks train beside it.
 
@@ -17,7 +20,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -26,12 +28,12 @@ from typing import Any
 
 from dynflowdrive.errors import MissingInputError, OutputError, UserError
 from dynflowdrive.io.files import atomic_write_text
-from dynflowdrive.io.outputs import check_folder_output, clean_stale_staging, json_format, output_lock
+from dynflowdrive.io.kinds import RUN_CONFIG_HEADER, RUN_LAYOUT, RUN_RECORD, records, run_files
+from dynflowdrive.io.outputs import check_folder_output, clean_stale_staging, json_format, output_lock, remove_files
 
-RUN_FILE = "run.json"
+RUN_FILE = RUN_RECORD
 RUN_FORMAT = "dynflowdrive-run-v1"
 CONFIG_FILE = "config.yaml"  # the fully resolved config: `train --config OUT/config.yaml` reproduces the run
-RUN_PARTS = ("checkpoints", "csv", "tensorboard", RUN_FILE, CONFIG_FILE)  # what --overwrite removes
 RANK_VARIABLES = ("RANK", "LOCAL_RANK", "NODE_RANK", "GROUP_RANK", "SLURM_PROCID", "JSM_NAMESPACE_RANK")
 
 
@@ -82,7 +84,7 @@ def check_run_output(out: Path, resume: bool, overwrite: bool) -> None:
     out = Path(out)
     if resume and overwrite:
         raise UserError("--resume continues the run in --out and --overwrite starts it anew: give one of them")
-    state = check_folder_output(out, is_run_folder, overwrite or resume, "a training run")
+    state = check_folder_output(out, is_run_folder, overwrite or resume, "a training run", writes=RUN_LAYOUT)
     if resume and not (out / "checkpoints" / RESUME_FILE).is_file():
         raise MissingInputError(f"{out}: nothing to resume, {out / 'checkpoints' / RESUME_FILE} does not exist "
                                 "(train without --resume to start the run)")
@@ -93,14 +95,25 @@ def check_run_output(out: Path, resume: bool, overwrite: bool) -> None:
         raise OutputError(f"{out}: holds {what}; {advice}, start it anew with --overwrite, or choose another --out")
 
 
-def write_run(out: Path, status: str, **fields: Any) -> None:
+def write_run(out: Path, status: str, files: dict[str, str] | None = None, **fields: Any) -> None:
     """Write ``out/run.json`` with ``status`` (and the fields of the record so far, less the ``error`` of an
-    earlier failure once the run runs again)."""
+    earlier failure once the run runs again).
+
+    Args:
+        out: the run folder.
+        status: running, complete, interrupted or failed.
+        files: files the run wrote (relative path -> kind), added to those the record lists; the record keeps
+            those that are there.
+        **fields: more entries of the record.
+    """
+    out = Path(out)
     record = {**(read_run(out) or {}), "format": RUN_FORMAT, "status": status, **fields,
               "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    listed = {**(record.get("files") or {}), **(files or {}), RUN_FILE: RUN_LAYOUT[RUN_FILE]}
+    record["files"] = {rel: kind for rel, kind in sorted(listed.items()) if rel == RUN_FILE or (out / rel).is_file()}
     if status != "failed":
         record.pop("error", None)
-    atomic_write_text(Path(out) / RUN_FILE, json.dumps(record, indent=1) + "\n")
+    atomic_write_text(out / RUN_FILE, json.dumps(record, indent=1) + "\n")
 
 
 def write_resolved_config(out: Path, config: Any, data: str | Path | None = None) -> Path:
@@ -111,7 +124,7 @@ def write_resolved_config(out: Path, config: Any, data: str | Path | None = None
     from dynflowdrive.config import config_to_dict
 
     where = f" --data {data}" if data is not None else ""
-    header = (f"# The resolved config of this run. `dynflowdrive train --config {CONFIG_FILE}{where} --out NEW` "
+    header = (f"{RUN_CONFIG_HEADER} `dynflowdrive train --config {CONFIG_FILE}{where} --out NEW` "
               "trains it again.\n")
     path = Path(out) / CONFIG_FILE
     atomic_write_text(path, header + yaml.safe_dump(config_to_dict(config), sort_keys=False))
@@ -134,18 +147,18 @@ def claimed_run(out: str | Path, resume: bool, overwrite: bool) -> Iterator[Call
         yield lambda: None
         return
     started = []
-    ours = is_run_folder(out)  # --overwrite removes a run's own parts, never those of a folder of someone else's
+    ours = is_run_folder(out)  # --overwrite removes a run's own files, never those of a folder of someone else's
+    # TensorBoard names its event files by time and process: those in a folder of someone else's are not the run's
+    foreign = set() if ours else set(run_files(out)) - set(RUN_LAYOUT)
+
+    def written() -> dict[str, str]:
+        return {rel: kind for rel, kind in run_files(out).items() if rel not in foreign}
 
     def start() -> None:
         if overwrite and not resume and ours:
-            for part in RUN_PARTS:
-                target = out / part
-                if target.is_dir():
-                    shutil.rmtree(target)
-                elif target.exists():
-                    target.unlink()
+            remove_files(out, records(out).get(RUN_FILE) or run_files(out))
         out.mkdir(parents=True, exist_ok=True)
-        write_run(out, "running", pid=os.getpid(), resumed=resume)
+        write_run(out, "running", written(), pid=os.getpid(), resumed=resume)
         started.append(True)
 
     with output_lock(out):
@@ -155,14 +168,14 @@ def claimed_run(out: str | Path, resume: bool, overwrite: bool) -> Iterator[Call
             yield start
         except KeyboardInterrupt:
             if started:
-                write_run(out, "interrupted")
+                write_run(out, "interrupted", written())
             raise
         except BaseException as error:
             if started:
-                write_run(out, "failed", error=" ".join(str(error).split())[:500])
+                write_run(out, "failed", written(), error=" ".join(str(error).split())[:500])
             raise
         if started:
-            write_run(out, "complete")
+            write_run(out, "complete", written())
 
 
 def input_spec(sample: Any) -> dict:

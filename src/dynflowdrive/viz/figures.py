@@ -44,6 +44,7 @@ GT_COLOUR = "#ff7f0e"  # tab:orange
 CHOSEN_COLOUR = "#e6007e"  # magenta: apart from the viridis modes and the road-user colours
 SHOWN_PATHS = 4  # modes whose latent rollout the flow figure draws
 PICTURES_LEGACY = ("index.md",)  # marks a pictures folder written before output markers
+PICTURES_FILES = {"index.md": "report"}  # the fixed names it writes (relative path -> kind); its PNGs carry theirs
 
 
 # --- geometry -------------------------------------------------------------------------------------------
@@ -404,11 +405,12 @@ def visualize_checkpoint(checkpoint: str | Path, data: str | Path, out: str | Pa
 
     if samples < 1:
         raise UserError(f"--samples must be >= 1, got {samples}")
-    check_folder_output(out, partial(is_own_output, legacy=PICTURES_LEGACY), overwrite, "pictures")  # before any work
+    check_folder_output(out, partial(is_own_output, legacy=PICTURES_LEGACY), overwrite, "pictures",
+                        writes=PICTURES_FILES)  # before any work
     planner, config = load_planner(checkpoint)
     dataset = open_split(config, split, data)
     if len(dataset) == 0:
         raise UserError(f"{data}: split {split!r} has no samples")
     check_inputs(checkpoint_record(checkpoint).get("inputs"), dataset[0], Path(checkpoint), f"{data} ({split})")
-    claim_folder(out, "visualize", overwrite, "pictures", legacy=PICTURES_LEGACY)
+    claim_folder(out, "visualize", overwrite, "pictures", legacy=PICTURES_LEGACY, writes=PICTURES_FILES)
     return visualize(planner, config, dataset, out, samples, checkpoint=checkpoint, progress=progress)

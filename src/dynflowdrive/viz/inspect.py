@@ -116,7 +116,7 @@ def inspect_dataset(root: str | Path, png: str | Path | None = None, sample_inde
         raise UserError(f"--sample must be in [0, {len(train) - 1}] (the {split} split of {root} holds "
                         f"{len(train)} samples), got {index}")
     png = Path(png) if png is not None else root / "inspect.png"
-    check_file_output(png, overwrite, "--png")
+    check_file_output(png, "figure", overwrite, "--png")
     names = tuple(str(n) for n in train.scene(train.index[index][0]).log["camera_names"])
     contact_sheet(train[index], names, png, data.drivable_resolution)
     size = sum(r["bytes"] for r in manifest["files"].values())

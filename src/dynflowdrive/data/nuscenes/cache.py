@@ -49,8 +49,8 @@ from dynflowdrive.data.nuscenes.reader import (
 from dynflowdrive.data.sample import Sample
 from dynflowdrive.data.store import MANIFEST, LazyScenes, check_files, parse_manifest
 from dynflowdrive.errors import DatasetError
-from dynflowdrive.io.files import atomic_write_text, file_record, save_npz, sha256, staging_dir
-from dynflowdrive.io.outputs import json_format
+from dynflowdrive.io.files import atomic_write_text, file_record, save_npz, sha256
+from dynflowdrive.io.outputs import json_format, staged_folder
 
 FORMAT = "dynflowdrive-nuscenes-cache"
 FORMAT_VERSION = 1
@@ -98,7 +98,7 @@ def write_scene(dataset: NuScenesDataset, scene_index: int, folder: Path, settin
     scene = dataset.scenes[scene_index]
     items = [i for i, (s, _, _) in enumerate(dataset.samples) if s == scene_index]
     quality = settings["jpeg_quality"]
-    with staging_dir(folder) as tmp:
+    with staged_folder(folder, scene_files, "a cached scene") as tmp:
         blob, offsets, files = io.BytesIO(), [], []
         frames: dict[str, list] = {name: [] for name in PER_FRAME}
         tokens, timestamps = [], []
@@ -125,6 +125,17 @@ def write_scene(dataset: NuScenesDataset, scene_index: int, folder: Path, settin
                   "files": {name: file_record(tmp / name) for name in ("images.bin", "frames.npz")}}
         atomic_write_text(tmp / "scene.json", json.dumps(record, indent=1))
     return record
+
+
+def scene_files(folder: Path) -> set[str]:
+    """The files of the cached scene at ``folder`` that its ``scene.json`` lists, the record included (none
+    where there is no record): what caching the scene again replaces; every other file there is kept."""
+    try:
+        record = json.loads((Path(folder) / "scene.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return set()
+    files = record.get("files") if isinstance(record, dict) else None
+    return {"scene.json", *files} if isinstance(files, dict) else set()
 
 
 def _finished(folder: Path, settings: dict, tables: str) -> dict | None:
@@ -169,7 +180,8 @@ def prepare_nuscenes(dataroot: str | Path, version: str = "v1.0-trainval", out: 
     if version not in SPLITS:
         raise DatasetError(f"unknown nuScenes version {version!r} (valid: {', '.join(SPLITS)})")
     with output_lock(out):
-        if check_folder_output(out, is_cache_folder, overwrite, "a nuScenes cache") == "own":
+        if check_folder_output(out, is_cache_folder, overwrite, "a nuScenes cache",
+                               writes={MANIFEST: "cache_manifest"}) == "own":
             for split in (p for p in out.iterdir() if p.is_dir()):  # scene staging folders of a killed run
                 for stale in staging_folders(split):
                     shutil.rmtree(stale, ignore_errors=True)

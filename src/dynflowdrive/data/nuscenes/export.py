@@ -48,7 +48,9 @@ from dynflowdrive.data.synthetic.lidar import LidarSensor, lidar_points
 from dynflowdrive.data.synthetic.world.roads import map_from_dict
 from dynflowdrive.errors import DatasetError, UserError
 from dynflowdrive.geometry import planar as geo
-from dynflowdrive.io.files import atomic_write_text, read_json, sha256, staging_dir
+from dynflowdrive.io.files import atomic_write_text, read_json, sha256
+from dynflowdrive.io.kinds import EXPORT_RECORD
+from dynflowdrive.io.outputs import staged_folder
 
 LOCATIONS = ("boston-seaport", "singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown")
 # [width, height] in metres of the real maps (the devkit's NuScenesMap docstring): the canvas of an unused location
@@ -77,7 +79,6 @@ MAP_RESOLUTION = 0.1  # metres per pixel of the map table's masks (the devkit's 
 MAP_MARGIN = 60.0  # metres around each scene's content in its location's canvas
 BASE_UTIME = 1_533_000_000_000_000  # microseconds
 SCENE_GAP_US = 1_000_000_000  # scenes start 1000 s apart
-EXPORT_RECORD = "dynflowdrive_export.json"
 EXPORT_FORMAT = "dynflowdrive-nuscenes-export"
 
 
@@ -562,7 +563,8 @@ def export_nuscenes(synthetic_dir: str | Path, out_dir: str | Path, version: str
 
     Args:
         synthetic_dir: a dataset folder written by ``dynflowdrive generate``.
-        out_dir: the nuScenes dataroot to write; replaced only once the export is complete.
+        out_dir: the nuScenes dataroot to write; replaced only once the export is complete, and only the files
+            its old export record lists: every other file there is kept.
         version: "v1.0-trainval" or "v1.0-mini" (10 scenes at most).
         category_order: the list order of category.json: "v1.0" (the 23 classes as nuScenes v1.0 ships them)
             or "lidarseg" (the 32 classes by lidarseg index); see ``NuScenesConfig.categories``.
@@ -571,7 +573,7 @@ def export_nuscenes(synthetic_dir: str | Path, out_dir: str | Path, version: str
         can_bus: also write the CAN bus pose and route messages.
         map_expansion: also write maps/expansion/<location>.json for the 4 locations.
         progress: show a progress bar.
-        overwrite: replace ``out_dir`` even when it is not an export of this package.
+        overwrite: write ``out_dir`` even when it is not an export of this package (its files are kept).
     Returns:
         The export record also written to ``OUT/dynflowdrive_export.json``.
     Raises:
@@ -583,8 +585,16 @@ def export_nuscenes(synthetic_dir: str | Path, out_dir: str | Path, version: str
     root, out = Path(synthetic_dir), Path(out_dir)
     with output_lock(out):
         clean_stale_staging(out)
-        check_folder_output(out, is_export, overwrite, "a nuScenes export")
+        check_folder_output(out, is_export, overwrite, "a nuScenes export", writes={EXPORT_RECORD: "export_record"})
         return _export(root, out, version, category_order, jpeg_quality, sweeps, can_bus, map_expansion, progress)
+
+
+def export_files(path: Path) -> set[str]:
+    """The files of the export at ``path`` that its record lists, the record included (none for a folder that
+    holds no export): what exporting again replaces or removes; every other file there is kept."""
+    from dynflowdrive.io.kinds import records
+
+    return set(records(path).get(EXPORT_RECORD, {}))
 
 
 def is_export(path: Path) -> bool:
@@ -602,7 +612,7 @@ def _export(root: Path, out: Path, version: str, category_order: Literal["v1.0",
         raise DatasetError(f"{root}: the dataset has no scenes to export")
     canvases = {loc: _place([s for s in scenes if s.location == loc]) for loc in LOCATIONS
                 if any(s.location == loc for s in scenes)}
-    with staging_dir(out) as tmp:
+    with staged_folder(out, export_files, "a nuScenes export") as tmp:
         tables = _Tables(category_order)
         for channel in [str(c) for c in scenes[0].log["camera_names"]] + ["LIDAR_TOP"]:
             tables.add("sensor", token=token("sensor", channel), channel=channel,
@@ -621,6 +631,7 @@ def _export(root: Path, out: Path, version: str, category_order: Literal["v1.0",
             "scenes": [{"name": s.name, "split": s.split, "synthetic": f"{s.split}/scene_{s.index:05d}",
                         "location": s.location, "offset": [float(v) for v in s.offset], "samples": n}
                        for s, n in zip(scenes, counts, strict=True)],
+            "files": sorted(p.relative_to(tmp).as_posix() for p in tmp.rglob("*") if p.is_file()),
         }
         atomic_write_text(tmp / EXPORT_RECORD, json.dumps(record, indent=1))
     return record

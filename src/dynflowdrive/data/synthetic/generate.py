@@ -35,7 +35,8 @@ from dynflowdrive.data.synthetic.world.traffic import EGO_CENTRE_AHEAD, EGO_LENG
 from dynflowdrive.errors import Interrupted, OutputError
 from dynflowdrive.geometry import planar as geo
 from dynflowdrive.geometry.cameras import make_rig
-from dynflowdrive.io.files import atomic_write_text, file_record, save_npz, staging_dir
+from dynflowdrive.io.files import atomic_write_text, file_record, save_npz
+from dynflowdrive.io.outputs import staged_folder
 
 SPLITS = ("train", "val", "test")  # the index seeds each split's scene streams: append, never reorder
 MAX_SPEED = 14.0  # the highest speed limit, m/s
@@ -183,6 +184,15 @@ def is_dataset_folder(path: Path) -> bool:
     return json_format(Path(path) / MANIFEST) == FORMAT
 
 
+def dataset_files(path: Path) -> set[str]:
+    """The files of the dataset at ``path`` that its manifest lists, the manifest included (none for a folder
+    that holds no dataset): what regenerating it replaces or removes; every other file there is kept."""
+    from dynflowdrive.io.kinds import records
+
+    files = records(path).get(MANIFEST, {})
+    return set(files) if files.get(MANIFEST) == "dataset_manifest" else set()
+
+
 def describe_world(world: dict, seed: object) -> str:
     """'100 / 20 / 20 train / val / test scenes, 6 nuscenes cameras, seed 0' for a message."""
     counts = " / ".join(str(world.get(f"{s}_scenes", "?")) for s in SPLITS)
@@ -199,7 +209,7 @@ def check_dataset_output(out: Path, world: WorldConfig, seed: int, overwrite: bo
     """
     from dynflowdrive.io.outputs import check_folder_output
 
-    state = check_folder_output(out, is_dataset_folder, overwrite, "a dataset")
+    state = check_folder_output(out, is_dataset_folder, overwrite, "a dataset", writes={MANIFEST: "dataset_manifest"})
     if state != "own" or overwrite or is_generated(out, world, seed):
         return
     try:
@@ -268,11 +278,13 @@ def generate_dataset(out: str | Path, world: WorldConfig, seed: int = 0, progres
     """Generate the train and val splits into ``out`` atomically and return the manifest.
 
     Args:
-        out: the dataset folder; replaced only once the new dataset is complete.
+        out: the dataset folder; replaced only once the new dataset is complete, and only the files its old
+            manifest lists: every other file there is kept.
         world: the world config (scene counts, cameras, traffic, ...).
         seed: the dataset seed; the same seed and config give identical files.
         progress: show a progress bar.
-        overwrite: replace ``out`` even when it holds another dataset or files dynflowdrive did not make.
+        overwrite: write ``out`` even when it holds another dataset or files dynflowdrive did not make (those
+            are kept).
     Returns:
         The manifest that was written to ``out/manifest.json``.
     Raises:
@@ -295,7 +307,7 @@ def generate_dataset(out: str | Path, world: WorldConfig, seed: int = 0, progres
 def _generate(out: Path, world: WorldConfig, seed: int, progress: bool) -> dict:
     start = time.perf_counter()
     jobs = [(split, i) for split in SPLITS for i in range(getattr(world, f"{split}_scenes"))]
-    with staging_dir(out) as tmp:
+    with staged_folder(out, dataset_files, "a dataset") as tmp:
         args = [(world, seed, split, i, str(tmp)) for split, i in jobs]
         bar = tqdm(total=len(args), desc="generating scenes", unit="scene", disable=not progress)
         try:
