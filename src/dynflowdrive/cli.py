@@ -33,6 +33,7 @@ def _count(low: int):
 
 
 POSITIVE, NONNEGATIVE = _count(1), _count(0)
+EGO_MLP = Path("runs/ego_mlp/ego_mlp.safetensors")  # closed-loop's ego-status MLP when --ego-mlp is not given
 PLANNERS = ("model", "expert", "constant_velocity", "ego_mlp")  # evaluation.evaluate.planner_function
 
 
@@ -365,12 +366,16 @@ def cmd_drive(args: argparse.Namespace) -> int:
 def cmd_closed_loop(args: argparse.Namespace) -> int:
     """The closed-loop reference rows: every planner driven on the test split, in log and reactive traffic."""
     from dynflowdrive.data.sources import open_split
-    from dynflowdrive.experiments.closed_loop import closed_loop_suite
+    from dynflowdrive.experiments.closed_loop import check_ego_mlp, closed_loop_suite
     from dynflowdrive.io.outputs import claim_folder
 
     if not args.runs.is_dir():
         raise UserError(f"--runs {args.runs}: no such folder (the seed runs, RUNS/VARIANT/seedN, e.g. "
                         "`dynflowdrive main`'s runs/main/runs)")
+    ego_mlp = args.ego_mlp  # a given file must exist; the default is read where it exists
+    if ego_mlp is None and EGO_MLP.is_file():
+        ego_mlp = EGO_MLP
+    check_ego_mlp(ego_mlp)
     config = _config(args)
     dataset = open_split(config, "test", args.data)
     results = args.results if args.results is not None else args.out
@@ -380,7 +385,7 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     if results != args.out:
         claim_folder(results, "closed-loop", args.overwrite, "the closed-loop table", flag="--results",
                      legacy=("summary.json", "closed_loop.json"), writes=tables)
-    path = closed_loop_suite(dataset, config, args.runs, args.ego_mlp, args.out, results, seeds=args.seeds,
+    path = closed_loop_suite(dataset, config, args.runs, ego_mlp, args.out, results, seeds=args.seeds,
                              seconds=args.seconds, scenes=args.scenes, videos=args.videos, progress=not args.quiet)
     print(path.read_text())
     print(f"table: {path}")
@@ -620,8 +625,9 @@ def build_parser() -> argparse.ArgumentParser:
     config_args(p)
     p.add_argument("--runs", type=Path, default=Path("runs/main/runs"), help="the seed runs, RUNS/VARIANT/seedN "
                    "(default runs/main/runs)")
-    p.add_argument("--ego-mlp", type=Path, default=Path("runs/ego_mlp/ego_mlp.safetensors"),
-                   help="the ego-status MLP's weights (`dynflowdrive train-ego-mlp`)")
+    p.add_argument("--ego-mlp", type=Path, default=None,
+                   help=f"the ego-status MLP's weights (`dynflowdrive train-ego-mlp`; default {EGO_MLP}, its row "
+                   "left out where that does not exist)")
     episode_args(p)
     p.add_argument("--seeds", type=POSITIVE, default=3, help="seeds of each trained row (default 3)")
     p.add_argument("--videos", type=NONNEGATIVE, default=3, help="GIFs of the first N episodes of a few rows")

@@ -74,7 +74,11 @@ def load_flow_world(checkpoint: str | Path, config: Config) -> tuple[FlowWorld |
     """The run's flow world model from ``NAME.world.safetensors``, or None and why not.
 
     The diagnostics read S_n and the rollout: a world model that declares ``gives_stability``
-    (model/world_interface.py).
+    (model/world_interface.py). The world weights and the frozen VAE are the files the checkpoint's sidecar
+    binds (``train/bound_files.py``), the VAE read from where the run read it, wherever this runs.
+
+    Raises:
+        CheckpointError: the world weights or the VAE are not the files the sidecar records.
     """
     from dynflowdrive.model.world_features import build_world_features
     from dynflowdrive.model.world_models import WORLD_MODELS, world_model_of
@@ -83,15 +87,23 @@ def load_flow_world(checkpoint: str | Path, config: Config) -> tuple[FlowWorld |
     if not getattr(WORLD_MODELS.get(world.kind), "gives_stability", False):
         return None, (f"no flow diagnostics: the checkpoint's world_model.kind is {world.kind!r}, which gives no "
                       "stability S_n (its terms hold no rollout)")
-    from dynflowdrive.train.checkpoint import FROZEN_VAE_PREFIX, read_world_weights, world_weights_path
+    from dynflowdrive.train.bound_files import bound_config
+    from dynflowdrive.train.checkpoint import (
+        FROZEN_VAE_PREFIX,
+        checkpoint_paths,
+        checkpoint_record,
+        read_world_weights,
+        world_weights_path,
+    )
 
     path = world_weights_path(checkpoint)
     state = read_world_weights(checkpoint)
     if state is None:
         return None, (f"no flow diagnostics: {path} does not exist (the planner checkpoint holds only the "
                       "inference model; training with a world model writes its weights to that file)")
-    try:
-        features = build_world_features(world, config.vae, model.width, model.max_views, config.seed)
+    try:  # the VAE the run read (a missing one is a note; another one is refused)
+        config = bound_config(checkpoint_record(checkpoint), config, checkpoint_paths(checkpoint)[1], ("vae",))
+        features = build_world_features(config.world_model, config.vae, model.width, model.max_views, config.seed)
     except (FileNotFoundError, OSError) as error:
         return None, f"no flow diagnostics: the frozen VAE cannot be rebuilt ({error})"
     world_model = world_model_of(config)

@@ -55,7 +55,7 @@ from dynflowdrive.data.navsim import (
     targets_from_scene,
 )
 from dynflowdrive.data.sources import check_pretrained, uses_vae
-from dynflowdrive.errors import UserError
+from dynflowdrive.errors import CheckpointError, UserError
 from dynflowdrive.model.planner import Planner, PlannerOutput, build_planner
 from dynflowdrive.train.schedule import adamw
 
@@ -113,8 +113,9 @@ class AgentCore(nn.Module):
 
     Args:
         config: a YAML file merged over the package's groups, the words of a command line
-            (``"experiment=navsim_dynflowdrive"``), or a Config; None takes the
-            checkpoint's.
+            (``"experiment=navsim_dynflowdrive"``), or a Config; None takes the checkpoint's. With a
+            ``.safetensors`` checkpoint the agent plans under the config of its sidecar, and a given config that
+            differs from it is refused (one line naming the fields).
         checkpoint_path: weights loaded by :meth:`initialize`: our ``.safetensors`` checkpoint, or the
             ``.ckpt`` of a NavSim training run of this agent.
         training: build the world model and its features for ``compute_loss`` (NavSim training).
@@ -155,19 +156,27 @@ class AgentCore(nn.Module):
 
     @staticmethod
     def _load_config(config: str | Config | None, checkpoint_path: str | None) -> Config:
-        if isinstance(config, Config):
-            return config
-        if config is not None:  # a YAML file of one's own, or the words of a command line
+        """The agent's config: the sidecar's of a ``.safetensors`` checkpoint, which a given ``config`` must equal
+        (but for :data:`~dynflowdrive.train.bound_files.UNBOUND_FIELDS`); else ``config``."""
+        given = config
+        if config is not None and not isinstance(config, Config):  # a YAML file of one's own, or command words
             words = str(config).split()
-            if all("=" in word for word in words) and not Path(str(config)).is_file():
-                return compose_config(words)
-            return compose_config(config_file=config)
+            given = compose_config(words) if all("=" in word for word in words) and not Path(str(config)).is_file() \
+                else compose_config(config_file=config)
         if checkpoint_path is None or not str(checkpoint_path).endswith(".safetensors"):
-            raise ValueError("the agent needs a config, or a .safetensors checkpoint_path whose sidecar has it")
-        from dynflowdrive.config import config_from_dict
-        from dynflowdrive.train.checkpoint import read_checkpoint
+            if given is None:
+                raise UserError("the agent needs a config, or a .safetensors checkpoint_path whose sidecar has it")
+            return given
+        from dynflowdrive.train.bound_files import config_differences
+        from dynflowdrive.train.checkpoint import checkpoint_config, checkpoint_paths
 
-        return config_from_dict(read_checkpoint(checkpoint_path)[1]["config"])
+        stored = checkpoint_config(checkpoint_path)
+        differences = [] if given is None else config_differences(stored, given)
+        if differences:
+            raise CheckpointError(f"{checkpoint_paths(checkpoint_path)[1]}: the checkpoint was trained under another "
+                                  f"config than the agent's (differs in {', '.join(differences[:6])}); give "
+                                  "config=None to take the checkpoint's")
+        return stored
 
     def name(self) -> str:
         """The agent's name (NavSim names its result files after it)."""
@@ -177,11 +186,11 @@ class AgentCore(nn.Module):
         """Load the checkpoint's weights (NavSim calls this once per worker before planning)."""
         if self.checkpoint_path is None:
             return
+        from dynflowdrive.train.checkpoint import load_weights, read_checkpoint
+
         path = Path(self.checkpoint_path)
         if path.suffix == ".safetensors":
-            from dynflowdrive.train.checkpoint import read_checkpoint
-
-            self.planner.load_state_dict(read_checkpoint(path)[0], strict=True)
+            load_weights(self.planner, read_checkpoint(path)[0], path, "the agent's config (its sidecar's)")
             return
         from dynflowdrive.model.backbone import read_state_dict
 
@@ -190,8 +199,9 @@ class AgentCore(nn.Module):
         own = self.state_dict()
         missing = sorted(set(own) - set(state))
         if missing:
-            raise ValueError(f"{path}: not a checkpoint of this agent; missing {missing[:3]}")
-        self.load_state_dict({key: state[key] for key in own}, strict=True)
+            raise CheckpointError(f"{path}: not a checkpoint of this agent; missing {len(missing)} tensors "
+                                  f"({', '.join(missing[:3])}, ...)")
+        load_weights(self, {key: state[key] for key in own}, path, "the agent's config")
 
     def get_sensor_config(self):
         """NavSim's SensorConfig: the rig's cameras at t (and t - 0.5 s, t + delta), the LiDAR at t."""

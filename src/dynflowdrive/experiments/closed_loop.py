@@ -19,7 +19,7 @@ import numpy as np
 
 from dynflowdrive.config import Config
 from dynflowdrive.data.synthetic.dataset import SyntheticDataset
-from dynflowdrive.errors import UserError
+from dynflowdrive.errors import MissingInputError, UserError
 from dynflowdrive.evaluation.drive import (
     FORMAT,
     REPLAN_STEPS,
@@ -31,7 +31,7 @@ from dynflowdrive.evaluation.drive import (
 )
 from dynflowdrive.evaluation.evaluate import planner_function, write_metrics
 from dynflowdrive.experiments.reports import seed_difference, t_interval
-from dynflowdrive.io.files import atomic_write_bytes, atomic_write_text
+from dynflowdrive.io.files import atomic_write_bytes, atomic_write_text, sha256
 from dynflowdrive.io.outputs import claim_folder, output_lock
 from dynflowdrive.metrics import driving
 
@@ -86,8 +86,10 @@ def write_drive(out: Path, dataset: SyntheticDataset, planner: PlannerFn, config
                 progress: bool = True) -> dict:
     """Drive the split's scenes into ``out`` (claimed and locked by the caller): ``scenes/<scene>.json``,
     ``summary.json`` last (its presence marks a finished folder) and ``videos/<scene>.gif`` for the first
-    ``videos`` episodes (``options.record`` must be set for them). Returns the summary."""
+    ``videos`` episodes (``options.record`` must be set for them). An earlier drive's episodes there are removed
+    first (:func:`remove_episodes`), so the folder describes this drive alone. Returns the summary."""
     records, episodes, summary = drive(dataset, planner, config, options, scenes, expert=expert, progress=progress)
+    remove_episodes(out)
     (out / "scenes").mkdir(exist_ok=True)
     for record in records:
         write_metrics(out / "scenes" / f"{record['scene'].rsplit('/', 1)[-1]}.json", {**header, **record})
@@ -102,6 +104,29 @@ def write_drive(out: Path, dataset: SyntheticDataset, planner: PlannerFn, config
                               episode, front_view(world.log["extrinsics"]), label)
     write_metrics(out / SUMMARY, {**header, **summary})
     return json.loads((out / SUMMARY).read_text())
+
+
+def remove_episodes(out: Path) -> list[Path]:
+    """Remove the episodes an earlier drive wrote into ``out``: its summary, its per-scene records
+    (``scenes/*.json`` of this format) and its GIFs (``videos/*.gif`` whose comment names dynflowdrive); every other
+    file is kept. Returns what was removed."""
+    from PIL import Image
+
+    from dynflowdrive.io.outputs import json_format
+
+    def own_gif(path: Path) -> bool:
+        try:
+            with Image.open(path) as image:
+                return bytes(image.info.get("comment", b"")).startswith(b"dynflowdrive")
+        except OSError:
+            return False
+
+    removed = [path for path in (out / SUMMARY, *sorted((out / "scenes").glob("*.json")))
+               if json_format(path) == FORMAT]
+    removed += [path for path in sorted((out / "videos").glob("*.gif")) if own_gif(path)]
+    for path in removed:
+        path.unlink()
+    return removed
 
 
 def check_drivable(dataset, planner: str, checkpoint: Path | None) -> SyntheticDataset:
@@ -137,23 +162,39 @@ def checkpoint_of(row: DriveRow, seed: int | None, runs: Path, ego_mlp: Path | N
     return runs / row.variant / f"seed{seed}" / "checkpoints" / "last.safetensors"
 
 
+def weights_record(checkpoint: Path | None) -> dict | None:
+    """The weights a row drives as its episodes record them: path and SHA-256 (None for a scripted planner; a
+    missing file has the SHA-256 "missing")."""
+    if checkpoint is None:
+        return None
+    return {"path": str(checkpoint.resolve()), "sha256": sha256(checkpoint) if checkpoint.is_file() else "missing"}
+
+
 def drive_row(row: DriveRow, seed: int | None, traffic: str, dataset: SyntheticDataset, config: Config,
               runs: Path, ego_mlp: Path | None, out: Path, seconds: float, scenes: int | None, videos: int,
               progress: bool) -> dict | None:
-    """One row's summary, driven unless its folder is finished; None where its checkpoint does not exist."""
+    """One row's summary, driven unless its folder is finished; None where its checkpoint does not exist.
+
+    A finished folder is read only when it was driven with what this call asks for: the same seconds, episodes,
+    data and split, and weights of the same SHA-256.
+    """
     folder = run_folder(out, traffic, row, seed)
     if not (folder / SUMMARY).is_file() and not _drive_new(row, seed, traffic, dataset, config, runs, ego_mlp,
                                                             folder, seconds, scenes, videos, progress):
         return None
     summary = json.loads((folder / SUMMARY).read_text())
     count = len(dataset.scene_names) if scenes is None else min(scenes, len(dataset.scene_names))
-    expected = {"seconds": seconds, "episodes": count, "data": str(dataset.root.resolve()), "split": dataset.split}
+    weights = weights_record(checkpoint_of(row, seed, runs, ego_mlp))
+    expected = {"seconds": seconds, "episodes": count, "data": str(dataset.root.resolve()), "split": dataset.split,
+                "weights": None if weights is None else weights["sha256"]}
     data = summary.get("data") or {}
     found = {"seconds": summary.get("seconds"), "episodes": summary.get("episodes"),
-             "data": str(Path(data.get("path", "")).resolve()), "split": data.get("split")}
+             "data": str(Path(data.get("path", "")).resolve()), "split": data.get("split"),
+             "weights": (summary.get("weights") or {}).get("sha256")}
     if found != expected:
-        raise UserError(f"{folder / SUMMARY}: driven with {found}, this call asks for {expected}; choose another "
-                        "--out (a finished folder is read, never driven again)")
+        what = "weights " + weights["path"] if found["weights"] != expected["weights"] else "options"
+        raise UserError(f"{folder / SUMMARY}: driven with {found}, this call asks for {expected} (other {what}); "
+                        "choose another --out (a finished folder is read, never driven again)")
     return {**summary, "episode_scores": episode_scores(folder)}
 
 
@@ -178,7 +219,7 @@ def _drive_new(row: DriveRow, seed: int | None, traffic: str, dataset: Synthetic
     claim_folder(folder, "closed-loop", False, "closed-loop episodes")
     header = {"format": FORMAT, "planner": name, "traffic": traffic, "seconds": seconds,
               "start_keyframe": options.start_keyframe, "seed": seed,
-              "data": {"path": str(dataset.root), "split": dataset.split}}
+              "data": {"path": str(dataset.root), "split": dataset.split}, "weights": weights_record(checkpoint)}
     with output_lock(folder):
         if progress:
             print(f"{row.label}{'' if seed is None else f', seed {seed}'}: {traffic} traffic")
@@ -343,13 +384,29 @@ def copy_videos(out: Path, results: Path) -> list[str]:
     return names
 
 
+def check_ego_mlp(ego_mlp: Path | None) -> None:
+    """Refuse an ego-status MLP file that does not exist (None: its row is left out).
+
+    Raises:
+        MissingInputError: one line naming the file.
+    """
+    if ego_mlp is not None and not Path(ego_mlp).is_file():
+        raise MissingInputError(f"--ego-mlp {ego_mlp}: no such file (the ego-status MLP's weights, written by "
+                                "`dynflowdrive train-ego-mlp --data DIR --out DIR`)")
+
+
 def closed_loop_suite(dataset: SyntheticDataset, config: Config, runs: Path, ego_mlp: Path | None, out: Path,
                       results: Path, seeds: int = 3, seconds: float = 20.0, scenes: int | None = None,
                       videos: int = 3, progress: bool = True) -> Path:
     """Drive every row (resumably) and write ``results/closed_loop.md`` and ``.json``; returns the Markdown's path.
 
-    Rows whose checkpoint does not exist yet are left out of the table and named in it.
+    Trained rows whose checkpoint does not exist yet are left out of the table and named in it; without
+    ``ego_mlp`` so is the ego-status MLP's row.
+
+    Raises:
+        MissingInputError: ``ego_mlp`` names a file that does not exist.
     """
+    check_ego_mlp(ego_mlp)
     summaries: dict[str, dict[str, dict]] = {traffic: {} for traffic in TRAFFIC}
     missing = []
     for traffic in TRAFFIC:

@@ -73,30 +73,34 @@ def quiet_lightning(quiet: bool):
 
 
 def check_same_config(out: Path, record: dict, config: Config) -> None:
-    """Refuse to reuse a finished run whose resolved config (its checkpoint's sidecar) is another one.
+    """Refuse to reuse a finished run whose resolved config (its checkpoint's sidecar) is another one, whose
+    weights are not the ones its metrics were computed from, or whose files (the VAE, the trunk donor, the
+    ego-status MLP, ...) are not those ``config`` names now.
 
     The stored config is read with today's defaults filled in, so a switch added since the run was made
     counts as its default, which is what the run used. The ``pdm`` section (how to score), ``data.path`` and
     ``data.workers`` (where the data lie, how they are read) and ``world.test_scenes`` (how many scenes the
-    world holds out for the final tables, which a run never reads) are left out.
+    world holds out for the final tables, which a run never reads) are left out
+    (``train/bound_files.py``, ``UNBOUND_FIELDS``).
     """
     from dynflowdrive.config import config_from_dict
+    from dynflowdrive.io.files import sha256
+    from dynflowdrive.train.bound_files import check_named_files, config_differences
 
-    sidecar = Path(record["checkpoint"]).with_suffix(".json")
+    weights = Path(record["checkpoint"])
+    sidecar = weights.with_suffix(".json")
     if not sidecar.is_file():
         raise UserError(f"{out}: finished run without its checkpoint record {sidecar}; remove the folder to redo it")
-    stored = config_to_dict(config_from_dict(json.loads(sidecar.read_text())["config"]))
-    wanted = config_to_dict(config)
-    for config_dict in (stored, wanted):  # how a run is scored and where its data lie are not part of it
-        config_dict.pop("pdm", None)  # a stale score is scored again (rescored)
-        for key in ("path", "workers"):
-            config_dict.get("data", {}).pop(key, None)
-        config_dict.get("world", {}).pop("test_scenes", None)  # the size of the world's held-out split
-    if stored != wanted:
-        keys = sorted(f"{section}.{key}" for section in wanted if isinstance(wanted[section], dict)
-                      for key in wanted[section] if stored.get(section, {}).get(key) != wanted[section][key])
-        raise UserError(f"{out}: holds a run of another config (differs in {', '.join(keys[:4]) or 'seed'}); "
+    stored = json.loads(sidecar.read_text())
+    keys = config_differences(config_from_dict(stored["config"]), config)
+    if keys:
+        raise UserError(f"{out}: holds a run of another config (differs in {', '.join(keys[:4])}); "
                          "remove it or write elsewhere")
+    found = sha256(weights) if weights.is_file() else "missing"
+    if record.get("checkpoint_sha256", found) != found:
+        raise UserError(f"{out / 'metrics.json'}: was computed from other weights than {weights} holds now (SHA-256 "
+                        f"{found[:12]}, recorded {record['checkpoint_sha256'][:12]}); remove it to score them again")
+    check_named_files(stored, config, sidecar, f"reusing the finished run in {out}")
 
 
 def evaluate_run(weights: Path, data_root: Path, split: str, pdm: bool,
@@ -148,8 +152,10 @@ def run_one(variant: Variant | str, seed: int, scale: str, data_root: Path, out:
         weights = train(config, out, open_split(config, "train", data_root), verbose=progress,
                         resume=resume, overwrite=not resume)
     trained = time.perf_counter() - start
+    from dynflowdrive.io.files import sha256
+
     record = {"variant": key, "seed": seed, "scale": scale, "train_seconds": round(trained, 1),
-              "checkpoint": str(weights)}
+              "checkpoint": str(weights), "checkpoint_sha256": sha256(weights)}
     for split in ("val", "test"):
         metrics = evaluate_run(weights, data_root, split, pdm, config.pdm.velocity_regulariser)
         record[split] = {"l2_avg": metrics["open_loop"]["vad"]["l2_avg"],

@@ -12,7 +12,9 @@ rebuilds). Inference never reads it; ``dynflowdrive visualize`` does, for the fl
 Every file is written to a temporary name and renamed into place, so a crash leaves the old file or the
 new one, never half of one. The sidecar records the SHA-256 of its weights file; reading checks it, and
 a truncated, corrupted or pickled file (``torch.save``, a Lightning ``.ckpt``) is refused with one line
-(:class:`CheckpointError`) before any tensor is used. Weights that hold NaN or inf are never written.
+(:class:`CheckpointError`) before any tensor is used. Weights that hold NaN or inf are never written. The sidecar
+also binds, by SHA-256, every file the run read or wrote beside it (``files``: the VAE, the world weights, the
+anchors, the resolved config, ...; ``train/bound_files.py``), which the readers of those files check.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from dynflowdrive.config import Config, config_from_dict, config_to_dict
 from dynflowdrive.errors import CheckpointError, MissingInputError
 from dynflowdrive.io.files import atomic_write_text, read_safetensors, write_safetensors
 from dynflowdrive.model.planner import Planner, empty_anchors
+from dynflowdrive.train.bound_files import bind_files
 from dynflowdrive.train.faults import check_finite_state
 
 FORMAT = "dynflowdrive-checkpoint-v1"
@@ -58,7 +61,7 @@ def git_revision() -> dict[str, Any]:
 
 
 def save_checkpoint(path: str | Path, planner: Planner, config: Config, metrics: dict[str, float] | None = None,
-                    **extra: Any) -> Path:
+                    written: dict[str, Path] | None = None, **extra: Any) -> Path:
     """Write the planner's weights and the sidecar; returns the weights path.
 
     Args:
@@ -66,6 +69,8 @@ def save_checkpoint(path: str | Path, planner: Planner, config: Config, metrics:
         planner: the model to save.
         config: the resolved config of the run.
         metrics: metrics so far (plain floats).
+        written: role -> a file the run wrote beside the checkpoint (``world_weights``, ``config``), bound in the
+            sidecar's ``files`` with every file the config makes the run read (``train/bound_files.py``).
         **extra: more JSON-serialisable sidecar entries (epoch, step, history, ...).
     """
     weights, sidecar = checkpoint_paths(path)
@@ -74,7 +79,8 @@ def save_checkpoint(path: str | Path, planner: Planner, config: Config, metrics:
     digest = write_safetensors(weights, state, {"format": FORMAT})
     record = {"format": FORMAT, "config": config_to_dict(config), "git": git_revision(),
               "metrics": metrics or {}, "versions": {"dynflowdrive": version("dynflowdrive"),
-                                                     "torch": torch.__version__}, "sha256": digest, **extra}
+                                                     "torch": torch.__version__}, "sha256": digest,
+              "files": bind_files(config, sidecar, written), **extra}
     atomic_write_text(sidecar, json.dumps(record, indent=2) + "\n")
     return weights
 
@@ -141,6 +147,38 @@ def _fit_problems(model: torch.nn.Module, state: dict[str, torch.Tensor]) -> lis
     return problems
 
 
+def checkpoint_config(path: str | Path, record: dict | None = None) -> Config:
+    """The resolved config a checkpoint's sidecar records (``record``: the sidecar, when already read).
+
+    Raises:
+        CheckpointError: the recorded config is not valid for this version.
+    """
+    record = checkpoint_record(path) if record is None else record
+    try:
+        return config_from_dict(record["config"])
+    except (KeyError, ValueError) as error:
+        raise CheckpointError(f"{checkpoint_paths(path)[1]}: the recorded config is not valid for this version "
+                              f"({error})") from None
+
+
+def load_weights(model: torch.nn.Module, state: dict[str, torch.Tensor], path: str | Path, origin: str) -> None:
+    """Load ``state`` into ``model`` (built from a config), refusing in one line tensors that do not fit.
+
+    Args:
+        model: the module to fill.
+        state: its state dict as read from ``path``.
+        path: the weight file, for the message.
+        origin: what the model was built from (e.g. "the config in last.json"), for the message.
+    Raises:
+        CheckpointError: missing, unexpected or mis-shaped tensors.
+    """
+    problems = _fit_problems(model, state)
+    if problems:
+        raise CheckpointError(f"{path}: the weights do not fit {origin} ({'; '.join(problems[:3])}): a checkpoint "
+                              "from an incompatible config")
+    model.load_state_dict(state, strict=True)
+
+
 def load_planner(path: str | Path, device: str | torch.device = "cpu") -> tuple[Planner, Config]:
     """The planner of a checkpoint, in eval mode on ``device``, and the run's config.
 
@@ -148,16 +186,9 @@ def load_planner(path: str | Path, device: str | torch.device = "cpu") -> tuple[
     """
     state, record = read_checkpoint(path)
     weights, sidecar = checkpoint_paths(path)
-    try:
-        config = config_from_dict(record["config"])
-    except (KeyError, ValueError) as error:
-        raise CheckpointError(f"{sidecar}: the recorded config is not valid for this version ({error})") from None
+    config = checkpoint_config(path, record)
     planner = Planner(config.model, config.data.num_future, empty_anchors(config.model, config.data.num_future))
-    problems = _fit_problems(planner, state)
-    if problems:
-        raise CheckpointError(f"{weights}: the weights do not fit the config in {sidecar.name} "
-                              f"({'; '.join(problems[:3])}): a checkpoint from an incompatible config")
-    planner.load_state_dict(state, strict=True)
+    load_weights(planner, state, weights, f"the config in {sidecar.name}")
     return planner.to(device).eval(), config
 
 
@@ -192,8 +223,12 @@ def save_world_weights(path: str | Path, module_state: dict[str, torch.Tensor]) 
 
 
 def read_world_weights(path: str | Path) -> dict[str, torch.Tensor] | None:
-    """The state dict of :func:`save_world_weights` beside checkpoint ``path``, or None when there is no such file."""
-    target = world_weights_path(path)
-    if not target.is_file():
-        return None
-    return read_safetensors(target)[0]
+    """The state dict of :func:`save_world_weights` beside checkpoint ``path``, or None when there is no such file.
+
+    Raises:
+        CheckpointError: the file is not the one the checkpoint's sidecar binds (``bound_files.world_weights_of``).
+    """
+    from dynflowdrive.train.bound_files import world_weights_of
+
+    target = world_weights_of(checkpoint_record(path), checkpoint_paths(path)[1], world_weights_path(path))
+    return None if target is None else read_safetensors(target)[0]

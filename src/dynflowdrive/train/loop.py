@@ -46,7 +46,13 @@ from dynflowdrive.train.resume import (
     load_for_resume,
     read_csv_rows,
 )
-from dynflowdrive.train.run_folder import claimed_run, input_spec, is_global_rank_zero, write_resolved_config
+from dynflowdrive.train.run_folder import (
+    CONFIG_FILE,
+    claimed_run,
+    input_spec,
+    is_global_rank_zero,
+    write_resolved_config,
+)
 
 BEST_METRIC = "val/l2"
 
@@ -87,8 +93,9 @@ class SafetensorsCheckpoint(L.Callback):
         if not trainer.is_global_zero:
             return self.directory / f"{name}.safetensors"
         metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
-        save_world_weights(self.directory / name, module.state_dict())  # for `visualize`; none without a world model
-        return save_checkpoint(self.directory / name, module.planner, self.config, metrics,
+        world = save_world_weights(self.directory / name, module.state_dict())  # for `visualize`; None without one
+        written = {"config": self.directory.parent / CONFIG_FILE, **({"world_weights": world} if world else {})}
+        return save_checkpoint(self.directory / name, module.planner, self.config, metrics, written,
                                epoch=trainer.current_epoch, step=trainer.global_step, history=self.history,
                                inputs=self.inputs, complete=complete)
 
@@ -156,10 +163,23 @@ def train(config: Config, out_dir: str | Path, data_train: Dataset, data_val: Da
     with claimed_run(out_dir, resume, overwrite) as start:
         resume_path = out_dir / "checkpoints" / RESUME_FILE
         restored = load_for_resume(resume_path, config) if resume else None
+        if resume:
+            check_resumed_files(out_dir, config)
         start()
         if is_global_rank_zero():
             write_resolved_config(out_dir, config, getattr(data_train, "root", None))
         return _fit(config, out_dir, data_train, data_val, verbose, callbacks, restored)
+
+
+def check_resumed_files(out_dir: Path, config: Config) -> None:
+    """Refuse to resume a run whose config names other files (a VAE, anchors, a trunk, ...) than the run read, as
+    its last checkpoint binds them (``train/bound_files.py``); nothing to check before its first checkpoint."""
+    from dynflowdrive.train.bound_files import check_named_files
+    from dynflowdrive.train.checkpoint import checkpoint_record
+
+    last = out_dir / "checkpoints" / "last.json"
+    if last.is_file():
+        check_named_files(checkpoint_record(last), config, last, "the resumed run")
 
 
 def check_grid_views(config: Config, views: int) -> None:

@@ -289,10 +289,30 @@ def read_cache_manifest(root: str | Path) -> dict:
 
 
 class _CachedScene:
-    def __init__(self, folder: Path):
+    def __init__(self, folder: Path, manifest: dict):
         self.images = np.memmap(folder / "images.bin", np.uint8, mode="r")
         with np.load(folder / "frames.npz", allow_pickle=False) as frames:
             self.frames = {key: frames[key] for key in frames.files}
+        check_frames(folder, self.frames, manifest)
+
+
+def check_frames(folder: Path, frames: dict[str, np.ndarray], manifest: dict) -> None:
+    """Refuse a scene whose frames are not what the manifest says of them: its sample count, and the horizon,
+    agents, route points and raster size of its ``settings`` (what the samples are cut and checked by).
+
+    Raises:
+        DatasetError: one line naming the manifest's field and the scene's frames.npz.
+    """
+    settings, name = manifest["settings"], folder.name
+    found = {"scenes.samples": len(frames["offsets"]), "settings.num_future": frames["gt_trajectory"].shape[1],
+             "settings.max_agents": frames["agent_boxes"].shape[1], "settings.route_points": frames["route"].shape[1],
+             "settings.drivable_cells": frames["drivable_area"].shape[-1]}
+    stated = {"scenes.samples": manifest["scenes"].get(name, {}).get("samples"), **{
+        f"settings.{key}": settings[key] for key in ("num_future", "max_agents", "route_points", "drivable_cells")}}
+    for field, value in found.items():
+        if value != stated[field]:
+            raise DatasetError(f"{folder.parents[1] / MANIFEST}: {field} is {stated[field]}, {folder / 'frames.npz'} "
+                               f"holds {value}: the manifest does not describe its data")
 
 
 class NuScenesCacheDataset(LazyScenes, Dataset):
@@ -334,7 +354,8 @@ class NuScenesCacheDataset(LazyScenes, Dataset):
 
     def scene(self, i: int) -> _CachedScene:
         """The loaded scene ``i`` (verified on first use unless verify="none")."""
-        return self._scene(i, f"{self.split}/{self.scene_names[i]}", SCENE_FILES, _CachedScene)
+        return self._scene(i, f"{self.split}/{self.scene_names[i]}", SCENE_FILES,
+                           lambda folder: _CachedScene(folder, self.manifest))
 
     def _images(self, scene: _CachedScene, k: int) -> np.ndarray:
         return np.stack([decode_jpeg(scene.images[start:start + length])

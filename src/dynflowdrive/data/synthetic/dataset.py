@@ -18,10 +18,11 @@ from torch.utils.data import Dataset
 
 from dynflowdrive.config import DataConfig
 from dynflowdrive.data.sample import Sample, command_from_trajectory
-from dynflowdrive.data.store import LazyScenes, check_files, read_manifest
+from dynflowdrive.data.store import MANIFEST, LazyScenes, check_files, read_manifest
 from dynflowdrive.data.synthetic.world.raster import drivable_raster, sample_raster
 from dynflowdrive.errors import DatasetError
 from dynflowdrive.geometry import planar as geo
+from dynflowdrive.geometry.cameras import PRESETS
 from dynflowdrive.io.files import read_json
 
 SCENE_FILES = ("images.npy", "log.npz", "map.json")
@@ -43,6 +44,7 @@ def check_scene(folder: Path, images: np.ndarray, log: dict[str, np.ndarray], wo
     if images.dtype != np.uint8:
         raise DatasetError(f"{folder / 'images.npy'}: camera images are {images.dtype}, the dataset format stores "
                            "uint8")
+    check_timing(folder, log, world)  # the manifest's timing and rig, before the sizes they imply
     image_shape = images.shape
     keyframes = int(round(world["scene_seconds"] * world["keyframe_hz"]))
     expected = (keyframes, len(log["intrinsics"]), 3, world["image_height"], world["image_width"])
@@ -58,6 +60,54 @@ def check_scene(folder: Path, images: np.ndarray, log: dict[str, np.ndarray], wo
                                "ego status and trajectories must be finite")
 
 
+def check_timing(folder: Path, log: dict[str, np.ndarray], world: dict) -> None:
+    """Refuse a scene whose log was not recorded at the manifest's timing and rig: key frames every
+    ``sim_hz // keyframe_hz`` log steps over ``scene_seconds``, a log of ``(scene_seconds + future_seconds)
+    * sim_hz + 1`` steps, and the rig's camera count (what the ground truth, the horizons and the renders read).
+
+    Args:
+        folder: the scene's folder (its dataset's manifest.json is two folders up).
+        log: the arrays of its log.npz.
+        world: the manifest's world config.
+    Raises:
+        DatasetError: one line naming the manifest's fields and the log.
+    """
+    manifest, path = folder.parents[1] / MANIFEST, folder / "log.npz"
+    every = world["sim_hz"] // world["keyframe_hz"]
+    keyframes = int(round(world["scene_seconds"] * world["keyframe_hz"]))
+    expected = np.arange(keyframes) * every
+    found = np.asarray(log["keyframe_steps"])
+    if found.shape != expected.shape or not np.array_equal(found, expected):
+        spacing = np.unique(np.diff(found)).tolist() if len(found) > 1 else []
+        raise DatasetError(f"{manifest}: world.sim_hz {world['sim_hz']}, keyframe_hz {world['keyframe_hz']} and "
+                           f"scene_seconds {world['scene_seconds']} give {keyframes} key frames {every} log steps "
+                           f"apart; {path} holds {len(found)} key frames {spacing} steps apart: the manifest does "
+                           "not describe its logs")
+    steps = int(round((world["scene_seconds"] + world["future_seconds"]) * world["sim_hz"])) + 1
+    if len(log["ego"]) != steps:
+        raise DatasetError(f"{manifest}: world.scene_seconds {world['scene_seconds']} + future_seconds "
+                           f"{world['future_seconds']} at sim_hz {world['sim_hz']} give {steps} log steps; {path} "
+                           f"holds {len(log['ego'])}: the manifest does not describe its logs")
+    cameras = world["num_cameras"] if world["cameras"] == "ring" else len(PRESETS.get(world["cameras"], ()))
+    if len(log["intrinsics"]) != cameras:
+        raise DatasetError(f"{manifest}: world.cameras {world['cameras']!r} (num_cameras {world['num_cameras']}) "
+                           f"is a rig of {cameras} cameras; {path} holds {len(log['intrinsics'])}: the manifest "
+                           "does not describe its logs")
+
+
+def check_lidar(folder: Path, lidar: np.ndarray, keyframes: int, world: dict) -> None:
+    """Refuse a lidar.npy that is not (K, 1, S, S) for the manifest's ``lidar_bev_size`` S.
+
+    Raises:
+        DatasetError: one line naming the manifest's field and the file.
+    """
+    size = world["lidar_bev_size"]
+    if tuple(lidar.shape) != (keyframes, 1, size, size):
+        raise DatasetError(f"{folder.parents[1] / MANIFEST}: world.lidar_bev_size {size} gives rasters "
+                           f"({keyframes}, 1, {size}, {size}); {folder / 'lidar.npy'} holds {tuple(lidar.shape)}: "
+                           "the manifest does not describe its data")
+
+
 class _Scene:
     """What one scene contributes to its samples, loaded (and checked) once per process."""
 
@@ -67,6 +117,8 @@ class _Scene:
         with np.load(folder / "log.npz", allow_pickle=False) as log:
             self.log = {key: log[key] for key in log.files}
         check_scene(folder, self.images, self.log, world)
+        if self.lidar is not None:
+            check_lidar(folder, self.lidar, len(self.images), world)
         road_map = read_json(folder / "map.json")
         self.drivable, self.origin = drivable_raster([np.asarray(p) for p in road_map["drivable_area"]],
                                                      DRIVABLE_RESOLUTION)
@@ -100,6 +152,11 @@ class SyntheticDataset(LazyScenes, Dataset):
         self.with_lidar = bool(world["lidar"])
         names = sorted({n.rsplit("/", 1)[0] for n in self.manifest["files"] if n.startswith(f"{split}/")})
         self.scene_names = names
+        unlisted = [n for n in names if (f"{n}/lidar.npy" in self.manifest["files"]) != self.with_lidar]
+        if unlisted:
+            raise DatasetError(f"{self.root / MANIFEST}: world.lidar is {world['lidar']} but {unlisted[0]} "
+                               f"{'lacks' if self.with_lidar else 'holds'} a lidar.npy: the manifest does not "
+                               "describe its data")
         expected = self.manifest["splits"][split]["scenes"]
         if len(names) != expected:
             raise DatasetError(f"{self.root / 'manifest.json'}: split {split} lists {len(names)} scenes, "
