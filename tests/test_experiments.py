@@ -148,7 +148,12 @@ def test_main_job_writes_the_report_and_reuses_its_runs(tmp_path, monkeypatch):
     assert lines[2].startswith("**Vanilla and DynFlowDrive (Dyn-WM + MS) are one planner here.**")  # by construction
     assert lines[4].startswith("Machine: ") and "torch threads" in lines[4]
     assert lines[6].endswith("from nothing (it read no world, VAE, latents or run of an earlier invocation).")
-    assert json.loads((tmp_path / "main" / "main.json").read_text())["planners"]["differing"] == 0
+    record = json.loads((tmp_path / "main" / "main.json").read_text())
+    assert record["planners"]["differing"] == 0
+    vanilla, flow = record["runs"]["vanilla"], record["runs"]["dfd_recommended"]
+    assert flow["test"]["pdm_scored_as"] == vanilla["checkpoint"] and "pdm_scored_as" not in vanilla["test"]
+    assert flow["test"]["closed_loop"] == vanilla["test"]["closed_loop"]
+    assert "DynFlowDrive (Dyn-WM + MS)'s PDM scores are Vanilla's" in text
     for row in ("| expert | 0.000 | 0.00 |", "| constant velocity |", "| Vanilla |", "| DynFlowDrive (Dyn-WM + MS) |"):
         assert row in text
     assert "## Closed loop on the test split" in text and "![comparison](comparison.png)" in text

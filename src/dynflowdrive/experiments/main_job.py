@@ -89,6 +89,15 @@ def with_test_pdms(record: dict, data_root: Path, regulariser: str) -> dict:
                                "pdm_scorer": metrics["closed_loop"]["scorer"], "closed_loop": metrics["closed_loop"]}}
 
 
+def same_planner_scores(record: dict, baseline: dict) -> dict:
+    """``record`` with the baseline's test PDMS and sub-scores: its planner's tensors equal the baseline's bit for bit
+    (:func:`compare_checkpoints`) and both are scored by the same code on the same split, so scoring it again would
+    give the same numbers. The record says whose scores they are (``pdm_scored_as``)."""
+    test = baseline["test"]
+    return {**record, "test": {**record["test"], "pdms": test["pdms"], "pdm_scorer": test["pdm_scorer"],
+                               "closed_loop": test["closed_loop"], "pdm_scored_as": baseline["checkpoint"]}}
+
+
 def _suite_row(path: Path, table: str, key: str) -> dict | None:
     """Row ``key`` of ``table`` in a suite summary (``ablate``'s summary*.json), or None when there is none."""
     try:
@@ -168,7 +177,11 @@ def write_report(out: Path, records: dict[str, dict], references: dict[str, dict
         lines += [f"| {label} | " + " | ".join(f"{scores[k]:.1f}" for k in ("pdms", "nc", "dac", "ttc", "ep", "c"))
                   + " |" for label, scores in scored]
         lines += ["", "Plans of 6 waypoints (3 s), the expert's GT too, are extended to the PDM score's 4 s by "
-                  "repeating their last step (metrics/closed_loop.py).", ""]
+                  "repeating their last step (metrics/closed_loop.py)."]
+        lines += [f"{label}'s PDM scores are {MAIN_ROWS[0][0]}'s: its planner's tensors are {MAIN_ROWS[0][0]}'s bit "
+                  "for bit, so they are scored once." for label, key in MAIN_ROWS[1:]
+                  if "pdm_scored_as" in records[key]["test"]]
+        lines += [""]
     lines += seed_noise(results, records)
     lines += ["## DynFlowDrive's plans", ""] + [f"![{p}]({p})" for p in pictures] + [""]
     if health:
@@ -219,12 +232,18 @@ def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, 
     flow_config = run_config(VARIANTS[FLOW_ROW], scale, config.seed, extra=(*data_rig(data_root), *extra))
     reused = reused_inputs(world_there, flow_config,
                            {label: runs / key / f"seed{config.seed}" for label, key in MAIN_ROWS})
+    difference = None
     for step, (label, key) in enumerate(MAIN_ROWS, start=2):
         print(f"[{step}/5] {label}: train and evaluate" + (" (the VAE is pretrained first)" if step == 3 else ""))
         t = time.perf_counter()
         record = run_one(VARIANTS[key], config.seed, scale, data_root, runs / key / f"seed{config.seed}",
                          pdm=False, extra=extra, progress=progress)
-        records[key] = with_test_pdms(record, data_root, config.pdm.velocity_regulariser) if pdm else record
+        if key == FLOW_ROW:
+            difference = compare_checkpoints(records[MAIN_ROWS[0][1]]["checkpoint"], record["checkpoint"])
+        if pdm:
+            record = same_planner_scores(record, records[MAIN_ROWS[0][1]]) if difference and difference.identical \
+                else with_test_pdms(record, data_root, config.pdm.velocity_regulariser)
+        records[key] = record
         seconds[f"{label}: train + evaluate"] = time.perf_counter() - t
     print("[4/5] reference rows: expert, constant velocity")
     t = time.perf_counter()
@@ -246,7 +265,6 @@ def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, 
         figures = world_health_of_checkpoint(records[FLOW_ROW]["checkpoint"], data_root, "val",
                                              limit=HEALTH_SAMPLES, progress=False)
         health, nstar_changed = format_world_health(figures), figures.get("nstar_changed")
-    difference = compare_checkpoints(records[MAIN_ROWS[0][1]]["checkpoint"], records[FLOW_ROW]["checkpoint"])
     identity = identity_lines(MAIN_ROWS, records, difference, checkpoint_world(records[FLOW_ROW]["checkpoint"]),
                               nstar_changed)
     seconds["report, pictures and world-model health"] = time.perf_counter() - t
