@@ -95,7 +95,9 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     """Print dataset statistics and write a contact sheet."""
     from dynflowdrive.viz.inspect import inspect_dataset
 
-    text, _ = inspect_dataset(args.data, args.png, args.sample, _config(args).data, overwrite=args.overwrite)
+    config = _config(args)
+    root = args.data if args.data is not None else Path(config.data.path)
+    text, _ = inspect_dataset(root, args.png, args.sample, config.data, overwrite=args.overwrite)
     print(text)
     return 0
 
@@ -105,6 +107,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     from dynflowdrive.data.sources import check_pretrained, data_location, data_source_of, open_split
     from dynflowdrive.train.loop import train
 
+    if args.resume:
+        _as_stored(args)
     composed = _composed(args)
     root = data_location(composed.config, args.data)
     if composed.prepare:  # the scale trains on a trunk donor or an ego-status MLP: built (or read) first
@@ -124,6 +128,21 @@ def cmd_train(args: argparse.Namespace) -> int:
     if rank_zero_only.rank == 0:  # under DDP every process returns here
         print(f"checkpoint: {weights}")
     return 0
+
+
+def _as_stored(args: argparse.Namespace) -> None:
+    """``train --resume`` told neither ``--config`` nor GROUP=NAME words continues the run as it was made: from
+    its resolved ``OUT/config.yaml`` (section.key words set values over it) and, without ``--data``, on the data
+    its record names; so `dynflowdrive train --resume --out OUT`, as an interrupt prints it, is the whole command."""
+    from dynflowdrive.compose import split_overrides
+    from dynflowdrive.train.run_folder import CONFIG_FILE, read_run
+
+    stored = Path(args.out) / CONFIG_FILE
+    if args.config is not None or split_overrides(args.overrides)[0] or not stored.is_file():
+        return
+    args.config = stored
+    if args.data is None and (read_run(Path(args.out)) or {}).get("data"):
+        args.data = Path(read_run(Path(args.out))["data"])
 
 
 def _planner_fn(args: argparse.Namespace):
@@ -367,7 +386,7 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     """The closed-loop reference rows: every planner driven on the test split, in log and reactive traffic."""
     from dynflowdrive.data.sources import open_split
     from dynflowdrive.experiments.closed_loop import check_ego_mlp, closed_loop_suite
-    from dynflowdrive.io.outputs import claim_folder
+    from dynflowdrive.io.outputs import check_folder_output, claim_folder, is_own_output
 
     if not args.runs.is_dir():
         raise UserError(f"--runs {args.runs}: no such folder (the seed runs, RUNS/VARIANT/seedN, e.g. "
@@ -380,11 +399,14 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     dataset = open_split(config, "test", args.data)
     results = args.results if args.results is not None else args.out
     tables = {"closed_loop.md": "table", "closed_loop.json": "table"}
-    claim_folder(args.out, "closed-loop", args.overwrite, "closed-loop episodes",
-                 writes=tables if results == args.out else None)
+    claims = [(args.out, "closed-loop episodes", "--out", (), tables if results == args.out else None)]
     if results != args.out:
-        claim_folder(results, "closed-loop", args.overwrite, "the closed-loop table", flag="--results",
-                     legacy=("summary.json", "closed_loop.json"), writes=tables)
+        claims.append((results, "the closed-loop table", "--results", ("summary.json", "closed_loop.json"), tables))
+    for folder, what, flag, legacy, writes in claims:  # both are checked before either is made
+        check_folder_output(folder, lambda path, names=legacy: is_own_output(path, names), args.overwrite, what,
+                            flag, writes)
+    for folder, what, flag, legacy, writes in claims:
+        claim_folder(folder, "closed-loop", args.overwrite, what, flag, legacy, writes)
     path = closed_loop_suite(dataset, config, args.runs, ego_mlp, args.out, results, seeds=args.seeds,
                              seconds=args.seconds, scenes=args.scenes, videos=args.videos, progress=not args.quiet)
     print(path.read_text())
@@ -483,8 +505,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_generate)
 
     p = sub.add_parser("inspect", help="statistics and a contact sheet of a dataset")
-    p.add_argument("data", type=Path, help="dataset folder")
     config_args(p)
+    p.add_argument("--data", type=Path, default=None, help="dataset folder (default: data.path of the config)")
     p.add_argument("--png", type=Path, default=None, help="contact sheet path (default: DATA/inspect.png)")
     p.add_argument("--sample", type=NONNEGATIVE, default=None, help="index of the train sample to show")
     p.add_argument("--overwrite", action="store_true", help="replace a --png file dynflowdrive did not write")
@@ -499,7 +521,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", type=Path, default=None, help="dataset folder (default: data.path of the config)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out from checkpoints/resume.safetensors (weights, optimiser, "
-                        "schedule, RNG states, data position)")
+                        "schedule, RNG states, data position); without --config and GROUP=NAME words, with the "
+                        "run's config.yaml (section.key words over it) and, without --data, its data")
     p.add_argument("--overwrite", action="store_true",
                    help="start anew in an --out that holds a run (the files its run.json lists are removed, "
                         "nothing else) or other files (kept)")

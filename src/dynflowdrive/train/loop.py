@@ -19,11 +19,15 @@ More processes are a config change: ``train.devices`` x ``train.num_nodes`` proc
 
 from __future__ import annotations
 
+import logging
 import math
+import shlex
 import signal
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import lightning as L
 import torch
@@ -52,6 +56,7 @@ from dynflowdrive.train.run_folder import (
     input_spec,
     is_global_rank_zero,
     write_resolved_config,
+    write_run,
 )
 
 BEST_METRIC = "val/l2"
@@ -60,6 +65,35 @@ BEST_METRIC = "val/l2"
 def uses_gpu(train: TrainConfig) -> bool:
     """Whether the Trainer will run on a GPU."""
     return train.accelerator != "cpu" and torch.cuda.is_available()
+
+
+def check_accelerator(train: TrainConfig) -> None:
+    """Refuse ``train.accelerator`` / ``train.devices`` that this machine cannot give, before any work.
+
+    Raises:
+        UserError: one line naming the field, what it asks for and what the machine has.
+    """
+    gpus = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    if train.accelerator == "gpu" and gpus == 0:
+        raise UserError("train.accelerator=gpu: torch sees no CUDA GPU on this machine (torch.cuda.is_available() "
+                        "is False); use train.accelerator=cpu or auto")
+    if (train.accelerator == "gpu" or (train.accelerator == "auto" and gpus)) and train.devices > gpus:
+        raise UserError(f"train.devices={train.devices}: this machine has {gpus} CUDA GPU(s); set train.devices "
+                        f"to at most {gpus} (or train.accelerator=cpu for that many CPU processes)")
+
+
+@contextmanager
+def lightning_notes(shown: bool) -> Iterator[None]:
+    """Lightning's info lines (the accelerator banner, its tips, "Restoring states ...") shown or not; its
+    warnings always are."""
+    logger = logging.getLogger("lightning.pytorch")
+    level = logger.level
+    if not shown:
+        logger.setLevel(logging.WARNING)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
 
 
 def resolve_precision(train: TrainConfig) -> str:
@@ -157,6 +191,7 @@ def train(config: Config, out_dir: str | Path, data_train: Dataset, data_val: Da
     """
     out_dir = Path(out_dir)
     check_world_model(config)  # a config error before the run folder is claimed
+    check_accelerator(config.train)
     if len(data_train) == 0:
         raise UserError(f"{getattr(data_train, 'root', 'the training data')}: the train split holds no samples; "
                         "generate or prepare a dataset with train scenes")
@@ -167,7 +202,10 @@ def train(config: Config, out_dir: str | Path, data_train: Dataset, data_val: Da
             check_resumed_files(out_dir, config)
         start()
         if is_global_rank_zero():
-            write_resolved_config(out_dir, config, getattr(data_train, "root", None))
+            root = getattr(data_train, "root", None)
+            write_resolved_config(out_dir, config, root)
+            if root is not None:  # `train --resume --out OUT` reads it (and config.yaml) when not told otherwise
+                write_run(out_dir, "running", data=str(Path(root).resolve()))
         return _fit(config, out_dir, data_train, data_val, verbose, callbacks, restored)
 
 
@@ -256,7 +294,23 @@ def _fit(config: Config, out_dir: Path, data_train: Dataset, data_val: Dataset |
     csv_rows = None if restored is None else read_csv_rows(out_dir / "csv" / "metrics.csv", restored["global_step"])
     state = ResumeState(resume_path, train_config.resume_every, sampler, train_config.batch_size, csv_rows)
     extra = [TQDMProgressBar(refresh_rate=config.train.log_every)] if verbose else []
-    trainer = L.Trainer(
+    with lightning_notes(verbose):
+        trainer = _trainer(config, out_dir, restored, [*stages, checkpoints, state, *extra, *callbacks], verbose)
+        _run_fit(trainer, module, train_loader, val_loader, restored, out_dir, getattr(data_train, "root", None))
+    weights = checkpoints.directory / "last.safetensors"
+    if not weights.is_file() and trainer.is_global_zero:
+        raise UserError(f"training in {out_dir} ended without a checkpoint (train.max_steps / train.max_epochs "
+                        "allow no step?)")
+    return weights
+
+
+def _trainer(config: Config, out_dir: Path, restored: dict | None, callbacks: list[L.Callback],
+             verbose: bool) -> L.Trainer:
+    """The Lightning Trainer of a run; ``callbacks`` in the order they run (the PDM and refine stages before the
+    final write; state writes after last / best at epoch ends)."""
+    train_config = config.train
+    resume_path = out_dir / "checkpoints" / RESUME_FILE
+    return L.Trainer(
         default_root_dir=out_dir,
         accelerator=config.train.accelerator,
         devices=train_config.devices,
@@ -271,14 +325,19 @@ def _fit(config: Config, out_dir: Path, data_train: Dataset, data_val: Dataset |
         gradient_clip_algorithm="norm",
         logger=[TensorBoardLogger(out_dir, name="tensorboard", version=""),
                 CSVLogger(out_dir, name="csv", version="")],
-        # the PDM and refine stages before the final write; state writes after last / best at epoch ends
-        callbacks=[*stages, checkpoints, state, *extra, *callbacks],
+        callbacks=callbacks,
         enable_checkpointing=False,  # Lightning's checkpoints are pickles; ours are safetensors
         enable_progress_bar=verbose,
         enable_model_summary=verbose,
         log_every_n_steps=config.train.log_every,
         check_val_every_n_epoch=config.train.val_every,
     )
+
+
+def _run_fit(trainer: L.Trainer, module: PlannerModule, train_loader: Any, val_loader: Any, restored: dict | None,
+             out_dir: Path, data: Path | str | None) -> None:
+    """``trainer.fit``, a Ctrl-C turned into :class:`Interrupted` whose message is the command that goes on."""
+    resume_path = out_dir / "checkpoints" / RESUME_FILE
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*LeafSpec.*", category=FutureWarning)
         warnings.filterwarnings("ignore", message=r"Found \d+ module\(s\) in eval mode")  # the frozen VAE, on purpose
@@ -291,14 +350,12 @@ def _fit(config: Config, out_dir: Path, data_train: Dataset, data_val: Dataset |
             if trainer.state.status != TrainerStatus.INTERRUPTED:
                 raise
             signal.signal(signal.SIGINT, signal.default_int_handler)  # Lightning ignores it from then on
-            if not resume_path.is_file():
+            if not resume_path.is_file():  # the run's resolved config and data start it again
+                again = ["dynflowdrive", "train", "--overwrite", "--config", str(out_dir / CONFIG_FILE),
+                         *(["--data", str(data)] if data is not None else []), "--out", str(out_dir)]
                 raise Interrupted(f"interrupted at step {trainer.global_step}, before any resume state was written; "
-                                  f"start again with `dynflowdrive train --overwrite --out {out_dir}`") from None
-            raise Interrupted(f"interrupted at step {trainer.global_step}; continue with `dynflowdrive train --resume "
-                              f"--out {out_dir}` (from its last resume state)") from None
-    weights = checkpoints.directory / "last.safetensors"
-    if not weights.is_file() and trainer.is_global_zero:
-        raise UserError(f"training in {out_dir} ended without a checkpoint (train.max_steps / train.max_epochs "
-                        "allow no step?)")
-    return weights
+                                  f"start again with `{shlex.join(again)}`") from None
+            go_on = shlex.join(["dynflowdrive", "train", "--resume", "--out", str(out_dir)])
+            raise Interrupted(f"interrupted at step {trainer.global_step}; continue with `{go_on}` (from its last "
+                              "resume state)") from None
 

@@ -7,14 +7,19 @@ safetensors tensors; everything else is JSON in the file's header (``state``), w
 (``sha256``). Nothing is pickled: Lightning's own ``.ckpt`` files are pickles, so :class:`SafetensorsCheckpointIO`
 replaces Lightning's checkpoint IO and the Trainer never writes or reads one.
 
-The state is written every ``train.resume_every`` optimiser steps (mid-epoch) and at every epoch end (after
-validation and ``last`` / ``best``), each time through a temporary file and a rename, so a crash at any
-moment leaves the previous state or the new one. ``dynflowdrive train --resume`` hands it to
-``Trainer.fit(ckpt_path=...)``; :class:`ResumeState` then puts the sampler at the saved position, restores the
-RNG states when training starts (after Lightning's sanity check, which draws random numbers too) and
-rewrites ``csv/metrics.csv`` up to the saved step. A resumed run on the same machine therefore repeats the
-uninterrupted one bit for bit (tests/test_reliability.py). Under DDP the state is rank 0's: every rank is
-seeded alike and draws alike, so rank 0's RNG state is every rank's.
+The state is taken every ``train.resume_every`` optimiser steps (mid-epoch) and at every epoch end (after
+validation and ``last`` / ``best``), and written through a temporary file and a rename, so a crash at any
+moment leaves the previous state or the new one. A mid-epoch state is taken at the end of its step and
+written at the start of the next batch: Lightning logs the CSV row of a step after the step's batch-end
+hooks, so only then does ``csv/metrics.csv`` on disk hold every row before the state (it is flushed first),
+whatever stops the run and wherever (Ctrl-C, SIGKILL, a crash); Ctrl-C during the flush and the write waits
+until both are done. ``dynflowdrive train --resume`` hands the state to ``Trainer.fit(ckpt_path=...)``;
+:class:`ResumeState` then puts the sampler at the saved position, restores the RNG states when training
+starts (after Lightning's sanity check, which draws random numbers too), rewrites ``csv/metrics.csv`` up to
+the saved step and sets the step its rows are logged under. A resumed run on the same machine therefore
+repeats the uninterrupted one bit for bit, its CSV byte for byte (tests/test_reliability.py,
+tests/test_resume_log.py). Under DDP the state is rank 0's: every rank is seeded alike and draws alike, so
+rank 0's RNG state is every rank's.
 
 A resume refuses a config that differs from the run's in anything but :data:`RESUMABLE_CHANGES`.
 """
@@ -27,6 +32,10 @@ import io
 import json
 import math
 import random
+import signal
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -199,9 +208,9 @@ def _csv_logger(trainer: L.Trainer) -> CSVLogger | None:
 def read_csv_rows(path: Path, before_step: int) -> list[dict[str, str]] | None:
     """The rows of a metrics CSV logged before optimiser step ``before_step`` (None without a file).
 
-    A state written at global step G is followed by the training row of step G - 1 (the step just taken;
-    Lightning logs it after the write and :class:`ResumeState` flushes it at the next batch), which is kept,
-    and by rows of steps >= G, which the resumed run logs again and are dropped.
+    A state of global step G is written after the CSV was flushed with every row up to step G - 1 (the step
+    just taken, and the validation row of an epoch end); rows of steps >= G, which the file may hold when the
+    run went on after the state, the resumed run logs again, and they are dropped.
     """
     if not path.is_file():
         return None
@@ -240,12 +249,30 @@ def _zero_current(progress: dict[str, Any]) -> None:
             _zero_current(value)
 
 
+@contextmanager
+def holding_ctrl_c() -> Iterator[None]:
+    """Hold a Ctrl-C (SIGINT) that arrives inside the block and deliver it when the block is done, so that a
+    write and what must precede it are never cut half-way. Outside the main thread (where no signal handler
+    can be set) the block runs as it is."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    received = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: received.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_DFL if previous is None else previous)
+        if received:
+            signal.raise_signal(signal.SIGINT)  # to the handler that was there: KeyboardInterrupt, as ever
+
+
 class ResumeState(L.Callback):
     """Writes the resume state and, when a run resumes, restores the data position, the RNG and the CSV log.
 
     Args:
         path: the resume state file.
-        every: optimiser steps between mid-epoch writes; 0 writes at epoch ends only.
+        every: optimiser steps between mid-epoch states; 0 writes at epoch ends only.
         sampler: the training sampler, put at the saved position on restore.
         global_batch: samples per optimiser step over all processes.
         csv_rows: on resume, the CSV rows logged up to the saved step, written back at the start of fit.
@@ -255,9 +282,10 @@ class ResumeState(L.Callback):
                  csv_rows: list[dict[str, str]] | None = None) -> None:
         self.path, self.every, self.sampler, self.global_batch = Path(path), every, sampler, global_batch
         self.csv_rows = csv_rows
-        self._position = (0, 0)  # (epoch, samples of it consumed) at the write in progress
-        self._flush = False  # the CSV row of a write's step is logged after it: flush at the next batch
+        self._position = (0, 0)  # (epoch, samples of it consumed) at the state being taken
+        self._pending: dict[str, Any] | None = None  # a mid-epoch state taken, written at the next batch's start
         self._rng: dict[str, Any] | None = None
+        self._restored = False  # the logging step is set at the first resumed batch
 
     @property
     def state_key(self) -> str:
@@ -266,31 +294,46 @@ class ResumeState(L.Callback):
 
     def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any,
                            batch_idx: int) -> None:
-        """Write every ``every`` steps, except after an epoch's last batch (the epoch end writes then)."""
+        """Take a state every ``every`` steps, except after an epoch's last batch (the epoch end writes then); it
+        is written once the step's CSV row is logged (:meth:`on_train_batch_start`)."""
         if self.every and trainer.global_step % self.every == 0 and batch_idx + 1 < trainer.num_training_batches:
-            self._write(trainer, trainer.current_epoch, (batch_idx + 1) * self.global_batch)
-
-    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        """Write after validation and last / best: the next epoch starts from its beginning."""
-        self._write(trainer, trainer.current_epoch + 1, 0)
+            self._position = (trainer.current_epoch, (batch_idx + 1) * self.global_batch)
+            checkpoint = trainer._checkpoint_connector.dump_checkpoint(weights_only=False)
+            # copies: the next optimiser step changes the weights and moments in place
+            self._pending = apply_to_tensors(checkpoint, lambda tensor: tensor.detach().clone())
 
     def on_train_batch_start(self, trainer: L.Trainer, pl_module: L.LightningModule, batch: Any,
                              batch_idx: int) -> None:
-        """Flush the CSV rows up to the last write's step, so that a crash keeps them."""
-        if self._flush:
-            self._save_csv(trainer)
-            self._flush = False
+        """Write the state taken at the last step (its CSV row is logged by now); on the first resumed batch, log
+        under the number of optimiser steps taken."""
+        if self._restored:
+            # Lightning's restart counts one step too many for its logging step when the state is an epoch
+            # end's and train.max_steps is set (every row after it read step + 1, measured); each batch of this
+            # package steps the optimiser once, so the logging step is the global step
+            trainer.fit_loop.epoch_loop._batches_that_stepped = trainer.global_step
+            self._restored = False
+        self._write_pending(trainer)
 
-    def _save_csv(self, trainer: L.Trainer) -> None:
-        logger = _csv_logger(trainer) if trainer.is_global_zero else None
-        if logger is not None:
-            logger.save()
+    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """Write after validation and last / best: the next epoch starts from its beginning."""
+        self._write_pending(trainer)
+        self._position = (trainer.current_epoch + 1, 0)
+        checkpoint = trainer._checkpoint_connector.dump_checkpoint(weights_only=False)
+        self._write(trainer, checkpoint)
 
-    def _write(self, trainer: L.Trainer, epoch: int, consumed: int) -> None:
-        self._position = (epoch, consumed)
-        self._save_csv(trainer)
-        trainer.save_checkpoint(self.path, weights_only=False)
-        self._flush = True
+    def _write_pending(self, trainer: L.Trainer) -> None:
+        if self._pending is not None:
+            checkpoint, self._pending = self._pending, None
+            self._write(trainer, checkpoint)
+
+    def _write(self, trainer: L.Trainer, checkpoint: dict[str, Any]) -> None:
+        """Flush the CSV rows logged so far, then write ``checkpoint`` (rank 0 writes; every rank waits)."""
+        with holding_ctrl_c():
+            logger = _csv_logger(trainer) if trainer.is_global_zero else None
+            if logger is not None:
+                logger.save()
+            trainer.strategy.save_checkpoint(checkpoint, self.path)
+            trainer.strategy.barrier("ResumeState.write")
 
     def on_save_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict[str, Any]) -> None:
         """Make an epoch-end state read as "epoch done, the next not begun" (:func:`as_epoch_boundary`)."""
@@ -298,7 +341,7 @@ class ResumeState(L.Callback):
             as_epoch_boundary(checkpoint["loops"]["fit_loop"])
 
     def state_dict(self) -> dict[str, Any]:
-        """The data position and the RNG states at the write in progress."""
+        """The data position and the RNG states at the state being taken."""
         epoch, consumed = self._position
         return {"epoch": epoch, "consumed": consumed, "rng": rng_state()}
 
@@ -306,6 +349,7 @@ class ResumeState(L.Callback):
         """Put the sampler at the saved position; keep the RNG states for :meth:`on_train_start`."""
         self.sampler.resume_at(state_dict["epoch"], state_dict["consumed"])
         self._rng = state_dict["rng"]
+        self._restored = True
 
     def on_fit_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         """Write the kept CSV rows back: Lightning's CSV writer deletes an existing metrics.csv when it starts."""
@@ -327,6 +371,20 @@ class ResumeState(L.Callback):
         if self._rng is not None:
             set_rng_state(self._rng)
             self._rng = None
+
+
+def apply_to_tensors(value: Any, function: Callable[[torch.Tensor], torch.Tensor]) -> Any:
+    """``value`` with ``function`` applied to every tensor in its nested dicts, lists and tuples."""
+    if isinstance(value, torch.Tensor):
+        return function(value)
+    if isinstance(value, dict):
+        return {key: apply_to_tensors(item, function) for key, item in value.items()}
+    if isinstance(value, list):
+        return [apply_to_tensors(item, function) for item in value]
+    if isinstance(value, tuple):
+        items = [apply_to_tensors(item, function) for item in value]
+        return type(value)(*items) if hasattr(value, "_fields") else tuple(items)
+    return value
 
 
 def check_resume_config(saved: dict[str, Any], config: Config, path: Path) -> None:
