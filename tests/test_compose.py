@@ -78,12 +78,14 @@ def test_every_group_lists_its_files():
     (["scale=huge"], r"^scale=huge: no such scale config; valid: converged, default, long, main, route, small, "
                      r"trunk, trunk_mlp$"),
     (["experiment=dynflowdrve"], r"^experiment=dynflowdrve: no such experiment config; valid: .*dynflowdrive, "),
-    (["train.lrr=1"], r"^command line: unknown key train.lrr \(valid keys of train: .*\blr\b"),
-    (["colour=red"], r"^command line: unknown key colour \(valid keys of the top level: "),
-    (["train.lr=${model.width}"], r"^command line: train.lr holds an interpolation '\$\{model.width\}'; a config is "
-                                  r"plain data"),
-    (["experiment=dynflowdrive", "world_model.num_steps=0"], r"experiment=dynflowdrive: world_model.num_steps must be "
-                                                             r">= 1, got 0$"),
+    (["train.lrr=1"], r"^override train.lrr=1: unknown key train.lrr \(valid keys of train: .*\blr\b"),
+    (["colour=red"], r"^override colour=red: unknown key colour \(valid keys of the top level: "),
+    (["train.lr=${model.width}"], r"^override train.lr=\$\{model.width\}: train.lr holds an interpolation "
+                                  r"'\$\{model.width\}'; a config is plain data"),
+    (["experiment=dynflowdrive", "world_model.num_steps=0"], r"^override world_model.num_steps=0: "
+                                                             r"world_model.num_steps must be >= 1, got 0$"),
+    (["experiment=dynflowdrive", "world_model.num_steps=1", "world_model.num_steps=0"],
+     r"^override world_model.num_steps=0: world_model.num_steps must be >= 1, got 0$"),
     (["train.lr"], r"override 'train.lr' must look like GROUP=NAME or section.key=value"),
 ])
 def test_a_wrong_word_is_one_line_naming_the_choices(words, message):

@@ -14,7 +14,10 @@ the fully resolved config, is such a file: training from it alone reproduces the
 
 Composition only: the result is mapped onto the dataclasses of :mod:`dynflowdrive.config`, whose unknown-key and
 range errors name the field, so a ``_target_`` class path is an unknown key, and an interpolation (``${...}``) is
-refused: a config is data and cannot run code.
+refused: a config is data and cannot run code. An error names where the wrong value came from: the file, the
+group words, or the command-line word (``override train.lr=abc: train.lr must be a number, got 'abc'``). Every
+YAML file is read refusing a key written twice (:class:`dynflowdrive.config.UniqueKeyLoader`): a user's file
+here, a group file through Hydra (whose loader refuses it too; the file is then read again to name both lines).
 """
 
 from __future__ import annotations
@@ -23,7 +26,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from dynflowdrive.config import Config, ConfigError, apply_overrides, config_from_dict, read_yaml
+import yaml
+
+from dynflowdrive.config import Config, ConfigError, config_from_dict, read_yaml, with_overrides
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 GROUPS = ("world", "world_model", "selection", "setting", "scale", "experiment")
@@ -120,6 +125,8 @@ def _hydra(groups: list[str], config_dirs: tuple[Path, ...]) -> tuple[dict, dict
                           f"{', '.join(options(group, config_dirs))}") from None
     except (HydraException, OmegaConfBaseException) as error:
         raise ConfigError(str(error).splitlines()[0]) from None
+    except yaml.YAMLError as error:  # a group file: a key written twice (Hydra's loader refuses it), bad syntax
+        raise _group_file_error(error) from None
     finally:
         GlobalHydra.instance().clear()
     choices = {group: OmegaConf.select(composed, f"hydra.runtime.choices.{group}") for group in GROUPS}
@@ -128,27 +135,55 @@ def _hydra(groups: list[str], config_dirs: tuple[Path, ...]) -> tuple[dict, dict
     return data, choices
 
 
-def compose_dict(overrides: list[str] | tuple[str, ...] = (), config_file: str | Path | None = None,
-                 config_dirs: tuple[Path, ...] = ()) -> tuple[dict, dict[str, str | None]]:
-    """The composed config as plain data (with its ``prepare`` section) and the group choices.
+def _group_file_error(error: yaml.YAMLError) -> ConfigError:
+    """The one-line error of a group file Hydra could not read: the file read again by the package's loader,
+    which names a key written twice by both its lines."""
+    mark = getattr(error, "problem_mark", None)
+    name = getattr(mark, "name", None)
+    if name and Path(name).is_file():
+        try:
+            read_yaml(name)
+        except ConfigError as named:
+            return named
+    where = f"{name}:{mark.line + 1}" if mark is not None and name else "a group file"
+    return ConfigError(f"{where}: {getattr(error, 'problem', None) or str(error).splitlines()[0]}")
 
-    Raises:
-        ConfigError: one line naming the group, file or field that is wrong.
-    """
+
+def _layers(overrides: list[str] | tuple[str, ...], config_file: str | Path | None,
+            config_dirs: tuple[Path, ...]) -> tuple[dict, list[str], dict[str, str | None], str]:
+    """(the groups composed with ``config_file`` over them, the section.key=value words, the group choices,
+    where the first came from as errors name it: the file, the group words or "command line")."""
     groups, values = split_overrides(overrides)
     top: dict = {}
-    where = "command line"
+    where = " ".join(groups) or "command line"
     if config_file is not None:
         where = str(config_file)
         top = read_yaml(config_file)
         groups = [*_file_defaults(top, where), *groups]
     data, choices = _hydra(groups, tuple(config_dirs))
-    try:
-        data = apply_overrides(_merge(data, top), values)
-        _refuse_interpolation(data, "")
-    except ConfigError as error:
-        raise ConfigError(f"{where}: {error}") from None
-    return data, choices
+    return _merge(data, top), values, choices, where
+
+
+def _plain(data: dict) -> dict:
+    _refuse_interpolation(data, "")
+    return data
+
+
+def compose_dict(overrides: list[str] | tuple[str, ...] = (), config_file: str | Path | None = None,
+                 config_dirs: tuple[Path, ...] = ()) -> tuple[dict, dict[str, str | None]]:
+    """The composed config as plain data (with its ``prepare`` section) and the group choices.
+
+    Raises:
+        ConfigError: one line naming the group, file, command-line word or field that is wrong.
+    """
+    base, values, choices, where = _layers(overrides, config_file, config_dirs)
+    return with_overrides(base, values, where, _plain), choices
+
+
+def _validated(data: dict) -> tuple[Config, dict[str, dict[str, Any]]]:
+    data = dict(_plain(data))
+    prepare = data.pop(PREPARE, None) or {}
+    return config_from_dict(data), prepare
 
 
 def compose(overrides: list[str] | tuple[str, ...] = (), config_file: str | Path | None = None,
@@ -156,15 +191,11 @@ def compose(overrides: list[str] | tuple[str, ...] = (), config_file: str | Path
     """Compose, validate and return a run's config (see the module docstring).
 
     Raises:
-        ConfigError: one line naming the group, file or field that is wrong.
+        ConfigError: one line naming the group, file, command-line word or field that is wrong.
     """
-    data, choices = compose_dict(overrides, config_file, config_dirs)
-    prepare = data.pop(PREPARE, None) or {}
-    where = str(config_file) if config_file is not None else " ".join(split_overrides(overrides)[0]) or "command line"
-    try:
-        return Composed(config_from_dict(data), choices, prepare, where)
-    except ConfigError as error:
-        raise ConfigError(f"{where}: {error}") from None
+    base, values, choices, where = _layers(overrides, config_file, config_dirs)
+    config, prepare = with_overrides(base, values, where, _validated)
+    return Composed(config, choices, prepare, where)
 
 
 def compose_config(overrides: list[str] | tuple[str, ...] = (), config_file: str | Path | None = None,

@@ -1,9 +1,11 @@
 """Typed configs: frozen dataclasses with defaults in code, YAML files hold only what differs.
 
-YAML is read with a safe loader and mapped field by field onto the dataclasses. Unknown keys, wrong
-types and out-of-range values raise :class:`ConfigError` naming the file and the dotted field, e.g.
-``my.yaml: world.image_height must be >= 16, got 8``. A config cannot run code. The YAML groups shipped in
-``dynflowdrive/configs`` are composed onto these dataclasses by :mod:`dynflowdrive.compose`.
+YAML is read with a safe loader that refuses a key written twice in one mapping (:class:`UniqueKeyLoader`;
+YAML itself keeps the last and drops the first in silence) and mapped field by field onto the dataclasses.
+Unknown keys, wrong types and out-of-range values raise :class:`ConfigError` naming the file and the dotted
+field, e.g. ``my.yaml: world.image_height must be >= 16, got 8``, or the command-line word that brought the
+value: ``override train.lr=abc: train.lr must be a number, got 'abc'``. A config cannot run code. The YAML
+groups shipped in ``dynflowdrive/configs`` are composed onto these dataclasses by :mod:`dynflowdrive.compose`.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import dataclasses
 import math
 import types
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -658,44 +661,151 @@ def config_to_dict(config: Any) -> dict:
 
 def _parse_override(text: str) -> tuple[list[str], Any]:
     if "=" not in text:
-        raise ConfigError(f"override {text!r} must look like section.key=value")
+        raise ConfigError("must look like section.key=value")
     key, raw = text.split("=", 1)
-    value = yaml.safe_load(raw) if raw.strip() else ""
+    value = load_yaml(raw, "the value", lines=False) if raw.strip() else ""
     return key.strip().split("."), value
 
 
 def apply_overrides(data: dict, overrides: list[str]) -> dict:
-    """Set ``section.key=value`` overrides (values parsed as YAML scalars or lists) on plain data."""
+    """Set ``section.key=value`` overrides (values parsed as YAML scalars or lists) on plain data.
+
+    Raises:
+        ConfigError: ``override WORD: ...`` for a word that is not ``section.key=value`` or whose value is not
+            YAML, or that sets a key below a value.
+    """
     data = _deep_copy(data)
     for text in overrides:
-        path, value = _parse_override(text)
-        node = data
-        for part in path[:-1]:
-            node = node.setdefault(part, {})
-            if not isinstance(node, dict):
-                raise ConfigError(f"override {text!r}: {part} is not a section")
+        try:
+            path, value = _parse_override(text)
+            node = data
+            for part in path[:-1]:
+                node = node.setdefault(part, {})
+                if not isinstance(node, dict):
+                    raise ConfigError(f"{part} is not a section")
+        except ConfigError as error:
+            raise ConfigError(f"override {text}: {error}") from None
         node[path[-1]] = value
     return data
+
+
+def with_overrides(base: dict, overrides: list[str], where: str, build: Callable[[dict], Any]) -> Any:
+    """``build(base with overrides)``; an error names what brought the wrong value: the override word whose
+    value it is (``override train.lr=abc: ...``), else ``where`` (the file or the group words of ``base``).
+
+    The words are tried one at a time only once the whole fails: the first whose addition gives the same error
+    is named; when ``base`` alone gives it, ``where`` is.
+    """
+    try:
+        return build(apply_overrides(base, overrides))
+    except ConfigError as error:
+        message = str(error)
+    if message.startswith("override "):  # a word that cannot be applied names itself
+        raise ConfigError(message)
+    for count in range(len(overrides) + 1):
+        try:
+            build(apply_overrides(base, overrides[:count]))
+        except ConfigError as error:
+            if str(error) == message:
+                raise ConfigError(f"override {overrides[count - 1]}: {message}" if count else
+                                  f"{where}: {message}") from None
+    raise ConfigError(f"{where}: {message}")
 
 
 def _deep_copy(data: dict) -> dict:
     return {k: _deep_copy(v) if isinstance(v, dict) else v for k, v in data.items()}
 
 
+class DuplicateKeyError(yaml.constructor.ConstructorError):
+    """A mapping of a YAML document holds one key twice; ``key`` is its dotted name, ``first`` and ``again``
+    the marks (line, column) of the two."""
+
+    def __init__(self, key: str, first: yaml.Mark, again: yaml.Mark) -> None:
+        super().__init__(None, None, f"duplicate key {key} (first at line {first.line + 1})", again)
+        self.key, self.first, self.again = key, first, again
+
+
+class UniqueKeyLoader(yaml.SafeLoader):
+    """The safe loader, refusing a key written twice in one mapping at any depth (``train:`` twice, or ``lr:``
+    twice in one section): plain YAML keeps the last value and drops the first without a word.
+
+    Raises:
+        DuplicateKeyError: naming the dotted key and both lines.
+    """
+
+    def construct_document(self, node: yaml.Node) -> Any:
+        """Check ``node`` for a key written twice, then construct it as the safe loader does."""
+        _refuse_duplicate_keys(node, "", set())
+        return super().construct_document(node)
+
+
+def _refuse_duplicate_keys(node: yaml.Node, prefix: str, seen: set[int]) -> None:
+    if id(node) in seen:  # an alias: already checked
+        return
+    seen.add(id(node))
+    if isinstance(node, yaml.MappingNode):
+        first: dict[str, yaml.Mark] = {}
+        for key_node, value_node in node.value:
+            name = prefix
+            if isinstance(key_node, yaml.ScalarNode) and key_node.tag != "tag:yaml.org,2002:merge":
+                name = f"{prefix}.{key_node.value}" if prefix else str(key_node.value)
+                if key_node.value in first:
+                    raise DuplicateKeyError(name, first[key_node.value], key_node.start_mark)
+                first[key_node.value] = key_node.start_mark
+            _refuse_duplicate_keys(value_node, name, seen)
+    elif isinstance(node, yaml.SequenceNode):
+        for index, item in enumerate(node.value):
+            _refuse_duplicate_keys(item, f"{prefix}[{index}]", seen)
+
+
+def load_yaml(text: str, where: str, lines: bool = True) -> Any:
+    """The data of one YAML document, read by :class:`UniqueKeyLoader`.
+
+    Args:
+        text: the document.
+        where: what the errors name (a file's path, ``the value``).
+        lines: name places as ``where:LINE`` (a file), else by column only (a command-line value).
+    Raises:
+        ConfigError: one line: a key written twice (naming both lines), a syntax error, a tag that would run code.
+    """
+    try:
+        return yaml.load(text, Loader=UniqueKeyLoader)  # a safe loader: no tag runs code
+    except DuplicateKeyError as error:
+        if lines:
+            raise ConfigError(f"{where}:{error.again.line + 1}: {error.key} is written twice, first at "
+                              f"{where}:{error.first.line + 1}; YAML would keep only the last: write it once") from None
+        raise ConfigError(f"{where} writes {error.key} twice (columns {error.first.column + 1} and "
+                          f"{error.again.column + 1}); write it once") from None
+    except yaml.YAMLError as error:
+        mark = getattr(error, "problem_mark", None)
+        problem = getattr(error, "problem", None) or str(error).splitlines()[0]
+        if lines:
+            at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+            raise ConfigError(f"{where}: YAML syntax error{at}: {problem}") from None
+        at = f" at column {mark.column + 1}" if mark else ""
+        raise ConfigError(f"YAML syntax error in {where}{at}: {problem}") from None
+
+
 def read_yaml(path: str | Path) -> dict:
-    """Read a YAML mapping with the safe loader; errors name the file."""
+    """Read a YAML mapping with :class:`UniqueKeyLoader`; errors name the file (and its lines).
+
+    Raises:
+        ConfigError: one line: no such file, a folder, unreadable, a key written twice, a syntax error, not a
+            mapping.
+    """
     path = Path(path)
     try:
         text = path.read_text()
     except FileNotFoundError:
         raise ConfigError(f"{path}: config file not found") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as error:
-        mark = getattr(error, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        problem = getattr(error, "problem", None) or str(error).splitlines()[0]
-        raise ConfigError(f"{path}: YAML syntax error{where}: {problem}") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a folder; a YAML config file was expected") from None
+    except PermissionError:
+        raise ConfigError(f"{path}: cannot be read (permission denied); a readable YAML config file was "
+                          "expected") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: is not a text file; a YAML config file was expected") from None
+    data = load_yaml(text, str(path))
     if data is None:
         return {}
     if not isinstance(data, dict):
@@ -710,12 +820,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
         ConfigError: one line naming the file and the dotted field that is wrong.
     """
     data = read_yaml(path) if path is not None else {}
-    where = str(path) if path is not None else "defaults"
-    try:
-        data = apply_overrides(data, list(overrides))
-        return config_from_dict(data)
-    except ConfigError as error:
-        raise ConfigError(f"{where}: {error}") from None
+    return with_overrides(data, list(overrides), str(path) if path is not None else "defaults", config_from_dict)
 
 
 # --------------------------------------------------------------------------------------------------

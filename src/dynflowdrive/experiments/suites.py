@@ -16,10 +16,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
-
 from dynflowdrive.compose import CONFIG_DIR, Composed, compose, options
-from dynflowdrive.config import Config, PdmConfig
+from dynflowdrive.config import Config, PdmConfig, read_yaml
 from dynflowdrive.errors import UserError
 
 SUITES_FILE = CONFIG_DIR / "suites.yaml"
@@ -65,7 +63,7 @@ def read_suites(path: Path = SUITES_FILE) -> tuple[dict[str, tuple[Table, ...]],
     Raises:
         UserError: a row names no experiment config, or a suite names no table.
     """
-    data = yaml.safe_load(path.read_text())
+    data = read_yaml(path)  # a key written twice is refused, naming both lines
     tables = {}
     for name, entry in data["tables"].items():
         rows = tuple((str(label), str(key)) for label, key in entry["rows"])
