@@ -1,8 +1,9 @@
-"""The `dynflowdrive` command. Each subcommand parses arguments, loads and validates the config and
-calls one library function. Heavy imports happen inside the subcommands so that `--help` is instant.
+"""The `dynflowdrive` command: generate the synthetic world, train, evaluate and drive planners, and run the
+studies. Each command composes its config (the package's groups, --config, GROUP=NAME and section.key=value
+words), validates it and calls one library function.
 
-Errors in the user's input (config, data, checkpoint) print one line and exit with status 2; `--debug`
-shows the traceback instead.
+Heavy imports happen inside the subcommands so that `--help` is instant. Errors in the user's input (config,
+data, checkpoint, a path) print one line and exit with status 2; `--debug` shows the traceback instead.
 """
 
 from __future__ import annotations
@@ -246,13 +247,14 @@ def cmd_pretrain_vae(args: argparse.Namespace) -> int:
     """Pretrain the small world VAE on a dataset's camera images."""
     from dynflowdrive.data.sources import held_by
     from dynflowdrive.io.outputs import claim_folder
-    from dynflowdrive.train.pretrain_vae import METRICS_NAME, VAE_FILES, pretrain_vae
+    from dynflowdrive.train.pretrain_vae import METRICS_NAME, VAE_FILES, CameraImages, pretrain_vae
 
     config = _config(args)
     if held_by(args.data) == "nuscenes":
         raise UserError(f"{args.data}: holds a prepared nuScenes cache; pretrain-vae trains the small VAE on the "
                         "synthetic world's images: on nuScenes point world_model.vae_path at a pretrained "
                         "AutoencoderKL (e.g. an SD VAE)")
+    CameraImages(args.data, "train")  # the data is checked before --out is made
     claim_folder(args.out, "pretrain-vae", args.overwrite, "a VAE", legacy=(METRICS_NAME,), writes=VAE_FILES)
     metrics = pretrain_vae(args.data, args.out, config.vae, seed=config.seed, progress=True)
     figures = ", ".join(f"{k} {v:.4g}" for k, v in metrics.items() if isinstance(v, float))
@@ -469,7 +471,7 @@ def build_parser() -> argparse.ArgumentParser:
     from dynflowdrive.compose import GROUPS, options  # the option lists: the files of the package's groups
     from dynflowdrive.experiments.suites import SUITES
 
-    parser = Parser(prog="dynflowdrive", description=__doc__.splitlines()[0])
+    parser = Parser(prog="dynflowdrive", description=" ".join(__doc__.split("\n\n")[0].split()))
     parser.add_argument("--version", action="version", version=f"dynflowdrive {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks for errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -751,6 +753,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # the command as given, for the tables it writes
     try:
         return args.func(args)
     except KeyboardInterrupt as interrupt:  # Interrupted says what to do next
@@ -762,8 +765,45 @@ def main(argv: list[str] | None = None) -> int:
     except (UserError, OSError) as error:
         if args.debug or not (isinstance(error, UserError) or error.filename is not None):
             raise
-        print(f"error: {one_line(error)}", file=sys.stderr)
+        print(f"error: {one_line(error) if isinstance(error, UserError) else os_error_line(error, args)}",
+              file=sys.stderr)
         return 2
+
+
+OUTPUTS = ("out", "results", "png", "save_predictions", "prepared")  # the options that name what is written
+
+
+def os_error_line(error: OSError, args: argparse.Namespace) -> str:
+    """An operating-system error about a path on one line: the option that named the path (or the path), what
+    the system said, and what was expected there."""
+    path = Path(error.filename)
+    option = _option_of(path, args)
+    reason = (error.strerror or str(error)).lower()
+    if isinstance(error, IsADirectoryError):
+        expected = "a file was expected there, not a folder"
+    elif isinstance(error, NotADirectoryError):
+        expected = "a folder was expected there, and a part of the path is a file"
+    elif option is not None and option[0] in OUTPUTS:
+        expected = "a path where dynflowdrive can create and write files was expected"
+    else:
+        expected = "an existing, readable file or folder was expected"
+    if option is None:
+        return f"{path}: {reason}; {expected}"
+    name, given = option
+    return f"--{name.replace('_', '-')} {given}: {reason}{'' if path == given else f' ({path})'}; {expected}"
+
+
+def _option_of(path: Path, args: argparse.Namespace) -> tuple[str, Path] | None:
+    """(the argument, its path) whose path ``path`` is, lies in, stands beside (its lock or staging file) or
+    holds (a folder the path needs)."""
+    given = [(name, Path(v)) for name, value in vars(args).items() if name != "argv"
+             for v in (value if isinstance(value, list) else [value]) if isinstance(v, Path)]
+    for test in (lambda v: path == v, lambda v: v in path.parents,
+                 lambda v: path.parent == v.parent and v.name in path.name, lambda v: path in v.parents):
+        found = [(name, v) for name, v in given if test(v)]
+        if found:
+            return found[0]
+    return None
 
 
 def one_line(error: BaseException) -> str:

@@ -583,10 +583,29 @@ def export_nuscenes(synthetic_dir: str | Path, out_dir: str | Path, version: str
     from dynflowdrive.io.outputs import check_folder_output, clean_stale_staging, output_lock
 
     root, out = Path(synthetic_dir), Path(out_dir)
+    check_nuscenes_rig(root, read_manifest(root))  # before --out is touched
     with output_lock(out):
         clean_stale_staging(out)
         check_folder_output(out, is_export, overwrite, "a nuScenes export", writes={EXPORT_RECORD: "export_record"})
         return _export(root, out, version, category_order, jpeg_quality, sweeps, can_bus, map_expansion, progress)
+
+
+def check_nuscenes_rig(root: Path, manifest: dict) -> None:
+    """Refuse a world whose cameras are not the six of the nuScenes rig: ``prepare-nuscenes`` reads every one of
+    them for every sample, so an export of another rig could not be prepared.
+
+    Raises:
+        DatasetError: one line naming the dataset, its rig and the config that gives the nuScenes one.
+    """
+    from dynflowdrive.geometry.cameras import PRESETS
+
+    world = manifest.get("world", {})
+    rig = world.get("cameras")
+    if rig != "nuscenes":
+        count = len(PRESETS[rig]) if rig in PRESETS else world.get("num_cameras")
+        raise DatasetError(f"{root}: its world has {count} camera(s) (world.cameras={rig}); a nuScenes export needs "
+                           f"the six of the nuScenes rig ({', '.join(PRESETS['nuscenes'])}), which prepare-nuscenes "
+                           "reads: generate the world with world.cameras=nuscenes")
 
 
 def export_files(path: Path) -> set[str]:
