@@ -9,8 +9,9 @@ import torch
 from PIL import Image
 
 from dynflowdrive.config import VaeConfig
+from dynflowdrive.io.kinds import MARKER, file_kind
 from dynflowdrive.model.world_features import encode_views, load_vae
-from dynflowdrive.train.pretrain_vae import METRICS_NAME, PNG_NAME, pretrain_vae
+from dynflowdrive.train.pretrain_vae import METRICS_NAME, PNG_NAME, VAE_FILES, pretrain_vae
 
 # 10 AdamW steps of 4 images at lr 1e-3 (seed 0) bring the preview MSE from about 0.28 to about 0.07;
 # the bound asks for a halving.
@@ -54,4 +55,9 @@ def test_saved_vae_loads_from_the_folder_with_unit_scaled_latents(pretrained, ti
     images = torch.from_numpy(SyntheticDataset(tiny_dataset[0], "train")[0].images.copy())[None]  # (1, V, 3, H, W)
     assert 0.5 < encode_views(vae, images).std().item() < 2.0
     assert json.loads((out / METRICS_NAME).read_text())["reconstruction_after"] == metrics["reconstruction_after"]
-    assert not [p.name for p in out.iterdir() if p.name.startswith(".")]  # no temporary files left
+    assert {p.name for p in out.iterdir()} == {*VAE_FILES, MARKER}  # no temporary files left
+
+
+def test_the_marker_records_each_file_of_the_vae_with_its_kind(pretrained):
+    out, _ = pretrained
+    assert {p.name: file_kind(p) for p in out.iterdir()} == {**VAE_FILES, MARKER: "marker"}

@@ -94,11 +94,13 @@ def inspect_dataset(root: str | Path, png: str | Path | None = None, sample_inde
     """Statistics of every split as text and data; writes the contact sheet PNG (default DIR/inspect.png).
 
     Raises:
-        UserError: ``sample_index`` is out of range, or ``png`` is a file dynflowdrive did not write (unless
-            ``overwrite``).
+        UserError: ``sample_index`` is out of range, or ``png`` is a file of another kind than a figure, or
+            one dynflowdrive did not write (unless ``overwrite``); checked before any statistics.
     """
     root = Path(root)
     manifest = read_manifest(root)
+    png = Path(png) if png is not None else root / "inspect.png"
+    check_file_output(png, "figure", overwrite, "--png")
     data = data or DataConfig()
     texts, stats = [], {}
     for split in manifest["splits"]:
@@ -115,8 +117,6 @@ def inspect_dataset(root: str | Path, png: str | Path | None = None, sample_inde
     if not 0 <= index < len(train):
         raise UserError(f"--sample must be in [0, {len(train) - 1}] (the {split} split of {root} holds "
                         f"{len(train)} samples), got {index}")
-    png = Path(png) if png is not None else root / "inspect.png"
-    check_file_output(png, "figure", overwrite, "--png")
     names = tuple(str(n) for n in train.scene(train.index[index][0]).log["camera_names"])
     contact_sheet(train[index], names, png, data.drivable_resolution)
     size = sum(r["bytes"] for r in manifest["files"].values())
