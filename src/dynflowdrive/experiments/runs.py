@@ -25,6 +25,7 @@ from dynflowdrive.experiments.suites import (
     variant_seeds,
 )
 from dynflowdrive.io.files import atomic_write_text
+from dynflowdrive.io.outputs import record_files
 from dynflowdrive.metrics.pdm_sim import VelocityRegulariser
 
 
@@ -163,6 +164,7 @@ def run_one(variant: Variant | str, seed: int, scale: str, data_root: Path, out:
                          "samples": metrics["samples"], **pdm_fields(metrics)}
     record["seconds"] = round(time.perf_counter() - start, 1)
     atomic_write_text(done, json.dumps(record, indent=1))
+    record_files(out, "ablate", {done.name: "run_metrics"})  # its kind, in the run folder's marker (io.kinds)
     return record
 
 
