@@ -216,7 +216,7 @@ def _drive_new(row: DriveRow, seed: int | None, traffic: str, dataset: Synthetic
     record = videos > 0 and traffic == "reactive" and row.key in VIDEO_ROWS and seed in (None, 0)
     options = DriveOptions(seconds=seconds, traffic=traffic, record=record)
     check_time_limit(dataset, options, REPLAN_STEPS * source.data.num_future if row.planner == "expert" else 0)
-    claim_folder(folder, "closed-loop", False, "closed-loop episodes")
+    claim_folder(folder, "closed-loop", False, "closed-loop episodes", writes={SUMMARY: "episodes"})
     header = {"format": FORMAT, "planner": name, "traffic": traffic, "seconds": seconds,
               "start_keyframe": options.start_keyframe, "seed": seed,
               "data": {"path": str(dataset.root), "split": dataset.split}, "weights": weights_record(checkpoint)}
