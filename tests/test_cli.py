@@ -25,7 +25,7 @@ def test_bad_config_is_one_line_and_status_2(tmp_path, capsys):
 
 
 def test_inspect_missing_data_is_one_line(tmp_path, capsys):
-    assert main(["inspect", str(tmp_path / "missing")]) == 2
+    assert main(["inspect", "--data", str(tmp_path / "missing")]) == 2
     assert "missing: dataset folder does not exist" in capsys.readouterr().err
 
 
@@ -36,7 +36,7 @@ def test_generate_then_cached_then_inspect(tmp_path, capsys):
     assert f"wrote {tmp_path / 'd'}" in capsys.readouterr().out
     assert main(args) == 0
     assert "already holds this dataset" in capsys.readouterr().out
-    assert main(["inspect", str(tmp_path / "d")]) == 0
+    assert main(["inspect", "--data", str(tmp_path / "d")]) == 0
     out = capsys.readouterr().out
     assert "[train] 1 scenes, 8 key frames" in out and (tmp_path / "d" / "inspect.png").stat().st_size > 10_000
 

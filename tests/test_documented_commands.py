@@ -245,7 +245,7 @@ def test_a_block_reads_as_a_shell_reads_it():
         "train", "scale=default", "train.max_steps=50", "train.max_steps=2"]
     assert shrunk(("dynflowdrive", "visualize", "--checkpoint", "c", "--out", "o")) == [
         "visualize", "--checkpoint", "c", "--out", "o", "--samples", "2"]
-    assert shrunk(("dynflowdrive", "inspect", "data/small")) == ["inspect", "data/small"]
+    assert shrunk(("dynflowdrive", "inspect", "--data", "data/small")) == ["inspect", "--data", "data/small"]
 
 
 def test_every_allowed_command_is_still_documented():

@@ -263,7 +263,7 @@ CASES: dict[str, Callable[[Path, Path, Path], Case]] = {
         ["generate", "--out", str(t / "d"), *GEN, *_config(t, "world:\n  scene_seconds: .inf\n")], 2,
         "world.yaml: world.scene_seconds must be a finite number, got inf", [t / "d"]),
     "inspect a sample out of range": lambda w, r, t: Case(
-        ["inspect", str(_copy(w, t / "data")), "--sample", "99999"], 2,
+        ["inspect", "--data", str(_copy(w, t / "data")), "--sample", "99999"], 2,
         "--sample must be in [0, 13] (the train split of", [t / "data"]),
     "stored images of another dtype": lambda w, r, t: Case(
         ["train", "--data", str(_float_images(w, t)), "--out", str(t / "out"), "--quiet", *RUN, "data.workers=1"],
@@ -320,9 +320,9 @@ def test_an_internal_fault_keeps_its_traceback_and_a_user_error_does_not(world, 
 
     monkeypatch.setattr(inspect, "inspect_dataset", broken)
     with pytest.raises(ValueError, match="an internal fault"):  # not exit 2: a bug shows as one
-        main(["inspect", str(world)])
+        main(["inspect", "--data", str(world)])
     monkeypatch.undo()
-    assert main(["inspect", str(world / "nowhere")]) == 2
+    assert main(["inspect", "--data", str(world / "nowhere")]) == 2
     assert "nowhere: dataset folder does not exist" in one_line_error(capsys)
 
 
