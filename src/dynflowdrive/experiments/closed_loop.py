@@ -4,7 +4,8 @@ Every row drives the test split's scenes in the loop, in log and in reactive tra
 logged future tracked by the LQR), constant velocity, the ego-status MLP, and the seed runs of vanilla and of
 DynFlowDrive in its recommended and its literal reading. Trained rows are paired over the suite's seeds (seed s:
 the same planner initialisation and data order, ``train/module.py``), so each is compared with vanilla seed by
-seed. Episodes land in ``OUT/TRAFFIC/ROW[/seedN]`` (resumable: a finished folder is read, not driven again);
+seed. Episodes land in ``OUT/TRAFFIC/ROW[/seedN]`` (resumable: a finished folder is read, not driven again, when
+it was driven with the same options and weights of the same SHA-256);
 the table goes to ``RESULTS/closed_loop.md`` and ``.json`` and a few GIFs to ``RESULTS/closed_loop/``.
 """
 

@@ -10,9 +10,10 @@ when the file lies in the run folder (the sidecar's folder or its parent: ``last
 directory, so a command run from another folder reads the same files. A folder (a ``save_pretrained`` VAE) is
 hashed over the files ``from_pretrained`` reads (:data:`VAE_FILES`).
 
-Readers check what they read: :func:`bound_path` gives a recorded file after checking its SHA-256 (the world
-weights and the VAE of ``world-health`` and ``visualize``), :func:`check_named_files` refuses a config whose files
-are not the recorded ones (a reused or resumed run). A mismatch is one line naming both files
+Readers check what they read: :func:`bound_path` gives a recorded file after checking its SHA-256 (the VAE of
+``world-health`` and ``visualize``), :func:`world_weights_of` checks the ``NAME.world.safetensors`` beside a
+checkpoint (whatever the checkpoint is named now) against the recorded SHA-256, :func:`check_named_files` refuses
+a config whose files are not the recorded ones (a reused or resumed run). A mismatch is one line naming both files
 (:class:`~dynflowdrive.errors.CheckpointError`). The planner itself holds its anchors, prior MLP and trunk, so
 inference reads none of these files. A sidecar written before files were bound has no ``files``: nothing is checked.
 """

@@ -31,7 +31,8 @@ FINITE_LOG_ARRAYS = ("ego", "boxes", "route", "intrinsics", "extrinsics")  # ego
 
 
 def check_scene(folder: Path, images: np.ndarray, log: dict[str, np.ndarray], world: dict) -> None:
-    """Refuse a stored scene whose camera images are not uint8 of the manifest's size or whose log holds NaN or inf.
+    """Refuse a stored scene whose log was not recorded at the manifest's timing and rig (:func:`check_timing`),
+    whose camera images are not uint8 of the manifest's size or whose log holds NaN or inf.
 
     Args:
         folder: the scene's folder (named in the message).
