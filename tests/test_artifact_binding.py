@@ -292,3 +292,18 @@ def test_a_missing_recorded_vae_is_named(run, tmp_path, monkeypatch):
     with pytest.raises(UserError, match=f"model.json: its run read the VAE .* {tmp_path / 'gone'}, which does not "
                                         "exist any more"):
         world_health_of_checkpoint(weights, run.root, limit=2, progress=False)
+
+
+def test_a_nuscenes_cache_manifest_that_contradicts_a_scenes_frames_is_refused(tmp_path):
+    from dynflowdrive.data.nuscenes.cache import check_frames
+
+    folder = tmp_path / "cache" / "train" / "scene-0001"
+    frames = {"offsets": np.zeros((3, 6, 2)), "gt_trajectory": np.zeros((3, 6, 3)), "agent_boxes": np.zeros((3, 8, 5)),
+              "route": np.zeros((3, 10, 2)), "drivable_area": np.zeros((3, 100, 100))}
+    settings = {"num_future": 6, "max_agents": 8, "route_points": 10, "drivable_cells": 100}
+    manifest = {"settings": settings, "scenes": {"scene-0001": {"samples": 3}}}
+    check_frames(folder, frames, manifest)  # as prepared
+    for field, edited in (("num_future", {**manifest, "settings": {**settings, "num_future": 8}}),
+                          ("samples", {**manifest, "scenes": {"scene-0001": {"samples": 4}}})):
+        with pytest.raises(DatasetError, match=f"cache/manifest.json: .*{field} is .*, .*scene-0001/frames.npz holds"):
+            check_frames(folder, frames, edited)
