@@ -32,7 +32,7 @@ from dynflowdrive import compose as composing
 from dynflowdrive.cli import main
 from dynflowdrive.data.synthetic.generate import generate_dataset
 from dynflowdrive.io.kinds import KINDS, MARKER, file_kind
-from dynflowdrive.io.outputs import record_files
+from dynflowdrive.io.outputs import claim_folder, record_files
 from dynflowdrive.train.pretrain_vae import VAE_FILES
 from tests.test_reliability import FLOW, TINY, WORLD
 
@@ -363,3 +363,19 @@ def test_a_marker_records_the_names_its_command_writes(tree):
     assert marker == {"format": "dynflowdrive-output-v1", "command": "drive", "files": {"summary.json": "episodes"}}
     suite = {p.name: file_kind(p) for p in (tree / "suite").iterdir()}
     assert suite.items() >= {"summary.json": "table", "tables.md": "table", MARKER: "marker"}.items()
+
+
+def test_folders_written_before_their_records_listed_files_are_still_read(tree, work):
+    run = work / "run"
+    shutil.copytree(tree / "run", run)
+    record = json.loads((run / "run.json").read_text())
+    listed = record.pop("files")
+    (run / "run.json").write_text(json.dumps(record))  # a run record of before: its files are the layout's
+    assert {rel: file_kind(run / rel) for rel in listed} == listed
+    vae = work / "vae"  # a VAE folder of before markers: its pretrain_vae.json marks it
+    vae.mkdir()
+    for name in ("config.json", "pretrain_vae.json"):
+        (vae / name).write_text("{}")
+    assert file_kind(vae / "config.json") is None
+    claim_folder(vae, "pretrain-vae", False, "a VAE", legacy=("pretrain_vae.json",), writes=VAE_FILES)
+    assert file_kind(vae / "config.json") == "vae" and file_kind(vae / MARKER) == "marker"

@@ -12,10 +12,11 @@ work (:class:`~dynflowdrive.errors.OutputError`, exit 2):
 
 A folder output is the command's own when its record says so: a dataset's ``manifest.json``, a nuScenes
 export's ``dynflowdrive_export.json``, a run's ``run.json`` (or a checkpoint sidecar), or the :data:`MARKER`
-that :func:`claim_folder` writes; writing into any other non-empty folder needs ``--overwrite``. The names a
-command writes there are checked like file outputs. Nothing else in the folder is touched: a command that
-replaces its output whole (:func:`staged_folder`) removes only the files its record lists and carries every
-other file over; ``train --overwrite`` removes only the files its run record lists.
+that :func:`claim_folder` writes; writing into any other non-empty folder needs ``--overwrite``. A file of
+another kind of the package's at a name the command writes there is refused, ``--overwrite`` or not.
+Nothing else in the folder is touched: a command that replaces its output whole (:func:`staged_folder`)
+removes only the files its record lists and carries every other file over; ``train --overwrite`` removes
+only the files its run record lists.
 
 A path that is the working directory or one of its parents is always refused: replacing it would pull the
 folder out from under the process. Writers hold :func:`output_lock` while they work, a lock file beside the
@@ -108,8 +109,9 @@ def check_folder_output(path: str | Path, own: Callable[[Path], bool], overwrite
         overwrite: the user passed ``--overwrite``: a folder of someone else's may be written too.
         what: what the command writes there, for the message (e.g. "a dataset").
         flag: the option that named the path.
-        writes: the files the command writes there (relative path -> kind), each checked as
-            :func:`check_file_output` checks a file output.
+        writes: the files the command writes there (relative path -> kind): one of another kind of the
+            package's is refused, ``overwrite`` or not (any other is the folder's to replace, in a folder of
+            the command's own or, with ``overwrite``, of someone else's).
     Returns:
         "new" (missing or empty), "own" (made by this package) or "foreign" (only with ``overwrite``).
     Raises:
@@ -125,8 +127,8 @@ def check_folder_output(path: str | Path, own: Callable[[Path], bool], overwrite
         held = f"a file of {describe(kind)} written by dynflowdrive" if kind else "a file"
         raise OutputError(f"{path}: is {held}, where {what} would go; {flag} names a folder, which never replaces "
                           f"a file: choose another {flag}")
-    for name, kind in (writes or {}).items():
-        check_file_output(path / name, kind, overwrite, f"{flag} {path}")
+    for name, kind in (writes or {}).items():  # another kind of the package's there is never replaced
+        check_file_output(path / name, kind, True, f"{flag} {path}")
     if not path.exists() or is_empty_folder(path):
         return "new"
     if own(path):
