@@ -372,6 +372,8 @@ def test_folders_written_before_their_records_listed_files_are_still_read(tree, 
     listed = record.pop("files")
     (run / "run.json").write_text(json.dumps(record))  # a run record of before: its files are the layout's
     assert {rel: file_kind(run / rel) for rel in listed} == listed
+    (run / "metrics.json").write_text(json.dumps({"variant": "vanilla", "seed": 0, "val": {}}))  # ablate's record
+    assert file_kind(run / "metrics.json") == "run_metrics"
     vae = work / "vae"  # a VAE folder of before markers: its pretrain_vae.json marks it
     vae.mkdir()
     for name in ("config.json", "pretrain_vae.json"):

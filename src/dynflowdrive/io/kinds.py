@@ -76,6 +76,7 @@ MARKER = ".dynflowdrive.json"  # an output folder's record (dynflowdrive.io.outp
 RUN_RECORD = "run.json"
 MANIFEST = "manifest.json"  # a synthetic dataset's or a nuScenes cache's
 EXPORT_RECORD = "dynflowdrive_export.json"
+SUITE_RECORD = "metrics.json"  # a suite's record of one of its runs, in the run's folder
 RUN_CONFIG_HEADER = "# The resolved config of this run."
 # the files a training run writes (relative path or pattern -> kind); run.json records those it wrote
 RUN_LAYOUT: dict[str, str] = {
@@ -203,7 +204,8 @@ def recorded_kind(path: Path) -> str | None:
 
 def records(folder: str | Path) -> dict[str, dict[str, str]]:
     """The records in ``folder`` and what each lists: record file name -> {relative path: kind}, the record
-    itself included. Records that list no files (written before they did) give the files of their layout."""
+    itself included. Records that list no files (written before they did) give the files of their layout, and a
+    run folder without a marker its suite's ``metrics.json``."""
     folder = Path(folder)
     found: dict[str, dict[str, str]] = {}
     marker = _json(folder / MARKER)
@@ -212,6 +214,9 @@ def records(folder: str | Path) -> dict[str, dict[str, str]]:
     run = _json(folder / RUN_RECORD)
     if run is not None and _of("json", run) == "run_record":
         found[RUN_RECORD] = {**(_listed(run) if "files" in run else run_files(folder)), RUN_RECORD: "run_record"}
+        suite = _json(folder / SUITE_RECORD)
+        if MARKER not in found and suite is not None and {"variant", "seed"} <= set(suite):
+            found[SUITE_RECORD] = {SUITE_RECORD: "run_metrics"}  # a suite's record of the run, before markers
     manifest = _json(folder / MANIFEST)
     kind = _of("json", manifest) if manifest is not None else None
     if kind in ("dataset_manifest", "cache_manifest"):
