@@ -96,7 +96,7 @@ def save_png(fig: Figure, path: str | Path, dpi: int = 110) -> Path:
     """Write ``fig`` as a PNG atomically (temporary file, then rename); returns the path."""
     from dynflowdrive import __version__
 
-    buffer = io.BytesIO()  # the Software chunk marks the file as ours (dynflowdrive.io.outputs.is_own_file)
+    buffer = io.BytesIO()  # the Software chunk records its kind, a figure (dynflowdrive.io.kinds.file_kind)
     fig.savefig(buffer, format="png", dpi=dpi, metadata={"Software": f"dynflowdrive {__version__}"})
     atomic_write_bytes(Path(path), buffer.getvalue())
     return Path(path)
