@@ -477,10 +477,10 @@ INTERRUPT_CASES = ("Ctrl-C during generate", "SIGKILL during generate", "Ctrl-C 
 def test_only_the_package_s_own_staging_folders_count_as_stale(tmp_path):
     from dynflowdrive.io.outputs import clean_stale_staging
 
-    for name in (".data.abcd1234.partial", ".data.old-4242", ".data.mine.partial", ".data.old-copy"):
-        (tmp_path / name).mkdir()
+    for name in ("data", ".data.abcd1234.partial", ".data.old-4242", ".data.mine.partial", ".data.old-copy"):
+        (tmp_path / name).mkdir()  # data: the swap finished (tests/test_output_kinds.py: one that did not)
     (tmp_path / ".data.efgh5678.partial").write_text("a file, not a staging folder\n")
     removed = clean_stale_staging(tmp_path / "data")
     assert sorted(p.name for p in removed) == [".data.abcd1234.partial", ".data.old-4242"]
     assert sorted(p.name for p in tmp_path.iterdir()) == [".data.efgh5678.partial", ".data.mine.partial",
-                                                           ".data.old-copy"]
+                                                           ".data.old-copy", "data"]

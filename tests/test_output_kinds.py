@@ -381,3 +381,14 @@ def test_folders_written_before_their_records_listed_files_are_still_read(tree, 
     assert file_kind(vae / "config.json") is None
     claim_folder(vae, "pretrain-vae", False, "a VAE", legacy=("pretrain_vae.json",), writes=VAE_FILES)
     assert file_kind(vae / "config.json") == "vae" and file_kind(vae / MARKER) == "marker"
+
+
+def test_a_swap_killed_between_its_renames_loses_nothing(work):
+    from dynflowdrive.io.outputs import clean_stale_staging
+
+    old = work / ".data.old-4242"  # the folder a killed writer had moved aside; its new one never came
+    _user_files(old, ("manifest.json", "mine.txt"))
+    (work / ".data.abcd1234.partial").mkdir()
+    assert [p.name for p in clean_stale_staging(work / "data")] == [".data.abcd1234.partial"]
+    assert sorted(p.name for p in (work / "data").iterdir()) == ["manifest.json", "mine.txt"]
+    assert not list(work.glob(".data.*"))

@@ -335,8 +335,15 @@ def staging_folders(parent: Path, name: str = "*") -> list[Path]:
 
 def clean_stale_staging(path: str | Path) -> list[Path]:
     """Remove the staging folders (:func:`staging_folders`) a killed writer of ``path`` left; call it while
-    holding :func:`output_lock`. Returns what was removed."""
+    holding :func:`output_lock`. Returns what was removed.
+
+    A writer killed between the two renames of its swap left no ``path`` but the folder it replaces
+    (``.NAME.old-<pid>``): that folder is put back first, so nothing of it is lost.
+    """
     path = Path(os.path.abspath(path))
+    if not path.exists() and not path.is_symlink():
+        for old in sorted(p for p in path.parent.glob(f".{glob.escape(path.name)}.old-[0-9]*") if p.is_dir())[:1]:
+            os.replace(old, path)
     stale = staging_folders(path.parent, glob.escape(path.name))
     for folder in stale:
         shutil.rmtree(folder, ignore_errors=True)
