@@ -187,16 +187,16 @@ def test_precision_policy(monkeypatch):
 
 
 @pytest.mark.parametrize("override, message", [
-    ("model.heads=3", "defaults: model.heads must divide width=128, got 3"),
-    ("model.width=130", "defaults: model.width must be a multiple of 4 (2D sine embedding), got 130"),
-    ("model.anchors=kmeans", "defaults: model.anchors_path must name the k-means anchor file"),
-    ("model.backbone=vgg", "defaults: model.backbone must be one of 'small_cnn', 'resnet18'"),
-    ("train.max_steps=0", "defaults: train.max_steps must be -1 or >= 1, got 0"),
-    ("train.lr=0", "defaults: train.lr must be > 0, got 0.0"),
-    ("train.learning_rate=0.1", "defaults: unknown key train.learning_rate"),
-    ("loss.score_weight=-1", "defaults: loss.score_weight must be >= 0.0, got -1.0"),
+    ("model.heads=3", "model.heads must divide width=128, got 3"),
+    ("model.width=130", "model.width must be a multiple of 4 (2D sine embedding), got 130"),
+    ("model.anchors=kmeans", "model.anchors_path must name the k-means anchor file"),
+    ("model.backbone=vgg", "model.backbone must be one of 'small_cnn', 'resnet18'"),
+    ("train.max_steps=0", "train.max_steps must be -1 or >= 1, got 0"),
+    ("train.lr=0", "train.lr must be > 0, got 0.0"),
+    ("train.learning_rate=0.1", "unknown key train.learning_rate"),
+    ("loss.score_weight=-1", "loss.score_weight must be >= 0.0, got -1.0"),
 ])
 def test_config_errors_name_the_field(override, message):
     with pytest.raises(ConfigError) as error:
         load_config(None, [override])
-    assert str(error.value).startswith(message)
+    assert str(error.value).startswith(f"override {override}: {message}")  # the word that gave the value

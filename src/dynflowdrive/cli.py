@@ -425,7 +425,8 @@ def cmd_ablate(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
-    data = args.data if args.data is not None else Path(_config(args).data.path)
+    config = _config(args)
+    data = args.data if args.data is not None else Path(config.data.path)
     if not args.tables_only:  # tabulating reads the finished runs only
         _ensure_dataset(args, data)
     from dynflowdrive.io.outputs import claim_folder
@@ -434,7 +435,8 @@ def cmd_ablate(args: argparse.Namespace) -> int:
                  writes=suite_files(args.suite))
     tables = ablate(args.suite, args.seeds, args.scale, data, args.out, pdm=not args.no_pdm,
                     progress=not args.quiet, extra=tuple(args.overrides), train=not args.tables_only,
-                    only=tuple(args.only), config_dirs=tuple(args.config_dir))
+                    only=tuple(args.only), config_dirs=tuple(args.config_dir), command=_command(args),
+                    command_config=config)
     print(tables.read_text())
     print(f"tables: {tables}")
     return 0
@@ -448,12 +450,19 @@ def cmd_main(args: argparse.Namespace) -> int:
 
     start = time.perf_counter()
     report = main_job(args.config, args.out, pdm=not args.no_pdm, progress=not args.quiet,
-                      extra=tuple(args.overrides), runs=args.runs, overwrite=args.overwrite)
+                      extra=tuple(args.overrides), runs=args.runs, overwrite=args.overwrite, command=_command(args))
     text = report.read_text()
     table = [line for line in text.splitlines() if line.startswith("|")][:6]
     print("\n".join(table))
     print(f"report: {report} ({(time.perf_counter() - start) / 60:.1f} min)")
     return 0
+
+
+def _command(args: argparse.Namespace) -> str | None:
+    """The command as given, every word shell-quoted (None when not run through :func:`main`)."""
+    import shlex
+
+    return shlex.join(["dynflowdrive", *args.argv]) if hasattr(args, "argv") else None
 
 
 def _ensure_dataset(args: argparse.Namespace, root: Path) -> None:

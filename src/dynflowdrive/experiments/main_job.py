@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shlex
 import time
 from pathlib import Path
 
@@ -26,13 +27,14 @@ from dynflowdrive.experiments.main_headline import (
     machine_line,
     reused_inputs,
 )
-from dynflowdrive.experiments.reports import bar_chart, paired_interval, summarise
+from dynflowdrive.experiments.reports import bar_chart, paired_interval, summarise, write_command_config
 from dynflowdrive.experiments.runs import data_rig, run_one
 from dynflowdrive.experiments.suites import VARIANTS, Table, run_config
 from dynflowdrive.io.files import atomic_write_text
 
 # The main job's budget: minutes on two CPU cores; its report states the duration, bench/RESULTS.md measures it.
 MAIN_SCALE = "main"
+CONFIG_NAME = "report.config.yaml"  # the resolved config of the command, beside its report
 # DynFlowDrive in its recommended reading (experiment=dfd_recommended; the paper's tables run its literal one)
 MAIN_ROWS = (("Vanilla", "vanilla"), ("DynFlowDrive (Dyn-WM + MS)", "dfd_recommended"))
 FLOW_ROW = MAIN_ROWS[1][1]
@@ -200,7 +202,8 @@ def write_report(out: Path, records: dict[str, dict], references: dict[str, dict
 
 def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, progress: bool = True,
              pictures: int = 3, extra: tuple[str, ...] = (), runs: str | Path | None = None,
-             scale: str = MAIN_SCALE, overwrite: bool = False, results: str | Path = SUITE_RESULTS) -> Path:
+             scale: str = MAIN_SCALE, overwrite: bool = False, results: str | Path = SUITE_RESULTS,
+             command: str | None = None) -> Path:
     """Run the main job into ``out``; returns the report's path.
 
     ``runs`` is where the two runs live, as ``RUNS/VARIANT/seedN`` like the ablation suite's: pointing it at
@@ -208,6 +211,8 @@ def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, 
     ``results`` holds the suite's summaries the report quotes for the seed noise (the repository's results/).
     ``out`` must be new, empty or the main job's own (``overwrite``: write into another folder, deleting
     nothing there); a data folder that holds another dataset than the config's is refused, never replaced.
+    The report names ``command`` (every word as given; by default the call's own words), and
+    ``report.config.yaml`` beside it holds the resolved config of its ``--config`` and words.
     """
     from dynflowdrive.data.synthetic.generate import ensure_dataset, is_generated
     from dynflowdrive.evaluation.world_health import format_world_health
@@ -215,7 +220,8 @@ def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, 
     from dynflowdrive.viz.figures import visualize_checkpoint
 
     out = claim_folder(out, "main", overwrite, "the main job's report and runs", legacy=("main.json",),
-                       writes={"report.md": "report", "main.json": "report", "comparison.png": "figure"})
+                       writes={"report.md": "report", "main.json": "report", "comparison.png": "figure",
+                               CONFIG_NAME: "report"})
     config = compose_config(list(extra), config_path)
     data_root = Path(config.data.path)
     seconds: dict[str, float] = {}
@@ -269,7 +275,13 @@ def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, 
                               nstar_changed)
     seconds["report, pictures and world-model health"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - start
-    report = write_report(out, records, references, names, seconds, "dynflowdrive main", health, Path(results),
+    if command is None:
+        command = shlex.join(["dynflowdrive", "main", *(["--config", str(config_path)] if config_path else []),
+                              "--out", str(out), *(["--runs", str(runs)] if runs != out / "runs" else []),
+                              *([] if pdm else ["--no-pdm"]), *extra])
+    write_command_config(out / CONFIG_NAME, command, config, "the world, data, seed and scoring of the main job; "
+                         "each row's run composes experiment=ROW scale=SCALE and the command's words")
+    report = write_report(out, records, references, names, seconds, command, health, Path(results),
                           identity, reused)
     atomic_write_text(out / "main.json", json.dumps({"runs": records, "references": references, "seconds": seconds,
                                                      "planners": dataclasses.asdict(difference)}, indent=1))

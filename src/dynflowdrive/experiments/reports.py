@@ -6,6 +6,7 @@ import json
 import math
 import textwrap
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -265,11 +266,28 @@ def write_results(out: Path, tables: tuple[Table, ...], results: dict[str, list[
 def suite_files(suite: str) -> dict[str, str]:
     """The tables a suite writes into its ``out`` (relative path -> kind, ``dynflowdrive.io.kinds``)."""
     suffix = _suffix(suite, "paper")
-    files = {f"summary{suffix}.json": "table", f"tables{suffix}.md": "table"}
+    files = {f"summary{suffix}.json": "table", f"tables{suffix}.md": "table", config_name(suite): "table"}
     if suite in HEALTH_SUITES:
         health = _suffix(suite, "health")
         files.update({f"world_health{health}.md": "table", f"world_health{health}.json": "table"})
     return files
+
+
+def config_name(suite: str) -> str:
+    """The name of the file beside a suite's tables that holds its command's resolved config."""
+    return f"tables{_suffix(suite, 'paper')}.config.yaml"
+
+
+def write_command_config(path: Path, command: str, config: Any, what: str) -> Path:
+    """Write ``path``: the resolved config of ``command`` (its ``--config`` and words over the package's groups),
+    every field, under a header naming the command and ``what`` the config decides."""
+    import yaml
+
+    from dynflowdrive.config import config_to_dict
+
+    header = f"# The resolved config of `{command}`: {what}.\n"
+    atomic_write_text(path, header + yaml.safe_dump(config_to_dict(config), sort_keys=False))
+    return path
 
 
 def _seed_cell(values: list[float], spec: str) -> str:

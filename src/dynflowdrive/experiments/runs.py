@@ -4,14 +4,16 @@ from __future__ import annotations
 
 import json
 import logging
+import shlex
 import time
 import warnings
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
+from dynflowdrive.compose import compose
 from dynflowdrive.config import Config, config_to_dict
 from dynflowdrive.errors import UserError
-from dynflowdrive.experiments.reports import write_health_table, write_results
+from dynflowdrive.experiments.reports import config_name, write_command_config, write_health_table, write_results
 from dynflowdrive.experiments.suites import (
     DEFAULT_REGULARISER,
     HEALTH_RENDERED,
@@ -275,17 +277,29 @@ def mlp_prior_overrides(mlp: dict, data_root: Path, out: Path, progress: bool,
 
 def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str | Path, pdm: bool = True,
            progress: bool = True, extra: tuple[str, ...] = (), train: bool = True,
-           only: tuple[str, ...] = (), config_dirs: tuple[Path, ...] = ()) -> Path:
+           only: tuple[str, ...] = (), config_dirs: tuple[Path, ...] = (), command: str | None = None,
+           command_config: Config | None = None) -> Path:
     """Run (or resume) every run of a suite and write its tables; returns ``out/tables.md``.
 
     With ``train`` false only the finished runs are read and tabulated (nothing is trained). With ``only`` (variant
-    keys of the suite) only those rows train; the other rows' finished runs are read.
+    keys of the suite) only those rows train; the other rows' finished runs are read. The tables name
+    ``command`` (every word as given; by default the call's own words) and beside them
+    ``tables.config.yaml`` holds ``command_config``, the resolved config of the command's ``--config`` and
+    words (by default of ``extra``).
     """
     from tqdm import tqdm
 
     if suite not in SUITES:
         raise UserError(f"unknown suite {suite!r}; valid: {', '.join(SUITES)}")
     tables, out, data_root = SUITES[suite], Path(out), Path(data_root)
+    if command is None:
+        command = shlex.join(["dynflowdrive", "ablate", "--suite", suite, "--seeds", str(seeds), "--scale", scale,
+                              "--data", str(data_root), "--out", str(out), *([] if pdm else ["--no-pdm"]),
+                              *([] if train else ["--tables-only"]),
+                              *(word for key in only for word in ("--only", key)),
+                              *(word for folder in config_dirs for word in ("--config-dir", str(folder))), *extra])
+    if command_config is None:
+        command_config = compose(list(extra), config_dirs=config_dirs).config
     prepare = compose_run("vanilla", scale, 0, extra, config_dirs).prepare
     extra = (*extra, *prepared_overrides(prepare, data_root, out, progress, config_dirs))
     # seed 0 of everything first, then the other seeds of the first (headline) table, then the rest: an
@@ -320,13 +334,18 @@ def ablate(suite: str, seeds: int, scale: str, data_root: str | Path, out: str |
     wall = time.perf_counter() - start
     trained = sum(r["seconds"] for runs in results.values() for r in runs)
     missing = len(jobs) - sum(len(runs) for runs in results.values())
+    config_file = out / config_name(suite)
     note = (f"**{missing} of the {len(jobs)} runs are not finished yet**: rows show the seeds they have.\n\n"
             if missing else "")
     header = (f"# Ablation suite `{suite}` — scale `{scale}`, {seeds} seeds\n\n{note}"
               f"Data: `{data_root}`. Runs: {len(jobs)}; their own time {trained / 60:.1f} min "
               f"(this invocation {wall / 60:.1f} min; finished runs are read, not redone).\n"
-              f"Command: `dynflowdrive ablate --suite {suite} --seeds {seeds} --scale {scale} --data {data_root} "
-              f"--out {out}{'' if pdm else ' --no-pdm'}{''.join(f' --only {key}' for key in only)}`\n")
+              f"Command: `{command}`\n"
+              f"Its resolved config: `{config_file.name}` (the data and world the suite reads; each run composes "
+              "experiment=ROW scale=SCALE seed=S and the command's words, its own config in "
+              "`runs/ROW/seedS/config.yaml`).\n")
+    write_command_config(config_file, command, command_config, "the data and world the suite reads; each run "
+                         "composes experiment=ROW scale=SCALE seed=S and the command's words")
     if suite in HEALTH_SUITES:
         write_health_table(out, results, HEALTH_SUITES[suite], suite)
     return write_results(out, tables, results, header, suite)
