@@ -180,7 +180,8 @@ def test_closed_loop_names_a_missing_ego_mlp_in_one_line(world, tmp_path, capsys
     assert not (tmp_path / "out").exists()  # refused before any work
 
 
-def test_closed_loop_drives_again_nothing_whose_weights_changed(world, tmp_path):
+def test_closed_loop_reads_no_finished_folder_whose_weights_or_data_changed(world, tmp_path):
+    world = shutil.copytree(world, tmp_path / "world")
     config = dataclasses.replace(Config(), data=dataclasses.replace(Config().data, workers=0))
     dataset = SyntheticDataset(world, "val", config.data)
     recipe = MlpRecipe(steps=3, batch_size=4, hidden=8)
@@ -193,6 +194,12 @@ def test_closed_loop_drives_again_nothing_whose_weights_changed(world, tmp_path)
     first = json.loads((results / "closed_loop.json").read_text())["rows"]
     closed_loop_suite(dataset, config, tmp_path / "runs", mlp, out, results, **options)  # the same weights: read
     assert json.loads((results / "closed_loop.json").read_text())["rows"] == first
+    manifest = (world / "manifest.json").read_text()
+    (world / "manifest.json").write_text(manifest.replace('"generate_seconds": ', '"generate_seconds": 1'))
+    with pytest.raises(UserError, match=r"expert/summary.json: driven with .* \(other manifest\)"):
+        closed_loop_suite(SyntheticDataset(world, "val", config.data), config, tmp_path / "runs", mlp, out, results,
+                          **options)  # the world generated again where it was
+    (world / "manifest.json").write_text(manifest)
     train_ego_mlp_on(dataclasses.replace(config, seed=1), world, tmp_path / "mlp", recipe)  # other weights there
     with pytest.raises(UserError, match=r"ego_mlp/summary.json: driven with .* \(other weights .*ego_mlp\.safetensors"):
         closed_loop_suite(dataset, config, tmp_path / "runs", mlp, out, results, **options)

@@ -171,13 +171,20 @@ def weights_record(checkpoint: Path | None) -> dict | None:
     return {"path": str(checkpoint.resolve()), "sha256": sha256(checkpoint) if checkpoint.is_file() else "missing"}
 
 
+def data_record(dataset: SyntheticDataset) -> dict:
+    """The data a row drives as its episodes record them: folder, split and the SHA-256 of its manifest (which
+    holds the SHA-256 of every file of the dataset)."""
+    return {"path": str(dataset.root), "split": dataset.split,
+            "manifest_sha256": sha256(dataset.root / "manifest.json")}
+
+
 def drive_row(row: DriveRow, seed: int | None, traffic: str, dataset: SyntheticDataset, config: Config,
               runs: Path, ego_mlp: Path | None, out: Path, seconds: float, scenes: int | None, videos: int,
               progress: bool) -> dict | None:
     """One row's summary, driven unless its folder is finished; None where its checkpoint does not exist.
 
     A finished folder is read only when it was driven with what this call asks for: the same seconds, episodes,
-    data and split, and weights of the same SHA-256.
+    data (its manifest's SHA-256) and split, and weights of the same SHA-256.
     """
     folder = run_folder(out, traffic, row, seed)
     if not (folder / SUMMARY).is_file() and not _drive_new(row, seed, traffic, dataset, config, runs, ego_mlp,
@@ -187,15 +194,17 @@ def drive_row(row: DriveRow, seed: int | None, traffic: str, dataset: SyntheticD
     count = len(dataset.scene_names) if scenes is None else min(scenes, len(dataset.scene_names))
     weights = weights_record(checkpoint_of(row, seed, runs, ego_mlp))
     expected = {"seconds": seconds, "episodes": count, "data": str(dataset.root.resolve()), "split": dataset.split,
+                "manifest": data_record(dataset)["manifest_sha256"],
                 "weights": None if weights is None else weights["sha256"]}
     data = summary.get("data") or {}
     found = {"seconds": summary.get("seconds"), "episodes": summary.get("episodes"),
              "data": str(Path(data.get("path", "")).resolve()), "split": data.get("split"),
-             "weights": (summary.get("weights") or {}).get("sha256")}
-    if found != expected:
-        what = "weights " + weights["path"] if found["weights"] != expected["weights"] else "options"
-        raise UserError(f"{folder / SUMMARY}: driven with {found}, this call asks for {expected} (other {what}); "
-                        "choose another --out (a finished folder is read, never driven again)")
+             "manifest": data.get("manifest_sha256"), "weights": (summary.get("weights") or {}).get("sha256")}
+    differs = [f"weights {weights['path']}" if key == "weights" else key for key in expected
+               if found[key] != expected[key]]
+    if differs:
+        raise UserError(f"{folder / SUMMARY}: driven with {found}, this call asks for {expected} (other "
+                        f"{', '.join(differs)}); choose another --out (a finished folder is read, never driven again)")
     return {**summary, "episode_scores": episode_scores(folder)}
 
 
@@ -220,7 +229,7 @@ def _drive_new(row: DriveRow, seed: int | None, traffic: str, dataset: Synthetic
     claim_folder(folder, "closed-loop", False, "closed-loop episodes", writes={SUMMARY: "episodes"})
     header = {"format": FORMAT, "planner": name, "traffic": traffic, "seconds": seconds,
               "start_keyframe": options.start_keyframe, "seed": seed,
-              "data": {"path": str(dataset.root), "split": dataset.split}, "weights": weights_record(checkpoint)}
+              "data": data_record(dataset), "weights": weights_record(checkpoint)}
     with output_lock(folder):
         if progress:
             print(f"{row.label}{'' if seed is None else f', seed {seed}'}: {traffic} traffic")
