@@ -184,7 +184,7 @@ CASES: dict[str, Callable[[Path, Path, Path], Case]] = {
         ["generate", "--out", str(t / "locked"), *GEN, *_config(t)], 2,
         f"locked: another dynflowdrive process (pid {os.getpid()}) is writing it", [t / "locked"]),
     "export-nuscenes into a folder dynflowdrive did not make": lambda w, r, t: Case(
-        ["export-nuscenes", "--data", str(w), "--out", str(_precious(t / "mine"))], 2,
+        ["export-nuscenes", "--data", str(_six_cameras(t)), "--out", str(_precious(t / "mine"))], 2,
         "mine: is a folder that dynflowdrive did not make, where a nuScenes export would go", [t / "mine"]),
     "ablate --tables-only on a data folder of another dataset": lambda w, r, t: Case(
         ["ablate", "--tables-only", "--data", str(_copy(w, t / "data")), "--out", str(t / "results"), "--quiet"],
