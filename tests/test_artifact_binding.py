@@ -216,7 +216,9 @@ def test_drive_into_its_earlier_output_keeps_only_the_new_episodes_and_others_fi
     assert main([*args, "--scenes", "1"]) == 0
     assert sorted(p.name for p in (out / "scenes").iterdir()) == ["notes.txt", "scene_00000.json"]
     assert sorted(p.name for p in (out / "videos").iterdir()) == ["mine.gif"]
-    assert json.loads((out / "summary.json").read_text())["episodes"] == 1
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["episodes"] == 1 and summary["weights"] is None  # a scripted planner: no weights
+    assert summary["data"]["manifest_sha256"] == sha256(world / "manifest.json")
 
 
 # --- the NavSim agent ------------------------------------------------------------------------------------

@@ -358,7 +358,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
 
     from dynflowdrive.data.sources import data_location, open_split
     from dynflowdrive.evaluation.drive import FORMAT, REPLAN_STEPS, DriveOptions, check_time_limit
-    from dynflowdrive.experiments.closed_loop import check_drivable, write_drive
+    from dynflowdrive.experiments.closed_loop import check_drivable, data_record, weights_record, write_drive
     from dynflowdrive.io.outputs import claim_folder, output_lock
 
     out = args.out if args.out is not None else Path("runs/drive") / f"{args.planner}-{args.traffic}"
@@ -369,8 +369,10 @@ def cmd_drive(args: argparse.Namespace) -> int:
                            record=args.video)
     check_time_limit(dataset, options, REPLAN_STEPS * source.data.num_future if args.planner == "expert" else 0)
     claim_folder(out, "drive", args.overwrite, "closed-loop episodes", writes={"summary.json": "episodes"})
+    weights = args.checkpoint if args.planner in ("model", "ego_mlp") else None  # what the episodes are bound to
     header = {"format": FORMAT, "planner": name, "traffic": args.traffic, "seconds": args.seconds,
-              "start_keyframe": args.start_keyframe, "data": {"path": str(root), "split": args.split}}
+              "start_keyframe": args.start_keyframe, "data": data_record(dataset),
+              "weights": weights_record(None if weights is None else Path(weights))}
     with output_lock(out):
         summary = write_drive(out, dataset, predict, source, options, header, args.scenes,
                               expert=args.planner == "expert", videos=len(dataset.scene_names) if args.video else 0,
