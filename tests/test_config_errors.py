@@ -232,7 +232,7 @@ def test_a_folder_as_config_and_an_unwritable_out_are_one_line_naming_the_path(w
     assert one_line_error(capsys) == f"{tmp_path}: is a folder; a YAML config file was expected"
     blocker = tmp_path / "a file"
     blocker.write_text("")
-    for out in [blocker / "run", *([Path("/proc/x")] if Path("/proc/self").is_dir() else [])]:  # as the issue has it
+    for out in [blocker / "run", *([Path("/proc/x")] if Path("/proc/self").is_dir() else [])]:  # /proc: no new files
         assert main(["train", "--data", str(world), "--out", str(out), "--quiet", *RUN]) == 2
         err = one_line_error(capsys)
         assert err.startswith(f"--out {out}: ") and "Errno" not in err, err
