@@ -8,9 +8,9 @@ printed, words split as a shell splits them, and ``csv/metrics.csv`` must equal 
 for byte. The CSV holds the epoch, the step and the logged losses; there is no wall-clock column, so the
 whole file is compared.
 
-Before the fix, a state taken at a step and Ctrl-C right after it lost that step's row (it is logged after the
-batch-end hooks), and a resume from an epoch-end state logged every later row under step + 1 (Lightning's
-restart counts one step too many when ``train.max_steps`` is set).
+What it guards: a state written at a step's end and Ctrl-C right after it would lose that step's row (Lightning
+logs it after the batch-end hooks), and a resume from an epoch-end state would log every later row under
+step + 1 (Lightning's restart counts one step too many when ``train.max_steps`` is set).
 """
 
 from __future__ import annotations
