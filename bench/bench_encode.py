@@ -19,6 +19,7 @@ import torch
 
 from common import machine
 from dynflowdrive.config import VaeConfig
+from dynflowdrive.model.latent_store import ENCODE_BATCH
 from dynflowdrive.model.world_features import build_small_vae, encode_views
 
 MAIN_VAE = VaeConfig(block_out_channels=(16, 32), norm_num_groups=16)
@@ -51,6 +52,16 @@ def main() -> None:
     print(f"largest latent difference {float(difference):.1e}")
     ratio = statistics.median(seconds["row-major"]) / statistics.median(seconds["channels_last"])
     print(f"ratio row-major / channels_last: {ratio:.2f}")
+    chunks = {16: [], ENCODE_BATCH: []}  # key frames per encoder call, channels_last
+    for _ in range(args.repeats):
+        for size, values in chunks.items():
+            start = time.perf_counter()
+            encode_views(channels_last, images, 2, size)
+            values.append(time.perf_counter() - start)
+    same = torch.equal(encode_views(channels_last, images, 2, 16), encode_views(channels_last, images, 2, ENCODE_BATCH))
+    ratio = statistics.median(chunks[16]) / statistics.median(chunks[ENCODE_BATCH])
+    print(f"channels_last, 16 key frames a call / {ENCODE_BATCH} (latent_store.ENCODE_BATCH): {ratio:.2f}; "
+          f"latents bit-identical: {same}")
 
 
 if __name__ == "__main__":

@@ -39,6 +39,9 @@ from dynflowdrive.model.world_features import (
 )
 
 FORMAT = 1
+# key frames (of V cameras each) per VAE call: on a 2-core CPU 2 encode about 1.7x faster than 16, to the same bits
+# (bench/bench_encode.py)
+ENCODE_BATCH = 2
 WARP_VERSION = 1  # of what EgoMotionWarp.warp_images gives a stored frame; a change names new files
 
 
@@ -58,12 +61,12 @@ def store_path(cache_dir: str | Path, features: FrozenVaeLatents, dataset) -> Pa
     return Path(cache_dir) / f"latents-{dataset.split}-{key}.safetensors"
 
 
-def encode_frames(features: FrozenVaeLatents, images: torch.Tensor, batch_size: int = 16) -> torch.Tensor:
+def encode_frames(features: FrozenVaeLatents, images: torch.Tensor, batch_size: int = ENCODE_BATCH) -> torch.Tensor:
     """Latents (N, V, C, h, w) float16 of frames (N, V, 3, H, W) uint8, ``batch_size`` frames at a time."""
     return encode_views(features.vae, images, features.config.latent_pool, batch_size).to(torch.float16)
 
 
-def encode_dataset(features: FrozenVaeLatents, dataset, batch_size: int = 16,
+def encode_dataset(features: FrozenVaeLatents, dataset, batch_size: int = ENCODE_BATCH,
                    progress: bool = True) -> dict[str, torch.Tensor]:
     """Latents (K, V, C, h, w) of every key frame of every scene of ``dataset``, by scene name."""
     out = {}
@@ -139,7 +142,7 @@ def counterfactual_folder(cache_dir: str | Path, features: FrozenVaeLatents, dat
 
 
 def encode_counterfactual_scene(features: FrozenVaeLatents, dataset, scene_index: int, count: int,
-                                batch_size: int = 16) -> dict[str, torch.Tensor]:
+                                batch_size: int = ENCODE_BATCH) -> dict[str, torch.Tensor]:
     """Render and encode one scene's counterfactual futures (``data/synthetic/counterfactual.py``).
 
     Returns:
