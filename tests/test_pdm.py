@@ -454,6 +454,23 @@ def val_scene(tiny_dataset):
     return arrays, json.loads((folder / "map.json").read_text())
 
 
+def test_references_planned_in_parallel_equal_those_planned_one_by_one(default_subset):
+    from dynflowdrive.data.synthetic.dataset import SyntheticDataset
+
+    root = default_subset
+    dataset = SyntheticDataset(root, "val")  # two scenes: one task on each of two processes
+    metas = [dataset[i].meta for i in range(len(dataset))]
+    serial = logs.SyntheticLogs(root)
+    expected = [serial.scene_and_reference(meta)[1] for meta in metas]
+    logs.SyntheticLogs._references.clear()
+    parallel = logs.SyntheticLogs(root)
+    assert parallel.prefetch(dataset, workers=2) == len(metas)
+    assert parallel.prefetch(dataset, workers=2) == 0  # all there now
+    for meta, reference in zip(metas, expected, strict=True):
+        np.testing.assert_array_equal(parallel._references[parallel._key(meta["scene"], meta["keyframe"])], reference)
+        np.testing.assert_array_equal(parallel.scene_and_reference(meta)[1], reference)
+
+
 def test_expert_on_the_synthetic_world(val_scene):
     log, map_data = val_scene
     step = int(log["keyframe_steps"][2])

@@ -89,6 +89,10 @@ def evaluate_open_loop(batches, predict: PlannerFn, progress: bool = True,
     """
     accumulator = OpenLoopAccumulator()
     pdm_accumulator = ClosedLoopAccumulator(closed_loop) if closed_loop is not None else None
+    dataset = getattr(batches, "dataset", None)
+    if isinstance(closed_loop, SyntheticLogs) and Path(getattr(dataset, "root", "")) == closed_loop.root \
+            and hasattr(dataset, "index"):
+        closed_loop.prefetch(dataset)  # the split's EP references on every CPU; the scoring below plans none
     saved: dict[str, list] = {"pred": [], "gt": [], "valid": [], "command": [], "token": []}
     total = len(batches) if hasattr(batches, "__len__") else None
     for batch in tqdm(batches, total=total, desc="evaluating", unit="batch", disable=not progress):

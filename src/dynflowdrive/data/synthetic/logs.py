@@ -7,7 +7,10 @@
 
 from __future__ import annotations
 
+import multiprocessing
+import os
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -67,6 +70,46 @@ class SyntheticLogs:
         if key not in self._references:
             self._references[key] = reference_trajectory(scene, self.regulariser)
         return scene, self._references[key]
+
+    def _key(self, name: str, keyframe: int) -> tuple[str, int, int, str]:
+        path = (self.root / name / "log.npz").resolve()
+        return str(path), path.stat().st_mtime_ns, keyframe, self.regulariser
+
+    def prefetch(self, dataset, workers: int | None = None) -> int:
+        """Plan the EP references of every sample of ``dataset`` (a SyntheticDataset of this folder) that the cache
+        lacks, one scene per task on ``workers`` processes (None: the CPUs this process may use). A scene's
+        reference depends on that scene alone, so they are the same as planned one by one (a test compares them).
+
+        Returns:
+            The number of references planned.
+        """
+        wanted: dict[str, list[int]] = {}
+        for scene_index, k in dataset.index:
+            name = f"{dataset.split}/{dataset.scene_names[scene_index].rsplit('/', 1)[-1]}"
+            if self._key(name, k) not in self._references:
+                wanted.setdefault(name, []).append(k)
+        workers = min(len(wanted), workers or len(os.sched_getaffinity(0)))
+        if workers < 2:
+            planned = [_scene_references(str(self.root), name, ks, self.regulariser) for name, ks in wanted.items()]
+        else:
+            # fork, as the data loader's workers: the tasks run numpy and shapely only, and a spawned process would
+            # have to import the caller's __main__ again (a script read from stdin has none)
+            context = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods()
+                                                  else "spawn")
+            with ProcessPoolExecutor(workers, mp_context=context) as pool:
+                planned = list(pool.map(_scene_references, [str(self.root)] * len(wanted), list(wanted),
+                                        list(wanted.values()), [self.regulariser] * len(wanted)))
+        for (name, keyframes), references in zip(wanted.items(), planned, strict=True):
+            for k, reference in zip(keyframes, references, strict=True):
+                self._references[self._key(name, k)] = reference
+        return sum(map(len, wanted.values()))
+
+
+def _scene_references(root: str, name: str, keyframes: Sequence[int],
+                      regulariser: sim.VelocityRegulariser) -> list[np.ndarray]:
+    """The EP references of one scene's key frames (a task of :meth:`SyntheticLogs.prefetch`)."""
+    logs = SyntheticLogs(root, regulariser)
+    return [logs.scene_and_reference({"scene": name, "keyframe": k})[1] for k in keyframes]
 
 
 def pdm_logs(dataset, regulariser: sim.VelocityRegulariser = "navsim") -> tuple[SyntheticLogs | None, str]:
