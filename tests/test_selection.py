@@ -103,7 +103,8 @@ def test_no_gradient_through_the_winner():
 def test_config_checks_the_criterion_against_the_world_model():
     assert load_config(None, ["world_model.kind=flow", "selection.criterion=l2_rec_stability"]).selection.criterion \
         == "l2_rec_stability"
-    with pytest.raises(ConfigError, match="override selection.criterion=l2_rec: selection.criterion 'l2_rec' needs a world model"):
+    with pytest.raises(ConfigError,
+                       match="override selection.criterion=l2_rec: selection.criterion 'l2_rec' needs a world model"):
         load_config(None, ["selection.criterion=l2_rec"])
     with pytest.raises(ConfigError, match="'l2_rec_stability' needs world_model.kind 'flow'"):  # what static declares
         check_world_model(load_config(None, ["world_model.kind=static", "selection.criterion=l2_rec_stability"]))
