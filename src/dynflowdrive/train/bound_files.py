@@ -14,8 +14,10 @@ Readers check what they read: :func:`bound_path` gives a recorded file after che
 ``world-health`` and ``visualize``), :func:`world_weights_of` checks the ``NAME.world.safetensors`` beside a
 checkpoint (whatever the checkpoint is named now) against the recorded SHA-256, :func:`check_named_files` refuses
 a config whose files are not the recorded ones (a reused or resumed run). A mismatch is one line naming both files
-(:class:`~dynflowdrive.errors.CheckpointError`). The planner itself holds its anchors, prior MLP and trunk, so
-inference reads none of these files. A sidecar written before files were bound has no ``files``: nothing is checked.
+(:class:`~dynflowdrive.errors.CheckpointError`). :func:`check_run_config` refuses a run's ``config.yaml`` that is
+not one the package wrote for the run (``train --resume`` continues the run under it). The planner itself holds its
+anchors, prior MLP and trunk, so inference reads none of these files. A sidecar written before files were bound has
+no ``files``: nothing is checked.
 """
 
 from __future__ import annotations
@@ -63,20 +65,28 @@ def named_files(config: Config) -> dict[str, Path]:
     return {role: Path(path) for role, path in named.items() if path}
 
 
-def bound_config(record: dict, config: Config, sidecar: Path, roles: tuple[str, ...]) -> Config:
+def bound_config(record: dict, config: Config, sidecar: Path, roles: tuple[str, ...],
+                 missing_ok: bool = False) -> Config:
     """``config`` with the files of ``roles`` it names replaced by those the sidecar binds (absolute, checked by
     :func:`bound_path`): what a reader that rebuilds part of the run (the world model's VAE) reads, wherever it
     runs. A sidecar written before files were bound leaves the config as it is.
 
+    Args:
+        record: the sidecar's record.
+        config: the run's config (the sidecar's).
+        sidecar: the sidecar, from which relative entries are taken.
+        roles: the roles (:data:`FIELDS`) the reader reads.
+        missing_ok: a recorded file that does not exist any more is named as recorded, unchecked, for a reader
+            that reads it only where it exists.
     Raises:
         CheckpointError: the sidecar binds files but not one of these, or another file than it recorded.
-        MissingInputError: a recorded file does not exist any more.
+        MissingInputError: a recorded file does not exist any more (unless ``missing_ok``).
     """
     replaced: dict[str, dict[str, str]] = {}
     for role in roles:
         if role not in named_files(config) or "files" not in record:
             continue
-        path = bound_path(record, role, sidecar)
+        path = bound_path(record, role, sidecar, missing_ok)
         if path is None:
             raise CheckpointError(f"{sidecar}: records no {ROLES[role]}, which its config names "
                                   f"({named_files(config)[role]}); the sidecar was edited")
@@ -114,12 +124,13 @@ def _resolve(entry: dict, sidecar: Path) -> Path:
     return path if path.is_absolute() else Path(sidecar).parent / path
 
 
-def bound_path(record: dict, role: str, sidecar: Path) -> Path | None:
+def bound_path(record: dict, role: str, sidecar: Path, missing_ok: bool = False) -> Path | None:
     """The file of ``role`` that the sidecar ``record`` (read from ``sidecar``) binds, after checking its SHA-256;
-    None when the sidecar records none.
+    None when the sidecar records none. With ``missing_ok`` a recorded file that does not exist is returned
+    unchecked.
 
     Raises:
-        MissingInputError: the recorded file does not exist any more.
+        MissingInputError: the recorded file does not exist any more (unless ``missing_ok``).
         CheckpointError: it holds another file than the one the checkpoint was made from.
     """
     entry = (record.get("files") or {}).get(role)
@@ -127,6 +138,8 @@ def bound_path(record: dict, role: str, sidecar: Path) -> Path | None:
         return None
     path = _resolve(entry, sidecar)
     if not path.exists():
+        if missing_ok:
+            return path
         raise MissingInputError(f"{sidecar}: its run read the {ROLES[role]} {path}, which does not exist any more")
     found = file_digest(path)
     if found != entry["sha256"]:
@@ -157,6 +170,35 @@ def check_named_files(record: dict, config: Config, sidecar: Path, what: str) ->
             raise CheckpointError(f"{path}: is not the {ROLES[role]} of {sidecar}, which records {recorded} "
                                   f"(SHA-256 {found[:12]} vs {entry['sha256'][:12]}); {what} would read another "
                                   "file than the run was made from")
+
+
+def check_run_config(out: Path) -> None:
+    """Refuse a run's ``OUT/config.yaml`` that the package did not write for the run, before a command continues the
+    run under it: its SHA-256 must be the one its last checkpoint's sidecar binds (``files.config``) or the one the
+    run record ``OUT/run.json`` holds of the file's last write (``config_sha256``; a resume with section.key words
+    writes the file anew before its next checkpoint). A run with neither record is not checked.
+
+    Raises:
+        CheckpointError: one line naming the file and the sidecar (or the run record) that records another one.
+    """
+    from dynflowdrive.train.checkpoint import checkpoint_record
+    from dynflowdrive.train.run_folder import CONFIG_FILE, RUN_FILE, read_run
+
+    out = Path(out)
+    path, sidecar = out / CONFIG_FILE, out / "checkpoints" / "last.json"
+    bound = (checkpoint_record(sidecar).get("files") or {}).get("config") if sidecar.is_file() else None
+    recorded = {name: digest for name, digest in ((sidecar, (bound or {}).get("sha256")),
+                                                  (out / RUN_FILE, (read_run(out) or {}).get("config_sha256")))
+                if digest}
+    if not recorded or not path.is_file():
+        return
+    found = sha256(path)
+    if found not in recorded.values():
+        name, digest = next(iter(recorded.items()))
+        raise CheckpointError(f"{path}: is not the {ROLES['config']} that {name} records (SHA-256 {found[:12]}, "
+                              f"recorded {digest[:12]}): it was edited after the run wrote it; continue the run "
+                              "with the config it was made with, a changed value as a section.key word "
+                              "(train.max_steps=N) or another file with --config")
 
 
 def world_weights_of(record: dict, sidecar: Path, beside: Path) -> Path | None:

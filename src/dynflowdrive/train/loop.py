@@ -40,6 +40,7 @@ from dynflowdrive.config import Config, TrainConfig
 from dynflowdrive.data.loader import make_loader
 from dynflowdrive.data.sampler import EpochSampler
 from dynflowdrive.errors import Interrupted, UserError
+from dynflowdrive.io.files import sha256
 from dynflowdrive.model.world_models import check_world_model
 from dynflowdrive.train.checkpoint import mark_complete, save_checkpoint, save_world_weights
 from dynflowdrive.train.module import PlannerModule
@@ -203,9 +204,11 @@ def train(config: Config, out_dir: str | Path, data_train: Dataset, data_val: Da
         start()
         if is_global_rank_zero():
             root = getattr(data_train, "root", None)
-            write_resolved_config(out_dir, config, root)
-            if root is not None:  # `train --resume --out OUT` reads it (and config.yaml) when not told otherwise
-                write_run(out_dir, "running", data=str(Path(root).resolve()))
+            written = write_resolved_config(out_dir, config, root)
+            # `train --resume --out OUT` reads the data (and config.yaml, checked against this SHA-256) when not told
+            # otherwise (bound_files.check_run_config)
+            where = {} if root is None else {"data": str(Path(root).resolve())}
+            write_run(out_dir, "running", config_sha256=sha256(written), **where)
         return _fit(config, out_dir, data_train, data_val, verbose, callbacks, restored)
 
 
