@@ -70,6 +70,25 @@ class FlowWorld:
                          change=float(terms.change) if valid else None)
 
 
+def check_world_files(checkpoint: str | Path) -> None:
+    """Refuse, before anything is written, a checkpoint whose flow world :func:`load_flow_world` would read from
+    other files than its sidecar binds: the ``NAME.world.safetensors`` beside it and, where both are there, the
+    VAE (a missing one is :func:`load_flow_world`'s to name). Nothing is built.
+
+    Raises:
+        CheckpointError: one line naming the file and the sidecar.
+    """
+    from dynflowdrive.model.world_models import WORLD_MODELS
+    from dynflowdrive.train.bound_files import bound_path, world_weights_of
+    from dynflowdrive.train.checkpoint import checkpoint_config, checkpoint_paths, checkpoint_record, world_weights_path
+
+    record, sidecar = checkpoint_record(checkpoint), checkpoint_paths(checkpoint)[1]
+    if not getattr(WORLD_MODELS.get(checkpoint_config(checkpoint, record).world_model.kind), "gives_stability", False):
+        return  # no flow world is read
+    if world_weights_of(record, sidecar, world_weights_path(checkpoint)) is not None:
+        bound_path(record, "vae", sidecar, missing_ok=True)
+
+
 def load_flow_world(checkpoint: str | Path, config: Config) -> tuple[FlowWorld | None, str | None]:
     """The run's flow world model from ``NAME.world.safetensors``, or None and why not.
 

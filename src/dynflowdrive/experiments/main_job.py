@@ -200,6 +200,23 @@ def write_report(out: Path, records: dict[str, dict], references: dict[str, dict
     return path
 
 
+def check_finished_rows(runs: Path, scale: str, seed: int, data_root: Path, extra: tuple[str, ...]) -> None:
+    """Refuse a finished run of the job's rows (``RUNS/ROW/seedS/metrics.json``) that would not be reused as it is:
+    of another config, weights or files (``runs.check_same_config``), or a flow run whose world weights or VAE,
+    which the pictures and the world-health figures read, are not those its sidecar binds."""
+    from dynflowdrive.evaluation.flow_world import check_world_files
+    from dynflowdrive.experiments.runs import check_same_config
+
+    for _, key in MAIN_ROWS:
+        folder = Path(runs) / key / f"seed{seed}"
+        if not (folder / "metrics.json").is_file():
+            continue
+        record = json.loads((folder / "metrics.json").read_text())
+        check_same_config(folder, record, run_config(VARIANTS[key], scale, seed, extra=(*data_rig(data_root), *extra)))
+        if key == FLOW_ROW:
+            check_world_files(record["checkpoint"])
+
+
 def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, progress: bool = True,
              pictures: int = 3, extra: tuple[str, ...] = (), runs: str | Path | None = None,
              scale: str = MAIN_SCALE, overwrite: bool = False, results: str | Path = SUITE_RESULTS,
@@ -219,14 +236,17 @@ def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, 
     from dynflowdrive.io.outputs import claim_folder
     from dynflowdrive.viz.figures import visualize_checkpoint
 
+    config = compose_config(list(extra), config_path)
+    data_root = Path(config.data.path)
+    world_there = is_generated(data_root, config.world, config.seed)
+    runs = Path(runs) if runs is not None else Path(out) / "runs"
+    if world_there:  # a finished run that cannot be reused is refused before --out is made
+        check_finished_rows(runs, scale, config.seed, data_root, extra)
     out = claim_folder(out, "main", overwrite, "the main job's report and runs", legacy=("main.json",),
                        writes={"report.md": "report", "main.json": "report", "comparison.png": "figure",
                                CONFIG_NAME: "report"})
-    config = compose_config(list(extra), config_path)
-    data_root = Path(config.data.path)
     seconds: dict[str, float] = {}
     start = time.perf_counter()
-    world_there = is_generated(data_root, config.world, config.seed)
     if not world_there:
         print(f"[1/5] generating the synthetic world into {data_root} (once)")
         ensure_dataset(data_root, config.world, config.seed, progress=progress)
@@ -234,7 +254,6 @@ def main_job(config_path: str | Path | None, out: str | Path, pdm: bool = True, 
         print(f"[1/5] synthetic world: {data_root} (already generated)")
     seconds["generate the world"] = time.perf_counter() - start
     records = {}
-    runs = Path(runs) if runs is not None else out / "runs"
     flow_config = run_config(VARIANTS[FLOW_ROW], scale, config.seed, extra=(*data_rig(data_root), *extra))
     reused = reused_inputs(world_there, flow_config,
                            {label: runs / key / f"seed{config.seed}" for label, key in MAIN_ROWS})

@@ -33,7 +33,7 @@ from torch.utils.data import Dataset
 from dynflowdrive.config import Config
 from dynflowdrive.data.sample import COMMAND_NAMES, Sample, collate
 from dynflowdrive.errors import UserError
-from dynflowdrive.evaluation.flow_world import FlowModes, load_flow_world
+from dynflowdrive.evaluation.flow_world import FlowModes, check_world_files, load_flow_world
 from dynflowdrive.geometry import planar as geo
 from dynflowdrive.geometry.cameras import NEAR_PLANE, CameraRig, project_points
 from dynflowdrive.io.files import atomic_write_text, read_json
@@ -412,5 +412,6 @@ def visualize_checkpoint(checkpoint: str | Path, data: str | Path, out: str | Pa
     if len(dataset) == 0:
         raise UserError(f"{data}: split {split!r} has no samples")
     check_inputs(checkpoint_record(checkpoint).get("inputs"), dataset[0], Path(checkpoint), f"{data} ({split})")
+    check_world_files(checkpoint)  # the world weights and the VAE the flow figures read, before --out is made
     claim_folder(out, "visualize", overwrite, "pictures", legacy=PICTURES_LEGACY, writes=PICTURES_FILES)
     return visualize(planner, config, dataset, out, samples, checkpoint=checkpoint, progress=progress)
