@@ -129,7 +129,8 @@ class AgentCore(nn.Module):
         super().__init__()
         self.requires_scene = False
         self.checkpoint_path = checkpoint_path
-        self.config = self._load_config(config, checkpoint_path)
+        self.config = self._bound_files(self._load_config(config, checkpoint_path), checkpoint_path, training,
+                                        real_data)
         if real_data:
             check_real_navsim(self.config, training)
         self.settings = agent_settings(self.config, training and self.config.world_model.kind != "none",
@@ -177,6 +178,21 @@ class AgentCore(nn.Module):
                                   f"config than the agent's (differs in {', '.join(differences[:6])}); give "
                                   "config=None to take the checkpoint's")
         return stored
+
+    @staticmethod
+    def _bound_files(config: Config, checkpoint_path: str | None, training: bool, real_data: bool) -> Config:
+        """With one of our ``.safetensors`` checkpoints, ``config`` naming the files the agent reads as its sidecar
+        binds them (``train/bound_files.py``), checked, never from the working directory: training builds the
+        planner and its world model from every file the run read (VAE, anchors, prior MLP, trunk, backbone
+        weights); on real data :func:`check_real_navsim` reads the anchors' record (where the file still is)."""
+        if checkpoint_path is None or not str(checkpoint_path).endswith(".safetensors"):
+            return config
+        from dynflowdrive.train.bound_files import FIELDS, bound_config
+        from dynflowdrive.train.checkpoint import checkpoint_paths, checkpoint_record
+
+        roles = tuple(FIELDS) if training else ("anchors",) if real_data else ()
+        return bound_config(checkpoint_record(checkpoint_path), config, checkpoint_paths(checkpoint_path)[1], roles,
+                            missing_ok=not training)
 
     def name(self) -> str:
         """The agent's name (NavSim names its result files after it)."""
