@@ -135,10 +135,9 @@ def _as_stored(args: argparse.Namespace) -> None:
     """``train --resume`` told neither ``--config`` nor GROUP=NAME words continues the run as it was made: from
     its resolved ``OUT/config.yaml`` (section.key words set values over it) and, without ``--data``, on the data
     its record names; so `dynflowdrive train --resume --out OUT`, as an interrupt prints it, is the whole command.
-    A ``config.yaml`` the run did not write (edited since) is refused (``bound_files.check_run_config``)."""
+    A ``config.yaml`` the run did not write (edited since) is refused (``run_folder.check_run_config``)."""
     from dynflowdrive.compose import split_overrides
-    from dynflowdrive.train.bound_files import check_run_config
-    from dynflowdrive.train.run_folder import CONFIG_FILE, read_run
+    from dynflowdrive.train.run_folder import CONFIG_FILE, check_run_config, read_run
 
     stored = Path(args.out) / CONFIG_FILE
     if args.config is not None or split_overrides(args.overrides)[0] or not stored.is_file():

@@ -14,8 +14,8 @@ Readers check what they read: :func:`bound_path` gives a recorded file after che
 ``world-health`` and ``visualize``), :func:`world_weights_of` checks the ``NAME.world.safetensors`` beside a
 checkpoint (whatever the checkpoint is named now) against the recorded SHA-256, :func:`check_named_files` refuses
 a config whose files are not the recorded ones (a reused or resumed run). A mismatch is one line naming both files
-(:class:`~dynflowdrive.errors.CheckpointError`). :func:`check_run_config` refuses a run's ``config.yaml`` that is
-not one the package wrote for the run (``train --resume`` continues the run under it). The planner itself holds its
+(:class:`~dynflowdrive.errors.CheckpointError`). ``run_folder.check_run_config`` refuses a run's ``config.yaml``
+that is not one the package wrote for the run (``train --resume`` continues the run under it). The planner holds its
 anchors, prior MLP and trunk, so inference reads none of these files. A sidecar written before files were bound has
 no ``files``: nothing is checked.
 """
@@ -170,35 +170,6 @@ def check_named_files(record: dict, config: Config, sidecar: Path, what: str) ->
             raise CheckpointError(f"{path}: is not the {ROLES[role]} of {sidecar}, which records {recorded} "
                                   f"(SHA-256 {found[:12]} vs {entry['sha256'][:12]}); {what} would read another "
                                   "file than the run was made from")
-
-
-def check_run_config(out: Path) -> None:
-    """Refuse a run's ``OUT/config.yaml`` that the package did not write for the run, before a command continues the
-    run under it: its SHA-256 must be the one its last checkpoint's sidecar binds (``files.config``) or the one the
-    run record ``OUT/run.json`` holds of the file's last write (``config_sha256``; a resume with section.key words
-    writes the file anew before its next checkpoint). A run with neither record is not checked.
-
-    Raises:
-        CheckpointError: one line naming the file and the sidecar (or the run record) that records another one.
-    """
-    from dynflowdrive.train.checkpoint import checkpoint_record
-    from dynflowdrive.train.run_folder import CONFIG_FILE, RUN_FILE, read_run
-
-    out = Path(out)
-    path, sidecar = out / CONFIG_FILE, out / "checkpoints" / "last.json"
-    bound = (checkpoint_record(sidecar).get("files") or {}).get("config") if sidecar.is_file() else None
-    recorded = {name: digest for name, digest in ((sidecar, (bound or {}).get("sha256")),
-                                                  (out / RUN_FILE, (read_run(out) or {}).get("config_sha256")))
-                if digest}
-    if not recorded or not path.is_file():
-        return
-    found = sha256(path)
-    if found not in recorded.values():
-        name, digest = next(iter(recorded.items()))
-        raise CheckpointError(f"{path}: is not the {ROLES['config']} that {name} records (SHA-256 {found[:12]}, "
-                              f"recorded {digest[:12]}): it was edited after the run wrote it; continue the run "
-                              "with the config it was made with, a changed value as a section.key word "
-                              "(train.max_steps=N) or another file with --config")
 
 
 def world_weights_of(record: dict, sidecar: Path, beside: Path) -> Path | None:

@@ -206,7 +206,7 @@ def train(config: Config, out_dir: str | Path, data_train: Dataset, data_val: Da
             root = getattr(data_train, "root", None)
             written = write_resolved_config(out_dir, config, root)
             # `train --resume --out OUT` reads the data (and config.yaml, checked against this SHA-256) when not told
-            # otherwise (bound_files.check_run_config)
+            # otherwise (run_folder.check_run_config)
             where = {} if root is None else {"data": str(Path(root).resolve())}
             write_run(out_dir, "running", config_sha256=sha256(written), **where)
         return _fit(config, out_dir, data_train, data_val, verbose, callbacks, restored)

@@ -26,7 +26,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from dynflowdrive.errors import MissingInputError, OutputError, UserError
+from dynflowdrive.errors import CheckpointError, MissingInputError, OutputError, UserError
 from dynflowdrive.io.files import atomic_write_text
 from dynflowdrive.io.kinds import RUN_CONFIG_HEADER, RUN_LAYOUT, RUN_RECORD, records, run_files
 from dynflowdrive.io.outputs import check_folder_output, clean_stale_staging, json_format, output_lock, remove_files
@@ -206,3 +206,33 @@ def check_inputs(recorded: dict | None, sample: Any, checkpoint: Path, data: str
     if diffs:
         raise UserError(f"{checkpoint}: was trained on other inputs than {data} gives ({'; '.join(diffs)}, "
                         "checkpoint vs data): evaluate it on data of its training setting")
+
+
+def check_run_config(out: Path) -> None:
+    """Refuse a run's ``OUT/config.yaml`` that the package did not write for the run, before a command continues the
+    run under it: its SHA-256 must be the one its last checkpoint's sidecar binds (``files.config``) or the one the
+    run record ``OUT/run.json`` holds of the file's last write (``config_sha256``; a resume with section.key words
+    writes the file anew before its next checkpoint). A run with neither record is not checked.
+
+    Raises:
+        CheckpointError: one line naming the file and the sidecar (or the run record) that records another one.
+    """
+    from dynflowdrive.io.files import sha256
+    from dynflowdrive.train.bound_files import ROLES
+    from dynflowdrive.train.checkpoint import checkpoint_record
+
+    out = Path(out)
+    path, sidecar = out / CONFIG_FILE, out / "checkpoints" / "last.json"
+    bound = (checkpoint_record(sidecar).get("files") or {}).get("config") if sidecar.is_file() else None
+    recorded = {name: digest for name, digest in ((sidecar, (bound or {}).get("sha256")),
+                                                  (out / RUN_FILE, (read_run(out) or {}).get("config_sha256")))
+                if digest}
+    if not recorded or not path.is_file():
+        return
+    found = sha256(path)
+    if found not in recorded.values():
+        name, digest = next(iter(recorded.items()))
+        raise CheckpointError(f"{path}: is not the {ROLES['config']} that {name} records (SHA-256 {found[:12]}, "
+                              f"recorded {digest[:12]}): it was edited after the run wrote it; continue the run "
+                              "with the config it was made with, a changed value as a section.key word "
+                              "(train.max_steps=N) or another file with --config")
