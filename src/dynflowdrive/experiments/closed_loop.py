@@ -109,22 +109,13 @@ def write_drive(out: Path, dataset: SyntheticDataset, planner: PlannerFn, config
 
 def remove_episodes(out: Path) -> list[Path]:
     """Remove the episodes an earlier drive wrote into ``out``: its summary, its per-scene records
-    (``scenes/*.json`` of this format) and its GIFs (``videos/*.gif`` whose comment names dynflowdrive); every other
-    file is kept. Returns what was removed."""
-    from PIL import Image
-
-    from dynflowdrive.io.outputs import json_format
-
-    def own_gif(path: Path) -> bool:
-        try:
-            with Image.open(path) as image:
-                return bytes(image.info.get("comment", b"")).startswith(b"dynflowdrive")
-        except OSError:
-            return False
+    (``scenes/*.json`` of the episodes' kind) and its GIFs (``videos/*.gif`` of the figures' kind,
+    ``io.kinds.file_kind``); every other file is kept. Returns what was removed."""
+    from dynflowdrive.io.kinds import file_kind
 
     removed = [path for path in (out / SUMMARY, *sorted((out / "scenes").glob("*.json")))
-               if json_format(path) == FORMAT]
-    removed += [path for path in sorted((out / "videos").glob("*.gif")) if own_gif(path)]
+               if path.is_file() and file_kind(path) == "episodes"]
+    removed += [path for path in sorted((out / "videos").glob("*.gif")) if file_kind(path) == "figure"]
     for path in removed:
         path.unlink()
     return removed
