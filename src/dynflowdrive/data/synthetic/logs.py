@@ -54,8 +54,7 @@ class SyntheticLogs:
         with np.load(folder / "log.npz", allow_pickle=False) as log:
             self._log = {key: log[key] for key in log.files}
         self._map = LogMap.from_dict(read_json(folder / "map.json"))
-        path = (folder / "log.npz").resolve()
-        self._stamp = (str(path), path.stat().st_mtime_ns)
+        self._stamp = self._stamp_of(name)
         self._name = name
 
     def scene(self, meta: dict) -> pdm.PDMScene:
@@ -71,9 +70,13 @@ class SyntheticLogs:
             self._references[key] = reference_trajectory(scene, self.regulariser)
         return scene, self._references[key]
 
-    def _key(self, name: str, keyframe: int) -> tuple[str, int, int, str]:
+    def _stamp_of(self, name: str) -> tuple[str, int]:
+        """What the reference cache knows a scene's log by: its resolved path and modification time."""
         path = (self.root / name / "log.npz").resolve()
-        return str(path), path.stat().st_mtime_ns, keyframe, self.regulariser
+        return str(path), path.stat().st_mtime_ns
+
+    def _key(self, name: str, keyframe: int) -> tuple[str, int, int, str]:
+        return *self._stamp_of(name), keyframe, self.regulariser
 
     def prefetch(self, dataset, workers: int | None = None) -> int:
         """Plan the EP references of every sample of ``dataset`` (a SyntheticDataset of this folder) that the cache
@@ -84,9 +87,12 @@ class SyntheticLogs:
             The number of references planned.
         """
         wanted: dict[str, list[int]] = {}
+        stamps: dict[str, tuple[str, int]] = {}
         for scene_index, k in dataset.index:
             name = f"{dataset.split}/{dataset.scene_names[scene_index].rsplit('/', 1)[-1]}"
-            if self._key(name, k) not in self._references:
+            if name not in stamps:
+                stamps[name] = self._stamp_of(name)
+            if (*stamps[name], k, self.regulariser) not in self._references:
                 wanted.setdefault(name, []).append(k)
         workers = min(len(wanted), workers or len(os.sched_getaffinity(0)))
         if workers < 2:
@@ -101,7 +107,7 @@ class SyntheticLogs:
                                         list(wanted.values()), [self.regulariser] * len(wanted)))
         for (name, keyframes), references in zip(wanted.items(), planned, strict=True):
             for k, reference in zip(keyframes, references, strict=True):
-                self._references[self._key(name, k)] = reference
+                self._references[(*stamps[name], k, self.regulariser)] = reference
         return sum(map(len, wanted.values()))
 
 
