@@ -174,6 +174,15 @@ class ModelConfig:
     # 8 and 16 were measured on val (results/README.md "A choice that reads the PDM score"); with model.refine
     # neither raised the refined plan's val PDMS
     pdm_weight: float = 8.0
+    # what the PDM head learns of each mode (model/trajectory_decoder.PdmHead): pdms, its PDM score; best, which
+    # mode the simulator rates best (one target); subscores, NC, DAC, TTC, EP and C (soft multi-target labels)
+    pdm_target: Literal["pdms", "best", "subscores"] = "pdms"
+    # what it reads: mode, each mode's query and poses (and, with route_input, their distance to the route);
+    # scene, the same and a cross-attention from each mode to the scene queries
+    pdm_reads: Literal["mode", "scene"] = "mode"
+    # with refine and pdm_head: the refined poses are the plan only where the PDM head rates them at least as safe
+    # as the chosen mode's own (subscores: predicted NC x DAC); elsewhere the plan is the chosen mode unrefined
+    refine_guard: bool = False
     ego_status_dim: int = 5  # E, see data.sample.EGO_STATUS_FIELDS
     history: bool = False  # the backbone also sees the change since prev_images (needs data.history: true)
     lidar: bool = False  # LiDAR BEV tokens beside the camera tokens (NavSim setting; data with world.lidar: true)
@@ -208,6 +217,8 @@ class ModelConfig:
                f"needs ego_prior: true (the MLP's plan is the prior's start), got {self.ego_prior_mlp!r}")
         _at_least(self.route_input, 0, "route_input")
         _at_least(self.pdm_weight, 0.0, "pdm_weight")
+        _check(not self.refine_guard or (self.refine and self.pdm_head), "refine_guard",
+               "needs refine: true and pdm_head: true (the PDM head rates the refined poses)")
         _check(self.ego_status or not self.route_input, "route_input",
                "needs ego_status: true (the route is read beside it)")
         _check(bool(self.trunk) or not self.trunk_cache_dir, "trunk_cache_dir",

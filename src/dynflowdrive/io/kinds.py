@@ -44,6 +44,7 @@ KINDS: dict[str, str] = {
     "vae": "a pretrained VAE",
     "ego_mlp": "an ego-status MLP",
     "feature_cache": "a feature cache",
+    "pdm_labels": "the PDM labels of a planner's modes",
     "world_health": "world-health figures",
     "episodes": "closed-loop episodes",
     "table": "a table",
@@ -66,6 +67,7 @@ FORMATS: dict[tuple[str, str], str] = {
     ("npz", "dynflowdrive-predictions-v1"): "predictions",
     ("json", "dynflowdrive-anchors-v1"): "anchors",  # the metadata of .npy anchors, and inside .safetensors ones
     ("safetensors", "dynflowdrive-ego-mlp-v1"): "ego_mlp",
+    ("safetensors", "dynflowdrive-pdm-labels"): "pdm_labels",
     ("json", "dynflowdrive world-health v1"): "world_health",
     ("json", "dynflowdrive world-health table v1"): "table",
     ("json", "dynflowdrive-drive-v1"): "episodes",
@@ -86,6 +88,7 @@ RUN_LAYOUT: dict[str, str] = {
     **{f"checkpoints/{name}.json": "checkpoint_sidecar" for name in ("last", "best")},
     **{f"checkpoints/{name}.world.safetensors": "world_weights" for name in ("last", "best")},
     "checkpoints/resume.safetensors": "resume_state",
+    "pdm_labels/train.safetensors": "pdm_labels",  # model.pdm_head's labels (train/pdm_stage.py)
     "csv/metrics.csv": "training_log",
     "csv/hparams.yaml": "training_log",
     "tensorboard/hparams.yaml": "training_log",

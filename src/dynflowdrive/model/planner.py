@@ -90,7 +90,8 @@ class Planner(nn.Module):
         self.refine_head = RefineHead(config.width, num_future, config.trajectory_scale) if config.refine else None
         self.pdm_head = None
         if config.pdm_head:
-            self.pdm_head = PdmHead(config.width, num_future, config.trajectory_scale, config.pdm_weight)
+            self.pdm_head = PdmHead(config.width, num_future, config.trajectory_scale, config.pdm_weight,
+                                    config.pdm_target, config.pdm_reads, bool(config.route_input), config.heads)
 
     def forward(self, images: Tensor, intrinsics: Tensor, extrinsics: Tensor, command: Tensor,
                 ego_status: Tensor | None = None, prev_images: Tensor | None = None,
@@ -122,13 +123,16 @@ class Planner(nn.Module):
         refined = refine_inputs = chosen = pdm_inputs = None
         if self.pdm_head is not None or self.refine_head is not None:
             command_queries = select_command(queries, command)  # (B, N, D)
+        head_route = route if self.pdm_head is not None and self.pdm_head.route else None
         if self.pdm_head is not None:
-            pdm_inputs = self.pdm_head.inputs(command_queries, trajectories)
-            chosen = self.pdm_head.choose(scores, pdm_inputs)
+            pdm_inputs = self.pdm_head.inputs(command_queries, trajectories, head_route)
+            chosen = self.pdm_head.choose(scores, pdm_inputs, scene)
         if self.refine_head is not None:
             mode = scores.argmax(dim=1) if chosen is None else chosen
             refine_inputs = self.refine_head.inputs(command_queries, trajectories, mode)
             refined = self.refine_head.refine(*refine_inputs)
+            if self.config.refine_guard:
+                refined = self._guarded(refined, command_queries, trajectories, mode, head_route, scene)
         return PlannerOutput(
             trajectories=trajectories,
             scores=scores,
@@ -141,6 +145,17 @@ class Planner(nn.Module):
             chosen=chosen,
             pdm_inputs=pdm_inputs,
         )
+
+    def _guarded(self, refined: Tensor, queries: Tensor, trajectories: Tensor, mode: Tensor, route: Tensor | None,
+                 scene: Tensor) -> Tensor:
+        """``model.refine_guard``: the refined poses (B, T, 3) where the PDM head rates them at least as safe as
+        the chosen mode's (B,) own poses, else those poses; queries (B, N, D), trajectories (B, N, T, 3)."""
+        rows = torch.arange(len(mode), device=mode.device)
+        pair = torch.stack([trajectories[rows, mode], refined], dim=1)  # (B, 2, T, 3): the mode, then refined
+        pair_queries = queries[rows, mode][:, None].expand(-1, 2, -1)
+        safety = self.pdm_head.safety(self.pdm_head.logits(self.pdm_head.inputs(pair_queries, pair, route), scene))
+        keep = safety[:, 1] >= safety[:, 0]  # (B,)
+        return torch.where(keep[:, None, None], refined, pair[:, 0])
 
     def forward_batch(self, batch: Batch) -> PlannerOutput:
         """:meth:`forward` on the inputs of a Batch; ego status, past frames, LiDAR only when the model uses them,

@@ -178,11 +178,12 @@ class SecondStageHead(nn.Module):
     MLP on a mode's query and poses (:func:`mode_features`) whose last layer starts at zero, frozen while the
     planner trains (no loss reaches it; the optimiser and DDP leave it out)."""
 
-    def __init__(self, width: int, num_future: int, scale: float, outputs: int) -> None:
-        """Args: width: D; num_future: T; scale: trajectory_scale, metres per unit of x and y; outputs: its width."""
+    def __init__(self, width: int, num_future: int, scale: float, outputs: int, inputs: int | None = None) -> None:
+        """Args: width: D; num_future: T; scale: trajectory_scale, metres per unit of x and y; outputs: its width;
+        inputs: the MLP's input width (default D + 3T, :func:`mode_features`)."""
         super().__init__()
         self.register_buffer("unit", torch.tensor([scale, scale, 1.0]), persistent=False)  # (3,)
-        self.net = mlp(width + num_future * 3, width, outputs)
+        self.net = mlp(width + num_future * 3 if inputs is None else inputs, width, outputs)
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
         self.requires_grad_(False)  # its stage alone fits it
@@ -217,30 +218,120 @@ class RefineHead(SecondStageHead):
         return self.refine(*self.inputs(queries, trajectories, chosen))
 
 
-class PdmHead(SecondStageHead):
-    """``model.pdm_head``: each mode's query and poses -> the logit of the PDM score it would get (docs/design.md 3.2).
+PDM_SUBSCORES = ("nc", "dac", "ttc", "ep", "c")  # what model.pdm_target: subscores predicts, in this order
+PDM_TARGETS = ("pdms", "best", "subscores")
 
-    The plan is the mode with the largest ``log softmax(score) + weight * log sigmoid(logit)``: the score head's
-    belief that the mode is the closest to the expert, tilted toward modes the simulator would score well. Like
+
+def route_offsets(trajectories: Tensor, route: Tensor, scale: float) -> Tensor:
+    """The distance of each pose to the route polyline, in units of ``scale`` metres.
+
+    Args:
+        trajectories: (..., N, T, 3) poses.
+        route: (..., P, 2) route points in the same frame, P >= 2.
+        scale: metres per unit of the result.
+    Returns:
+        (..., N, T) the distance from each pose's (x, y) to the nearest segment of the route.
+    """
+    points = trajectories[..., :2].detach().float()  # (..., N, T, 2)
+    start, end = route[..., :-1, :].detach().float(), route[..., 1:, :].detach().float()  # (..., P-1, 2)
+    start, end = start[..., None, None, :, :], end[..., None, None, :, :]  # (..., 1, 1, P-1, 2)
+    segment = end - start
+    along = ((points[..., None, :] - start) * segment).sum(-1) / segment.pow(2).sum(-1).clamp_min(1e-9)
+    nearest = start + along.clamp(0.0, 1.0)[..., None] * segment  # (..., N, T, P-1, 2)
+    return (points[..., None, :] - nearest).norm(dim=-1).amin(dim=-1) / scale
+
+
+class PdmHead(SecondStageHead):
+    """``model.pdm_head``: what the PDM simulator would make of each of the command's modes (docs/design.md 3.2).
+
+    It reads each mode's query and poses (with ``model.route_input`` also each pose's distance to the predicted
+    route), and with ``model.pdm_reads: scene`` also what a cross-attention from that mode to the scene queries
+    finds. What it predicts is ``model.pdm_target``:
+
+    - ``pdms``: the logit of the mode's PDM score (binary cross-entropy against it);
+    - ``best``: a logit per mode, trained by cross-entropy toward the mode(s) the simulator rates best (one target,
+      ties shared);
+    - ``subscores``: the logits of NC, DAC, TTC, EP and C (soft multi-target labels, as Hydra-MDP distils its
+      scorer), composed into PDMS = NC · DAC · (5 EP + 5 TTC + 2 C) / 12.
+
+    The plan is the mode with the largest ``log softmax(score) + weight * rating``, the rating being the log of
+    the predicted PDMS (``best``: the log softmax of its logits over the modes): the score head's belief that the
+    mode is the closest to the expert, tilted toward the modes the simulator would score well. Like
     :class:`RefineHead` it is frozen while the planner trains (``train/pdm_stage.py`` fits it after the steps),
-    and its last layer starts at zero: an unfitted head predicts the same score for every mode, so the choice is
-    the score head's.
+    and its last layer starts at zero: an unfitted head rates every mode alike, so the choice is the score head's.
     """
 
-    def __init__(self, width: int, num_future: int, scale: float, weight: float) -> None:
-        """Args: width: D; num_future: T; scale: trajectory_scale, metres per unit of x and y; weight: pdm_weight."""
-        super().__init__(width, num_future, scale, 1)
-        self.weight = weight
+    def __init__(self, width: int, num_future: int, scale: float, weight: float, target: str = "pdms",
+                 reads: str = "mode", route: bool = False, heads: int = 4) -> None:
+        """Args: width: D; num_future: T; scale: trajectory_scale, metres per unit of x and y; weight: pdm_weight;
+        target: pdm_target; reads: pdm_reads (mode or scene); route: the planner predicts a route (its offsets
+        are read); heads: the scene attention's heads."""
+        if target not in PDM_TARGETS:
+            raise ValueError(f"target must be one of {PDM_TARGETS}, got {target!r}")
+        features = width + num_future * (3 + route)
+        outputs = len(PDM_SUBSCORES) if target == "subscores" else 1
+        super().__init__(width, num_future, scale, outputs, features + width * (reads == "scene"))
+        self.weight, self.target, self.route = weight, target, route
+        self.scene_attention = self.scene_embed = None
+        if reads == "scene":
+            self.scene_embed = nn.Linear(features, width)
+            self.scene_attention = nn.MultiheadAttention(width, heads, batch_first=True)
+        self.requires_grad_(False)  # its stage alone fits it
 
-    def inputs(self, queries: Tensor, trajectories: Tensor) -> Tensor:
-        """Args: queries (B, N, D); trajectories (B, N, T, 3). Returns: (B, N, D + 3T) every mode's features."""
-        return mode_features(queries, trajectories, self.unit)
+    @property
+    def reads_scene(self) -> bool:
+        """Whether the head attends to the scene queries (``model.pdm_reads: scene``)."""
+        return self.scene_attention is not None
 
-    def logits(self, features: Tensor) -> Tensor:
-        """(B, N) the logit of each mode's predicted PDMS (in [0, 1] after a sigmoid) from :meth:`inputs`."""
-        return self.net(features).float()[..., 0]
+    def inputs(self, queries: Tensor, trajectories: Tensor, route: Tensor | None = None) -> Tensor:
+        """Args: queries (B, N, D); trajectories (B, N, T, 3); route (B, P, 2), given exactly when the head reads
+        it. Returns: (B, N, F) every mode's features: query, poses in units (, distances to the route)."""
+        features = mode_features(queries, trajectories, self.unit)
+        if self.route != (route is not None):
+            raise ValueError("route must be given exactly when the PDM head reads the route (model.route_input)")
+        if route is not None:
+            offsets = route_offsets(trajectories, route, float(self.unit[0])).to(features.dtype)
+            features = torch.cat([features, offsets], dim=-1)
+        return features
 
-    def choose(self, scores: Tensor, features: Tensor) -> Tensor:
-        """(B,) int64 the chosen mode of each sample, from the score logits (B, N) and :meth:`inputs`' features."""
-        tilt = self.weight * nn.functional.logsigmoid(self.logits(features))
+    def logits(self, features: Tensor, scene: Tensor | None = None) -> Tensor:
+        """The head's logits from :meth:`inputs`' features (B, N, F) (and the scene queries (B, Ns, D), detached,
+        with ``reads_scene``): (B, N) for the targets pdms and best, (B, N, 5) for subscores."""
+        if self.reads_scene:
+            if scene is None:
+                raise ValueError("this PDM head reads the scene queries (model.pdm_reads: scene): pass scene")
+            memory = scene.detach().to(features.dtype)
+            attended, _ = self.scene_attention(self.scene_embed(features), memory, memory, need_weights=False)
+            features = torch.cat([features, attended], dim=-1)
+        raw = self.net(features).float()
+        return raw if self.target == "subscores" else raw[..., 0]
+
+    def rating(self, logits: Tensor) -> Tensor:
+        """(B, N) the log of each mode's predicted PDMS (``best``: the log softmax over the modes) from logits."""
+        if self.target == "best":
+            return torch.log_softmax(logits, dim=1)
+        if self.target == "pdms":
+            return nn.functional.logsigmoid(logits)
+        return composed_log_pdms(logits)
+
+    def safety(self, logits: Tensor) -> Tensor:
+        """(...,) how safe the head rates a trajectory: log NC + log DAC for ``subscores``, else its raw logit
+        (comparable between two trajectories of one sample)."""
+        if self.target == "subscores":
+            return nn.functional.logsigmoid(logits[..., :2]).sum(-1)
+        return logits
+
+    def choose(self, scores: Tensor, features: Tensor, scene: Tensor | None = None) -> Tensor:
+        """(B,) int64 the chosen mode of each sample, from the score logits (B, N), :meth:`inputs`' features and
+        (with ``reads_scene``) the scene queries."""
+        tilt = self.weight * self.rating(self.logits(features, scene))
         return (torch.log_softmax(scores.float(), dim=1) + tilt).argmax(dim=1)
+
+
+def composed_log_pdms(logits: Tensor) -> Tensor:
+    """log PDMS = log NC + log DAC + log((5 EP + 5 TTC + 2 C) / 12) from sub-score logits (..., 5) in the order
+    of PDM_SUBSCORES (NavSim v1.1's weights; DDC weighs 0)."""
+    nc, dac, ttc, ep, c = logits.unbind(-1)
+    logsig = nn.functional.logsigmoid
+    weighted = (5 * torch.sigmoid(ep) + 5 * torch.sigmoid(ttc) + 2 * torch.sigmoid(c)) / 12
+    return logsig(nc) + logsig(dac) + torch.log(weighted.clamp_min(1e-12))

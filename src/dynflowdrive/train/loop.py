@@ -237,18 +237,19 @@ def check_grid_views(config: Config, views: int) -> None:
 
 class PdmStage(L.Callback):
     """``model.pdm_head``: at the end of training, before the refine stage and the final checkpoint, fit the PDM
-    head ``train.pdm_epochs`` epochs on the frozen planner's train-split modes and their PDM scores
-    (``train/pdm_stage.py``). Every process fits the same head; rank 0 writes it. Its last epoch's loss is
+    head ``train.pdm_epochs`` epochs on the frozen planner's train-split modes and their PDM labels
+    (``train/pdm_stage.py``; kept in ``pdm_labels/train.safetensors``, so that a resumed run reads them back). Every process fits the same head; rank 0 writes it. Its last epoch's loss is
     logged as ``train/pdm_stage``."""
 
-    def __init__(self, data_train: Dataset, config: Config, verbose: bool) -> None:
-        self.data_train, self.config, self.verbose = data_train, config, verbose
+    def __init__(self, data_train: Dataset, config: Config, verbose: bool, labels: Path | None = None) -> None:
+        self.data_train, self.config, self.verbose, self.labels = data_train, config, verbose, labels
 
     def on_train_end(self, trainer: L.Trainer, module: PlannerModule) -> None:
-        """Fit the head, in place, on the planner's device."""
+        """Fit the head, in place, on the planner's device; rank 0 keeps the labels in the run folder."""
         from dynflowdrive.train.pdm_stage import fit_pdm_head
 
-        history = fit_pdm_head(module.planner, self.data_train, self.config, progress=self.verbose)
+        labels = self.labels if trainer.is_global_zero else None
+        history = fit_pdm_head(module.planner, self.data_train, self.config, self.verbose, labels)
         trainer.callback_metrics["train/pdm_stage"] = torch.tensor(history[-1])
 
 
@@ -292,7 +293,8 @@ def _fit(config: Config, out_dir: Path, data_train: Dataset, data_val: Dataset |
     val_loader = None if data_val is None else make_loader(
         data_val, local_batch, shuffle=False, workers=workers, sampler=EpochSampler(len(data_val), False, pad=False))
     checkpoints = SafetensorsCheckpoint(out_dir / "checkpoints", config, input_spec(first))
-    stages = [*([PdmStage(data_train, config, verbose)] if config.model.pdm_head else []),  # it picks the mode
+    labels = out_dir / "pdm_labels" / "train.safetensors"  # the modes' PDM labels, bound to the modes they score
+    stages = [*([PdmStage(data_train, config, verbose, labels)] if config.model.pdm_head else []),  # it picks the mode
               *([RefineStage(data_train, config, verbose)] if config.model.refine else [])]  # the refine head refines
     csv_rows = None if restored is None else read_csv_rows(out_dir / "csv" / "metrics.csv", restored["global_step"])
     state = ResumeState(resume_path, train_config.resume_every, sampler, train_config.batch_size, csv_rows)
