@@ -12,7 +12,7 @@ from dynflowdrive.config import ConfigError
 from dynflowdrive.data.synthetic.dataset import SyntheticDataset
 from dynflowdrive.errors import UserError
 from dynflowdrive.metrics import pdm
-from dynflowdrive.model.trajectory_decoder import PDM_SUBSCORES, PdmHead, composed_log_pdms, route_offsets
+from dynflowdrive.model.trajectory_decoder import PDM_SUBSCORES, composed_log_pdms, route_offsets
 from dynflowdrive.train.module import PlannerModule
 from dynflowdrive.train.pdm_stage import head_loss
 from tests.test_variants import fake_batch, tiny

@@ -57,6 +57,7 @@ KIND_FILES = {
     "run_record": "run/run.json",
     "run_config": "run/config.yaml",
     "training_log": "run/csv/metrics.csv",
+    "pdm_labels": "run/pdm_labels/train.safetensors",
     "metrics": "metrics.json",
     "predictions": "predictions.npz",
     "anchors": "anchors.safetensors",
@@ -140,7 +141,8 @@ def tree(tmp_path_factory, composed_once) -> Path:
     root = tmp_path_factory.mktemp("kinds") / "tree"
     generate_dataset(root / "data", dataclasses.replace(WORLD, train_scenes=1, test_scenes=1), seed=0, progress=False)
     data = str(root / "data")
-    _run("train", "--data", data, "--out", str(root / "run"), "--quiet", *RUN)
+    _run("train", "--data", data, "--out", str(root / "run"), "--quiet", *RUN,  # the PDM head: its labels
+         "model.pdm_head=true", "train.pdm_stride=10", "train.pdm_epochs=1")
     checkpoint = str(root / KIND_FILES["checkpoint_weights"])
     _run("evaluate", "--checkpoint", checkpoint, "--data", data, "--no-pdm", "--quiet", "--out",
          str(root / "metrics.json"), "--save-predictions", str(root / "predictions.npz"))

@@ -238,8 +238,8 @@ def check_grid_views(config: Config, views: int) -> None:
 class PdmStage(L.Callback):
     """``model.pdm_head``: at the end of training, before the refine stage and the final checkpoint, fit the PDM
     head ``train.pdm_epochs`` epochs on the frozen planner's train-split modes and their PDM labels
-    (``train/pdm_stage.py``; kept in ``pdm_labels/train.safetensors``, so that a resumed run reads them back). Every process fits the same head; rank 0 writes it. Its last epoch's loss is
-    logged as ``train/pdm_stage``."""
+    (``train/pdm_stage.py``), kept in ``pdm_labels/train.safetensors`` so that a resumed run reads them back.
+    Every process fits the same head; rank 0 writes it. Its last epoch's loss is logged as ``train/pdm_stage``."""
 
     def __init__(self, data_train: Dataset, config: Config, verbose: bool, labels: Path | None = None) -> None:
         self.data_train, self.config, self.verbose, self.labels = data_train, config, verbose, labels
