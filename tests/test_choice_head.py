@@ -168,3 +168,29 @@ def test_training_with_a_target_keeps_its_labels_in_the_run_and_overwrite_remove
     assert planner.pdm_head.net[2].weight.abs().sum() > 0  # fitted
     train(tiny("vanilla", "train.max_steps=2"), tmp_path / "run", dataset, verbose=False, overwrite=True)
     assert not labels.exists()  # --overwrite removes what the run wrote, its labels among them
+
+
+def test_evaluate_modes_reports_the_chosen_mode_against_the_best_and_refuses_a_planner_without_modes(
+        tiny_dataset, tmp_path, capsys):
+    import json
+
+    from dynflowdrive.cli import main
+    from dynflowdrive.train.loop import train
+
+    root, _ = tiny_dataset
+    config = tiny("vanilla", "train.max_steps=2")
+    path = train(config, tmp_path / "run", SyntheticDataset(root, "train", config.data), verbose=False)
+    out = tmp_path / "metrics.json"
+    assert main(["evaluate", "--checkpoint", str(path), "--data", str(root), "--modes", "--quiet", "--out",
+                 str(out)]) == 0
+    metrics = json.loads(out.read_text())
+    modes = metrics["modes"]
+    # the plan is the chosen mode (no refine stage), scored the way the PDM table scores it
+    assert modes["plan"] == modes["chosen_mode"] == modes["highest_mode"]
+    assert math.isclose(modes["plan"], metrics["closed_loop"]["pdms"], abs_tol=0.01)
+    assert modes["mode_mean"] <= modes["best_mode"] and modes["chosen_mode"] <= modes["best_mode"]
+    assert math.isclose(modes["gap"], modes["best_mode"] - modes["plan"], abs_tol=0.011)
+    assert modes["samples"] == metrics["samples"]
+    assert "best mode" in capsys.readouterr().out
+    assert main(["evaluate", "--planner", "expert", "--data", str(root), "--modes", "--quiet"]) == 2
+    assert "--modes scores every mode of a trained planner" in capsys.readouterr().err

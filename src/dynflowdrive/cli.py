@@ -189,6 +189,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         unfinished = unfinished_note(args.checkpoint, record)
     regulariser = config.pdm.velocity_regulariser  # how to score is --config's, not the checkpoint's
     logs, pdm_note = (None, "PDM score skipped (--no-pdm)") if args.no_pdm else pdm_logs(dataset, regulariser)
+    if args.modes and (args.planner != "model" or logs is None):
+        why = f"--planner {args.planner} has none" if args.planner != "model" else pdm_note
+        raise UserError(f"--modes scores every mode of a trained planner with the PDM simulator: {why}")
     options = {"progress": not args.quiet, "save_predictions": args.save_predictions, "closed_loop": logs}
     if launched_world_size() > 1:  # torchrun: each process plans its share of the batches, rank 0 scores all
         metrics = evaluate_distributed(dataset, predict, args.batch_size, data_config.workers, **options)
@@ -199,6 +202,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         metrics = evaluate_open_loop(loader, predict, **options)
     metrics.update({"format": "dynflowdrive-metrics-v1", "planner": name,
                     "data": {"path": str(root), "split": args.split}})
+    if args.modes:
+        import dataclasses
+
+        from dynflowdrive.train.pdm_stage import mode_choice
+
+        with_regulariser = dataclasses.replace(source, pdm=config.pdm)  # how to score is --config's
+        metrics["modes"] = mode_choice(predict.__self__, dataset, with_regulariser, progress=not args.quiet)
     if unfinished is not None:
         metrics.update(checkpoint_complete=False, checkpoint_note=unfinished)
     if logs is None:
@@ -211,6 +221,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     print(format_metrics_table(metrics["open_loop"]))
     print(format_metrics_table(metrics["per_command"]))
     print(format_pdm_table(metrics["closed_loop"]) if "closed_loop" in metrics else pdm_note)
+    if "modes" in metrics:
+        modes = metrics["modes"]
+        print(f"modes (PDMS): plan {modes['plan']:.1f}, chosen mode {modes['chosen_mode']:.1f}, the score head's "
+              f"{modes['highest_mode']:.1f}, best mode {modes['best_mode']:.1f} (gap {modes['gap']:.1f}), "
+              f"mean mode {modes['mode_mean']:.1f}")
     if args.out is not None:
         print(f"metrics: {args.out}")
     return 0
@@ -554,6 +569,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--save-predictions", type=Path, default=None, help=".npz of predictions and GT")
     p.add_argument("--batch-size", type=POSITIVE, default=32)
     p.add_argument("--no-pdm", action="store_true", help="skip the closed-loop PDM score (about 60 ms a sample)")
+    p.add_argument("--modes", action="store_true", help="also score every mode of the planner: the chosen mode's "
+                   "PDMS against the best mode's, the gap the choice leaves (about 6x the PDM score's time)")
     p.add_argument("--overwrite", action="store_true", help="replace --out / --save-predictions files that "
                    "dynflowdrive did not write")
     p.add_argument("--quiet", action="store_true")

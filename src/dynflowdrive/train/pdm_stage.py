@@ -52,9 +52,11 @@ SUBSCORE_COLUMNS = [pdm.SCORE_KEYS.index(key) for key in PDM_SUBSCORES]  # the h
 def read_planner_pass(planner: Planner, dataset, config: Config, progress: bool = False) -> dict[str, Tensor]:
     """What the PDM head reads on every sample of ``dataset`` and the command's modes, in order: features (S, N, F)
     (with a PDM head), scene (S, Ns, D) (when the head reads it), modes (S, N, T, 3) float64, highest (S,) the mode
-    the score head rates highest, and meta, the samples' meta dicts. The planner runs in eval mode on its device;
-    it is left in the mode it had."""
-    columns: dict[str, list[Tensor]] = {"features": [], "scene": [], "modes": [], "highest": []}
+    the score head rates highest, chosen (S,) the planned mode (the PDM head's choice where there is one), plans
+    (S, T, 3) float64 the planned trajectories (refined with ``model.refine``), and meta, the samples' meta dicts.
+    The planner runs in eval mode on its device; it is left in the mode it had."""
+    columns: dict[str, list[Tensor]] = {"features": [], "scene": [], "modes": [], "highest": [], "chosen": [],
+                                        "plans": []}
     metas: list[dict] = []
     reads_scene = planner.pdm_head is not None and planner.pdm_head.reads_scene
     for batch, output in frozen_outputs(planner, dataset, config.data.workers, "PDM stage: reading the planner",
@@ -66,6 +68,8 @@ def read_planner_pass(planner: Planner, dataset, config: Config, progress: bool 
             columns["scene"].append(output.scene.float().cpu())
         columns["modes"].append(output.trajectories.double().cpu())
         columns["highest"].append(output.scores.argmax(dim=1).cpu())
+        columns["chosen"].append(output.best_mode.cpu())
+        columns["plans"].append(output.best_trajectory.double().cpu())
     return {"meta": metas, **{key: torch.cat(values) for key, values in columns.items() if values}}
 
 
@@ -98,7 +102,7 @@ def score_modes(dataset, metas: list[dict], modes: Tensor, config: Config, progr
     base = dataset.dataset if isinstance(dataset, Subset) else dataset
     logs, note = pdm_logs(base, config.pdm.velocity_regulariser)
     if logs is None:
-        raise UserError(f"model.pdm_head is fitted on the PDM scores of the train split's modes: {note}")
+        raise UserError(f"scoring a planner's modes needs the PDM scenes: {note}")
     by_scene: dict[str, list[int]] = {}
     for row, meta in enumerate(metas):
         by_scene.setdefault(meta["scene"], []).append(row)
@@ -226,3 +230,26 @@ def fit_head_on(head, data: dict[str, Tensor], config: Config, progress: bool = 
 
     return fit_frozen_head(head, len(data["labels"]), batch_loss, config.train.pdm_epochs, PDM_LR, PDM_BATCH,
                            config.seed + SEED_OFFSET, config.train.weight_decay, "PDM stage: fitting", progress)
+
+
+def mode_choice(planner: Planner, dataset, config: Config, progress: bool = False,
+                cache: Path | None = None) -> dict[str, float]:
+    """How the planner's choice among its modes scores on ``dataset`` (every sample), PDMS in points (0-100):
+    ``plan`` (the planned trajectory), ``chosen_mode`` (the planned mode unrefined), ``highest_mode`` (the score
+    head's), ``best_mode`` (the best of the modes by PDMS, an oracle), ``mode_mean``, and ``gap`` = best_mode - plan.
+
+    Raises:
+        UserError: when ``dataset`` carries no PDM scenes.
+    """
+    data = read_planner_pass(planner, dataset, config, progress)
+    column = pdm.SCORE_KEYS.index("pdms")
+    labels = mode_labels(dataset, data["meta"], data["modes"], config, cache, progress)[..., column]
+    plans = score_modes(dataset, data["meta"], data["plans"][:, None], config)[:, 0, column]
+    rows = torch.arange(len(labels))
+    points = {"plan": plans.mean(), "chosen_mode": labels[rows, data["chosen"]].mean(),
+              "highest_mode": labels[rows, data["highest"]].mean(), "best_mode": labels.amax(dim=1).mean(),
+              "mode_mean": labels.mean()}
+    result = {key: round(100 * float(value), 2) for key, value in points.items()}
+    result["gap"] = round(result["best_mode"] - result["plan"], 2)
+    result["samples"] = len(labels)
+    return result
