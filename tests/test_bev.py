@@ -6,8 +6,10 @@ import dataclasses
 
 import numpy as np
 import pytest
+import torch
 
-from dynflowdrive.data.bev import CHANNELS, BevSpec, bev_from_scene, trajectory_safety
+from dynflowdrive.data.bev import CHANNELS, BevSpec, bev_from_scene, pooled
+from dynflowdrive.model.bev_world_model import footprints, step_safety
 from tests.test_pdm import straight_scene
 
 SPEC = BevSpec()  # 8 m behind to 64 m ahead, 16 m each side, 1 m cells, 0 to 4 s at 2 Hz
@@ -53,6 +55,13 @@ def test_a_reactive_simulation_s_boxes_replace_the_logged_ones():
     assert all(np.allclose(cell_centres_of(bev[k, VEHICLE]).mean(axis=0), [20.0, 0.0]) for k in range(SPEC.steps))
 
 
+def trajectory_safety(bev: np.ndarray, trajectory: np.ndarray, pool: int = 1) -> dict[str, np.ndarray]:
+    """step_safety of one trajectory (8, 3) on a logged raster (K + 1, C, H, W), per future step."""
+    future = torch.from_numpy(pooled(bev, pool)[1:])
+    reading = step_safety(future, torch.from_numpy(trajectory).float(), SPEC, pool).numpy()
+    return {"collision": reading[:, 0], "off_road": reading[:, 1]}
+
+
 def test_the_safety_reading_sees_a_collision_and_leaving_the_road():
     stopped_car = (25.0, 0.0, 0.0, 4.5, 1.9, 0.0, 0.0, False)
     bev = bev_from_scene(straight_scene(agents=[stopped_car]))
@@ -70,10 +79,25 @@ def test_the_safety_reading_sees_a_collision_and_leaving_the_road():
     assert np.all(np.diff(reading["off_road"]) >= 0) and (reading["collision"] == 0).all()
 
 
-def test_a_horizon_beyond_the_scene_and_a_trajectory_beyond_the_raster_are_errors():
+def test_a_pooled_raster_reads_the_same_danger_and_footprints_hold_the_whole_box():
+    stopped_car = (25.0, 0.0, 0.0, 4.5, 1.9, 0.0, 0.0, False)
+    bev = bev_from_scene(straight_scene(agents=[stopped_car]))
+    assert pooled(bev, 2).shape == (9, 4, 36, 16)
+    np.testing.assert_allclose(pooled(bev, 2).mean(axis=(-2, -1)), bev.mean(axis=(-2, -1)), rtol=1e-6)
+    times = 0.5 * np.arange(1, 9)
+    into_the_car = np.stack([10.0 * times, np.zeros(8), np.zeros(8)], axis=1)
+    coarse = trajectory_safety(bev, into_the_car, pool=2)
+    assert (coarse["collision"][:2] == 0).all() and (coarse["collision"][3:5] > 0).all()
+    prints = footprints(torch.from_numpy(into_the_car).float(), SPEC, 2)  # (8, 36, 16)
+    torch.testing.assert_close(prints.sum(dim=(-2, -1)), torch.ones(8))  # every point of the box is inside
+    rows = prints.sum(-1).argmax(-1)  # the row of the box's centre moves 5 m (2.5 cells of 2 m) a step
+    assert (rows.diff() >= 2).all() and (rows.diff() <= 3).all()
+
+
+def test_a_horizon_beyond_the_scene_and_a_spec_without_cells_are_errors():
     with pytest.raises(ValueError, match="needs frame 60; the scene has 51"):
         bev_from_scene(straight_scene(), BevSpec(horizon=6.0))
-    with pytest.raises(ValueError, match="9 waypoints needs 10 BEV steps, got 9"):
-        trajectory_safety(bev_from_scene(straight_scene()), np.zeros((9, 3)))
     with pytest.raises(ValueError, match="BevSpec needs cell > 0"):
         BevSpec(cell=0.0)
+    with pytest.raises(ValueError, match="does not pool by 5"):
+        pooled(bev_from_scene(straight_scene()), 5)

@@ -183,6 +183,11 @@ class ModelConfig:
     # with refine and pdm_head: the refined poses are the plan only where the PDM head rates them at least as safe
     # as the chosen mode's own (subscores: predicted NC x DAC); elsewhere the plan is the chosen mode unrefined
     refine_guard: bool = False
+    # a flow world model over the BEV world state (model/bev_world_model.py), fitted after the steps on the frozen
+    # planner (train.bev_epochs); it rates the candidates at inference with selection.at_inference: world_model
+    bev_world: bool = False
+    bev_pool: int = 2  # BEV cells pooled per side (1 m cells: 2 m)
+    bev_flow_steps: int = 5  # K Euler steps of its rollout
     ego_status_dim: int = 5  # E, see data.sample.EGO_STATUS_FIELDS
     history: bool = False  # the backbone also sees the change since prev_images (needs data.history: true)
     lidar: bool = False  # LiDAR BEV tokens beside the camera tokens (NavSim setting; data with world.lidar: true)
@@ -217,6 +222,8 @@ class ModelConfig:
                f"needs ego_prior: true (the MLP's plan is the prior's start), got {self.ego_prior_mlp!r}")
         _at_least(self.route_input, 0, "route_input")
         _at_least(self.pdm_weight, 0.0, "pdm_weight")
+        _at_least(self.bev_pool, 1, "bev_pool")
+        _at_least(self.bev_flow_steps, 1, "bev_flow_steps")
         _check(not self.refine_guard or (self.refine and self.pdm_head), "refine_guard",
                "needs refine: true and pdm_head: true (the PDM head rates the refined poses)")
         _check(self.ego_status or not self.route_input, "route_input",
@@ -276,6 +283,9 @@ class TrainConfig:
     # with model.pdm_head: its fit after the steps, on every pdm_stride-th train key frame (train/pdm_stage.py)
     pdm_epochs: int = 60
     pdm_stride: int = 2
+    # with model.bev_world: its fit after the steps, on every bev_stride-th train key frame (train/bev_stage.py)
+    bev_epochs: int = 30
+    bev_stride: int = 2
 
     @property
     def world_size(self) -> int:
@@ -296,6 +306,8 @@ class TrainConfig:
         _at_least(self.refine_epochs, 0, "refine_epochs")
         _at_least(self.pdm_epochs, 0, "pdm_epochs")
         _at_least(self.pdm_stride, 1, "pdm_stride")
+        _at_least(self.bev_epochs, 0, "bev_epochs")
+        _at_least(self.bev_stride, 1, "bev_stride")
         _at_least(self.resume_every, 0, "resume_every")
         _at_least(self.devices, 1, "devices")
         _at_least(self.num_nodes, 1, "num_nodes")
@@ -466,8 +478,14 @@ class SelectionConfig:
     # divided by their std there, then multiplied by L_traj's std, so rec_weight and stability_weight count in
     # units of the sample's typical mode gap
     normalise: Literal["none", "spread"] = "none"
+    # how the plan is chosen at inference: score_head, the paper's (the world model is dropped); world_model, the
+    # BEV world model (model.bev_world) rates each candidate online and the plan is the mode with the largest
+    # log softmax(score) - safe_weight * Safe_n (as WoTE evaluates its candidates with its world model)
+    at_inference: Literal["score_head", "world_model"] = "score_head"
+    safe_weight: float = 4.0  # lambda_safe at inference
 
     def __post_init__(self) -> None:
+        _at_least(self.safe_weight, 0.0, "safe_weight")
         _at_least(self.traj_weight, 0.0, "traj_weight")
         _at_least(self.rec_weight, 0.0, "rec_weight")
         _at_least(self.stability_weight, 0.0, "stability_weight")
@@ -556,6 +574,15 @@ class Config:
                "needs world.lidar: true (the synthetic world writes lidar_bev only then), got world.lidar false")
         _check(not self.model.refine or self.train.refine_epochs >= 1, "train.refine_epochs",
                f"must be >= 1 with model.refine (the refine stage alone fits the head), got {self.train.refine_epochs}")
+        _check(self.selection.at_inference != "world_model" or self.model.bev_world, "selection.at_inference",
+               "world_model needs model.bev_world: true (the world model that rates the candidates, fitted after "
+               "the steps)")
+        _check(not (self.selection.at_inference == "world_model" and self.model.pdm_head), "selection.at_inference",
+               "world_model and model.pdm_head both choose the mode; keep one")
+        _check(not self.model.bev_world or self.train.bev_epochs >= 1, "train.bev_epochs",
+               f"must be >= 1 with model.bev_world (its stage alone fits it), got {self.train.bev_epochs}")
+        _check(not self.model.bev_world or self.data_source == "synthetic", "model.bev_world",
+               "its BEV world state is built from the synthetic world's scene logs and maps (data_source synthetic)")
         _check(not self.model.pdm_head or self.train.pdm_epochs >= 1, "train.pdm_epochs",
                f"must be >= 1 with model.pdm_head (its stage alone fits the head), got {self.train.pdm_epochs}")
         _check(not self.model.pdm_head or self.data_source == "synthetic", "model.pdm_head",

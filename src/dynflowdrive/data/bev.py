@@ -11,9 +11,9 @@ The raster lies in the ego frame at t (x forward, y left), ``BevSpec.extent`` me
 logs give for the logged future (``data/synthetic/logs.py``) and the closed loop for a reactive one. The map
 layers do not move; the road users' layers are the logged (or simulated) boxes step by step.
 
-:func:`trajectory_safety` reads a trajectory against such a raster, logged or predicted: at each step, how much of
-the ego's box overlaps road users (``collision``) and how much of it lies off the drivable area (``off_road``),
-each the share of the box's sample points in [0, 1]. A candidate is unsafe where either is large at some step.
+``model/bev_world_model.step_safety`` reads a trajectory against such a raster, logged or predicted: at each step,
+how much of the ego's box overlaps road users (collision) and how much of it lies off the drivable area
+(off-road), each the share of the box's sample points in [0, 1].
 
 Dimensions: K steps (t included), C channels, H x W cells (H along x, W along y), M road users, T waypoints.
 """
@@ -26,11 +26,10 @@ import numpy as np
 import shapely
 
 from dynflowdrive.metrics.pdm import PDMScene
-from dynflowdrive.metrics.pdm_sim import NAVSIM_EGO, EgoShape
 
 CHANNELS = ("drivable", "boundary", "vehicle", "pedestrian")
 PEDESTRIAN_CLASS = 1  # metrics.pdm.AGENT_CLASSES: vehicle, pedestrian, bicycle
-BOX_SAMPLES = 5  # sample points of the ego's box per side (5 x 5)
+BOX_SAMPLES = 5  # sample points of the ego's box per side (5 x 5), model/bev_world_model.step_safety
 
 
 @dataclass(frozen=True)
@@ -133,35 +132,62 @@ def bev_from_scene(scene: PDMScene, spec: BevSpec = BevSpec(), agent_boxes: np.n
     return bev.reshape(spec.steps, len(CHANNELS), height, width)
 
 
-def ego_box_points(trajectory: np.ndarray, shape: EgoShape = NAVSIM_EGO) -> np.ndarray:
-    """(T, BOX_SAMPLES^2, 2) points spread over the ego's box at each rear-axle pose (T, 3) of the ego frame."""
-    centre = trajectory[:, :2] + shape.rear_axle_to_centre * np.stack([np.cos(trajectory[:, 2]),
-                                                                        np.sin(trajectory[:, 2])], -1)
-    u = np.linspace(-0.5, 0.5, BOX_SAMPLES)
-    along, across = np.meshgrid(u * shape.length, u * shape.width, indexing="ij")
-    c, s = np.cos(trajectory[:, 2])[:, None], np.sin(trajectory[:, 2])[:, None]
-    along, across = along.reshape(1, -1), across.reshape(1, -1)
-    return np.stack([centre[:, :1] + c * along - s * across, centre[:, 1:] + s * along + c * across], axis=-1)
+def pooled(bev: np.ndarray, pool: int) -> np.ndarray:
+    """(..., H / pool, W / pool) the mean of every pool x pool block of a raster (..., H, W)."""
+    if pool == 1:
+        return bev
+    *lead, height, width = bev.shape
+    if height % pool or width % pool:
+        raise ValueError(f"a {height} x {width} raster does not pool by {pool}")
+    return bev.reshape(*lead, height // pool, pool, width // pool, pool).mean(axis=(-3, -1))
 
 
-def trajectory_safety(bev: np.ndarray, trajectory: np.ndarray, spec: BevSpec = BevSpec(),
-                      shape: EgoShape = NAVSIM_EGO) -> dict[str, np.ndarray]:
-    """What a BEV raster (K, C, H, W) (logged, simulated or predicted; values in [0, 1]) says of an ego-frame
-    trajectory (T, 3) at 1 / hz s per waypoint, step k + 1 of the raster per waypoint k (T <= K - 1).
+def bev_targets(dataset, metas: list[dict], spec: BevSpec = BevSpec(), pool: int = 1,
+                workers: int | None = None) -> np.ndarray:
+    """(S, K, C, H / pool, W / pool) float32 the logged BEV raster of every sample ``metas`` names, in order.
 
-    Returns:
-        collision (T,): the mean over the ego box's sample points of the road users' layers' maximum;
-        off_road (T,): the mean over them of 1 - drivable. Points outside the raster are unknown and not counted
-        (a step with none inside reads 0).
+    ``dataset`` is a SyntheticDataset (or a Subset of one) whose logs give the scenes; one scene per task on
+    ``workers`` processes (None: every CPU this process may use), as the PDM stage scores its modes.
+
+    Raises:
+        UserError: when the data carries no scene logs and maps (only the synthetic world's do).
     """
-    if len(trajectory) > bev.shape[0] - 1:
-        raise ValueError(f"a trajectory of {len(trajectory)} waypoints needs {len(trajectory) + 1} BEV steps, "
-                         f"got {bev.shape[0]}")
-    points = ego_box_points(np.asarray(trajectory, dtype=np.float64), shape)  # (T, P, 2)
-    rows, cols, inside = spec.cell_of(points)
-    step = np.arange(1, len(trajectory) + 1)[:, None]
-    users = bev[:, 2:].max(axis=1)  # (K, H, W)
-    count = np.maximum(inside.sum(axis=1), 1)
-    collision = np.where(inside, users[step, rows, cols], 0.0).sum(axis=1) / count
-    off_road = np.where(inside, 1.0 - bev[step, 0, rows, cols], 0.0).sum(axis=1) / count
-    return {"collision": collision, "off_road": off_road}
+    import multiprocessing
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    from torch.utils.data import Subset
+
+    from dynflowdrive.data.synthetic.logs import pdm_logs
+    from dynflowdrive.errors import UserError
+
+    base = dataset.dataset if isinstance(dataset, Subset) else dataset
+    logs, note = pdm_logs(base)
+    if logs is None:
+        raise UserError(f"the BEV world state is built from the scene's map and road users: {note}")
+    by_scene: dict[str, list[int]] = {}
+    for row, meta in enumerate(metas):
+        by_scene.setdefault(meta["scene"], []).append(row)
+    tasks = [(str(logs.root), name, [int(metas[row]["keyframe"]) for row in rows], spec, pool)
+             for name, rows in by_scene.items()]
+    workers = min(len(tasks), workers or len(os.sched_getaffinity(0)))
+    if workers < 2:
+        results = [_scene_bevs(*task) for task in tasks]
+    else:
+        context = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn")
+        with ProcessPoolExecutor(workers, mp_context=context) as executor:
+            results = list(executor.map(_scene_bevs, *zip(*tasks, strict=True)))
+    height, width = spec.shape
+    out = np.zeros((len(metas), spec.steps, len(CHANNELS), height // pool, width // pool), dtype=np.float32)
+    for rows, bevs in zip(by_scene.values(), results, strict=True):
+        out[rows] = bevs
+    return out
+
+
+def _scene_bevs(root: str, name: str, keyframes: list[int], spec: BevSpec, pool: int) -> np.ndarray:
+    """The pooled BEV rasters of one scene's key frames (a task of :func:`bev_targets`)."""
+    from dynflowdrive.data.synthetic.logs import SyntheticLogs
+
+    logs = SyntheticLogs(root)
+    return np.stack([pooled(bev_from_scene(logs.scene({"scene": name, "keyframe": k}), spec), pool)
+                     for k in keyframes])

@@ -153,7 +153,7 @@ class AgentCore(nn.Module):
             num_future = self.config.data.num_future
             self.planner = Planner(self.config.model, num_future, empty_anchors(self.config.model, num_future))
         else:
-            self.planner = build_planner(self.config.model, self.config.data.num_future)
+            self.planner = build_planner(self.config.model, self.config.data.num_future, self.config.selection)
 
     @staticmethod
     def _load_config(config: str | Config | None, checkpoint_path: str | None) -> Config:

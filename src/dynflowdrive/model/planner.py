@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from dynflowdrive.config import ModelConfig
+from dynflowdrive.config import ModelConfig, SelectionConfig
 from dynflowdrive.data.sample import Batch
 from dynflowdrive.errors import UserError
 from dynflowdrive.model.anchors import anchor_tensor
@@ -39,8 +39,10 @@ class PlannerOutput:
         route: (B, P, 2) the route ahead the planner predicted and read (``model.route_input``), else None.
         refined: (B, T, 3) the chosen mode after the second stage (``model.refine``), else None.
         refine_inputs: what that stage read (``RefineHead.inputs``: features (B, D + 3T), base poses (B, T, 3)).
-        chosen: (B,) the mode the PDM head chose (``model.pdm_head``), else None: the highest-scoring one.
+        chosen: (B,) the mode the PDM head or the world model chose (``model.pdm_head``,
+            ``selection.at_inference: world_model``), else None: the highest-scoring one.
         pdm_inputs: (B, N, D + 3T) what the PDM head read of every mode (``PdmHead.inputs``), else None.
+        world_safety: (B, N) Safe_n of every mode by the BEV world model, when it chose the mode, else None.
     """
 
     trajectories: Tensor
@@ -53,6 +55,7 @@ class PlannerOutput:
     refine_inputs: tuple[Tensor, Tensor] | None = None
     chosen: Tensor | None = None
     pdm_inputs: Tensor | None = None
+    world_safety: Tensor | None = None
 
     @property
     def best_mode(self) -> Tensor:
@@ -70,13 +73,16 @@ class PlannerOutput:
 class Planner(nn.Module):
     """Scene encoder + multi-modal trajectory decoder."""
 
-    def __init__(self, config: ModelConfig, num_future: int, anchors: Tensor | None = None) -> None:
+    def __init__(self, config: ModelConfig, num_future: int, anchors: Tensor | None = None,
+                 selection: SelectionConfig | None = None) -> None:
         """Build the planner.
 
         Args:
             config: the model section.
             num_future: T waypoints (data.num_future).
             anchors: (Nm, N, T, 3) fixed k-means anchors, or None for learned ones.
+            selection: the selection section, read for how the plan is chosen at inference (default: the score
+                head's choice).
         """
         super().__init__()
         self.config = config
@@ -92,6 +98,16 @@ class Planner(nn.Module):
         if config.pdm_head:
             self.pdm_head = PdmHead(config.width, num_future, config.trajectory_scale, config.pdm_weight,
                                     config.pdm_target, config.pdm_reads, bool(config.route_input), config.heads)
+        self.bev_world = None
+        if config.bev_world:
+            from dynflowdrive.data.bev import BevSpec
+            from dynflowdrive.model.bev_world_model import BevWorldModel
+
+            self.bev_world = BevWorldModel(config.width, config.scene_queries, BevSpec(), config.bev_pool,
+                                           flow_steps=config.bev_flow_steps)
+        selection = selection or SelectionConfig()
+        self.world_at_inference = selection.at_inference == "world_model"
+        self.safe_weight = selection.safe_weight
 
     def forward(self, images: Tensor, intrinsics: Tensor, extrinsics: Tensor, command: Tensor,
                 ego_status: Tensor | None = None, prev_images: Tensor | None = None,
@@ -127,6 +143,10 @@ class Planner(nn.Module):
         if self.pdm_head is not None:
             pdm_inputs = self.pdm_head.inputs(command_queries, trajectories, head_route)
             chosen = self.pdm_head.choose(scores, pdm_inputs, scene)
+        world_safety = None
+        if self.bev_world is not None and self.world_at_inference and not self.training:  # at inference only
+            world_safety = self.bev_world.rate(scene, trajectories)["safe"]  # (B, N)
+            chosen = (torch.log_softmax(scores.float(), dim=1) - self.safe_weight * world_safety).argmax(dim=1)
         if self.refine_head is not None:
             mode = scores.argmax(dim=1) if chosen is None else chosen
             refine_inputs = self.refine_head.inputs(command_queries, trajectories, mode)
@@ -144,6 +164,7 @@ class Planner(nn.Module):
             refine_inputs=refine_inputs,
             chosen=chosen,
             pdm_inputs=pdm_inputs,
+            world_safety=world_safety,
         )
 
     def _guarded(self, refined: Tensor, queries: Tensor, trajectories: Tensor, mode: Tensor, route: Tensor | None,
@@ -187,12 +208,12 @@ def _input(batch: Batch, name: str, used: bool, switch: str, remedy: str) -> Ten
     return value
 
 
-def build_planner(config: ModelConfig, num_future: int) -> Planner:
+def build_planner(config: ModelConfig, num_future: int, selection: SelectionConfig | None = None) -> Planner:
     """A freshly initialised planner; with ``anchors: kmeans`` the anchors are read from ``anchors_path``."""
     anchors = None
     if config.anchors == "kmeans":
         anchors = anchor_tensor(config.anchors_path, config.num_modes, num_future)
-    planner = Planner(config, num_future, anchors)
+    planner = Planner(config, num_future, anchors, selection)
     if config.ego_prior_mlp:
         load_prior_mlp(planner.decoder.prior_mlp, config.ego_prior_mlp)
     return planner

@@ -187,7 +187,8 @@ def load_planner(path: str | Path, device: str | torch.device = "cpu") -> tuple[
     state, record = read_checkpoint(path)
     weights, sidecar = checkpoint_paths(path)
     config = checkpoint_config(path, record)
-    planner = Planner(config.model, config.data.num_future, empty_anchors(config.model, config.data.num_future))
+    planner = Planner(config.model, config.data.num_future, empty_anchors(config.model, config.data.num_future),
+                      config.selection)
     load_weights(planner, state, weights, f"the config in {sidecar.name}")
     return planner.to(device).eval(), config
 

@@ -253,6 +253,23 @@ class PdmStage(L.Callback):
         trainer.callback_metrics["train/pdm_stage"] = torch.tensor(history[-1])
 
 
+class BevStage(L.Callback):
+    """``model.bev_world``: at the end of training, before the PDM and refine stages and the final checkpoint, fit
+    the BEV world model ``train.bev_epochs`` epochs on the frozen planner's train split and the logged BEV world
+    state (``train/bev_stage.py``). Every process fits the same model; rank 0 writes it. Its last epoch's loss is
+    logged as ``train/bev_stage``."""
+
+    def __init__(self, data_train: Dataset, config: Config, verbose: bool) -> None:
+        self.data_train, self.config, self.verbose = data_train, config, verbose
+
+    def on_train_end(self, trainer: L.Trainer, module: PlannerModule) -> None:
+        """Fit the model, in place, on the planner's device."""
+        from dynflowdrive.train.bev_stage import fit_bev_world
+
+        history = fit_bev_world(module.planner, self.data_train, self.config, progress=self.verbose)
+        trainer.callback_metrics["train/bev_stage"] = torch.tensor(history[-1])
+
+
 class RefineStage(L.Callback):
     """``model.refine``: at the end of training, before the final checkpoint is written, fit the refine head
     ``train.refine_epochs`` epochs on the frozen planner's train split (``train/refine_stage.py``). Every
@@ -294,7 +311,8 @@ def _fit(config: Config, out_dir: Path, data_train: Dataset, data_val: Dataset |
         data_val, local_batch, shuffle=False, workers=workers, sampler=EpochSampler(len(data_val), False, pad=False))
     checkpoints = SafetensorsCheckpoint(out_dir / "checkpoints", config, input_spec(first))
     labels = out_dir / "pdm_labels" / "train.safetensors"  # the modes' PDM labels, bound to the modes they score
-    stages = [*([PdmStage(data_train, config, verbose, labels)] if config.model.pdm_head else []),  # it picks the mode
+    stages = [*([BevStage(data_train, config, verbose)] if config.model.bev_world else []),  # it may pick the mode
+              *([PdmStage(data_train, config, verbose, labels)] if config.model.pdm_head else []),  # it picks the mode
               *([RefineStage(data_train, config, verbose)] if config.model.refine else [])]  # the refine head refines
     csv_rows = None if restored is None else read_csv_rows(out_dir / "csv" / "metrics.csv", restored["global_step"])
     state = ResumeState(resume_path, train_config.resume_every, sampler, train_config.batch_size, csv_rows)

@@ -75,7 +75,7 @@ class PlannerModule(L.LightningModule):
         self.config = config
         self.save_hyperparameters(config_to_dict(config))  # plain containers only
         model, world = config.model, config.world_model
-        self.planner = build_planner(model, config.data.num_future)
+        self.planner = build_planner(model, config.data.num_future, config.selection)
         if model.trunk:  # after the planner's own initialisation, so that its other parts start as without it
             from dynflowdrive.model.trunk_store import load_trunk
             from dynflowdrive.train.checkpoint import read_checkpoint
