@@ -42,7 +42,8 @@ def test_the_choice_at_inference_weighs_the_score_heads_belief_against_safe_n(mo
     planner = module.planner
     safe = torch.tensor([0.0, 0.2, 0.9, 1.5, 0.0, 0.4])
 
-    def rate(scene, trajectories):
+    def rate(scene, trajectories, ego_status):
+        assert ego_status is None  # the tiny planner reads no ego status: the modes' own poses are read
         return {"safe": safe.expand(len(scene), -1)}
 
     monkeypatch.setattr(planner.bev_world, "rate", rate)
@@ -127,3 +128,30 @@ def test_a_world_model_at_inference_without_one_and_a_bev_on_data_without_maps_a
     with pytest.raises(UserError, match="model.bev_world .* CueDataset carries no 10 Hz scene logs") as error:
         fit_bev_world(PlannerModule(config).planner, fake_data(4), config)
     assert "\n" not in str(error.value)
+
+
+def test_the_safety_reading_reads_where_the_ego_would_drive_each_candidate():
+    import numpy as np
+
+    from dynflowdrive.geometry.planar import local_to_world
+    from dynflowdrive.metrics import pdm_sim as sim
+    from dynflowdrive.model.bev_world_model import tracked_poses
+
+    times = 0.5 * torch.arange(1, 7)
+    steady = torch.stack([10.0 * times, torch.zeros(6), torch.zeros(6)], -1)
+    jump = steady.clone()
+    jump[:, 1] = 3.0  # 3 m to the left from the first waypoint on: no car follows that at once
+    status = torch.tensor([[10.0, 0.0, 0.0, 0.0, 0.0]])
+    tracked = tracked_poses(torch.stack([steady, jump])[None], status, 8)  # (1, 2, 8, 3)
+    assert tracked.shape == (1, 2, 8, 3)
+    torch.testing.assert_close(tracked[0, 0, :6], steady, atol=0.05, rtol=0)  # a steady plan is driven as planned
+    assert tracked[0, 1, 0, 1] < 1.5 and tracked[0, 1, -1, 1] > 2.0  # the jump is driven as a lane change
+    # the PDM score's tracker on the same waypoints, extended to 4 s, from the same state at the origin
+    from dynflowdrive.metrics.closed_loop import extend_to_pdm_horizon
+
+    waypoints = local_to_world(extend_to_pdm_horizon(jump[None].double().numpy()), np.zeros(3))
+    states = sim.simulate(sim.interpolate_waypoints(waypoints, np.zeros(3)),
+                          sim.initial_state(np.zeros(3), np.array([10.0, 0.0]), np.zeros(2)))
+    np.testing.assert_allclose(tracked[0, 1].numpy(), states[0, 5::5, :3], atol=1e-5)
+    without = tracked_poses(jump[None, None], None, 8)  # without ego status: the candidate's own poses
+    torch.testing.assert_close(without[0, 0, :6], jump)

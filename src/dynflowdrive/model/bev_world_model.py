@@ -10,7 +10,11 @@ x̂1 and the velocities whose stability is S_θ (eq. 13, ``flow/stability.py``).
 
 Its safety reading of candidate n (:meth:`BevWorldModel.safety`) is, at each future step, the share of the ego
 box's sample points that the predicted road users cover (collision) and that lie off the predicted drivable
-area (off-road), each its maximum over the steps: Safe_n = collision_n + off_road_n.
+area (off-road), each its maximum over the steps: Safe_n = collision_n + off_road_n. The box is where the ego
+would drive the candidate: the PDM score's LQR tracker and bicycle model from the ego status at t (the ◇
+setting's input), not the candidate's waypoints. That is where the simulator finds the danger: on the logged
+future the reading of the tracked box ranks the unsafe mode of close pairs at AUROC 0.91 (collision) and 0.97
+(off the road), of the waypoints' box at 0.61 and 0.55 (results/choice/README.md).
 
 It is fitted after the steps on the frozen planner (``train/bev_stage.py``), like the PDM and refine heads: the
 planner's own steps are those without it. Training pairs each sample's logged future with its logged trajectory:
@@ -21,11 +25,13 @@ Dimensions: B batch, N candidates, K future steps (8), C channels (4), h x w poo
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
 from dynflowdrive.data.bev import BOX_SAMPLES, CHANNELS, BevSpec
 from dynflowdrive.flow.stability import stability
+from dynflowdrive.metrics import pdm_sim as sim
 from dynflowdrive.metrics.closed_loop import extend_to_pdm_horizon
 from dynflowdrive.metrics.pdm_sim import NAVSIM_EGO
 
@@ -40,6 +46,26 @@ def future_poses(trajectories: Tensor, steps: int) -> Tensor:
     flat = trajectories.detach().reshape(-1, *trajectories.shape[-2:]).double().cpu().numpy()
     poses = torch.from_numpy(extend_to_pdm_horizon(flat)[:, :steps]).float().to(trajectories.device)
     return poses.reshape(*lead, steps, 3)
+
+
+def tracked_poses(trajectories: Tensor, ego_status: Tensor | None, steps: int) -> Tensor:
+    """(B, N, steps, 3) the poses the ego would drive following each candidate (B, N, T, 3) from its state at t:
+    the PDM score's LQR tracker and kinematic bicycle (``metrics.pdm_sim.simulate``) from the ego status (B, E)
+    (v_x, v_y, a_x, a_y first), sampled every 0.5 s; the candidates' own poses (:func:`future_poses`) without
+    ego status. Detached, float32."""
+    planned = future_poses(trajectories, max(steps, sim.NUM_WAYPOINTS))
+    if ego_status is None:
+        return planned[..., :steps, :]
+    waypoints = planned[..., :sim.NUM_WAYPOINTS, :].double().cpu().numpy()
+    status = ego_status.detach().double().cpu().numpy()
+    per_step = int(round(sim.WAYPOINT_INTERVAL / sim.DT))
+    origin = np.zeros(3)
+    tracked = []
+    for sample, state in zip(waypoints, status, strict=True):
+        start = sim.initial_state(origin, state[0:2], state[2:4])
+        states = sim.simulate(sim.interpolate_waypoints(sample, origin), start)  # (N, 41, 7)
+        tracked.append(states[:, per_step::per_step, :3][:, :steps])
+    return torch.from_numpy(np.stack(tracked)).float().to(trajectories.device)
 
 
 def box_points(poses: Tensor) -> Tensor:
@@ -74,12 +100,16 @@ def footprints(trajectories: Tensor, spec: BevSpec, pool: int) -> Tensor:
     return flat.reshape(*points.shape[:-2], height, width)
 
 
-def step_safety(future: Tensor, trajectories: Tensor, spec: BevSpec, pool: int = 1) -> Tensor:
+def step_safety(future: Tensor, trajectories: Tensor, spec: BevSpec, pool: int = 1,
+                ego_status: Tensor | None = None) -> Tensor:
     """(..., K, 2) what a raster of the future (..., K, C, h, w) (logged, simulated or predicted; values in [0, 1])
-    says of candidates (..., T, 3) at each future step: the share of the ego box's sample points on road users
-    (the maximum of their layers) and off the drivable area. Points outside the raster are unknown and not
-    counted (a step with none inside reads 0)."""
-    points = box_points(future_poses(trajectories, future.shape[-4]))  # (..., K, P, 2)
+    says of candidates (B, N, T, 3) at each future step: the share of the ego box's sample points on road users
+    (the maximum of their layers) and off the drivable area. With ``ego_status`` (B, E) the box is where the ego
+    would drive following each candidate (:func:`tracked_poses`), else at the candidate's own poses. Points outside
+    the raster are unknown and not counted (a step with none inside reads 0)."""
+    poses = tracked_poses(trajectories, ego_status, future.shape[-4]) if ego_status is not None else \
+        future_poses(trajectories, future.shape[-4])
+    points = box_points(poses)  # (..., K, P, 2)
     rows, cols, inside = pooled_cells(points, spec, pool)
     index = rows * future.shape[-1] + cols  # (..., K, P)
     flat = future.flatten(-2).float()  # (..., K, C, h*w)
@@ -155,15 +185,17 @@ class BevWorldModel(nn.Module):
         future = state.clamp(0.0, 1.0).reshape(batch, modes, self.future, len(CHANNELS), *self.cells)
         return future, torch.stack(velocities)
 
-    def safety(self, future: Tensor, trajectories: Tensor) -> Tensor:
+    def safety(self, future: Tensor, trajectories: Tensor, ego_status: Tensor | None = None) -> Tensor:
         """(B, N, 2) collision and off-road readings of candidates (B, N, T, 3) on their predicted futures
-        (B, N, K, C, h, w): :func:`step_safety`, its maximum over the steps."""
-        return step_safety(future, trajectories, self.spec, self.pool).amax(dim=-2)
+        (B, N, K, C, h, w): :func:`step_safety` (tracked from the ego status when given), its maximum over the
+        steps."""
+        return step_safety(future, trajectories, self.spec, self.pool, ego_status).amax(dim=-2)
 
-    def rate(self, scene: Tensor, trajectories: Tensor) -> dict[str, Tensor]:
-        """Safe_n (B, N), its collision and off-road parts, and S_θ (B, N) of candidates (B, N, T, 3)."""
+    def rate(self, scene: Tensor, trajectories: Tensor, ego_status: Tensor | None = None) -> dict[str, Tensor]:
+        """Safe_n (B, N), its collision and off-road parts, and S_θ (B, N) of candidates (B, N, T, 3), each read
+        where the ego would drive it from its status (B, E) when given."""
         future, velocities = self.rollout(scene, trajectories)
-        reading = self.safety(future, trajectories)
+        reading = self.safety(future, trajectories, ego_status)
         return {"safe": reading.sum(-1), "collision": reading[..., 0], "off_road": reading[..., 1],
                 "stability": stability(velocities, batch_dims=2)}
 

@@ -145,7 +145,8 @@ class Planner(nn.Module):
             chosen = self.pdm_head.choose(scores, pdm_inputs, scene)
         world_safety = None
         if self.bev_world is not None and self.world_at_inference and not self.training:  # at inference only
-            world_safety = self.bev_world.rate(scene, trajectories)["safe"]  # (B, N)
+            status = None if ego_status is None else ego_status[:, :self.config.ego_status_dim]  # without the route
+            world_safety = self.bev_world.rate(scene, trajectories, status)["safe"]  # (B, N)
             chosen = (torch.log_softmax(scores.float(), dim=1) - self.safe_weight * world_safety).argmax(dim=1)
         if self.refine_head is not None:
             mode = scores.argmax(dim=1) if chosen is None else chosen

@@ -28,7 +28,8 @@ SEED_OFFSET = 15485863  # the stage's generator differs from the other stages'
 
 def bev_inputs(planner: Planner, dataset, config: Config, stride: int, progress: bool = False) -> dict[str, Tensor]:
     """Every ``stride``-th sample of ``dataset``: scene (S, Ns, D), gt (S, T, 3), modes (S, N, T, 3), scores (S, N),
-    bev (S, K + 1, C, h, w) the logged raster, and meta. The planner runs in eval mode; it is left as it was.
+    ego_status (S, E), bev (S, K + 1, C, h, w) the logged raster, and meta. The planner runs in eval mode; it is
+    left as it was.
 
     Raises:
         UserError: when the data carries no scene logs and maps (only the synthetic world's do).
@@ -37,7 +38,7 @@ def bev_inputs(planner: Planner, dataset, config: Config, stride: int, progress:
     if logs is None:  # before the planner's pass
         raise UserError(f"model.bev_world is fitted on the BEV world state of the train split: {note}")
     subset = Subset(dataset, range(0, len(dataset), stride))
-    columns: dict[str, list[Tensor]] = {"scene": [], "gt": [], "modes": [], "scores": []}
+    columns: dict[str, list[Tensor]] = {"scene": [], "gt": [], "modes": [], "scores": [], "ego_status": []}
     metas: list[dict] = []
     for batch, output in frozen_outputs(planner, subset, config.data.workers, "BEV stage: reading the planner",
                                         progress):
@@ -46,6 +47,7 @@ def bev_inputs(planner: Planner, dataset, config: Config, stride: int, progress:
         columns["gt"].append(batch.gt_trajectory.float().cpu())
         columns["modes"].append(output.trajectories.float().cpu())
         columns["scores"].append(output.scores.float().cpu())
+        columns["ego_status"].append(batch.ego_status.float().cpu())
     data = {key: torch.cat(values) for key, values in columns.items()}
     data["bev"] = torch.from_numpy(bev_targets(subset, metas, BevSpec(), config.model.bev_pool))
     data["meta"] = metas
