@@ -2,8 +2,8 @@
 
 The PDM and refine heads are frozen during the steps, so their stages can be run on a finished run and give
 what training with the switches gives (research/apply_pdm_head.py does the same for one head). This script takes
-a finished run's planner and, for each ``model.pdm_reads`` (mode, scene) and ``model.pdm_target`` (pdms, best,
-subscores):
+a finished run's planner and, for each ``model.pdm_reads`` (mode, scene; with ``+tracked`` also
+``model.pdm_tracked``) and ``model.pdm_target`` (pdms, best, subscores):
 
 1. reads the planner's modes on every ``train.pdm_stride``-th train key frame and on every val key frame, and
    labels each mode with the PDM simulator (``train/pdm_stage.py``; the labels are cached in OUT, bound to the
@@ -18,7 +18,8 @@ subscores):
 It prints and writes OUT/ceiling.json. The test split is never read: evaluate the written checkpoints on test
 with ``dynflowdrive evaluate --split test``.
 
-Usage: ``python research/choice_ceiling.py RUN_DIR DATA OUT`` (RUN_DIR holds the suite run's metrics.json).
+Usage: ``python research/choice_ceiling.py RUN_DIR DATA OUT [--reads mode scene+tracked ...] [--targets ...]``
+(RUN_DIR holds the suite run's metrics.json).
 """
 
 from __future__ import annotations
@@ -90,8 +91,9 @@ def main() -> None:
         stored = apply_overrides(stored, [f"train.pdm_stride={args.stride}"])
     summary: dict = {"run": str(args.run), "readings": {}}
     best: tuple[float, list[str]] | None = None
-    for reads in args.reads:
-        overrides = ["model.pdm_head=true", f"model.pdm_reads={reads}"]
+    for reading in args.reads:  # mode, scene, and either with "+tracked" (model.pdm_tracked)
+        reads, _, tracked = reading.partition("+")
+        overrides = ["model.pdm_head=true", f"model.pdm_reads={reads}", f"model.pdm_tracked={bool(tracked)}"]
         module, config = build(stored, state, overrides)
         train, val = open_split(config, "train", args.data), open_split(config, "val", args.data)
         prepare_trunk(module, config, (train, val), verbose=False)
@@ -125,7 +127,7 @@ def main() -> None:
                 by_weight[str(weight)] = mean_scores(held["labels"][rows, chosen])
                 changed = (chosen != score_head.argmax(1)).float().mean()
                 by_weight[str(weight)]["changed"] = round(100 * float(changed), 1)
-            key = f"{target}/{reads}"
+            key = f"{target}/{reading}"
             summary["readings"][key] = {"train_loss": round(history[-1], 4), "val_loss": round(val_loss, 4),
                                         "by_weight": by_weight}
             top = max(by_weight.items(), key=lambda item: item[1]["pdms"])

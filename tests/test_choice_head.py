@@ -194,3 +194,22 @@ def test_evaluate_modes_reports_the_chosen_mode_against_the_best_and_refuses_a_p
     assert "best mode" in capsys.readouterr().out
     assert main(["evaluate", "--planner", "expert", "--data", str(root), "--modes", "--quiet"]) == 2
     assert "--modes scores every mode of a trained planner" in capsys.readouterr().err
+
+
+def test_a_tracked_reading_head_reads_where_the_ego_would_drive_each_mode():
+    from dynflowdrive.model.bev_world_model import tracked_poses
+
+    config = tiny("vanilla", "model.ego_status=true", "model.pdm_head=true", "model.pdm_tracked=true")
+    planner = PlannerModule(config).planner.eval()
+    batch = fake_batch()
+    with torch.no_grad():
+        output = planner.forward_batch(batch)
+    tracked = tracked_poses(output.trajectories, batch.ego_status, 6)
+    width = 32 + 6 * 3
+    assert output.pdm_inputs.shape == (4, 6, width + 6 * 3)
+    unit = torch.tensor([10.0, 10.0, 1.0])
+    torch.testing.assert_close(output.pdm_inputs[..., width:], (tracked / unit).flatten(-2))
+    assert not torch.allclose(tracked, output.trajectories, atol=1e-3)  # the tracker does not drive the poses
+    with pytest.raises(ConfigError, match="model.pdm_tracked") as error:
+        tiny("vanilla", "model.pdm_head=true", "model.pdm_tracked=true")
+    assert "\n" not in str(error.value)

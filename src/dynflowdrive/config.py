@@ -180,6 +180,9 @@ class ModelConfig:
     # what it reads: mode, each mode's query and poses (and, with route_input, their distance to the route);
     # scene, the same and a cross-attention from each mode to the scene queries
     pdm_reads: Literal["mode", "scene"] = "mode"
+    # with ego_status: the PDM head also reads where the ego would drive each mode from its state at t (the PDM
+    # score's LQR tracker and bicycle, model/bev_world_model.tracked_poses), where the simulator finds the danger
+    pdm_tracked: bool = False
     # with refine and pdm_head: the refined poses are the plan only where the PDM head rates them at least as safe
     # as the chosen mode's own (subscores: predicted NC x DAC); elsewhere the plan is the chosen mode unrefined
     refine_guard: bool = False
@@ -222,6 +225,8 @@ class ModelConfig:
                f"needs ego_prior: true (the MLP's plan is the prior's start), got {self.ego_prior_mlp!r}")
         _at_least(self.route_input, 0, "route_input")
         _at_least(self.pdm_weight, 0.0, "pdm_weight")
+        _check(not self.pdm_tracked or (self.pdm_head and self.ego_status), "pdm_tracked",
+               "needs pdm_head: true and ego_status: true (the ego's state at t starts the tracker)")
         _at_least(self.bev_pool, 1, "bev_pool")
         _at_least(self.bev_flow_steps, 1, "bev_flow_steps")
         _check(not self.refine_guard or (self.refine and self.pdm_head), "refine_guard",

@@ -97,7 +97,8 @@ class Planner(nn.Module):
         self.pdm_head = None
         if config.pdm_head:
             self.pdm_head = PdmHead(config.width, num_future, config.trajectory_scale, config.pdm_weight,
-                                    config.pdm_target, config.pdm_reads, bool(config.route_input), config.heads)
+                                    config.pdm_target, config.pdm_reads, bool(config.route_input), config.heads,
+                                    config.pdm_tracked)
         self.bev_world = None
         if config.bev_world:
             from dynflowdrive.data.bev import BevSpec
@@ -140,12 +141,13 @@ class Planner(nn.Module):
         if self.pdm_head is not None or self.refine_head is not None:
             command_queries = select_command(queries, command)  # (B, N, D)
         head_route = route if self.pdm_head is not None and self.pdm_head.route else None
+        status = None if ego_status is None else ego_status[:, :self.config.ego_status_dim]  # without the route
         if self.pdm_head is not None:
-            pdm_inputs = self.pdm_head.inputs(command_queries, trajectories, head_route)
+            tracked = self._tracked(trajectories, status)
+            pdm_inputs = self.pdm_head.inputs(command_queries, trajectories, head_route, tracked)
             chosen = self.pdm_head.choose(scores, pdm_inputs, scene)
         world_safety = None
         if self.bev_world is not None and self.world_at_inference and not self.training:  # at inference only
-            status = None if ego_status is None else ego_status[:, :self.config.ego_status_dim]  # without the route
             world_safety = self.bev_world.rate(scene, trajectories, status)["safe"]  # (B, N)
             chosen = (torch.log_softmax(scores.float(), dim=1) - self.safe_weight * world_safety).argmax(dim=1)
         if self.refine_head is not None:
@@ -153,7 +155,7 @@ class Planner(nn.Module):
             refine_inputs = self.refine_head.inputs(command_queries, trajectories, mode)
             refined = self.refine_head.refine(*refine_inputs)
             if self.config.refine_guard:
-                refined = self._guarded(refined, command_queries, trajectories, mode, head_route, scene)
+                refined = self._guarded(refined, command_queries, trajectories, mode, head_route, scene, status)
         return PlannerOutput(
             trajectories=trajectories,
             scores=scores,
@@ -168,14 +170,24 @@ class Planner(nn.Module):
             world_safety=world_safety,
         )
 
+    def _tracked(self, trajectories: Tensor, status: Tensor | None) -> Tensor | None:
+        """``model.pdm_tracked``: (B, N, T, 3) where the ego would drive each of trajectories (B, N, T, 3) from its
+        status (B, E); else None."""
+        if not self.config.pdm_tracked:
+            return None
+        from dynflowdrive.model.bev_world_model import tracked_poses
+
+        return tracked_poses(trajectories, status, trajectories.shape[-2])
+
     def _guarded(self, refined: Tensor, queries: Tensor, trajectories: Tensor, mode: Tensor, route: Tensor | None,
-                 scene: Tensor) -> Tensor:
+                 scene: Tensor, status: Tensor | None) -> Tensor:
         """``model.refine_guard``: the refined poses (B, T, 3) where the PDM head rates them at least as safe as
         the chosen mode's (B,) own poses, else those poses; queries (B, N, D), trajectories (B, N, T, 3)."""
         rows = torch.arange(len(mode), device=mode.device)
         pair = torch.stack([trajectories[rows, mode], refined], dim=1)  # (B, 2, T, 3): the mode, then refined
         pair_queries = queries[rows, mode][:, None].expand(-1, 2, -1)
-        safety = self.pdm_head.safety(self.pdm_head.logits(self.pdm_head.inputs(pair_queries, pair, route), scene))
+        features = self.pdm_head.inputs(pair_queries, pair, route, self._tracked(pair, status))
+        safety = self.pdm_head.safety(self.pdm_head.logits(features, scene))
         keep = safety[:, 1] >= safety[:, 0]  # (B,)
         return torch.where(keep[:, None, None], refined, pair[:, 0])
 

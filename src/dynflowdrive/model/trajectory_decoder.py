@@ -262,16 +262,17 @@ class PdmHead(SecondStageHead):
     """
 
     def __init__(self, width: int, num_future: int, scale: float, weight: float, target: str = "pdms",
-                 reads: str = "mode", route: bool = False, heads: int = 4) -> None:
+                 reads: str = "mode", route: bool = False, heads: int = 4, tracked: bool = False) -> None:
         """Args: width: D; num_future: T; scale: trajectory_scale, metres per unit of x and y; weight: pdm_weight;
         target: pdm_target; reads: pdm_reads (mode or scene); route: the planner predicts a route (its offsets
-        are read); heads: the scene attention's heads."""
+        are read); heads: the scene attention's heads; tracked: the head also reads where the ego would drive
+        each mode (``model.pdm_tracked``)."""
         if target not in PDM_TARGETS:
             raise ValueError(f"target must be one of {PDM_TARGETS}, got {target!r}")
-        features = width + num_future * (3 + route)
+        features = width + num_future * (3 + route) * (1 + tracked)
         outputs = len(PDM_SUBSCORES) if target == "subscores" else 1
         super().__init__(width, num_future, scale, outputs, features + width * (reads == "scene"))
-        self.weight, self.target, self.route = weight, target, route
+        self.weight, self.target, self.route, self.tracked = weight, target, route, tracked
         self.scene_attention = self.scene_embed = None
         if reads == "scene":
             self.scene_embed = nn.Linear(features, width)
@@ -283,16 +284,25 @@ class PdmHead(SecondStageHead):
         """Whether the head attends to the scene queries (``model.pdm_reads: scene``)."""
         return self.scene_attention is not None
 
-    def inputs(self, queries: Tensor, trajectories: Tensor, route: Tensor | None = None) -> Tensor:
+    def inputs(self, queries: Tensor, trajectories: Tensor, route: Tensor | None = None,
+               tracked: Tensor | None = None) -> Tensor:
         """Args: queries (B, N, D); trajectories (B, N, T, 3); route (B, P, 2), given exactly when the head reads
-        it. Returns: (B, N, F) every mode's features: query, poses in units (, distances to the route)."""
+        it; tracked (B, N, T, 3), where the ego would drive each mode, given exactly when the head reads it.
+        Returns: (B, N, F) every mode's features: query, poses in units (, distances to the route) (, the same of
+        the tracked poses)."""
         features = mode_features(queries, trajectories, self.unit)
         if self.route != (route is not None):
             raise ValueError("route must be given exactly when the PDM head reads the route (model.route_input)")
+        if self.tracked != (tracked is not None):
+            raise ValueError("tracked must be given exactly when the PDM head reads it (model.pdm_tracked)")
+        parts = [features]
         if route is not None:
-            offsets = route_offsets(trajectories, route, float(self.unit[0])).to(features.dtype)
-            features = torch.cat([features, offsets], dim=-1)
-        return features
+            parts.append(route_offsets(trajectories, route, float(self.unit[0])).to(features.dtype))
+        if tracked is not None:
+            parts.append((tracked.detach() / self.unit).flatten(-2).to(features.dtype))
+            if route is not None:
+                parts.append(route_offsets(tracked, route, float(self.unit[0])).to(features.dtype))
+        return torch.cat(parts, dim=-1)
 
     def logits(self, features: Tensor, scene: Tensor | None = None) -> Tensor:
         """The head's logits from :meth:`inputs`' features (B, N, F) (and the scene queries (B, Ns, D), detached,
