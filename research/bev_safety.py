@@ -17,7 +17,9 @@ For a finished suite run (its planner frozen, as the stage runs), this script:
    same val batches, as a ratio.
 
 The val labels are read from ``--labels`` (research/choice_ceiling.py's cache, bound to these modes) or scored.
-It prints and writes OUT/bev_safety.json and OUT/world.safetensors (the fitted model). The test split is never read.
+It prints and writes OUT/bev_safety.json, OUT/world.safetensors (the fitted model) and OUT/world_choice.safetensors,
+the planner with the world model choosing at inference at the weight best on val, its refine stage refitted on those
+choices (evaluate it with ``dynflowdrive evaluate``). The test split is never read here.
 
 Usage: ``python research/bev_safety.py RUN_DIR DATA OUT [--labels FILE]``.
 """
@@ -33,7 +35,7 @@ import numpy as np
 import torch
 from safetensors.torch import save_file
 
-from dynflowdrive.config import config_from_dict, config_to_dict
+from dynflowdrive.config import apply_overrides, config_from_dict, config_to_dict
 from dynflowdrive.data.sources import open_split
 from dynflowdrive.evaluation.world_health import SIMILAR_ADE, auroc, bootstrap_interval, similar_pairs
 from dynflowdrive.io.files import atomic_write_text
@@ -41,10 +43,10 @@ from dynflowdrive.losses import trajectory_distance
 from dynflowdrive.metrics import pdm
 from dynflowdrive.model.bev_world_model import step_safety
 from dynflowdrive.train.bev_stage import bev_inputs, fit_bev_world
-from dynflowdrive.train.checkpoint import read_checkpoint
+from dynflowdrive.train.checkpoint import read_checkpoint, save_checkpoint
 from dynflowdrive.train.loop import prepare_trunk
 from dynflowdrive.train.pdm_stage import mode_labels
-from dynflowdrive.train.refine_stage import frozen_outputs
+from dynflowdrive.train.refine_stage import fit_refine_head, frozen_outputs
 
 WEIGHTS = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 64.0)
 BATCH = 64
@@ -129,7 +131,18 @@ def main() -> None:
                 "dac": round(100 * float(labels[rows, chosen, column["dac"]].mean()), 2),
                 "changed": round(100 * float((chosen != scores.argmax(1)).mean()), 1)}
     summary["selection"]["oracle_best_mode"] = round(100 * float(pdms.max(1).mean()), 2)
+    summary["selection"]["highest"] = round(100 * float(pdms[rows, scores.argmax(1)].mean()), 2)
     summary["inference_cost_ratio"] = inference_cost(planner, val, config)
+    # the checkpoint of the weight best on val: the world model at inference, the refine stage refitted on its choices
+    weight = max(WEIGHTS, key=lambda w: summary["selection"][f"safe/{w:g}"]["pdms"])
+    summary["chosen_on_val"] = {"safe_weight": weight}
+    planner.safe_weight = weight
+    chosen_config = config_from_dict(apply_overrides(config_to_dict(config), [f"selection.safe_weight={weight}"]))
+    if chosen_config.model.refine:
+        refine_start = build(stored, state, [])[0].planner.refine_head.state_dict()
+        planner.refine_head.load_state_dict(refine_start)
+        fit_refine_head(planner, train, chosen_config, progress=False)
+    save_checkpoint(args.out / "world_choice", planner, chosen_config)
     print(json.dumps(summary, indent=1))
     atomic_write_text(args.out / "bev_safety.json", json.dumps(summary, indent=1) + "\n")
 
