@@ -19,10 +19,20 @@ from dynflowdrive.experiments import suites
 REFERENCE = json.loads((Path(__file__).parent / "data" / "resolved_configs.json").read_text())["digests"]
 
 
+# fields the schema gained after the digests were recorded, at the defaults that leave a run as it was
+ADDED = {"model": {"pdm_target": "pdms", "pdm_reads": "mode", "pdm_tracked": False, "refine_guard": False,
+                   "bev_world": False, "bev_pool": 2, "bev_flow_steps": 5},
+         "train": {"bev_epochs": 30, "bev_stride": 2},
+         "selection": {"at_inference": "score_head", "safe_weight": 4.0}}
+
+
 def digest(config) -> str:
     data = config_to_dict(config)
     data["world"].pop("test_scenes")
     assert data.pop("allow_untrained") is False  # read on real data only (data/sources.py check_pretrained)
+    for section, fields in ADDED.items():
+        for name, default in fields.items():
+            assert data[section].pop(name) == default, f"{section}.{name}"  # a recorded row leaves it at its default
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
