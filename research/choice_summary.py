@@ -20,11 +20,11 @@ SUBSCORES = ("nc", "dac", "ttc", "ep", "c")
 T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776}  # two-sided 95 % Student t by degrees of freedom
 
 
-def interval(values: list[float]) -> list[float]:
-    """The 95 % Student-t interval of the mean of ``values``."""
+def interval(values: list[float]) -> list[float] | None:
+    """The 95 % Student-t interval of the mean of ``values`` (None for fewer than two)."""
     mean = float(np.mean(values))
     if len(values) < 2:
-        return [mean, mean]
+        return None
     half = T95[len(values) - 1] * float(np.std(values, ddof=1)) / math.sqrt(len(values))
     return [round(mean - half, 2), round(mean + half, 2)]
 
@@ -100,7 +100,7 @@ def main() -> None:
         world["safe_weight_per_seed"] = [b["chosen_on_val"]["safe_weight"] for b in bev]
     summary["readings"]["pdm_head"]["chosen_on_val_per_seed"] = [ceiling[s]["chosen_on_val"] for s in pdm_seeds]
     better = [k for k, v in summary["readings"].items() if k != "vanilla" and len(v["seeds"]) >= 3
-              and v["paired_vs_vanilla"]["test_pdms"]["ci95"][0] > 0]
+              and v["paired_vs_vanilla"]["test_pdms"]["ci95"] and v["paired_vs_vanilla"]["test_pdms"]["ci95"][0] > 0]
     summary["recommended"] = "vanilla" if not better else max(
         better, key=lambda k: summary["readings"][k]["val_pdms"]["mean"])
     args.out.mkdir(parents=True, exist_ok=True)
