@@ -37,6 +37,15 @@ RUN = [*TINY, "train.batch_size=4", "train.max_steps=6", "train.max_epochs=5", "
        "train.resume_every=2"]
 
 
+@pytest.fixture(autouse=True)
+def interrupts_raise():
+    """Ctrl-C raises KeyboardInterrupt here, whatever an earlier test of this process left as the SIGINT handler
+    (one run of the suite found it ignored when these tests ran); the handler before is put back after."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("resume_log") / "world"
