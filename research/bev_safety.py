@@ -43,7 +43,7 @@ from dynflowdrive.losses import trajectory_distance
 from dynflowdrive.metrics import pdm
 from dynflowdrive.model.bev_world_model import step_safety
 from dynflowdrive.train.bev_stage import bev_inputs, fit_bev_world
-from dynflowdrive.train.checkpoint import read_checkpoint, save_checkpoint
+from dynflowdrive.train.checkpoint import save_checkpoint
 from dynflowdrive.train.loop import prepare_trunk
 from dynflowdrive.train.pdm_stage import mode_labels
 from dynflowdrive.train.refine_stage import fit_refine_head, frozen_outputs
@@ -65,7 +65,7 @@ def pair_auroc(score: np.ndarray, unsafe: np.ndarray, ade: np.ndarray) -> dict:
 
 
 def main() -> None:
-    from choice_ceiling import build  # the sibling script's (research/ is the script's folder)
+    from choice_ceiling import build, read_run  # the sibling script's (research/ is the script's folder)
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path)
@@ -75,9 +75,7 @@ def main() -> None:
     parser.add_argument("--stride", type=int, help="train.bev_stride (default: the run's config)")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    record = json.loads((args.run / "metrics.json").read_text())
-    state, sidecar = read_checkpoint(Path(record["checkpoint"]).with_suffix(""))
-    stored = config_to_dict(config_from_dict(sidecar["config"]))
+    state, stored = read_run(args.run)
     if args.stride:
         stored["train"]["bev_stride"] = args.stride
     module, config = build(stored, state, ["model.bev_world=true", "selection.at_inference=world_model"])

@@ -46,6 +46,13 @@ WEIGHTS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 64.0, 1000.0)
 PDMS = pdm.SCORE_KEYS.index("pdms")
 
 
+def read_run(run: Path) -> tuple[dict, dict]:
+    """A finished suite run's planner state and its stored config (as a dict), from the run's metrics.json."""
+    record = json.loads((run / "metrics.json").read_text())
+    state, sidecar = read_checkpoint(Path(record["checkpoint"]).with_suffix(""))
+    return state, config_to_dict(config_from_dict(sidecar["config"]))
+
+
 def build(stored: dict, state: dict, overrides: list[str]):
     """A module with the run's weights (its own PDM head absent) and the heads of ``overrides`` at their start."""
     config = config_from_dict(apply_overrides(stored, overrides))
@@ -84,9 +91,7 @@ def main() -> None:
     parser.add_argument("--stride", type=int, help="train.pdm_stride (default: the run's config)")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    record = json.loads((args.run / "metrics.json").read_text())
-    state, sidecar = read_checkpoint(Path(record["checkpoint"]).with_suffix(""))
-    stored = config_to_dict(config_from_dict(sidecar["config"]))
+    state, stored = read_run(args.run)
     if args.stride:
         stored = apply_overrides(stored, [f"train.pdm_stride={args.stride}"])
     summary: dict = {"run": str(args.run), "readings": {}}

@@ -12,21 +12,18 @@ research/choice_ceiling.py's cache).
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import torch
 from bev_safety import pair_auroc
-from choice_ceiling import build  # the sibling script's (research/ is the script's folder)
+from choice_ceiling import build, read_run  # the sibling script's (research/ is the script's folder)
 
-from dynflowdrive.config import config_from_dict, config_to_dict
 from dynflowdrive.data.bev import BevSpec, pooled
 from dynflowdrive.data.sources import open_split
 from dynflowdrive.losses import trajectory_distance
 from dynflowdrive.metrics import pdm
 from dynflowdrive.model.bev_world_model import step_safety
 from dynflowdrive.train.bev_stage import bev_inputs
-from dynflowdrive.train.checkpoint import read_checkpoint
 from dynflowdrive.train.pdm_stage import mode_labels
 
 
@@ -36,9 +33,7 @@ def main() -> None:
     parser.add_argument("data")
     parser.add_argument("labels", type=Path)
     args = parser.parse_args()
-    record = json.loads((args.run / "metrics.json").read_text())
-    state, sidecar = read_checkpoint(Path(record["checkpoint"]).with_suffix(""))
-    stored = config_to_dict(config_from_dict(sidecar["config"]))
+    state, stored = read_run(args.run)
     module, config = build(stored, state, ["model.bev_world=true", "model.bev_pool=1"])
     val = open_split(config, "val", args.data)
     held = bev_inputs(module.planner, val, config, 1)

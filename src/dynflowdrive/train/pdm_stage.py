@@ -27,14 +27,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 from torch import Tensor
 from torch.utils.data import Subset
 
 from dynflowdrive.config import Config
 from dynflowdrive.data.synthetic.logs import SyntheticLogs, pdm_logs
 from dynflowdrive.errors import UserError
-from dynflowdrive.io.files import sha256
+from dynflowdrive.io.files import atomic_write_bytes, sha256
 from dynflowdrive.metrics import pdm
 from dynflowdrive.metrics.closed_loop import extend_to_pdm_horizon
 from dynflowdrive.model.planner import Planner
@@ -160,9 +160,7 @@ def mode_labels(dataset, metas: list[dict], modes: Tensor, config: Config, cache
     labels = score_modes(dataset, metas, modes, config, progress)
     if cache is not None:
         cache.parent.mkdir(parents=True, exist_ok=True)
-        partial = cache.with_name(cache.name + ".partial")
-        save_file({"labels": labels.contiguous()}, str(partial), metadata=binding)
-        partial.replace(cache)
+        atomic_write_bytes(cache, save({"labels": labels.contiguous()}, metadata=binding))
     return labels
 
 
